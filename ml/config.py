@@ -1,0 +1,218 @@
+"""The one typed loader for ``params.yaml``.
+
+Every tunable knob lives in ``params.yaml``, one section per flow or stage (DVC's
+example-get-started convention). :func:`load_params` validates the file into :class:`Params`;
+callers then pass the *section* they need (``params.train``, ``params.sim`` ...) as explicit
+function arguments. There is no global config object.
+
+An unknown key or a value of the wrong type raises :class:`ParamsError` whose message names the
+key, e.g. ``params.yaml: train.lr: Input should be a valid number``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ParamsError(ValueError):
+    """``params.yaml`` is missing, unreadable, or holds an unknown key / a wrong type."""
+
+
+class Section(BaseModel):
+    """Base of every section: unknown keys are errors, types are not coerced from strings."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class WorkspaceParams(Section):
+    """Where the workspace's state lives. Relative paths are relative to the workspace."""
+
+    mlflow_tracking_uri: str = ""  # empty: sqlite:///<workspace>/mlflow.db
+    mlflow_artifacts: str = "mlartifacts"
+    prefect_home: str = ".prefect"
+    dvc_remote: str = ".dvc-remote"  # a folder, or s3://bucket/path, ssh://host/path
+    dvc_remote_name: str = "local"
+    git_commit_data: bool = True  # commit data.dvc after every data change
+
+
+class SeedParams(Section):
+    """The seed dataset ``objreg init`` generates (deterministic for ``seed``)."""
+
+    seed: int = 0
+    classes: list[str] = Field(default_factory=lambda: ["apple", "tomato", "lime", "lemon", "banana"])
+    instances_per_class: int = Field(default=160, ge=1)
+    test_fraction: float = Field(default=0.15, ge=0.0, lt=1.0)
+    unknown_kinds: int = Field(default=20, ge=0)
+    unknown_images_per_kind: int = Field(default=2, ge=0)
+    image_format: Literal["png", "jpg"] = "jpg"
+    jpeg_quality: int = Field(default=92, ge=50, le=100)
+
+
+class SimParams(Section):
+    """The simulated robot cell (camera, light, paper, objects)."""
+
+    image_width: int = Field(default=576, ge=64)
+    image_height: int = Field(default=432, ge=64)
+    views_per_side: int = Field(default=30, ge=1)
+    objects_per_scene_min: int = Field(default=1, ge=1)
+    objects_per_scene_max: int = Field(default=4, ge=1)
+    shadow_strength: float = Field(default=0.45, ge=0.0, le=1.0)
+    light_gradient: float = Field(default=0.25, ge=0.0, le=1.0)
+    vignetting: float = Field(default=0.3, ge=0.0, le=1.0)
+    noise_sigma: float = Field(default=3.0, ge=0.0)
+    blur_max: float = Field(default=1.2, ge=0.0)
+    exposure_jitter: float = Field(default=0.15, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _scene_range(self) -> SimParams:
+        if self.objects_per_scene_max < self.objects_per_scene_min:
+            raise ValueError("objects_per_scene_max must be >= objects_per_scene_min")
+        return self
+
+
+class ModelParams(Section):
+    """The detector. CPU-sized defaults; the paper's settings are noted beside them."""
+
+    backbone: Literal["mobilenet_v3_large_fpn", "vgg16", "resnet18_fpn"] = "mobilenet_v3_large_fpn"
+    backbone_weights: str | None = None  # a local torchvision ImageNet state dict; never downloaded
+    head: Literal["conv", "mlp"] = "conv"  # conv = the paper's FPGA head (Fig. 2); mlp = torchvision's
+    head_channels: int = Field(default=256, ge=8)  # paper (VGG fc6/fc7): 4096
+    roi_size: int = Field(default=7, ge=1)  # paper: 7
+    min_size: int = Field(default=320, ge=32)  # short side; paper: 600
+    max_size: int = Field(default=427, ge=32)  # paper: 1000
+    rpn_pre_nms_top_n_train: int = Field(default=600, ge=1)  # paper/torchvision: 2000
+    rpn_post_nms_top_n_train: int = Field(default=300, ge=1)  # paper: 300 (keras-frcnn)
+    rpn_pre_nms_top_n_test: int = Field(default=300, ge=1)  # torchvision: 1000
+    rpn_post_nms_top_n_test: int = Field(default=150, ge=1)  # torchvision: 1000
+    rpn_batch_size_per_image: int = Field(default=128, ge=1)  # torchvision: 256
+    box_batch_size_per_image: int = Field(default=64, ge=1)  # torchvision: 512; keras-frcnn: 32
+    box_score_thresh: float = Field(default=0.05, ge=0.0, le=1.0)
+    box_nms_thresh: float = Field(default=0.5, ge=0.0, le=1.0)
+    box_detections_per_img: int = Field(default=50, ge=1)
+    anchor_sizes: list[int] = Field(default_factory=lambda: [32, 64, 128, 256])
+    aspect_ratios: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0])
+
+
+class TrainParams(Section):
+    """The training engine (base training and learning a new object share it)."""
+
+    time_budget_s: float = Field(default=480.0, gt=0)
+    max_epochs: int | None = Field(default=None, ge=1)
+    max_steps: int | None = Field(default=None, ge=1)
+    batch_size: int = Field(default=4, ge=1)
+    optimizer: Literal["sgd", "adamw"] = "sgd"
+    lr: float = Field(default=0.02, gt=0)
+    momentum: float = Field(default=0.9, ge=0.0, lt=1.0)
+    weight_decay: float = Field(default=1e-4, ge=0.0)
+    warmup_steps: int = Field(default=50, ge=0)
+    seed: int = 0
+    num_threads: int | None = Field(default=None, ge=1)  # None: all cores
+    num_workers: int = Field(default=0, ge=0)
+    hflip: float = Field(default=0.5, ge=0.0, le=1.0)
+    vflip: float = Field(default=0.0, ge=0.0, le=1.0)
+    rotation_deg: float = Field(default=15.0, ge=0.0, le=180.0)
+    scale_min: float = Field(default=0.8, gt=0)
+    scale_max: float = Field(default=1.2, gt=0)
+    color_jitter: float = Field(default=0.2, ge=0.0, le=1.0)
+    val_fraction: float = Field(default=0.1, ge=0.0, lt=1.0)
+    eval_every_s: float = Field(default=60.0, gt=0)
+    early_stop_patience: int = Field(default=3, ge=1)
+    early_stop_min_delta: float = Field(default=0.005, ge=0.0)
+    checkpoint_every_s: float = Field(default=60.0, gt=0)
+    log_every_steps: int = Field(default=10, ge=1)
+
+
+class EvaluateParams(Section):
+    """Evaluation and the operating point."""
+
+    score_threshold: float = Field(default=0.5, ge=0.0, le=1.0)
+    iou_threshold: float = Field(default=0.5, gt=0.0, le=1.0)
+    batch_size: int = Field(default=4, ge=1)
+
+
+class RegistryParams(Section):
+    """MLflow registry names and the gates that decide whether ``champion`` moves."""
+
+    detector_model_name: str = "objreg-detector"
+    labeler_model_name: str = "objreg-labeler"
+    experiment_base: str = "base-training"
+    experiment_learn: str = "learn-object"
+    base_min_map50: float = Field(default=0.5, ge=0.0, le=1.0)
+    new_class_min_ap50: float = Field(default=0.8, ge=0.0, le=1.0)
+    max_old_class_drop: float = Field(default=0.05, ge=0.0, le=1.0)
+
+
+class ServeParams(Section):
+    """``objreg serve``: the Prefect deployments and their schedules."""
+
+    base_retrain_cron: str = "0 3 * * *"  # nightly at 03:00
+    timezone: str = "UTC"
+
+
+class Params(Section):
+    """The whole ``params.yaml``."""
+
+    workspace: WorkspaceParams = Field(default_factory=WorkspaceParams)
+    seed: SeedParams = Field(default_factory=SeedParams)
+    sim: SimParams = Field(default_factory=SimParams)
+    model: ModelParams = Field(default_factory=ModelParams)
+    train: TrainParams = Field(default_factory=TrainParams)
+    evaluate: EvaluateParams = Field(default_factory=EvaluateParams)
+    registry: RegistryParams = Field(default_factory=RegistryParams)
+    serve: ServeParams = Field(default_factory=ServeParams)
+
+
+def _describe(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    key = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    message = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+    more = len(err.errors()) - 1
+    suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
+    return f"{source}: {key}: {message}{suffix}"
+
+
+def parse_params(raw: dict[str, Any] | None, source: str = "params.yaml") -> Params:
+    """Validate an already-parsed mapping into :class:`Params`."""
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ParamsError(f"{source}: the top level must be a mapping of sections")
+    try:
+        return Params.model_validate(raw)
+    except ValidationError as err:
+        raise ParamsError(_describe(err, source)) from None
+
+
+def load_params(path: str | Path) -> Params:
+    """Read and validate ``params.yaml`` at ``path``."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ParamsError(f"{path}: not found (run `objreg init` to create a workspace)") from None
+    except OSError as err:
+        raise ParamsError(f"{path}: cannot be read ({err.strerror})") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark else ""
+        raise ParamsError(f"{path}: not valid YAML{where}") from None
+    return parse_params(raw, source=path.name)
+
+
+def with_overrides(params: Params, overrides: dict[str, dict[str, Any]]) -> Params:
+    """A copy of ``params`` with some section keys replaced, validated again.
+
+    ``overrides`` maps section -> {key: value}, e.g. ``{"train": {"time_budget_s": 60.0}}``.
+    """
+    raw = params.model_dump()
+    for section, values in overrides.items():
+        if section not in raw:
+            raise ParamsError(f"override: {section}: unknown section")
+        raw[section].update(values)
+    return parse_params(raw, source="override")
