@@ -1,0 +1,193 @@
+"""``objreg``: the command line. It only parses arguments and calls flows.
+
+Errors reach the user as one line on stderr and a non-zero exit (set ``OBJREG_DEBUG=1`` for the
+traceback). Flow modules are imported inside the commands, after :func:`flows.runtime.activate`
+has pointed Prefect at the workspace.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import click
+import typer
+from rich.console import Console
+
+from flows.runtime import activate
+
+app = typer.Typer(
+    name="objreg",
+    help="Teach an object detector a new object in about a minute, inside a robot cell.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+sim_app = typer.Typer(help="The simulated robot cell: base scenes and capture sessions.")
+data_app = typer.Typer(help="The versioned dataset: import, export, status, history, checkout.")
+app.add_typer(sim_app, name="sim", no_args_is_help=True)
+app.add_typer(data_app, name="data", no_args_is_help=True)
+
+out = Console()
+err = Console(stderr=True)
+
+WorkspaceOpt = Annotated[
+    Path | None,
+    typer.Option("--workspace", "-w", help="Workspace folder (default: $OBJREG_WORKSPACE or the "
+                 "nearest folder upwards holding params.yaml)."),
+]
+
+
+# ---------------------------------------------------------------------------- workspace
+@app.command()
+def init(
+    path: Annotated[Path | None, typer.Argument(help="Folder to make a workspace (default: the "
+                                                "current workspace, else the current folder).")] = None,
+) -> None:
+    """Create whatever is missing: params.yaml, git + DVC, the remote, MLflow DB, seed dataset."""
+    from flows.init_workspace import init_workspace, prepare_folder
+
+    root = prepare_folder(path)
+    activate(root)
+    summary = init_workspace(str(root))
+    out.print(summary)
+
+
+# ---------------------------------------------------------------------------- simulator
+@sim_app.command("base")
+def sim_base(
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder to write scenes into.")],
+    classes: Annotated[str | None, typer.Option(help="Comma-separated kinds (default: seed.classes).")] = None,
+    instances: Annotated[int | None, typer.Option(help="Instances per class (default: seed).")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Render base scenes (1-4 objects each) with their true boxes."""
+    from flows.simulate import simulate_base
+
+    _, params = activate(workspace)
+    names = classes.split(",") if classes else list(params.seed.classes)
+    result = simulate_base(out_dir, names, instances or params.seed.instances_per_class,
+                           params.sim, seed)
+    out.print(result)
+
+
+@sim_app.command("capture")
+def sim_capture(
+    object_kind: Annotated[str, typer.Option("--object", help="Kind to capture, e.g. kiwi.")],
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder for the session.")],
+    views: Annotated[int | None, typer.Option(help="Views per side (default: sim.views_per_side).")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Render one capture session: front/, back/, empty.png, poses.csv, ground_truth.csv."""
+    from flows.simulate import simulate_capture
+
+    _, params = activate(workspace)
+    out.print(simulate_capture(out_dir, object_kind, params.sim, seed, views))
+
+
+# ---------------------------------------------------------------------------- dataset
+@data_app.command("status")
+def data_status(workspace: WorkspaceOpt = None) -> None:
+    """The current data version, whether data/ matches it, and the class counts."""
+    from flows.data import data_status as run
+
+    ws, _ = activate(workspace)
+    out.print(run(str(ws.root)))
+
+
+@data_app.command("history")
+def data_history(workspace: WorkspaceOpt = None) -> None:
+    """Every data version recorded in git, newest first."""
+    from flows.data import data_history as run
+
+    ws, _ = activate(workspace)
+    out.print(run(str(ws.root)))
+
+
+@data_app.command("checkout")
+def data_checkout(
+    version: Annotated[str, typer.Argument(help="A data version id (the data.dvc md5).")],
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Restore an older data version into data/ (recorded as a new git commit)."""
+    from flows.data import data_checkout as run
+
+    ws, _ = activate(workspace)
+    out.print(run(str(ws.root), version))
+
+
+@data_app.command("import")
+def data_import(
+    source: Annotated[Path, typer.Argument(help="A COCO JSON file, a YOLO / VOC / labelme folder.")],
+    fmt: Annotated[str, typer.Option("--format", help="coco | yolo | voc | labelme")],
+    split: Annotated[str | None, typer.Option(help="Split for all images (default: from the "
+                                              "source's train/test folders, else train).")] = None,
+    session: Annotated[str | None, typer.Option(help="Session name (default: the folder name).")] = None,
+    role: Annotated[str, typer.Option(help="known | unknown (unknown objects train as background).")] = "known",
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Import hand-labelled images as one new data version."""
+    from flows.data import data_import as run
+
+    ws, _ = activate(workspace)
+    out.print(run(str(ws.root), str(source), fmt, split, session, role))
+
+
+@data_app.command("export")
+def data_export(
+    out_file: Annotated[Path, typer.Option("--out", "-o", help="COCO JSON file to write.")],
+    split: Annotated[str | None, typer.Option(help="Only this split.")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Export the manifest as COCO JSON."""
+    from flows.data import data_export as run
+
+    ws, _ = activate(workspace)
+    out.print(run(str(ws.root), str(out_file), split))
+
+
+# ---------------------------------------------------------------------------- demo
+@app.command()
+def demo(
+    path: Annotated[Path | None, typer.Argument(help="Workspace folder (default: the current one).")] = None,
+) -> None:
+    """Run everything that exists, end to end, on the simulated cell."""
+    from flows.demo import demo as run
+    from flows.init_workspace import prepare_folder
+
+    root = prepare_folder(path)
+    activate(root)
+    run(str(root))
+
+
+# ---------------------------------------------------------------------------- entry point
+def _one_line(error: BaseException) -> str:
+    text = str(error).strip() or type(error).__name__
+    return text.splitlines()[0] if "\n" in text else text
+
+
+def main() -> None:
+    """Console entry point: run the app, turn any failure into one line and exit code 1."""
+    try:
+        app(standalone_mode=False)
+    except click.exceptions.Exit as exit_:
+        sys.exit(exit_.exit_code)
+    except click.ClickException as usage:
+        usage.show()
+        sys.exit(usage.exit_code)
+    except (click.exceptions.Abort, KeyboardInterrupt):
+        err.print("interrupted")
+        sys.exit(130)
+    except Exception as error:  # noqa: BLE001 - the user gets one line, not a traceback
+        if os.environ.get("OBJREG_DEBUG"):
+            raise
+        err.print(f"error: {_one_line(error)}", style="bold red", markup=False, highlight=False)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,38 @@
+"""Process environment for a workspace, applied before Prefect or MLflow is imported.
+
+Prefect reads ``PREFECT_HOME`` and friends when it is first imported, so the CLI calls
+:func:`activate` first and imports the flow modules afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ml.config import Params
+from ml.workspace import Workspace, find_workspace
+
+
+def environment(ws: Workspace, params: Params) -> dict[str, str]:
+    """The variables that point Prefect, MLflow and DVC at this workspace and keep them offline."""
+    env = {
+        "OBJREG_WORKSPACE": str(ws.root),
+        "PREFECT_HOME": str(ws.prefect_home(params)),
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        "PREFECT_LOGGING_EXTRA_LOGGERS": "ml",
+        # Servers objreg starts listen on loopback unless configured otherwise.
+        "PREFECT_SERVER_API_HOST": os.environ.get("PREFECT_SERVER_API_HOST", "127.0.0.1"),
+        "MLFLOW_DISABLE_TELEMETRY": "true",
+        "DO_NOT_TRACK": "1",
+        "DVC_NO_ANALYTICS": "1",
+        "GIT_TERMINAL_PROMPT": "0",
+    }
+    return env
+
+
+def activate(workspace: str | Path | None) -> tuple[Workspace, Params]:
+    """Find the workspace, load its params and export its environment into this process."""
+    ws = find_workspace(workspace)
+    params = ws.load_params()
+    os.environ.update(environment(ws, params))
+    return ws, params

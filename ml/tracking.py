@@ -1,0 +1,154 @@
+"""MLflow: the tracking store, experiments and the model registry (aliases, not stages).
+
+Models are registered as *checkpoint folders* (a plain state dict + a JSON sidecar, see
+``ml.detector.checkpoint``) logged as run artifacts under ``model/``; a registry version points at
+that folder. Loading a registered model never unpickles anything.
+
+All functions take an explicit :class:`mlflow.MlflowClient` or tracking URI: the fluent API's
+active run is thread-local, and Prefect tasks run in worker threads.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import mlflow
+from mlflow import MlflowClient
+from mlflow.entities.model_registry import ModelVersion
+from mlflow.exceptions import MlflowException
+
+CHAMPION = "champion"
+CHALLENGER = "challenger"
+MODEL_ARTIFACT_DIR = "model"
+
+# Offline cell: never phone home.
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+os.environ.setdefault("DO_NOT_TRACK", "1")
+
+
+class RegistryError(RuntimeError):
+    """A registry lookup failed: no such model, version or alias."""
+
+
+def connect(tracking_uri: str) -> MlflowClient:
+    """A client for ``tracking_uri``; also makes it the process default for the fluent API."""
+    mlflow.set_tracking_uri(tracking_uri)
+    mlflow.set_registry_uri(tracking_uri)
+    return MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri)
+
+
+def ensure_store(tracking_uri: str) -> None:
+    """Create (and migrate) the store once, so that parallel runs later never race on it."""
+    connect(tracking_uri).search_experiments(max_results=1)
+
+
+def ensure_experiment(client: MlflowClient, name: str, artifacts_dir: Path) -> str:
+    """The id of experiment ``name``, created with an absolute artifact location if missing."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is not None:
+        return experiment.experiment_id
+    artifacts_dir.mkdir(parents=True, exist_ok=True)
+    location = (artifacts_dir / name).resolve().as_uri()
+    return client.create_experiment(name, artifact_location=location)
+
+
+def flatten(mapping: dict, prefix: str = "") -> dict[str, str]:
+    """``{"train": {"lr": 0.1}}`` -> ``{"train.lr": "0.1"}`` (MLflow params are flat strings)."""
+    flat: dict[str, str] = {}
+    for key, value in mapping.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten(value, prefix=f"{name}."))
+        else:
+            flat[name] = str(value)
+    return flat
+
+
+def log_params(client: MlflowClient, run_id: str, params: dict) -> None:
+    """Log a nested params mapping flattened; MLflow caps one batch at 100 params."""
+    items = list(flatten(params).items())
+    for start in range(0, len(items), 100):
+        chunk = [mlflow.entities.Param(k, v[:6000]) for k, v in items[start : start + 100]]
+        client.log_batch(run_id, params=chunk)
+
+
+@dataclass(frozen=True)
+class RegisteredModel:
+    """One registry version and where its checkpoint folder lives."""
+
+    name: str
+    version: str
+    run_id: str
+    source: str
+    aliases: tuple[str, ...]
+    tags: dict[str, str]
+
+
+def _as_registered(mv: ModelVersion) -> RegisteredModel:
+    return RegisteredModel(
+        name=mv.name,
+        version=str(mv.version),
+        run_id=mv.run_id or "",
+        source=mv.source,
+        aliases=tuple(mv.aliases or ()),
+        tags=dict(mv.tags or {}),
+    )
+
+
+def register_checkpoint(
+    client: MlflowClient,
+    run_id: str,
+    model_name: str,
+    checkpoint_dir: Path,
+    tags: dict[str, str],
+) -> RegisteredModel:
+    """Log ``checkpoint_dir`` as the run's ``model/`` artifacts and register a new version."""
+    client.log_artifacts(run_id, str(checkpoint_dir), artifact_path=MODEL_ARTIFACT_DIR)
+    try:
+        client.get_registered_model(model_name)
+    except MlflowException:
+        client.create_registered_model(model_name)
+    artifact_uri = client.get_run(run_id).info.artifact_uri
+    mv = client.create_model_version(
+        model_name,
+        source=f"{artifact_uri}/{MODEL_ARTIFACT_DIR}",
+        run_id=run_id,
+        tags={k: str(v) for k, v in tags.items()},
+    )
+    return _as_registered(client.get_model_version(model_name, mv.version))
+
+
+def set_alias(client: MlflowClient, model_name: str, alias: str, version: str) -> None:
+    client.set_registered_model_alias(model_name, alias, version)
+
+
+def get_version(client: MlflowClient, model_name: str, ref: str) -> RegisteredModel:
+    """``ref`` is an alias (``champion``) or a version number (``3``)."""
+    try:
+        if ref.isdigit():
+            mv = client.get_model_version(model_name, ref)
+        else:
+            mv = client.get_model_version_by_alias(model_name, ref)
+    except MlflowException:
+        what = f"version {ref}" if ref.isdigit() else f"alias '{ref}'"
+        hint = " (run `objreg train-base`)" if ref == CHAMPION else ""
+        raise RegistryError(f"model '{model_name}' has no {what}{hint}") from None
+    return _as_registered(mv)
+
+
+def list_versions(client: MlflowClient, model_name: str) -> list[RegisteredModel]:
+    """All versions of ``model_name``, newest first (empty when it was never registered)."""
+    versions = client.search_model_versions(f"name='{model_name}'")
+    found = [_as_registered(mv) for mv in versions]
+    return sorted(found, key=lambda m: int(m.version), reverse=True)
+
+
+def download_checkpoint(client: MlflowClient, model: RegisteredModel, dest: Path) -> Path:
+    """Download a registered version's checkpoint folder into ``dest``; returns the folder."""
+    dest.mkdir(parents=True, exist_ok=True)
+    local = mlflow.artifacts.download_artifacts(
+        artifact_uri=model.source, dst_path=str(dest), tracking_uri=client.tracking_uri
+    )
+    return Path(local)

@@ -1,0 +1,66 @@
+import json
+
+import pytest
+
+from ml.tracking import (
+    CHAMPION,
+    RegistryError,
+    connect,
+    download_checkpoint,
+    ensure_experiment,
+    flatten,
+    get_version,
+    list_versions,
+    log_params,
+    register_checkpoint,
+    set_alias,
+)
+
+
+def test_flatten_nested_params():
+    assert flatten({"train": {"lr": 0.1, "opt": {"m": 0.9}}, "x": 1}) == {
+        "train.lr": "0.1",
+        "train.opt.m": "0.9",
+        "x": "1",
+    }
+
+
+def _fake_checkpoint(folder, value):
+    folder.mkdir(parents=True)
+    (folder / "model.json").write_text(json.dumps({"value": value}))
+    return folder
+
+
+def test_register_alias_and_download(mlflow_uri, tmp_path):
+    client = connect(mlflow_uri)
+    exp = ensure_experiment(client, "test-registry", tmp_path / "artifacts")
+    assert ensure_experiment(client, "test-registry", tmp_path / "artifacts") == exp
+    name = "test-detector"
+    versions = []
+    for value in (1, 2):
+        run = client.create_run(exp)
+        log_params(client, run.info.run_id, {"train": {"lr": value}})
+        ckpt = _fake_checkpoint(tmp_path / f"ckpt{value}", value)
+        versions.append(register_checkpoint(client, run.info.run_id, name, ckpt, {"data": "v"}))
+        client.set_terminated(run.info.run_id)
+    assert [v.version for v in versions] == ["1", "2"]
+    assert client.get_run(versions[0].run_id).data.params["train.lr"] == "1"
+
+    set_alias(client, name, CHAMPION, "1")
+    champion = get_version(client, name, CHAMPION)
+    assert champion.version == "1" and champion.tags["data"] == "v"
+    folder = download_checkpoint(client, champion, tmp_path / "dl")
+    assert json.loads((folder / "model.json").read_text()) == {"value": 1}
+
+    set_alias(client, name, CHAMPION, "2")  # moving the alias is the whole promotion
+    assert get_version(client, name, CHAMPION).version == "2"
+    assert [v.version for v in list_versions(client, name)] == ["2", "1"]
+    assert get_version(client, name, "1").aliases == ()
+
+
+def test_missing_alias_says_what_to_run(mlflow_uri):
+    client = connect(mlflow_uri)
+    with pytest.raises(RegistryError, match="objreg train-base"):
+        get_version(client, "never-registered", CHAMPION)
+    with pytest.raises(RegistryError, match="no version 7"):
+        get_version(client, "never-registered", "7")
