@@ -37,6 +37,7 @@ class WorkspaceParams(Section):
     dvc_remote: str = ".dvc-remote"  # a folder, or s3://bucket/path, ssh://host/path
     dvc_remote_name: str = "local"
     git_commit_data: bool = True  # commit data.dvc after every data change
+    data_lock_timeout_s: float = Field(default=600.0, gt=0)  # wait for another data change
 
 
 class SeedParams(Section):

@@ -1,0 +1,567 @@
+"""The dataset registry: every change to ``data/`` is one locked, journalled, versioned step.
+
+:class:`DataRepo` wraps a workspace's git + DVC. :meth:`DataRepo.commit_change` is the one way
+``data/`` changes: under an exclusive file lock it writes a journal (old version, old
+``data.dvc``, a listing of ``data/``, backups of ``manifest.csv``/``classes.json``), applies the
+change, runs ``dvc add data``, ``dvc push`` (when a remote is set) and ``git commit`` (when
+``workspace.git_commit_data``), then drops the journal. Any failure rolls ``data/`` and
+``data.dvc`` back to the old version and raises :class:`DataChangeError` with one line; a journal
+left by a killed process is rolled back the same way by :meth:`DataRepo.recover`, which every
+change runs first.
+
+Versions: the data version id is ``outs[0].md5`` of ``data.dvc`` exactly as DVC writes it,
+e.g. ``"3f2a...9c.dir"`` (the ``.dir`` suffix included, so it equals what anyone reading
+``data.dvc`` sees). Functions taking a version accept it with or without ``.dir``.
+
+All git/DVC work is done by subprocess (``dvc --wait-for-lock ...`` from this interpreter's
+venv, else ``dvc`` on PATH), with output captured and turned into one-line errors.
+"""
+
+from __future__ import annotations
+
+import configparser
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+from filelock import FileLock, Timeout
+
+from ml.config import WorkspaceParams
+from ml.dataset.change import DataChange, check_data_dir
+from ml.dataset.classes import ClassRegistry, utc_now
+from ml.dataset.fsutil import atomic_copy, atomic_write_text
+from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
+from ml.dataset.schema import CLASSES_FILE, IMAGES_DIR, MANIFEST_FILE
+from ml.workspace import Workspace
+
+JOURNAL_FILE = "journal.json"
+JOURNAL_BACKUPS = "journal.d"
+_BACKED_UP = (MANIFEST_FILE, CLASSES_FILE)
+_DVCIGNORE = ("/.objreg/", "/.dvc-remote/", "/mlartifacts/", "/.prefect/", "/.venv/", "/runs/")
+
+Stage = Callable[[Path], None]
+
+
+class DataRepoError(RuntimeError):
+    """A git/DVC step failed, the workspace is not set up, or a version is unknown."""
+
+
+class DataChangeError(DataRepoError):
+    """A change failed and was rolled back (``data/`` and ``data.dvc`` are as before)."""
+
+
+@dataclass(frozen=True)
+class DataVersion:
+    version: str  # data.dvc outs[0].md5, e.g. "3f2a...9c.dir"
+    commit: str
+    date: str  # ISO-8601 committer date
+    message: str
+
+
+@dataclass(frozen=True)
+class DataStatus:
+    clean: bool
+    version: str | None
+    changes: dict[str, str] = field(default_factory=dict)  # `dvc status` entries
+    remote_changes: dict[str, str] = field(default_factory=dict)  # `dvc status -c`, if asked
+    git_uncommitted: bool = False  # data.dvc differs from git HEAD
+    pending_journal: bool = False  # an interrupted change awaits recover()
+
+    def summary(self) -> str:
+        if self.clean:
+            return f"clean at {self.version}"
+        parts = [f"{k}: {v}" for k, v in self.changes.items()]
+        parts += [f"remote {k}: {v}" for k, v in self.remote_changes.items()]
+        parts += ["data.dvc not committed to git"] if self.git_uncommitted else []
+        if self.pending_journal:
+            parts.append("a change is in progress or was interrupted (recover)")
+        return f"dirty at {self.version}: " + "; ".join(parts)
+
+
+def normalize_version(version: str) -> str:
+    """``abc`` or ``abc.dir`` -> ``abc.dir`` (32 hex digits required)."""
+    md5 = version.strip().removesuffix(".dir")
+    if len(md5) != 32 or any(c not in "0123456789abcdef" for c in md5):
+        raise DataRepoError(f"{version!r} is not a data version (32 hex digits, optional .dir)")
+    return f"{md5}.dir"
+
+
+def _one_line(text: str) -> str:
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    errors = [ln.removeprefix("ERROR:").strip() for ln in lines if ln.startswith("ERROR:")]
+    line = (errors or lines or ["no output"])[0] if errors else (lines or ["no output"])[-1]
+    return line if len(line) <= 300 else line[:297] + "..."
+
+
+def _dvc_executable() -> str:
+    beside = Path(sys.executable).parent / "dvc"
+    found = str(beside) if beside.is_file() else shutil.which("dvc")
+    if not found:
+        raise DataRepoError("dvc is not installed (not beside the interpreter nor on PATH)")
+    return found
+
+
+def _version_of(text: str | None) -> str | None:
+    if not text:
+        return None
+    try:
+        return str(yaml.safe_load(text)["outs"][0]["md5"])
+    except (yaml.YAMLError, KeyError, IndexError, TypeError):
+        raise DataRepoError("data.dvc is not a DVC file with outs[0].md5") from None
+
+
+def _listing(folder: Path) -> tuple[dict[str, list[int]], list[str]]:
+    """rel path -> [size, mtime_ns] for every file under ``folder``, and its sub-folders."""
+    files: dict[str, list[int]] = {}
+    dirs: list[str] = []
+    if not folder.is_dir():
+        return files, dirs
+    for top, subdirs, names in os.walk(folder):
+        rel_top = Path(top).relative_to(folder)
+        dirs += [(rel_top / d).as_posix() for d in subdirs]
+        for name in names:
+            st = os.stat(os.path.join(top, name))
+            files[(rel_top / name).as_posix()] = [st.st_size, st.st_mtime_ns]
+    return files, dirs
+
+
+class DataRepo:
+    """git + DVC over one workspace's ``data/``. Cheap to build; touches nothing until called."""
+
+    def __init__(self, ws: Workspace, params: WorkspaceParams,
+                 lock_timeout_s: float | None = None) -> None:
+        self.ws = ws
+        self.params = params
+        self.lock_timeout_s = (params.data_lock_timeout_s if lock_timeout_s is None
+                               else lock_timeout_s)
+        self._identity: list[str] | None = None
+
+    @classmethod
+    def open(cls, ws: Workspace) -> DataRepo:
+        """A repo with the workspace's own ``params.yaml`` settings."""
+        return cls(ws, ws.load_params().workspace)
+
+    # -- paths -------------------------------------------------------------------------------
+    @property
+    def root(self) -> Path:
+        return self.ws.root
+
+    @property
+    def journal_file(self) -> Path:
+        return self.ws.state_dir / JOURNAL_FILE
+
+    @property
+    def _backup_dir(self) -> Path:
+        return self.ws.state_dir / JOURNAL_BACKUPS
+
+    def remote_url(self) -> str | None:
+        """The remote as given to ``dvc remote add``: a URL, or a folder (relative to the
+        workspace when inside it, so a moved or copied workspace keeps its remote)."""
+        remote = self.params.dvc_remote.strip()
+        if not remote:
+            return None
+        if "://" in remote:
+            return remote
+        folder = self.ws.resolve(remote).resolve()
+        try:
+            return folder.relative_to(self.root.resolve()).as_posix()
+        except ValueError:
+            return str(folder)
+
+    # -- subprocess --------------------------------------------------------------------------
+    def _run(self, args: list[str], what: str) -> str:
+        env = {**os.environ, "DVC_NO_ANALYTICS": "1", "GIT_TERMINAL_PROMPT": "0"}
+        try:
+            done = subprocess.run(args, cwd=self.root, env=env, capture_output=True, text=True,
+                                  check=True)
+        except FileNotFoundError as err:
+            raise DataRepoError(f"`{what}` failed: {err.filename} not found") from None
+        except subprocess.CalledProcessError as err:
+            raise DataRepoError(
+                f"`{what}` failed (exit {err.returncode}): {_one_line(err.stderr + err.stdout)}"
+            ) from None
+        return done.stdout
+
+    def _dvc(self, *args: str) -> str:
+        return self._run([_dvc_executable(), "--wait-for-lock", *args], "dvc " + " ".join(args))
+
+    def _git(self, *args: str) -> str:
+        return self._run(["git", *args], "git " + " ".join(args))
+
+    def _git_commit(self, message: str, paths: list[str]) -> bool:
+        """Commit ``paths`` (only those) when they changed; True when a commit was made."""
+        paths = [p for p in paths if (self.root / p).exists() or self._tracked(p)]
+        if not self._git("status", "--porcelain", "--", *paths).strip():
+            return False
+        if self._identity is None:
+            try:
+                self._git("config", "user.email")
+                self._identity = []
+            except DataRepoError:
+                self._identity = ["-c", "user.name=objreg", "-c", "user.email=objreg@localhost"]
+        self._git("add", "--", *paths)
+        self._run(["git", *self._identity, "commit", "-q", "--no-verify", "-m", message, "--",
+                   *paths], f"git commit -m {message!r}")
+        return True
+
+    def _tracked(self, path: str) -> bool:
+        return bool(self._git("ls-files", "--", path).strip())
+
+    def _has_head(self) -> bool:
+        try:
+            self._git("rev-parse", "--verify", "-q", "HEAD")
+            return True
+        except DataRepoError:
+            return False
+
+    # -- set-up ------------------------------------------------------------------------------
+    def _dvc_config(self) -> configparser.ConfigParser:
+        config = configparser.ConfigParser(interpolation=None)
+        config.read([self.root / ".dvc" / "config", self.root / ".dvc" / "config.local"])
+        return config
+
+    def init(self) -> str:
+        """Set the workspace up (idempotent) and return the current data version.
+
+        ``git init`` when the workspace root has no ``.git``, ``dvc init`` when it has no
+        ``.dvc/``, offline-friendly DVC settings, the remote from params as default, the
+        ``data/`` layout, and a first data version ("data: init") when none exists yet.
+        """
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.ws.state_dir.mkdir(parents=True, exist_ok=True)
+        if not (self.root / ".git").exists():
+            self._git("init", "-q")
+        if not (self.root / ".dvc").is_dir():
+            self._dvc("init", "-q")
+        config = self._dvc_config()
+        for key in ("analytics", "check_update", "autostage"):
+            if config.get("core", key, fallback=None) != "false":
+                self._dvc("config", f"core.{key}", "false")
+        url, name = self.remote_url(), self.params.dvc_remote_name
+        section = f"'remote \"{name}\"'"
+        if url and (config.get(section, "url", fallback=None) != url
+                    or config.get("core", "remote", fallback=None) != name):
+            self._dvc("remote", "add", "-d", "-f", name, url)
+        self._ensure_lines(self.root / ".dvcignore", _DVCIGNORE)
+        ignore = ["/.objreg/"]
+        if url and "://" not in url and not Path(url).is_absolute():
+            ignore.append(f"/{url.rstrip('/')}/")
+        self._ensure_lines(self.root / ".gitignore", ignore)
+        setup = [".dvc/config", ".dvc/.gitignore", ".dvcignore", ".gitignore", "params.yaml"]
+        self._git_commit("objreg: set up DVC", setup)
+        self.recover()
+        if self.current_version() is None:
+            return self.commit_change("init", _write_layout)
+        return str(self.current_version())
+
+    @staticmethod
+    def _ensure_lines(path: Path, lines: tuple[str, ...] | list[str]) -> None:
+        text = path.read_text(encoding="utf-8") if path.exists() else ""
+        have = set(text.splitlines())
+        missing = [ln for ln in lines if ln not in have]
+        if missing:
+            sep = "" if not text or text.endswith("\n") else "\n"
+            atomic_write_text(path, text + sep + "\n".join(missing) + "\n")
+
+    def _require_setup(self) -> None:
+        if not (self.root / ".dvc").is_dir() or not (self.root / ".git").exists():
+            raise DataRepoError(f"{self.root}: not a data repo yet (run `objreg init`)")
+
+    # -- reading -----------------------------------------------------------------------------
+    def current_version(self) -> str | None:
+        """``outs[0].md5`` of ``data.dvc`` (e.g. ``"3f2a...9c.dir"``), None before the first."""
+        path = self.ws.data_dvc
+        return _version_of(path.read_text(encoding="utf-8")) if path.exists() else None
+
+    def manifest(self) -> Any:
+        """The current manifest (validated against ``classes.json``)."""
+        return read_manifest(self.ws.data_dir / MANIFEST_FILE, self.classes())
+
+    def classes(self) -> ClassRegistry:
+        return ClassRegistry.load(self.ws.data_dir / CLASSES_FILE)
+
+    def status(self, cloud: bool = False) -> DataStatus:
+        """``dvc status data.dvc`` (and ``-c`` against the remote with ``cloud``), whether
+        ``data.dvc`` is committed to git, and whether an interrupted change is pending."""
+        self._require_setup()
+        version = self.current_version()
+        pending = self.journal_file.exists()
+        if version is None:
+            return DataStatus(False, None, {"data.dvc": "missing"}, pending_journal=pending)
+        changes: dict[str, str] = {}
+        for entry in json.loads(self._dvc("status", "--json", "data.dvc") or "{}").get(
+                "data.dvc", []):
+            if isinstance(entry, dict):
+                for kind, items in entry.items():
+                    if isinstance(items, dict):
+                        changes.update(items)
+                    else:
+                        changes[kind] = str(items)
+            else:
+                changes[str(entry)] = "changed"
+        remote: dict[str, str] = {}
+        if cloud and self.remote_url():
+            remote = {k: str(v) for k, v in json.loads(
+                self._dvc("status", "-c", "--json", "data.dvc") or "{}").items()}
+        uncommitted = bool(self._git("status", "--porcelain", "--", "data.dvc").strip())
+        clean = not changes and not remote and not uncommitted and not pending
+        return DataStatus(clean, version, changes, remote, uncommitted, pending)
+
+    def history(self) -> list[DataVersion]:
+        """Data versions from ``git log -- data.dvc``, newest first."""
+        self._require_setup()
+        if not self._has_head():
+            return []
+        out = self._git("log", "--format=%x1e%H%x1f%cI%x1f%s", "-p", "--unified=0",
+                        "--no-color", "--", "data.dvc")
+        versions = []
+        for block in out.split("\x1e")[1:]:
+            head, _, patch = block.partition("\n")
+            commit, date, message = head.split("\x1f", 2)
+            md5 = next((ln.split(":", 1)[1].strip() for ln in patch.splitlines()
+                        if ln.startswith("+- md5:")), None)
+            if md5:
+                versions.append(DataVersion(md5, commit, date, message))
+        return versions
+
+    # -- the one way data/ changes -----------------------------------------------------------
+    def commit_change(self, reason: str, change: DataChange | Stage) -> str:
+        """Apply ``change`` to ``data/`` and version it; return the new data version.
+
+        ``change`` is a :class:`DataChange` or a function given the ``data/`` folder (it must
+        copy, never move, files it brings in). Afterwards the manifest must validate against
+        ``classes.json`` and name only existing images. Then ``dvc add data``, ``dvc push``
+        (remote set), ``git commit -m "data: <reason>"`` (``git_commit_data``). On any failure
+        everything is rolled back and :class:`DataChangeError` raised.
+        """
+        reason = " ".join(reason.split()) or "change"
+        if isinstance(change, DataChange):
+            stage, what = change.apply, change.describe()
+        else:
+            stage, what = change, {"stage": getattr(change, "__qualname__", repr(change))}
+        with self._transaction(reason, what):
+            stage(self.ws.data_dir)
+            check_data_dir(self.ws.data_dir)
+            self._dvc("add", "-q", "data")
+            version = self._finish(f"data: {reason}")
+        return version
+
+    def checkout(self, version: str) -> str:
+        """Restore ``data/`` to an older ``version`` (pulled from the remote when the cache
+        lacks it) and commit ``data.dvc`` ("data: checkout <version>"). Returns the version."""
+        target = normalize_version(version)
+        with self._transaction(f"checkout {target}", {"checkout": target}):
+            if target == self.current_version():
+                return target
+            text = self._data_dvc_text(target)
+            if not self._in_cache(target):
+                if not self.remote_url():
+                    raise DataRepoError(f"unknown data version {target}: not in the DVC cache "
+                                        "and no remote is set")
+                atomic_write_text(self.ws.data_dvc, text)
+                self._dvc("fetch", "-q", "data.dvc")
+                if not self._in_cache(target):
+                    raise DataRepoError(f"unknown data version {target}: neither in the DVC "
+                                        f"cache nor on remote {self.params.dvc_remote_name!r}")
+            atomic_write_text(self.ws.data_dvc, text)
+            self._dvc("checkout", "-q", "--force", "data.dvc")
+            self._finish(f"data: checkout {target}")
+        return target
+
+    def recover(self) -> bool:
+        """Roll back a change a killed process left half done. True when there was one."""
+        self._require_setup()
+        with self._lock():
+            return self._recover_locked()
+
+    # -- internals ---------------------------------------------------------------------------
+    @contextmanager
+    def _lock(self) -> Iterator[None]:
+        self.ws.state_dir.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(str(self.ws.lock_file), timeout=self.lock_timeout_s)
+        try:
+            lock.acquire()
+        except Timeout:
+            raise DataRepoError(f"data/ is busy: another registration holds {self.ws.lock_file} "
+                                f"(waited {self.lock_timeout_s:g} s)") from None
+        try:
+            yield
+        finally:
+            lock.release()
+
+    @contextmanager
+    def _transaction(self, reason: str, what: dict[str, Any]) -> Iterator[dict[str, Any]]:
+        self._require_setup()
+        with self._lock():
+            self._recover_locked()
+            journal = self._begin(reason, what)
+            try:
+                yield journal
+            except BaseException as err:
+                try:
+                    self._rollback(journal)
+                    self._drop_journal()
+                except Exception as second:
+                    raise DataChangeError(
+                        f"data change {reason!r} failed ({_brief(err)}) and rolling back failed "
+                        f"too ({_brief(second)}); the journal is kept for recover()") from err
+                if isinstance(err, Exception):
+                    raise DataChangeError(f"data change {reason!r} rolled back: {_brief(err)}") \
+                        from err
+                raise
+            self._drop_journal()
+
+    def _begin(self, reason: str, what: dict[str, Any]) -> dict[str, Any]:
+        shutil.rmtree(self._backup_dir, ignore_errors=True)
+        self._backup_dir.mkdir(parents=True)
+        backups = []
+        for name in _BACKED_UP:
+            if (self.ws.data_dir / name).is_file():
+                atomic_copy(self.ws.data_dir / name, self._backup_dir / name)
+                backups.append(name)
+        files, dirs = _listing(self.ws.data_dir)
+        old_text = self.ws.data_dvc.read_text(encoding="utf-8") if self.ws.data_dvc.exists() \
+            else None
+        gitignore = self.root / ".gitignore"
+        journal = {
+            "reason": reason, "pid": os.getpid(), "started_at": utc_now(), "change": what,
+            "phase": "applying", "old_version": _version_of(old_text), "new_version": None,
+            "old_data_dvc": old_text,
+            "old_gitignore": gitignore.read_text(encoding="utf-8") if gitignore.exists() else None,
+            "backups": backups, "files": files, "dirs": dirs,
+        }
+        self._write_journal(journal)
+        return journal
+
+    def _write_journal(self, journal: dict[str, Any]) -> None:
+        atomic_write_text(self.journal_file, json.dumps(journal))
+
+    def _drop_journal(self) -> None:
+        self.journal_file.unlink(missing_ok=True)
+        shutil.rmtree(self._backup_dir, ignore_errors=True)
+
+    def _finish(self, message: str) -> str:
+        """After ``data.dvc`` holds the new version: push, commit; return the version."""
+        journal = json.loads(self.journal_file.read_text(encoding="utf-8"))
+        version = self.current_version()
+        journal.update(phase="versioned", new_version=version)
+        self._write_journal(journal)
+        if self.remote_url():
+            self._dvc("push", "-q", "data.dvc")
+        if self.params.git_commit_data:
+            self._git_commit(message, ["data.dvc", ".gitignore"])
+        return str(version)
+
+    def _recover_locked(self) -> bool:
+        if not self.journal_file.exists():
+            shutil.rmtree(self._backup_dir, ignore_errors=True)
+            return False
+        try:
+            journal = json.loads(self.journal_file.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as err:
+            raise DataRepoError(f"{self.journal_file}: unreadable journal ({err}); inspect it, "
+                                "then delete it to continue") from None
+        new, old = journal.get("new_version"), journal.get("old_version")
+        if new and new != old and self.params.git_commit_data and self._head_version() == new:
+            self._drop_journal()  # killed after the commit: the change is complete
+            return True
+        self._rollback(journal)
+        self._drop_journal()
+        return True
+
+    def _head_version(self) -> str | None:
+        try:
+            return _version_of(self._git("show", "HEAD:data.dvc"))
+        except DataRepoError:
+            return None
+
+    def _rollback(self, journal: dict[str, Any]) -> None:
+        data = self.ws.data_dir
+        old_text = journal["old_data_dvc"]
+        if old_text is None:
+            self.ws.data_dvc.unlink(missing_ok=True)
+        elif not self.ws.data_dvc.exists() or self.ws.data_dvc.read_text("utf-8") != old_text:
+            atomic_write_text(self.ws.data_dvc, old_text)
+        gitignore = self.root / ".gitignore"
+        if journal["old_gitignore"] is not None and (
+                not gitignore.exists() or gitignore.read_text("utf-8") != journal["old_gitignore"]):
+            atomic_write_text(gitignore, journal["old_gitignore"])
+
+        before: dict[str, list[int]] = journal["files"]
+        now, dirs = _listing(data)
+        for rel in now.keys() - before.keys():
+            (data / rel).unlink()
+        for name in journal["backups"]:
+            if (self._backup_dir / name).is_file():
+                atomic_copy(self._backup_dir / name, data / name)
+        now, _ = _listing(data)
+        if any(now.get(rel) != meta for rel, meta in before.items()) and old_text is not None:
+            self._restore_from_dvc(str(journal["old_version"]))
+        for rel in sorted(set(dirs) - set(journal["dirs"]), key=len, reverse=True):
+            try:
+                (data / rel).rmdir()
+            except OSError:
+                pass
+        if self._has_head():
+            self._git("reset", "-q", "--", "data.dvc", ".gitignore")
+        else:
+            self._git("rm", "-q", "--cached", "--ignore-unmatch", "--", "data.dvc")
+
+    def _restore_from_dvc(self, version: str) -> None:
+        """``dvc checkout --force`` of ``data.dvc`` -- only once the cache holds the version,
+        since DVC empties ``data/`` when a checkout finds nothing to restore."""
+        if not self._in_cache(version) and self.remote_url():
+            self._dvc("fetch", "-q", "data.dvc")
+        if not self._in_cache(version):
+            raise DataRepoError(f"cannot restore data version {version}: not in the DVC cache "
+                                "nor on the remote")
+        self._dvc("checkout", "-q", "--force", "data.dvc")
+
+    def _cache_dir(self) -> Path:
+        configured = self._dvc_config().get("cache", "dir", fallback=None)
+        if not configured:
+            return self.root / ".dvc" / "cache"
+        path = Path(configured).expanduser()
+        return path if path.is_absolute() else (self.root / ".dvc" / path).resolve()
+
+    def _in_cache(self, version: str) -> bool:
+        """Whether the cache holds the directory object and every file it lists."""
+        objects = self._cache_dir() / "files" / "md5"
+        listing = objects / version[:2] / version[2:]
+        try:
+            entries = json.loads(listing.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return False
+        return all((objects / e["md5"][:2] / e["md5"][2:]).is_file() for e in entries)
+
+    def _data_dvc_text(self, version: str) -> str:
+        """``data.dvc`` as it was committed for ``version``, else a minimal one."""
+        for entry in self.history():
+            if entry.version == version:
+                return self._git("show", f"{entry.commit}:data.dvc")
+        return f"outs:\n- md5: {version}\n  hash: md5\n  path: data\n"
+
+
+def _brief(err: BaseException) -> str:
+    """The first line of an error; foreign error types keep their name in front."""
+    first = (str(err).strip().splitlines() or [""])[0]
+    if type(err).__module__.startswith("ml."):
+        return first or type(err).__name__
+    return f"{type(err).__name__}: {first}" if first else type(err).__name__
+
+
+def _write_layout(data_dir: Path) -> None:
+    """The empty dataset: ``images/``, an empty manifest and class registry."""
+    (data_dir / IMAGES_DIR).mkdir(parents=True, exist_ok=True)
+    if not (data_dir / CLASSES_FILE).exists():
+        ClassRegistry().save(data_dir / CLASSES_FILE)
+    if not (data_dir / MANIFEST_FILE).exists():
+        write_manifest(empty_manifest(), data_dir / MANIFEST_FILE)
