@@ -67,11 +67,26 @@ class SimParams(Section):
     noise_sigma: float = Field(default=3.0, ge=0.0)
     blur_max: float = Field(default=1.2, ge=0.0)
     exposure_jitter: float = Field(default=0.15, ge=0.0, le=1.0)
+    light_elevation_min_deg: float = Field(default=35.0, ge=5.0, le=90.0)  # lamp above the table
+    light_elevation_max_deg: float = Field(default=65.0, ge=5.0, le=90.0)  # (low: long shadows)
+    shadow_softness: float = Field(default=0.006, ge=0.0)  # penumbra blur, fraction of width
+    shadow_penumbra: float = Field(default=0.04, ge=0.0, le=1.0)  # blur growth per px of shadow
+    paper_sheen: float = Field(default=0.12, ge=0.0, le=1.0)  # glossy lamp reflection on paper
+    paper_texture: float = Field(default=0.015, ge=0.0, le=0.5)  # paper grain/fibre contrast
+    object_size_min: float = Field(default=0.2, gt=0.0, le=1.0)  # apple size / image short side
+    object_size_max: float = Field(default=0.3, gt=0.0, le=1.0)  # (other kinds scale from it)
+    session_zoom: float = Field(default=1.5, gt=0.0)  # capture sessions: camera this much closer
+    tilt_max: float = Field(default=0.12, ge=0.0, le=0.5)  # perspective keystone strength
+    max_box_iou: float = Field(default=0.3, gt=0.0, le=1.0)  # base scenes: max IoU of two boxes
 
     @model_validator(mode="after")
     def _scene_range(self) -> SimParams:
         if self.objects_per_scene_max < self.objects_per_scene_min:
             raise ValueError("objects_per_scene_max must be >= objects_per_scene_min")
+        if self.light_elevation_max_deg < self.light_elevation_min_deg:
+            raise ValueError("light_elevation_max_deg must be >= light_elevation_min_deg")
+        if self.object_size_max < self.object_size_min:
+            raise ValueError("object_size_max must be >= object_size_min")
         return self
 
 
