@@ -32,6 +32,7 @@ class Lighting:
     sheen: tuple[float, float, float, float]  # (amplitude, x, y, sigma); x, y, sigma in [0, 1]
     target: float  # exposure: brightest lit paper maps to this (1.0 = white)
     penumbra: float = 0.04  # shadow blur (sigma) growth per pixel of distance from the object
+    softness: float = 1.0  # scales the scene's base shadow blur (small: a spot lamp)
 
     def direction(self, roll_deg: float = 0.0) -> np.ndarray:
         """Unit vector towards the lamp (x right, y down, z up) in a frame rolled by ``roll_deg``.
@@ -74,7 +75,8 @@ def sample_lighting(rng: np.random.Generator, sim: SimParams) -> Lighting:
             rng.uniform(0.12, 0.3),
         ),
         target=rng.uniform(0.9, 0.98),
-        penumbra=sim.shadow_penumbra * rng.uniform(0.5, 1.5),
+        penumbra=sim.shadow_penumbra * rng.uniform(0.25, 1.5),  # spot lamp .. diffuse lamp
+        softness=rng.uniform(0.3, 1.2),
     )
 
 

@@ -166,13 +166,15 @@ def _bump_normals(normal: np.ndarray, bump: np.ndarray, mask: np.ndarray) -> np.
 
 
 def environment(reflect: np.ndarray, light: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """(M,) brightness of the room seen along unit reflection vectors: ceiling bright,
-    horizon dark, brighter towards the lamp. ``up``: the table normal in the same frame."""
+    """(M,) brightness of the room seen along unit reflection vectors: straight up the robot
+    and camera (darkish), a bright ceiling band around them, dim walls at the horizon, and the
+    lamp. ``up``: the table normal in the same frame."""
     height = np.clip(reflect @ up, -1.0, 1.0)
-    ceiling = 0.15 + 0.95 * np.clip((height + 0.2) / 1.0, 0.0, 1.0) ** 1.2
-    toward = np.clip(reflect @ light, 0.0, 1.0) ** 4
-    bands = 0.1 * np.cos(3.0 * np.arctan2(reflect[:, 1], reflect[:, 0]))
-    return ceiling + 0.35 * toward + bands * (1.0 - height**2)
+    ceiling = 0.85 * np.exp(-(((height - 0.5) / 0.25) ** 2))
+    walls = 0.25 + 0.1 * np.cos(3.0 * np.arctan2(reflect[:, 1], reflect[:, 0]))
+    robot = -0.1 * np.clip((height - 0.85) / 0.15, 0.0, 1.0)
+    toward = np.clip(reflect @ light, 0.0, 1.0) ** 6
+    return walls * (height > -0.2) + ceiling + robot + 0.5 * toward
 
 
 def shade(

@@ -26,7 +26,7 @@ def photograph(
     height, width = paper.shape
     illum = illumination(light, height, width)
     shadow = np.zeros((height, width), dtype=np.float32)
-    softness = sim.shadow_softness * width
+    softness = sim.shadow_softness * width * light.softness
     for p in placed:
         size = float(max(p.alpha.shape))
         add_shadow(shadow, p, light, softness, size)
