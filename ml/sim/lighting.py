@@ -132,7 +132,7 @@ def paper_texture(rng: np.random.Generator, height: int, width: int, amount: flo
     cv2.polylines(fibres, list(lines[~dark]), False, 1.0, 1, cv2.LINE_AA)
     structure = cv2.GaussianBlur(0.5 * grain + 0.6 * fibres, (0, 0), 0.7)
     cockle = value_noise_2d(rng, (height, width), (4, 5))
-    return np.float32(1.0) + np.float32(amount) * structure + np.float32(0.012) * cockle
+    return np.float32(1.0) + np.float32(amount) * (structure + np.float32(0.8) * cockle)
 
 
 def paper_radiance(
