@@ -115,7 +115,7 @@ def _mug_sample(rng):
 def _mug_body(inst, p, loc):
     q = inst.params
     ang, rho, z = cyl_coords(loc)
-    inside = rho < q["r"] - 0.03
+    inside = (rho < q["r"] - 0.03) & (z > -q["half"] + 0.05)  # not the closed bottom
     depth = np.clip((q["half"] - z) / (2 * q["half"]), 0.0, 1.0)  # 0 at the rim
     shade_in = (1.0 - 0.55 * depth**0.7)[:, None]
     albedo = np.where(inside[:, None], q["inside"] * shade_in, q["glaze"]).astype(np.float64)
