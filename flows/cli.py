@@ -16,7 +16,8 @@ import click
 import typer
 from rich.console import Console
 
-from flows.runtime import activate
+from flows.runtime import activate as _activate_env
+from flows.runtime import quiet_console_tracebacks
 
 app = typer.Typer(
     name="objreg",
@@ -30,8 +31,15 @@ data_app = typer.Typer(help="The versioned dataset: import, export, status, hist
 app.add_typer(sim_app, name="sim", no_args_is_help=True)
 app.add_typer(data_app, name="data", no_args_is_help=True)
 
-out = Console()
-err = Console(stderr=True)
+out = Console(soft_wrap=True)
+err = Console(stderr=True, soft_wrap=True)
+
+
+def activate(workspace: str | Path | None):
+    """Point this process at the workspace, then keep Prefect's console free of tracebacks."""
+    found = _activate_env(workspace)
+    quiet_console_tracebacks()
+    return found
 
 WorkspaceOpt = Annotated[
     Path | None,
@@ -115,7 +123,9 @@ def data_checkout(
 ) -> None:
     """Restore an older data version into data/ (recorded as a new git commit)."""
     from flows.data import data_checkout as run
+    from ml.dataset.versioning import normalize_version
 
+    normalize_version(version)  # a malformed id fails here, before any flow run starts
     ws, _ = activate(workspace)
     out.print(run(str(ws.root), version))
 

@@ -6,6 +6,7 @@ Prefect reads ``PREFECT_HOME`` and friends when it is first imported, so the CLI
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -36,3 +37,39 @@ def activate(workspace: str | Path | None) -> tuple[Workspace, Params]:
     params = ws.load_params()
     os.environ.update(environment(ws, params))
     return ws, params
+
+
+class _NoTracebackFormatter(logging.Formatter):
+    """Wraps a formatter; tracebacks become one line on the console (the Prefect UI keeps them)."""
+
+    def __init__(self, inner: logging.Formatter) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def format(self, record: logging.LogRecord) -> str:
+        saved = record.exc_info, record.exc_text, record.stack_info
+        record.exc_info, record.exc_text, record.stack_info = None, None, None
+        try:
+            return self.inner.format(record)
+        finally:
+            record.exc_info, record.exc_text, record.stack_info = saved
+
+
+def quiet_console_tracebacks() -> None:
+    """Keep Prefect's console logs to one line per failure, so the CLI's error line stands out.
+
+    Call after Prefect is imported (it configures logging on import). Set OBJREG_DEBUG=1 to keep
+    the tracebacks.
+    """
+    if os.environ.get("OBJREG_DEBUG"):
+        return
+    from prefect import flow  # noqa: F401  - logging is configured on import
+
+    seen: set[int] = set()
+    for name in ("prefect", "prefect.flow_runs", "prefect.task_runs", ""):
+        for handler in logging.getLogger(name).handlers:
+            if type(handler).__name__ != "PrefectConsoleHandler" or id(handler) in seen:
+                continue
+            seen.add(id(handler))
+            if not isinstance(handler.formatter, _NoTracebackFormatter):
+                handler.setFormatter(_NoTracebackFormatter(handler.formatter or logging.Formatter()))
