@@ -160,6 +160,92 @@ def data_export(
     out.print(run(str(ws.root), str(out_file), split))
 
 
+# ---------------------------------------------------------------------------- models
+ModelOpt = Annotated[
+    str, typer.Option("--model", "-m", help="A registry alias (champion), a version number or a "
+                      "checkpoint path.")
+]
+
+
+@app.command("train-base")
+def train_base(
+    time_budget: Annotated[float | None, typer.Option("--time-budget", help="Seconds of training "
+                                                      "(default: train.time_budget_s).")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue the last interrupted base training.")] = False,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Train the base detector on the current data version, evaluate, register, gate."""
+    if time_budget is not None and time_budget <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--time-budget")
+    ws, _ = activate(workspace)
+    from flows.base_training import base_training
+
+    info = base_training(str(ws.root), time_budget, resume)
+    reg = info["registered"]
+    out.print(f"{reg['model']} v{reg['version']} is {reg['alias']}: test mAP50 "
+              f"{info['evaluation']['summary']['map50']:.3f} ({info['gate']})")
+
+
+@app.command()
+def detect(
+    images: Annotated[list[Path], typer.Argument(help="Image files or folders.")],
+    out_file: Annotated[Path, typer.Option("--out", "-o", help="COCO detections JSON to write.")],
+    model: ModelOpt = "champion",
+    score_threshold: Annotated[float | None, typer.Option(help="Default: evaluate.score_threshold.")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Detect objects in images; writes COCO-format detections (file, class, bbox xywh, score)."""
+    from flows.inference import detect as run
+
+    ws, params = _activate_env(workspace)
+    out.print(run(ws, params, model, images, out_file, score_threshold))
+
+
+@app.command()
+def evaluate(
+    model: ModelOpt = "champion",
+    data: Annotated[str, typer.Option(help="A split of the workspace data (train/val/test) or a "
+                                      "folder holding ground_truth.csv.")] = "test",
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Print the per-class evaluation table of a model."""
+    from flows.inference import evaluate_model
+
+    ws, params = _activate_env(workspace)
+    out.print(evaluate_model(ws, params, model, data))
+
+
+@app.command()
+def models(workspace: WorkspaceOpt = None) -> None:
+    """The registered detector versions with their aliases and tags."""
+    from flows.registry import list_models
+
+    ws, params = _activate_env(workspace)
+    out.print(list_models(ws, params))
+
+
+@app.command()
+def rollback(
+    to: Annotated[str | None, typer.Option(help="Version to make champion (default: the one "
+                                           "promoted before the current champion).")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Move the champion alias back: to --to, or to the previously promoted version."""
+    from flows.registry import rollback as run
+
+    ws, params = _activate_env(workspace)
+    out.print(run(ws, params, to))
+
+
+@app.command()
+def serve(workspace: WorkspaceOpt = None) -> None:
+    """Serve the Prefect deployments (base-retrain on its cron schedule) until Ctrl-C."""
+    ws, params = activate(workspace)
+    from flows.deployments import serve_workspace
+
+    serve_workspace(ws, params)
+
+
 # ---------------------------------------------------------------------------- demo
 @app.command()
 def demo(

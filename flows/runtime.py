@@ -24,6 +24,7 @@ def environment(ws: Workspace, params: Params) -> dict[str, str]:
         # Servers objreg starts listen on loopback unless configured otherwise.
         "PREFECT_SERVER_API_HOST": os.environ.get("PREFECT_SERVER_API_HOST", "127.0.0.1"),
         "MLFLOW_DISABLE_TELEMETRY": "true",
+        "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false",
         "DO_NOT_TRACK": "1",
         "DVC_NO_ANALYTICS": "1",
         "GIT_TERMINAL_PROMPT": "0",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 
 import mlflow
@@ -21,6 +22,7 @@ from mlflow.exceptions import MlflowException
 
 CHAMPION = "champion"
 CHALLENGER = "challenger"
+PROMOTED_AT = "objreg.promoted_at"
 MODEL_ARTIFACT_DIR = "model"
 
 # Offline cell: never phone home.
@@ -122,6 +124,24 @@ def register_checkpoint(
 
 def set_alias(client: MlflowClient, model_name: str, alias: str, version: str) -> None:
     client.set_registered_model_alias(model_name, alias, version)
+
+
+def mark_promoted(client: MlflowClient, model_name: str, version: str) -> None:
+    """Record when a version became champion: rollback walks back along these tags."""
+    stamp = datetime.now(UTC).isoformat(timespec="microseconds")
+    client.set_model_version_tag(model_name, version, PROMOTED_AT, stamp)
+
+
+def previous_champion(client: MlflowClient, model_name: str) -> RegisteredModel:
+    """The version promoted most recently before the current champion."""
+    current = get_version(client, model_name, CHAMPION)
+    since = current.tags.get(PROMOTED_AT, "")
+    earlier = [v for v in list_versions(client, model_name)
+               if v.version != current.version and PROMOTED_AT in v.tags
+               and v.tags[PROMOTED_AT] < since]
+    if not earlier:
+        raise RegistryError(f"no version of '{model_name}' was champion before v{current.version}")
+    return max(earlier, key=lambda v: v.tags[PROMOTED_AT])
 
 
 def get_version(client: MlflowClient, model_name: str, ref: str) -> RegisteredModel:

@@ -1,0 +1,111 @@
+"""The ``base-training`` flow: train the detector on the current data version and register it.
+
+Steps: read the data version -> open an MLflow run (tagged with data version + git revision,
+the manifest logged as its dataset) -> train under ``train.time_budget_s`` -> evaluate on the
+base test split -> register a new ``objreg-detector`` version -> ``champion`` if the gates pass,
+else ``challenger`` -> a markdown summary artifact. Run by ``objreg train-base`` and, on the
+cron schedule from params, by the ``base-retrain`` deployment (``objreg serve``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact
+
+from ml.config import with_overrides
+from ml.dataset.versioning import DataRepo
+from ml.registry import base_gate
+from ml.workspace import Workspace
+from tasks.evaluation import evaluate_checkpoint
+from tasks.registry import register_model
+from tasks.tracking import end_run, start_run
+from tasks.training import train_base_detector
+from tasks.versioning import recover_data
+
+
+def _summary_markdown(info: dict[str, Any]) -> str:
+    per_class = info["evaluation"]["per_class"]
+    rows = "\n".join(
+        f"| {r['class']} | {r['ap50']:.3f} | {r['ap50_95']:.3f} | {r['precision']:.3f} | "
+        f"{r['recall']:.3f} | {r['n_gt']} |" for r in per_class
+    )
+    s = info["evaluation"]["summary"]
+    t = info["training"]
+    return f"""# Base training
+
+| | |
+|---|---|
+| data version | `{info['data_version']}` |
+| classes | {', '.join(info['classes'])} |
+| training | {t['steps']} steps, {t['epochs']} epochs, {t['seconds']} s ({t['stop_reason']}) |
+| test mAP50 / mAP50:95 | {s['map50']:.3f} / {s['map50_95']:.3f} |
+| registered | `{info['registered']['model']}` v{info['registered']['version']} \
+as **{info['registered']['alias']}** |
+| gates | {info['gate']} |
+| MLflow run | `{info['run_id']}` |
+
+| class | AP50 | AP50:95 | precision | recall | boxes |
+|---|---|---|---|---|---|
+{rows}
+"""
+
+
+@flow(name="base-training", flow_run_name="base-training", log_prints=True)
+def base_training(
+    workspace: str, time_budget_s: float | None = None, resume: bool = False
+) -> dict[str, Any]:
+    """Train, evaluate, register and (if the gates pass) promote a base detector.
+
+    Args:
+        workspace: the workspace root.
+        time_budget_s: overrides ``train.time_budget_s`` for this run.
+        resume: continue the last interrupted base training from its checkpoint.
+    Returns:
+        A JSON-able summary: data version, run id, training stats, test metrics, registration.
+    """
+    started = time.perf_counter()
+    ws = Workspace(Path(workspace))
+    params = ws.load_params()
+    if time_budget_s is not None:
+        params = with_overrides(params, {"train": {"time_budget_s": float(time_budget_s)}})
+    recover_data(ws, params.workspace)
+    repo = DataRepo(ws, params.workspace)
+    version = repo.current_version() or ""
+    classes = [name for name, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
+    if not classes:
+        raise ValueError("the dataset has no classes yet (run `objreg init` or `objreg data import`)")
+    manifest = repo.manifest()
+    uri = ws.mlflow_tracking_uri(params)
+    run_id = start_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
+                       f"base-{version[:8]}", {"objreg.flow": "base-training"}, manifest, version)
+    status = "FAILED"
+    try:
+        out_dir = ws.runs_dir / "base-training"  # --resume continues what was left here
+        training = train_base_detector(
+            classes, manifest, ws.data_dir, params.model, params.train, out_dir, uri, run_id,
+            {"data_version": version, "run_id": run_id}, resume=resume)
+        evaluation = evaluate_checkpoint(Path(training["checkpoint"]), manifest, ws.data_dir,
+                                         params.evaluate, uri, run_id, split="test",
+                                         artifact_key="base-training-evaluation")
+        gate = base_gate(evaluation["summary"], params.registry)
+        registered = register_model(
+            uri, run_id, params.registry.detector_model_name, Path(training["checkpoint"]),
+            {"data_version": version, "kind": "base", "classes": ",".join(classes),
+             "gate": gate.describe()}, promote=gate.passed)
+        status = "FINISHED"
+    finally:
+        end_run(uri, run_id, status)
+    info = {
+        "data_version": version, "run_id": run_id, "classes": classes, "training": training,
+        "evaluation": evaluation, "gate": gate.describe(), "registered": registered,
+        "seconds": round(time.perf_counter() - started, 1),
+    }
+    create_markdown_artifact(key="base-training", markdown=_summary_markdown(info),
+                             description="Base training summary")
+    print(f"{registered['model']} v{registered['version']} -> {registered['alias']} "
+          f"(test mAP50 {evaluation['summary']['map50']:.3f}; {gate.describe()})")
+    return info

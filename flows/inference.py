@@ -1,0 +1,67 @@
+"""``objreg detect`` and ``objreg evaluate``: use a model; nothing in the workspace changes.
+
+Plain functions rather than flows: they neither change nor version anything, and a person waiting
+for detections should not wait for a Prefect server to start.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ml.config import Params
+from ml.dataset.ground_truth import read_ground_truth
+from ml.dataset.versioning import DataRepo
+from ml.evaluation import evaluate, predict, write_coco_detections
+from ml.registry import load_model
+from ml.tracking import connect
+from ml.workspace import Workspace
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+
+
+def collect_images(paths: list[Path]) -> list[Path]:
+    """Image files named directly or found (recursively) in the named folders, sorted."""
+    found: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            found += sorted(p for p in path.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+        elif path.is_file():
+            found.append(path)
+        else:
+            raise FileNotFoundError(f"{path}: no such file or folder")
+    if not found:
+        raise ValueError("no images found in " + ", ".join(str(p) for p in paths))
+    return found
+
+
+def _model(ws: Workspace, params: Params, ref: str):
+    client = connect(ws.mlflow_tracking_uri(params))
+    return load_model(ref, ws, client, params.registry.detector_model_name)
+
+
+def detect(ws: Workspace, params: Params, ref: str, images: list[Path], out_file: Path,
+           score_threshold: float | None) -> str:
+    """Write COCO-format detections of ``images`` to ``out_file``; returns a one-line summary."""
+    files = collect_images(images)
+    model = _model(ws, params, ref)
+    threshold = params.evaluate.score_threshold if score_threshold is None else score_threshold
+    predictions = predict(model, files, threshold, batch_size=params.evaluate.batch_size)
+    write_coco_detections(predictions, [str(f) for f in files], model.classes, out_file)
+    n = sum(len(p["labels"]) for p in predictions)
+    return f"{n} detections in {len(files)} images (score >= {threshold}) -> {out_file}"
+
+
+def evaluate_model(ws: Workspace, params: Params, ref: str, data: str) -> str:
+    """The per-class table for a split of the workspace data, or a folder with ground_truth.csv."""
+    model = _model(ws, params, ref)
+    if data in ("train", "val", "test"):
+        manifest, root, split = DataRepo(ws, params.workspace).manifest(), ws.data_dir, data
+    else:
+        folder = Path(data).expanduser().resolve()
+        csv = folder if folder.suffix == ".csv" else folder / "ground_truth.csv"
+        manifest, root, split = read_ground_truth(csv), csv.parent, "test"
+    report = evaluate(model, manifest, root, params.evaluate, split=split)
+    s = report.summary
+    head = (f"mAP50 {s['map50']:.3f}  mAP50:95 {s['map50_95']:.3f}  "
+            f"{s.get('ms_per_image', float('nan')):.0f} ms/image  ({int(s.get('n_images', 0))} images)")
+    return head + "\n" + report.per_class.round(3).to_string(index=False)

@@ -1,0 +1,84 @@
+"""Model references: ``champion`` / ``challenger`` (aliases), ``3`` (a version) or a checkpoint path.
+
+:func:`resolve_checkpoint` turns a reference into a local weights file (downloading a registered
+version once into ``.objreg/models/``); :func:`load_model` also loads it. Gates that decide
+whether a candidate becomes ``champion`` live here too, so every flow judges models the same way.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from mlflow import MlflowClient
+
+from ml.config import RegistryParams
+from ml.detector.checkpoint import load_checkpoint
+from ml.detector.model import Detector
+from ml.tracking import RegisteredModel, download_checkpoint, get_version
+from ml.workspace import Workspace
+
+WEIGHTS_FILE = "model.pt"
+
+
+def _looks_like_path(ref: str) -> bool:
+    return ref.endswith(".pt") or "/" in ref or Path(ref).exists()
+
+
+def resolve_checkpoint(
+    ref: str, ws: Workspace, client: MlflowClient, model_name: str
+) -> tuple[Path, RegisteredModel | None]:
+    """The weights file for ``ref`` and the registry version it came from (None for a path)."""
+    if _looks_like_path(ref):
+        path = Path(ref).expanduser().resolve()
+        if path.is_dir():
+            path = path / WEIGHTS_FILE
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such checkpoint")
+        return path, None
+    version = get_version(client, model_name, ref)
+    cache = ws.state_dir / "models" / f"{model_name}-v{version.version}"
+    weights = cache / WEIGHTS_FILE
+    if not weights.is_file():
+        _download_into(client, version, cache)
+    return weights, version
+
+
+def _download_into(client: MlflowClient, version: RegisteredModel, cache: Path) -> None:
+    """Download next to ``cache`` first, then rename: a killed download leaves no half folder."""
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    partial = cache.parent / f".{cache.name}.{os.getpid()}.partial"
+    try:
+        folder = download_checkpoint(client, version, partial)
+        shutil.rmtree(cache, ignore_errors=True)
+        os.replace(folder, cache)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+
+
+def load_model(ref: str, ws: Workspace, client: MlflowClient, model_name: str) -> Detector:
+    """Load the detector ``ref`` names (hash-checked, never unpickled), in eval mode."""
+    weights, _ = resolve_checkpoint(ref, ws, client, model_name)
+    return load_checkpoint(weights)
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """Whether a candidate may become champion, and why (one reason per failed gate)."""
+
+    passed: bool
+    reasons: tuple[str, ...]
+
+    def describe(self) -> str:
+        return "all gates passed" if self.passed else "; ".join(self.reasons)
+
+
+def base_gate(summary: dict[str, float], gates: RegistryParams) -> GateResult:
+    """A base model must reach ``base_min_map50`` mAP50 on the base test split."""
+    map50 = float(summary.get("map50", 0.0))
+    if map50 >= gates.base_min_map50:
+        return GateResult(True, ())
+    return GateResult(False, (f"test mAP50 {map50:.3f} < gate {gates.base_min_map50:.3f}",))
+

@@ -1,0 +1,49 @@
+"""Prefect tasks for the MLflow model registry: register a version, move an alias."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from ml.detector.checkpoint import load_checkpoint, save_checkpoint
+from ml.registry import WEIGHTS_FILE
+from ml.tracking import (
+    CHALLENGER,
+    CHAMPION,
+    connect,
+    mark_promoted,
+    register_checkpoint,
+    set_alias,
+)
+
+
+@task(name="register-model", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
+def register_model(
+    tracking_uri: str,
+    run_id: str,
+    model_name: str,
+    checkpoint: Path,
+    tags: dict[str, str],
+    promote: bool,
+) -> dict[str, Any]:
+    """Register ``checkpoint`` as a new version; alias ``champion`` if ``promote``, else
+    ``challenger``. The champion alias only ever moves here, after the version exists."""
+    client = connect(tracking_uri)
+    model = load_checkpoint(checkpoint)  # hash-checked before it is published
+    with tempfile.TemporaryDirectory() as folder:
+        save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
+        version = register_checkpoint(client, run_id, model_name, Path(folder), tags)
+    alias = CHAMPION if promote else CHALLENGER
+    set_alias(client, model_name, alias, version.version)
+    if promote:
+        mark_promoted(client, model_name, version.version)
+    return {"model": model_name, "version": version.version, "alias": alias}
+
+
+@task(name="move-alias", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
+def move_alias(tracking_uri: str, model_name: str, alias: str, version: str) -> None:
+    set_alias(connect(tracking_uri), model_name, alias, version)
