@@ -75,4 +75,5 @@ def seed_change(
     prefix = f"images/{SESSION}/"
     files = {image: staging / image.removeprefix(prefix) for image in dict.fromkeys(rows["image"])}
     rows["sha256"] = rows["image"].map({image: sha256_file(src) for image, src in files.items()})
-    return DataChange(add_files=files, add_rows=rows, add_classes=list(seed.classes))
+    return DataChange(add_files=files, add_rows=rows, add_classes=list(seed.classes),
+                      added_at=SEED_ADDED_AT)

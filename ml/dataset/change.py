@@ -39,6 +39,7 @@ class DataChange:
     add_classes:    names to register (an already active name is an error)
     retire_classes: names to retire (rows stay; ids are never reused)
     remove_images:  data-relative image paths whose rows and files are dropped
+    added_at:       time stamp for the classes this change registers (default: now)
     """
 
     add_files: Mapping[str, Path] = field(default_factory=dict)
@@ -46,6 +47,7 @@ class DataChange:
     add_classes: Sequence[str] = ()
     retire_classes: Sequence[str] = ()
     remove_images: Sequence[str] = ()
+    added_at: str | None = None
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able summary for the journal."""
@@ -62,7 +64,7 @@ class DataChange:
         classes = ClassRegistry.load(data_dir / CLASSES_FILE)
         manifest = read_manifest(data_dir / MANIFEST_FILE, classes)
         for name in self.add_classes:
-            classes.add(name)
+            classes.add(name, added_at=self.added_at)
 
         if self.remove_images:
             unknown = sorted(set(self.remove_images) - set(manifest["image"]))

@@ -122,8 +122,11 @@ class ClassRegistry:
         return entry.name
 
     # -- changes -----------------------------------------------------------------------------
-    def add(self, name: str) -> int:
-        """Register a new class and return its id; a retired name gets its old id back."""
+    def add(self, name: str, added_at: str | None = None) -> int:
+        """Register a new class and return its id; a retired name gets its old id back.
+
+        ``added_at`` (ISO-8601) defaults to now; a fixed value keeps generated data reproducible.
+        """
         _check_name(name)
         entry = self._entry(name)
         if entry is not None and not entry.retired:
@@ -131,7 +134,7 @@ class ClassRegistry:
         if entry is not None:
             entry.retired = False
             return entry.id
-        entry = ClassEntry(id=self.next_id, name=name, added_at=utc_now())
+        entry = ClassEntry(id=self.next_id, name=name, added_at=added_at or utc_now())
         self.entries.append(entry)
         self.next_id += 1
         return entry.id

@@ -1,0 +1,54 @@
+import subprocess
+
+import yaml
+
+from flows.init_workspace import init_workspace, prepare_folder
+from ml.config import Params, load_params
+from ml.dataset.versioning import DataRepo
+from ml.tracking import connect
+from ml.workspace import Workspace
+
+
+def test_init_creates_git_dvc_mlflow_and_a_seed(initialised_template):
+    ws = Workspace(initialised_template)
+    params = ws.load_params()
+    repo = DataRepo(ws, params.workspace)
+    assert repo.status().clean
+    manifest = repo.manifest()
+    known = manifest[manifest["role"] == "known"]
+    assert sorted(known["class_name"].unique()) == ["apple", "lime"]
+    assert known.groupby("class_name").size().tolist() == [6, 6]
+    assert set(manifest["split"]) == {"train", "test"}
+    assert (manifest["role"] == "unknown").any()
+    assert (initialised_template / "mlflow.db").is_file()
+    connect(ws.mlflow_tracking_uri(params)).search_experiments()
+    log = subprocess.run(["git", "log", "--format=%s"], cwd=ws.root, capture_output=True,
+                         text=True, check=True).stdout
+    assert "data: seed dataset" in log
+
+
+def test_init_again_changes_nothing(workspace):
+    ws = Workspace(workspace)
+    before = ws.data_dvc.read_text()
+    init_workspace(str(workspace))
+    assert ws.data_dvc.read_text() == before
+
+
+def test_a_fresh_clone_regenerates_the_committed_seed(workspace, tmp_path):
+    """What a fresh clone of a workspace holds (data.dvc, no data/, no cache) becomes clean."""
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", str(workspace), str(clone)], check=True)
+    assert not (clone / "data").exists()
+    committed = (clone / "data.dvc").read_text()
+    init_workspace(str(clone))
+    assert (clone / "data.dvc").read_text() == committed
+    assert DataRepo(Workspace(clone), load_params(clone / "params.yaml").workspace).status().clean
+
+
+def test_prepare_folder_writes_default_params(tmp_path, monkeypatch):
+    monkeypatch.delenv("OBJREG_WORKSPACE", raising=False)
+    root = prepare_folder(tmp_path / "new")
+    assert load_params(root / "params.yaml") == Params()
+    (root / "params.yaml").write_text(yaml.safe_dump({"train": {"lr": 0.5}}))
+    prepare_folder(root)  # an existing params.yaml is never overwritten
+    assert load_params(root / "params.yaml").train.lr == 0.5
