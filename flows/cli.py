@@ -67,7 +67,8 @@ def init(
 @sim_app.command("base")
 def sim_base(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder to write scenes into.")],
-    classes: Annotated[str | None, typer.Option(help="Comma-separated kinds (default: seed.classes).")] = None,
+    classes: Annotated[str | None, typer.Option(
+        help="Comma-separated kinds (default: seed.classes).")] = None,
     instances: Annotated[int | None, typer.Option(help="Instances per class (default: seed).")] = None,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     workspace: WorkspaceOpt = None,
@@ -137,7 +138,8 @@ def data_import(
     split: Annotated[str | None, typer.Option(help="Split for all images (default: from the "
                                               "source's train/test folders, else train).")] = None,
     session: Annotated[str | None, typer.Option(help="Session name (default: the folder name).")] = None,
-    role: Annotated[str, typer.Option(help="known | unknown (unknown objects train as background).")] = "known",
+    role: Annotated[str, typer.Option(
+        help="known | unknown (unknown objects train as background).")] = "known",
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Import hand-labelled images as one new data version."""
@@ -257,7 +259,7 @@ def demo(
 
     root = prepare_folder(path)
     activate(root)
-    run(str(root))
+    out.print(run(str(root)))
 
 
 # ---------------------------------------------------------------------------- entry point

@@ -1,0 +1,74 @@
+"""``objreg demo``: everything that exists, end to end, on the simulated cell.
+
+init (git, DVC, MLflow, seed dataset) -> base training under ``demo.base_time_budget_s`` ->
+fresh simulated scenes the model never saw -> detections + the per-class table, and a picture
+of the detections to look at.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from prefect import flow
+
+from flows.base_training import base_training
+from flows.init_workspace import init_workspace
+from ml.dataset.ground_truth import read_ground_truth
+from ml.evaluation import draw_detections, evaluate, predict
+from ml.registry import load_model
+from ml.sim import render_base_scenes
+from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect
+from ml.workspace import Workspace
+
+PICTURE_TILES = 6
+
+
+def _picture(model, images: list[Path], out: Path, threshold: float) -> Path:
+    """A 3-column grid of detections drawn on the first scenes."""
+    predictions = predict(model, images, threshold)
+    tiles = [draw_detections(img, pred, model.classes) for img, pred in zip(images, predictions,
+                                                                           strict=True)]
+    h, w = tiles[0].shape[:2]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % 3)
+    rows = [np.hstack(tiles[i : i + 3]) for i in range(0, len(tiles), 3)]
+    grid = np.vstack(rows)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    return out
+
+
+@flow(name="demo", log_prints=True)
+def demo(root: str) -> str:
+    """Run the demo in workspace ``root``; returns the report for the CLI to print."""
+    ws = Workspace(Path(root))
+    print(init_workspace(root))
+    params = ws.load_params()
+    info = base_training(root, time_budget_s=params.demo.base_time_budget_s)
+    client = connect(ws.mlflow_tracking_uri(params))
+    name = params.registry.detector_model_name
+    try:
+        model = load_model(CHAMPION, ws, client, name)
+        which = CHAMPION
+    except RegistryError:  # the gates held the new model back: show it anyway
+        model, which = load_model(CHALLENGER, ws, client, name), CHALLENGER
+    scenes = ws.state_dir / "demo" / f"scenes-{params.demo.seed}"
+    truth = render_base_scenes(scenes, model.classes, params.demo.scenes_per_class, params.sim,
+                               params.demo.seed)
+    report = evaluate(model, read_ground_truth(scenes / "ground_truth.csv"), scenes,
+                      params.evaluate, split="test")
+    files = [scenes / f for f in list(dict.fromkeys(truth["file"]))[:PICTURE_TILES]]
+    picture = _picture(model, files, ws.state_dir / "demo" / "detections.jpg",
+                       params.evaluate.score_threshold)
+    s = report.summary
+    text = "\n".join([
+        f"base training: {info['training']['steps']} steps in {info['training']['seconds']} s, "
+        f"registered v{info['registered']['version']} as {info['registered']['alias']}",
+        f"{which} on {truth['file'].nunique()} new simulated scenes: mAP50 {s['map50']:.3f}, "
+        f"mAP50:95 {s['map50_95']:.3f}, {s['ms_per_image']:.0f} ms/image",
+        report.per_class.round(3).to_string(index=False),
+        f"detections drawn: {picture}",
+        f"MLflow UI: mlflow ui --backend-store-uri {ws.mlflow_tracking_uri(params)}",
+    ])
+    return text
