@@ -111,6 +111,19 @@ class ModelParams(Section):
     box_detections_per_img: int = Field(default=50, ge=1)
     anchor_sizes: list[int] = Field(default_factory=lambda: [32, 64, 128, 256])
     aspect_ratios: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0])
+    # Backbone stages left trainable (counted from the top). None: torchvision's rule, 3 when
+    # backbone_weights is set, all otherwise. Range: mobilenet 0-6, resnet18 0-5, vgg16 0-5 blocks.
+    trainable_backbone_layers: int | None = Field(default=None, ge=0, le=6)
+
+    @model_validator(mode="after")
+    def _anchors(self) -> ModelParams:
+        if not self.anchor_sizes or any(s <= 0 for s in self.anchor_sizes):
+            raise ValueError("anchor_sizes must be a non-empty list of positive sizes")
+        if not self.aspect_ratios or any(r <= 0 for r in self.aspect_ratios):
+            raise ValueError("aspect_ratios must be a non-empty list of positive ratios")
+        if self.max_size < self.min_size:
+            raise ValueError("max_size must be >= min_size")
+        return self
 
 
 class TrainParams(Section):
@@ -130,7 +143,12 @@ class TrainParams(Section):
     num_workers: int = Field(default=0, ge=0)
     hflip: float = Field(default=0.5, ge=0.0, le=1.0)
     vflip: float = Field(default=0.0, ge=0.0, le=1.0)
-    rotation_deg: float = Field(default=15.0, ge=0.0, le=180.0)
+    # Random multiple of 90 degrees (keras-frcnn's rot_90, the rotation the paper trained with):
+    # boxes stay exact. rotation_deg is a further small free rotation whose boxes are the rotated
+    # corners' hull, i.e. loose (a disc rotated by 15 deg gets a box of IoU 0.67 with its true
+    # box), hence off by default.
+    rot90: bool = True
+    rotation_deg: float = Field(default=0.0, ge=0.0, le=180.0)
     scale_min: float = Field(default=0.8, gt=0)
     scale_max: float = Field(default=1.2, gt=0)
     color_jitter: float = Field(default=0.2, ge=0.0, le=1.0)
@@ -140,6 +158,17 @@ class TrainParams(Section):
     early_stop_min_delta: float = Field(default=0.005, ge=0.0)
     checkpoint_every_s: float = Field(default=60.0, gt=0)
     log_every_steps: int = Field(default=10, ge=1)
+    # "auto": cuda when available, else cpu; or an explicit torch device string.
+    device: str = Field(default="auto", pattern=r"^(auto|cpu|mps|cuda(:[0-9]+)?)$")
+    final_lr_factor: float = Field(default=0.01, ge=0.0, le=1.0)  # cosine ends at lr * this
+    grad_clip_norm: float | None = Field(default=10.0, gt=0)  # None: no clipping
+    early_stop_max_images: int = Field(default=40, ge=1)  # held-out images per evaluation
+
+    @model_validator(mode="after")
+    def _scale_range(self) -> TrainParams:
+        if self.scale_max < self.scale_min:
+            raise ValueError("scale_max must be >= scale_min")
+        return self
 
 
 class EvaluateParams(Section):
@@ -148,6 +177,8 @@ class EvaluateParams(Section):
     score_threshold: float = Field(default=0.5, ge=0.0, le=1.0)
     iou_threshold: float = Field(default=0.5, gt=0.0, le=1.0)
     batch_size: int = Field(default=4, ge=1)
+    # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
+    backend: Literal["auto", "pycocotools", "faster_coco_eval"] = "auto"
 
 
 class RegistryParams(Section):

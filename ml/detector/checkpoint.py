@@ -1,0 +1,196 @@
+"""Detector checkpoints: a plain state dict plus a JSON sidecar. Nothing is ever unpickled.
+
+``save_checkpoint(model, "ckpt/model.pt")`` writes two files:
+
+* ``ckpt/model.pt``: ``torch.save`` of ``model.state_dict()`` (CPU tensors only);
+* ``ckpt/model.json``: the sidecar::
+
+    {"format": "objreg-detector", "format_version": 1,
+     "weights": "model.pt", "sha256": "<hex digest of model.pt>",
+     "classes": ["apple", ...], "class_groups": [6, 1],
+     "model": {<ModelParams>}, "versions": {"torch": ..., "torchvision": ..., "objreg": ...},
+     "created_at": "<ISO-8601 UTC>", "extra": {<caller's JSON>}}
+
+:func:`load_checkpoint` reads the sidecar, refuses weights whose sha256 differs from the
+sidecar's, rebuilds the architecture from ``model`` + ``classes`` + ``class_groups`` and loads
+the weights with ``torch.load(weights_only=True)``, which refuses any pickle that would build an
+arbitrary object (a crafted file raises :class:`CheckpointError`, and its payload never runs).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import tempfile
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import torch
+import torchvision
+from pydantic import ValidationError
+
+from ml.config import ModelParams
+from ml.detector.heads import ObjregRoIHeads
+from ml.detector.model import Detector, build_detector
+
+FORMAT = "objreg-detector"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, tampered with, not a plain state dict, or does not fit."""
+
+
+def sidecar_path(path: str | Path) -> Path:
+    """The JSON sidecar beside weights file ``path`` (``model.pt`` -> ``model.json``)."""
+    return Path(path).with_suffix(".json")
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _versions() -> dict[str, str]:
+    try:
+        objreg = metadata.version("objreg")
+    except metadata.PackageNotFoundError:
+        objreg = "unknown"
+    return {
+        "objreg": objreg,
+        "torch": torch.__version__,
+        "torchvision": torchvision.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(model: Detector, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """Write ``model``'s weights to ``path`` and its sidecar beside it; returns the sidecar path.
+
+    Args:
+        model: the detector.
+        path: the weights file, e.g. ``ckpt/model.pt``; the sidecar is ``ckpt/model.json``.
+        extra: JSON-serialisable facts to keep with the model (data version, metrics, run id).
+    """
+    path = Path(path)
+    if path.suffix == ".json":
+        raise CheckpointError(f"{path}: the weights file cannot be the .json sidecar")
+    extra = dict(extra or {})
+    try:
+        json.dumps(extra)
+    except TypeError as err:
+        raise CheckpointError(f"checkpoint extra is not JSON-serialisable: {err}") from None
+    state = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
+    _atomic_write(path, lambda tmp: torch.save(state, tmp))
+    sidecar = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "weights": path.name,
+        "sha256": file_sha256(path),
+        "classes": list(model.classes),
+        "class_groups": model.class_groups,
+        "model": model.params.model_dump(mode="json"),
+        "versions": _versions(),
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "extra": extra,
+    }
+    side = sidecar_path(path)
+    _atomic_write(side, lambda tmp: tmp.write_text(json.dumps(sidecar, indent=2) + "\n"))
+    return side
+
+
+def read_sidecar(path: str | Path) -> dict[str, Any]:
+    """The sidecar of weights file ``path`` (validated for format; weights not read)."""
+    side = sidecar_path(path)
+    try:
+        meta = json.loads(side.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CheckpointError(
+            f"{path}: no sidecar {side.name}; refusing weights of unknown origin"
+        ) from None
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{side}: unreadable sidecar ({err})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{side}: not an {FORMAT} sidecar")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{side}: format_version {meta.get('format_version')} is not {FORMAT_VERSION}"
+        )
+    for key in ("sha256", "classes", "class_groups", "model"):
+        if key not in meta:
+            raise CheckpointError(f"{side}: sidecar lacks '{key}'")
+    return meta
+
+
+def load_state_dict_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """``torch.load(path, weights_only=True)`` that must yield ``dict[str, Tensor]``."""
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - UnpicklingError, RuntimeError, EOFError, ...
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(
+            f"{path}: refused: not a plain tensor state dict (weights-only load failed: {first})"
+        ) from None
+    if not isinstance(state, dict) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+    ):
+        raise CheckpointError(f"{path}: refused: not a dict of tensors")
+    return state
+
+
+def load_checkpoint(
+    path: str | Path,
+    *,
+    map_location: str | torch.device = "cpu",
+    roi_heads_cls: type[ObjregRoIHeads] = ObjregRoIHeads,
+) -> Detector:
+    """The detector saved at ``path`` (weights file; its sidecar beside it), in eval mode.
+
+    Raises:
+        CheckpointError: missing/invalid sidecar, sha256 mismatch (tampered), a file that is not
+            a plain state dict (e.g. a malicious pickle), or weights that do not fit.
+    """
+    path = Path(path)
+    meta = read_sidecar(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: weights file missing")
+    digest = file_sha256(path)
+    if digest != meta["sha256"]:
+        raise CheckpointError(
+            f"{path}: sha256 {digest[:12]}... differs from the sidecar's {str(meta['sha256'])[:12]}"
+            "...: the weights were modified after saving; refusing them"
+        )
+    state = load_state_dict_file(path, map_location=map_location)
+    try:
+        params = ModelParams.model_validate(meta["model"])
+    except ValidationError as err:
+        raise CheckpointError(f"{sidecar_path(path)}: bad model params: {err}") from None
+    model = build_detector(
+        meta["classes"], params, pretrained_backbone=False, roi_heads_cls=roi_heads_cls
+    )
+    model.set_class_groups(meta["class_groups"])
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: weights do not fit the sidecar's model: {err}") from None
+    model.checkpoint_meta = meta
+    return model.eval()

@@ -1,0 +1,174 @@
+"""The loop and its hooks, on a tiny detector and tiny synthetic images."""
+
+from __future__ import annotations
+
+import math
+import time
+from types import SimpleNamespace
+
+import pytest
+import torch
+from engine_shapes import CLASSES, make_shapes, tiny_model_params, tiny_train_params
+
+from ml.detector import build_detector, load_checkpoint
+from ml.engine import EarlyStopping, HookBase, train_detector
+
+
+def _tiny(**overrides):
+    return tiny_model_params(min_size=64, max_size=64, **overrides)
+
+
+@pytest.fixture
+def small(tmp_path):
+    root = tmp_path / "data"
+    return root, make_shapes(root, per_class=4, size=(64, 64), backgrounds=1)
+
+
+def test_time_budget_is_respected_within_5_percent(small, tmp_path):
+    root, manifest = small
+    torch.manual_seed(0)
+    model = build_detector(CLASSES, _tiny())
+    budget = 6.0
+    t0 = time.perf_counter()
+    result = train_detector(model, manifest, root, tiny_train_params(time_budget_s=budget, batch_size=2),
+                            out_dir=tmp_path / "out")
+    took = time.perf_counter() - t0
+    assert result.stop_reason == "time_budget"
+    assert abs(took - budget) <= 0.05 * budget, (took, result.steps)
+    assert result.steps >= 5 and result.epochs > 1
+    # the cosine was fitted to the budget: training ended near the end of the schedule
+    assert result.final_lr < 0.25 * 0.02, result.final_lr
+    assert result.checkpoint_path is not None and result.checkpoint_path.is_file()
+    assert load_checkpoint(result.checkpoint_path).classes == CLASSES
+
+
+def _run(root, manifest, out, steps=4, hooks=(), resume=None, seed=0):
+    torch.manual_seed(123)
+    model = build_detector(CLASSES, _tiny())
+    params = tiny_train_params(max_steps=steps, time_budget_s=300.0, batch_size=2, seed=seed,
+                               color_jitter=0.2, scale_min=0.9, scale_max=1.1)
+    return train_detector(model, manifest, root, params, out_dir=out, hooks=hooks, resume_from=resume)
+
+
+def test_same_seed_same_loss_sequence(small, tmp_path):
+    root, manifest = small
+    a = _run(root, manifest, tmp_path / "a")
+    b = _run(root, manifest, tmp_path / "b")
+    c = _run(root, manifest, tmp_path / "c", seed=1)
+    assert a.stop_reason == "max_steps" and a.steps == 4
+    assert a.loss_history == b.loss_history
+    assert a.loss_history != c.loss_history
+
+
+class _StopAt(HookBase):
+    def __init__(self, step):
+        self.step = step
+
+    def after_step(self):
+        if self.trainer.step >= self.step:
+            self.trainer.request_stop("interrupted")
+
+
+def test_resume_continues_exactly(small, tmp_path):
+    root, manifest = small
+    full = _run(root, manifest, tmp_path / "full")
+    first = _run(root, manifest, tmp_path / "resumed", hooks=[_StopAt(2)])
+    assert first.stop_reason == "interrupted" and first.steps == 2
+    assert (tmp_path / "resumed" / "last.state.pt").is_file()
+    second = _run(root, manifest, tmp_path / "resumed", resume=tmp_path / "resumed")
+    assert second.steps == 4 and second.stop_reason == "max_steps"
+    assert second.loss_history == full.loss_history
+
+
+def test_max_epochs_stops(small, tmp_path):
+    root, manifest = small
+    torch.manual_seed(0)
+    params = tiny_train_params(max_epochs=1, batch_size=4, time_budget_s=300.0)
+    result = train_detector(build_detector(CLASSES, _tiny()), manifest, root, params, out_dir=tmp_path / "o")
+    assert result.stop_reason == "max_epochs" and result.epochs == 1.0
+    assert result.steps == math.ceil(len(manifest) / 4)  # 10 single-object images
+
+
+def _early(patience=2, min_delta=0.01, new=("square",)):
+    hook = EarlyStopping(dataset=None, new_classes=new, every_s=1.0, patience=patience, min_delta=min_delta)
+    hook.trainer = SimpleNamespace(step=0, epoch_float=0.0, elapsed_s=lambda: 0.0,
+                                   model=SimpleNamespace(classes=CLASSES))
+    return hook
+
+
+def test_early_stopping_waits_for_old_and_new_classes_to_stall():
+    hook = _early()
+    seq = [(0.5, 0.1), (0.5, 0.3), (0.5, 0.5), (0.5, 0.5), (0.5, 0.5)]
+    stops = []
+    for old, new in seq:
+        record = hook.update({"disc": old, "square": new})
+        stops.append(hook.should_stop())
+    assert record["old"] == 0.5 and record["new"] == 0.5
+    # old stalls from the 2nd evaluation on, but new still improves until the 3rd
+    assert stops == [False, False, False, False, True]
+
+
+def test_early_stopping_watches_old_only_in_base_training():
+    hook = _early(new=())
+    assert list(hook.groups()) == ["old"]
+    for value in (0.2, 0.4, 0.4, 0.405):
+        hook.update({"disc": value, "square": value})
+    assert hook.should_stop()
+    assert hook.update({"disc": 0.9, "square": 0.9})["is_best"] and not hook.should_stop()
+
+
+class FakeMlflow:
+    """Records what the MLflow hook sends (the real client needs a store: seconds to set up)."""
+
+    def __init__(self):
+        self.params, self.metrics, self.tags, self.figures, self.images = {}, [], {}, [], []
+
+    def log_batch(self, run_id, metrics=(), params=(), tags=()):
+        assert run_id == "run-1"
+        self.params.update({p.key: p.value for p in params})
+        self.metrics.extend(metrics)
+
+    def set_tag(self, run_id, key, value):
+        self.tags[key] = value
+
+    def log_figure(self, run_id, figure, artifact_file):
+        self.figures.append(artifact_file)
+
+    def log_image(self, run_id, image, artifact_file):
+        assert image.dtype.name == "uint8" and image.ndim == 3
+        self.images.append(artifact_file)
+
+
+def test_early_stopping_and_mlflow_logging_in_a_run(tmp_path):
+    root = tmp_path / "data"
+    manifest = make_shapes(root, per_class=3, size=(64, 64), splits=("train", "val"), backgrounds=0)
+    torch.manual_seed(0)
+    model = build_detector(CLASSES, _tiny())
+    client = FakeMlflow()
+    # min_delta > 1: nothing can improve after the first evaluation -> stops after 1 + patience
+    params = tiny_train_params(batch_size=2, eval_every_s=1e-6, early_stop_patience=2,
+                               early_stop_min_delta=2.0, log_every_steps=1, time_budget_s=120.0)
+    result = train_detector(model, manifest, root, params, out_dir=tmp_path / "o",
+                            new_classes=["square"], mlflow_client=client, run_id="run-1")
+    assert result.stop_reason == "early_stopping"
+    assert len(result.evals) == 3 and result.steps == 3
+    assert {"old", "new", "per_class"} <= set(result.evals[0])
+    assert result.best_checkpoint_path is not None and result.best_checkpoint_path.is_file()
+    assert result.best_metrics["step"] == 1
+    # MLflow: params flattened, per-step losses, per-class metrics, curve, samples
+    assert client.params["train.lr"] == "0.02" and client.params["model.backbone"] == "mobilenet_v3_large_fpn"
+    keys = {(m.key, m.step) for m in client.metrics}
+    assert {("train/loss", 1), ("train/loss", 3), ("train/lr", 2)} <= keys
+    assert ("val/ap50/disc", 1) in keys or ("val/old_ap50", 1) in keys
+    assert client.tags["stop_reason"] == "early_stopping"
+    assert client.figures == ["plots/learning_curve.png"]
+    assert len(client.images) == 4 and client.images[0].startswith("samples/")
+
+
+def test_non_finite_loss_stops_with_the_loss_dict(small, tmp_path, monkeypatch):
+    root, manifest = small
+    model = build_detector(CLASSES, _tiny())
+    monkeypatch.setattr(model.roi_heads, "box_loss",
+                        lambda *a, **k: {"loss_classifier": torch.tensor(float("nan"), requires_grad=True)})
+    with pytest.raises(FloatingPointError, match="loss_classifier"):
+        train_detector(model, manifest, root, tiny_train_params(max_steps=2), out_dir=tmp_path / "o")

@@ -1,0 +1,139 @@
+"""Evaluation on hand-made predictions, where every number can be worked out by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ml.evaluation import (
+    coco_detections,
+    draw_detections,
+    evaluate_predictions,
+    predict,
+    write_coco_detections,
+)
+
+CLASSES = ["apple", "lime"]
+
+
+def _t(boxes, labels, unknown=None):
+    out = {"boxes": torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4),
+           "labels": torch.tensor(labels, dtype=torch.int64)}
+    if unknown is not None:
+        out["unknown_boxes"] = torch.tensor(unknown, dtype=torch.float32).reshape(-1, 4)
+    return out
+
+
+def _p(boxes, labels, scores):
+    return {**_t(boxes, labels), "scores": torch.tensor(scores, dtype=torch.float32)}
+
+
+TARGETS = [
+    _t([[10, 10, 50, 50], [60, 10, 100, 50]], [1, 2]),
+    _t([[20, 20, 60, 60]], [1]),
+]
+
+
+def test_perfect_predictions_score_one():
+    preds = [_p(t["boxes"].tolist(), t["labels"].tolist(), [0.9] * len(t["labels"])) for t in TARGETS]
+    report = evaluate_predictions(preds, TARGETS, CLASSES, score_threshold=0.5)
+    table = report.per_class.set_index("class")
+    assert list(report.per_class.columns[:6]) == ["class", "ap50", "ap50_95", "precision", "recall", "n_gt"]
+    assert table.loc["apple", "ap50"] == pytest.approx(1.0)
+    assert table.loc["lime", "ap50_95"] == pytest.approx(1.0)
+    assert (table["precision"] == 1.0).all() and (table["recall"] == 1.0).all()
+    assert table["n_gt"].tolist() == [2, 1]
+    assert report.summary["map50"] == pytest.approx(1.0)
+    assert report.summary["map50_95"] == pytest.approx(1.0)
+    assert report.confusion.loc["apple", "apple"] == 2 and report.confusion.loc["lime", "lime"] == 1
+    assert report.confusion.to_numpy().sum() == 3
+
+
+def test_a_missing_box_lowers_recall_as_by_hand():
+    # the second apple is not found: apple recall 1/2; AP50 = COCO's 101-point interpolation of
+    # precision 1 up to recall 0.5 and 0 beyond: 51 / 101
+    preds = [_p([[10, 10, 50, 50], [60, 10, 100, 50]], [1, 2], [0.9, 0.8]), _p([], [], [])]
+    report = evaluate_predictions(preds, TARGETS, CLASSES, score_threshold=0.5)
+    apple = report.per_class.set_index("class").loc["apple"]
+    assert apple["recall"] == pytest.approx(0.5) and apple["precision"] == pytest.approx(1.0)
+    assert apple["ap50"] == pytest.approx(51 / 101, abs=1e-4)
+    assert apple["fn"] == 1
+    assert report.summary["recall"] == pytest.approx(2 / 3)
+    assert report.confusion.loc["apple", "missed"] == 1
+    assert report.per_image["fn"].tolist() == [0, 1]
+
+
+def test_operating_threshold_wrong_class_and_unknown_objects():
+    targets = [_t([[10, 10, 50, 50]], [1], unknown=[[60, 60, 90, 90]])]
+    preds = [_p(
+        [[11, 11, 50, 50], [10, 10, 49, 50], [60, 60, 90, 90], [0, 0, 5, 5]],
+        [2, 1, 1, 1],
+        [0.95, 0.6, 0.7, 0.3],  # a confident wrong class, the right one, one on the unknown
+    )]
+    report = evaluate_predictions(preds, targets, CLASSES, score_threshold=0.5, iou_threshold=0.5)
+    table = report.per_class.set_index("class")
+    # apple: of 2 apple detections >= 0.5, one hits the apple -> precision 1/2, recall 1
+    assert table.loc["apple", "precision"] == pytest.approx(0.5)
+    assert table.loc["apple", "recall"] == pytest.approx(1.0)
+    assert table.loc["lime", "fp"] == 1 and math.isnan(table.loc["lime", "recall"])
+    c = report.confusion
+    # class-agnostic: the lime (0.95) takes the apple; the 0.6 apple is left over (background);
+    # the 0.7 apple lies on the unknown object; the 0.3 one is under the threshold
+    assert c.loc["apple", "lime"] == 1
+    assert c.loc["unknown", "apple"] == 1
+    assert c.loc["background", "apple"] == 1
+    assert c.to_numpy().sum() == 3
+    assert report.summary["unknown_detections"] == 1
+
+
+def test_ap_is_threshold_free_but_precision_is_not():
+    preds = [
+        _p([[10, 10, 50, 50], [60, 10, 100, 50]], [1, 2], [0.2, 0.2]),
+        _p([[20, 20, 60, 60]], [1], [0.2]),
+    ]
+    report = evaluate_predictions(preds, TARGETS, CLASSES, score_threshold=0.5)
+    assert report.summary["map50"] == pytest.approx(1.0)
+    assert report.summary["recall"] == 0.0 and math.isnan(report.summary["precision"])
+
+
+def test_coco_detections_format(tmp_path):
+    preds = [_p([[10, 20, 50, 60]], [2], [0.876543219])]
+    entries = coco_detections(preds, ["images/a.jpg"], CLASSES)
+    assert entries == [{"image_id": 0, "file_name": "images/a.jpg", "category_id": 2,
+                        "category_name": "lime", "bbox": [10.0, 20.0, 40.0, 40.0], "score": 0.87654}]
+    path = write_coco_detections(preds, ["images/a.jpg"], CLASSES, tmp_path / "det.json",
+                                 category_ids={"apple": 7, "lime": 9})
+    assert json.loads(path.read_text())[0]["category_id"] == 9
+
+
+class _FixedModel(torch.nn.Module):
+    """Stands in for a detector: returns fixed detections, records the mode it ran in."""
+
+    classes = CLASSES
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))
+        self.modes = []
+
+    def forward(self, images):
+        self.modes.append(self.training)
+        return [{"boxes": torch.tensor([[1.0, 1.0, 9.0, 9.0], [2.0, 2.0, 8.0, 8.0]]),
+                 "labels": torch.tensor([1, 2]), "scores": torch.tensor([0.9, 0.4])} for _ in images]
+
+
+def test_predict_thresholds_names_and_restores_mode():
+    model = _FixedModel().train()
+    images = [torch.rand(3, 10, 10), np.zeros((10, 12, 3), np.uint8)]
+    out = predict(model, images, score_threshold=0.5)
+    assert model.modes == [False] and model.training
+    assert [p["class_names"] for p in out] == [["apple"], ["apple"]]
+    assert out[0]["boxes"].shape == (1, 4)
+    drawn = draw_detections(images[1], out[1], CLASSES)
+    assert drawn.shape == (10, 12, 3) and drawn.dtype == np.uint8 and drawn.any()
+    with pytest.raises(ValueError):
+        predict(model, [np.zeros((10, 10), np.uint8)])
