@@ -10,6 +10,7 @@ active run is thread-local, and Prefect tasks run in worker threads.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -161,7 +162,16 @@ def get_version(client: MlflowClient, model_name: str, ref: str) -> RegisteredMo
 def list_versions(client: MlflowClient, model_name: str) -> list[RegisteredModel]:
     """All versions of ``model_name``, newest first (empty when it was never registered)."""
     versions = client.search_model_versions(f"name='{model_name}'")
-    found = [_as_registered(mv) for mv in versions]
+    if not versions:
+        return []
+    # search results carry no aliases; the registered model holds them
+    aliases: dict[str, list[str]] = {}
+    for alias, version in (client.get_registered_model(model_name).aliases or {}).items():
+        aliases.setdefault(str(version), []).append(alias)
+    found = [
+        dataclasses.replace(_as_registered(mv), aliases=tuple(sorted(aliases.get(str(mv.version), []))))
+        for mv in versions
+    ]
     return sorted(found, key=lambda m: int(m.version), reverse=True)
 
 

@@ -1,0 +1,132 @@
+"""Time for base training from scratch to reach test mAP50 >= a target on the simulated cell.
+
+    python -m benchmarks.base_training [--budget 900] [--probe-every 60] [--target 0.9]
+                                       [--backbone mobilenet_v3_large_fpn] [--head conv]
+
+The seed dataset of the default params (5 fruit classes x 160 instances, 576x432, shadows) is
+rendered into a temporary folder; a detector with no pretrained weights trains on its train split
+under ``--budget`` seconds while a probe hook evaluates the held-out *test* scenes every
+``--probe-every`` seconds of training. Probe time is measured and subtracted, so the reported
+training time is what training alone took. Prints a table; writes
+``benchmarks/results/base_training.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from ml.config import EvaluateParams, Params, TrainParams
+from ml.dataset.classes import ClassRegistry
+from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
+from ml.dataset.schema import CLASSES_FILE, MANIFEST_FILE
+from ml.detector.model import build_detector
+from ml.engine.runner import train_detector
+from ml.engine.trainer import HookBase
+from ml.evaluation import evaluate
+from ml.seed import seed_change
+
+RESULTS = Path(__file__).parent / "results"
+
+
+class TestProbe(HookBase):
+    """Evaluates the test split every ``every_s`` seconds of training (probe time excluded)."""
+
+    def __init__(self, manifest, data_root: Path, every_s: float, target: float) -> None:
+        self.manifest, self.data_root = manifest, data_root
+        self.every_s, self.target = every_s, target
+        self.probe_s = 0.0
+        self.records: list[dict] = []
+        self._next = every_s
+
+    def train_seconds(self) -> float:
+        return self.trainer.elapsed_s() - self.probe_s
+
+    def after_step(self) -> None:
+        if self.train_seconds() < self._next:
+            return
+        started = time.perf_counter()
+        report = evaluate(self.trainer.model, self.manifest, self.data_root,
+                          EvaluateParams(), split="test")
+        self.trainer.model.train()
+        took = time.perf_counter() - started
+        self.probe_s += took
+        self._next = self.train_seconds() + self.every_s
+        record = {"train_s": round(self.train_seconds(), 1), "step": self.trainer.step,
+                  "map50": round(report.summary["map50"], 4),
+                  "map50_95": round(report.summary["map50_95"], 4),
+                  "ms_per_image": round(report.summary["ms_per_image"], 1),
+                  "per_class_ap50": dict(zip(report.per_class["class"],
+                                             report.per_class["ap50"].round(4), strict=True))}
+        self.records.append(record)
+        print(f"  {record['train_s']:7.1f} s  step {record['step']:5d}  "
+              f"mAP50 {record['map50']:.3f}  mAP50:95 {record['map50_95']:.3f}", flush=True)
+        if record["map50"] >= self.target:
+            self.trainer.request_stop("target reached")
+
+
+def _render_seed(folder: Path, params: Params) -> tuple[Path, object]:
+    data = folder / "data"
+    (data / "images").mkdir(parents=True)
+    ClassRegistry().save(data / CLASSES_FILE)
+    write_manifest(empty_manifest(), data / MANIFEST_FILE)
+    change = seed_change(folder / "staging", params.seed, params.sim)
+    change.apply(data)
+    return data, read_manifest(data / MANIFEST_FILE)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--budget", type=float, default=900.0)
+    parser.add_argument("--probe-every", type=float, default=60.0)
+    parser.add_argument("--target", type=float, default=0.90)
+    parser.add_argument("--backbone", default=None)
+    parser.add_argument("--head", default=None)
+    args = parser.parse_args(argv)
+
+    params = Params()
+    model_params = params.model.model_copy(update={
+        k: v for k, v in (("backbone", args.backbone), ("head", args.head)) if v})
+    train = TrainParams(**{**params.train.model_dump(), "time_budget_s": args.budget,
+                           "early_stop_patience": 1000})
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        data, manifest = _render_seed(Path(tmp), params)
+        render_s = time.perf_counter() - started
+        classes = list(params.seed.classes)
+        print(f"seed: {manifest['image'].nunique()} images rendered in {render_s:.0f} s; "
+              f"training {model_params.backbone}/{model_params.head} from scratch, "
+              f"budget {args.budget:.0f} s", flush=True)
+        probe = TestProbe(manifest, data, args.probe_every, args.target)
+        model = build_detector(classes, model_params)
+        result = train_detector(model, manifest, data, train, out_dir=Path(tmp) / "run",
+                                hooks=[probe], progress=False)
+    reached = next((r for r in probe.records if r["map50"] >= args.target), None)
+    best = max(probe.records, key=lambda r: r["map50"]) if probe.records else None
+    summary = {
+        "backbone": model_params.backbone, "head": model_params.head,
+        "images": int(manifest["image"].nunique()), "classes": classes,
+        "budget_s": args.budget, "target_map50": args.target,
+        "time_to_target_s": reached["train_s"] if reached else None,
+        "best": best, "steps": result.steps, "images_per_s": round(result.images_per_s, 2),
+        "stop_reason": result.stop_reason, "probes": probe.records,
+    }
+    RESULTS.mkdir(exist_ok=True)
+    name = f"base_training_{model_params.backbone}_{model_params.head}.json"
+    (RESULTS / name).write_text(json.dumps(summary, indent=2) + "\n")
+    print("\n| backbone | head | time to mAP50 >= {t} | best mAP50 (at s) | steps | img/s |".format(
+        t=args.target))
+    print("|---|---|---|---|---|---|")
+    to_target = f"{reached['train_s']:.0f} s" if reached else f"not reached in {args.budget:.0f} s"
+    best_txt = f"{best['map50']:.3f} ({best['train_s']:.0f} s)" if best else "-"
+    print(f"| {model_params.backbone} | {model_params.head} | {to_target} | {best_txt} | "
+          f"{result.steps} | {result.images_per_s:.1f} |")
+    print(f"wrote {RESULTS / name}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

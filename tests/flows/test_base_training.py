@@ -1,0 +1,86 @@
+import pytest
+import yaml
+from prefect.client.orchestration import get_client
+
+from flows.base_training import base_training
+from flows.deployments import BASE_RETRAIN, build_deployments
+from flows.inference import detect, evaluate_model
+from flows.registry import list_models, rollback
+from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect, get_version
+from ml.workspace import Workspace
+
+pytestmark = pytest.mark.slow
+
+
+def _set(workspace, section, **values):
+    path = workspace / "params.yaml"
+    raw = yaml.safe_load(path.read_text())
+    raw.setdefault(section, {}).update(values)
+    path.write_text(yaml.safe_dump(raw))
+
+
+def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp_path):
+    ws = Workspace(workspace)
+    info = base_training(str(workspace), time_budget_s=5.0)
+    params = ws.load_params()
+    client = connect(ws.mlflow_tracking_uri(params))
+    champion = get_version(client, params.registry.detector_model_name, CHAMPION)
+    assert info["registered"] == {"model": "objreg-detector", "version": champion.version,
+                                  "alias": CHAMPION}
+    assert champion.tags["data_version"] == info["data_version"]
+    run = client.get_run(info["run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.data.tags["data.version"] == info["data_version"]
+    assert run.data.params["train.time_budget_s"] == "5.0"
+    assert "test/map50" in run.data.metrics and "test/ap50/apple" in run.data.metrics
+    # training itself ends inside the budget (ml.engine's tests pin the 5 %); the rest of the
+    # task is the final checkpoint and the MLflow report (curve, sample images)
+    assert info["training"]["stop_reason"] == "time_budget"
+    assert info["training"]["seconds"] < 5.0 + 15.0
+
+    # the registered model is usable by reference
+    out = tmp_path / "preds.json"
+    assert "detections in" in detect(ws, params, CHAMPION, [ws.data_dir / "images"], out, 0.0)
+    assert "mAP50" in evaluate_model(ws, params, CHAMPION, "test")
+
+    # a model that fails the gate stays challenger; the champion does not move
+    _set(workspace, "registry", base_min_map50=1.0)
+    second = base_training(str(workspace), time_budget_s=3.0)
+    assert second["registered"]["alias"] == CHALLENGER and "< gate" in second["gate"]
+    assert get_version(client, "objreg-detector", CHAMPION).version == champion.version
+
+    # promote a third, then roll back to the first
+    _set(workspace, "registry", base_min_map50=0.0)
+    third = base_training(str(workspace), time_budget_s=3.0)
+    assert get_version(client, "objreg-detector", CHAMPION).version == third["registered"]["version"]
+    listing = list_models(ws, ws.load_params())
+    assert f"v{third['registered']['version']}" in listing and "champion" in listing
+    assert rollback(ws, ws.load_params(), None).endswith(f"v{champion.version}")
+    assert get_version(client, "objreg-detector", CHAMPION).version == champion.version
+    with pytest.raises(RegistryError, match="was champion before"):
+        rollback(ws, ws.load_params(), None)
+
+
+def test_base_training_without_classes_fails_clearly(workspace):
+    ws = Workspace(workspace)
+    from ml.dataset.versioning import DataRepo
+
+    repo = DataRepo(ws, ws.load_params().workspace)
+    from ml.dataset.change import DataChange
+
+    repo.commit_change("retire all", DataChange(retire_classes=["apple", "lime"]))
+    with pytest.raises(ValueError, match="no classes yet"):
+        base_training(str(workspace), time_budget_s=2.0)
+
+
+def test_serve_registers_the_base_retrain_deployment_with_its_schedule(workspace):
+    ws = Workspace(workspace)
+    params = ws.load_params()
+    (deployment,) = build_deployments(ws, params)
+    deployment_id = deployment.apply()
+    with get_client(sync_client=True) as client:
+        stored = client.read_deployment(deployment_id)
+    assert stored.name == BASE_RETRAIN
+    assert stored.parameters == {"workspace": str(ws.root)}
+    (schedule,) = stored.schedules
+    assert schedule.schedule.cron == params.serve.base_retrain_cron
