@@ -163,7 +163,9 @@ def load_checkpoint(
     map_location: str | torch.device = "cpu",
     roi_heads_cls: type[ObjregRoIHeads] = ObjregRoIHeads,
 ) -> Detector:
-    """The detector saved at ``path`` (weights file; its sidecar beside it), in eval mode.
+    """The detector saved at ``path`` (weights file; its sidecar beside it), in eval mode, on
+    the CPU (``map_location`` only says where the file's tensors are read to); the sidecar is
+    kept as ``model.checkpoint_meta``.
 
     Raises:
         CheckpointError: missing/invalid sidecar, sha256 mismatch (tampered), a file that is not

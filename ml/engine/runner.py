@@ -114,7 +114,8 @@ def train_detector(
         out_dir: where ``last.pt`` / ``best.pt`` (+ sidecars, trainer state) are written.
         new_classes: classes being learned now (early stopping watches them apart from the old).
         mlflow_client / run_id: log to this run (both or neither).
-        log_params: nested params to log (default: ``model`` and ``train`` sections).
+        log_params: nested params to log (default: ``model`` and ``train`` sections and the
+            class lists; ``{}``: log none, e.g. when the caller logs them itself).
         progress: draw a progress bar (None: only on an interactive terminal).
         resume_from: a previous run's ``out_dir``: continue it (weights, optimizer, schedule,
             step, RNG, time already spent).

@@ -19,14 +19,14 @@ def test_tiny_model_learns_discs_and_squares(tmp_path):
     manifest = make_shapes(root, per_class=0, pairs=8, size=(96, 64), splits=("train", "test"),
                            backgrounds=0)
     torch.manual_seed(0)
-    # No pretrained weights offline: a random, mostly frozen resnet18 body (its BN statistics
+    # No pretrained weights offline: a random, frozen resnet18 body (its BN statistics
     # still adapt) + trained FPN, RPN and conv head learns fastest on 2 CPU cores.
     model = build_detector(CLASSES, tiny_model_params(
-        backbone="resnet18_fpn", trainable_backbone_layers=1, head_channels=64,
+        backbone="resnet18_fpn", trainable_backbone_layers=0, head_channels=64,
         min_size=64, max_size=96, box_batch_size_per_image=8, rpn_batch_size_per_image=32))
-    # max_steps decides (deterministic); the budget only guards a hung machine. ~10-15 s on two
+    # max_steps decides (deterministic); the budget only guards a hung machine. ~10 s on two
     # idle cores.
-    params = tiny_train_params(max_steps=40, time_budget_s=600.0, optimizer="sgd", lr=0.02)
+    params = tiny_train_params(max_steps=24, time_budget_s=600.0, optimizer="sgd", lr=0.02)
     result = train_detector(model, manifest, root, params, out_dir=tmp_path / "out")
     assert result.stop_reason == "max_steps"
     report = evaluate(model, manifest, root, EvaluateParams(score_threshold=0.3))

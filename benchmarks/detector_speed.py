@@ -1,0 +1,100 @@
+"""Training-step and inference speed of every backbone x head on this machine.
+
+    python -m benchmarks.detector_speed [--threads N] [--steps N] [--device cpu|cuda]
+
+A batch of 4 synthetic 576x432 images (the cell camera's size) with 1-3 boxes each, resized by
+the detector to ``min_size`` 320 (default ModelParams); SGD steps after 2 warm-up steps;
+inference one image at a time in eval mode. Prints min and median (a shared machine is noisy:
+the min is the machine's speed, the median what a run sees).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from ml.config import ModelParams
+from ml.detector import BACKBONES, HEADS, build_detector
+
+CLASSES = ["apple", "tomato", "lime", "lemon", "banana"]
+
+
+def _batch(n: int, generator: torch.Generator):
+    images, targets = [], []
+    for _ in range(n):
+        images.append(torch.rand(3, 432, 576, generator=generator))
+        k = int(torch.randint(1, 4, (), generator=generator))
+        xy = torch.rand(k, 2, generator=generator) * torch.tensor([400.0, 280.0])
+        wh = 60 + torch.rand(k, 2, generator=generator) * 100
+        targets.append({"boxes": torch.cat([xy, xy + wh], 1),
+                        "labels": torch.randint(1, 6, (k,), generator=generator)})
+    return images, targets
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def measure(backbone: str, head: str, steps: int, device: torch.device) -> dict[str, float]:
+    torch.manual_seed(0)
+    generator = torch.Generator().manual_seed(0)
+    model = build_detector(CLASSES, ModelParams(backbone=backbone, head=head)).to(device)
+    optimizer = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-3, momentum=0.9)
+    images, targets = _batch(4, generator)
+    images = [im.to(device) for im in images]
+    targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
+    model.train()
+    times = []
+    for i in range(steps + 2):
+        _sync(device)
+        t0 = time.perf_counter()
+        loss = sum(model(images, targets).values())
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        _sync(device)
+        if i >= 2:
+            times.append(time.perf_counter() - t0)
+    model.eval()
+    infer = []
+    with torch.inference_mode():
+        for i in range(steps + 2):
+            _sync(device)
+            t0 = time.perf_counter()
+            model([images[i % 4]])
+            _sync(device)
+            if i >= 2:
+                infer.append(time.perf_counter() - t0)
+    params = sum(p.numel() for p in model.parameters()) / 1e6
+    return {"step_min_s": min(times), "step_median_s": statistics.median(times),
+            "img_per_s": 4 / statistics.median(times), "infer_min_ms": 1000 * min(infer),
+            "infer_median_ms": 1000 * statistics.median(infer), "params_m": params}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--steps", type=int, default=4)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--backbones", default=",".join(BACKBONES))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    print(f"device {device}, threads {torch.get_num_threads()}, batch 4 x 576x432 -> 320 short side")
+    print(f"{'backbone':24} {'head':5} {'params M':>8} {'step min s':>10} {'step med s':>10} "
+          f"{'img/s':>6} {'infer min ms':>12} {'infer med ms':>12}")
+    for backbone in args.backbones.split(","):
+        for head in HEADS:
+            r = measure(backbone, head, args.steps, device)
+            print(f"{backbone:24} {head:5} {r['params_m']:8.1f} {r['step_min_s']:10.2f} "
+                  f"{r['step_median_s']:10.2f} {r['img_per_s']:6.2f} {r['infer_min_ms']:12.0f} "
+                  f"{r['infer_median_ms']:12.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
