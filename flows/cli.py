@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
-import click
 import typer
 from rich.console import Console
 
@@ -272,15 +271,15 @@ def main() -> None:
     """Console entry point: run the app, turn any failure into one line and exit code 1."""
     try:
         app(standalone_mode=False)
-    except click.exceptions.Exit as exit_:
+    except typer.Exit as exit_:
         sys.exit(exit_.exit_code)
-    except click.ClickException as usage:
-        usage.show()
-        sys.exit(usage.exit_code)
-    except (click.exceptions.Abort, KeyboardInterrupt):
+    except (typer.Abort, KeyboardInterrupt):
         err.print("interrupted")
         sys.exit(130)
     except Exception as error:  # noqa: BLE001 - the user gets one line, not a traceback
+        if hasattr(error, "show") and hasattr(error, "exit_code"):  # a usage error: click's text
+            error.show()
+            sys.exit(error.exit_code)
         if os.environ.get("OBJREG_DEBUG"):
             raise
         err.print(f"error: {_one_line(error)}", style="bold red", markup=False, highlight=False)

@@ -1,0 +1,100 @@
+"""The ``objreg`` command as a user runs it: real subprocesses, exit codes, one-line errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.flows.conftest import TINY_PARAMS
+
+OBJREG = [sys.executable, "-m", "flows.cli"]
+REPO = Path(__file__).resolve().parents[2]
+
+
+def objreg(*args: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    full_env = {**os.environ, "OBJREG_NO_PROGRESS": "1", "PYTHONPATH": str(REPO), **(env or {})}
+    full_env.pop("OBJREG_WORKSPACE", None)
+    return subprocess.run([*OBJREG, *args], cwd=cwd, env=full_env, capture_output=True, text=True,
+                          timeout=300)
+
+
+def _error_line(result: subprocess.CompletedProcess) -> str:
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith("error: ")]
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    return lines[0]
+
+
+@pytest.mark.slow
+def test_init_then_status_from_the_command_line(tmp_path):
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS))
+    done = objreg("init", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "seed dataset generated" in done.stdout
+    status = objreg("data", "status", cwd=tmp_path)
+    assert status.returncode == 0 and status.stdout.startswith("clean at ")
+    assert "apple" in status.stdout and "lime" in status.stdout
+
+
+def test_bad_params_give_one_line_naming_the_key(workspace):
+    before = (workspace / "data.dvc").read_text()
+    (workspace / "params.yaml").write_text(yaml.safe_dump({"train": {"lr": "fast"}}))
+    result = objreg("data", "status", cwd=workspace)
+    assert result.returncode == 1
+    assert _error_line(result) == "error: params.yaml: train.lr: Input should be a valid number"
+    assert (workspace / "data.dvc").read_text() == before
+
+
+def test_malformed_version_is_refused_before_any_flow_runs(workspace):
+    before = (workspace / "data.dvc").read_text()
+    result = objreg("data", "checkout", "not-a-version", cwd=workspace)
+    assert result.returncode == 1
+    assert "is not a data version" in _error_line(result)
+    assert "Flow run" not in result.stderr
+    assert (workspace / "data.dvc").read_text() == before
+
+
+def test_no_champion_says_what_to_run(workspace, tmp_path):
+    result = objreg("detect", str(workspace / "data" / "images"), "--out", str(tmp_path / "p.json"),
+                    cwd=workspace)
+    assert result.returncode == 1
+    assert "run `objreg train-base`" in _error_line(result)
+    assert not (tmp_path / "p.json").exists()
+
+
+def test_unknown_object_kind_is_named(tmp_path):
+    (tmp_path / "params.yaml").write_text("{}\n")
+    result = objreg("sim", "capture", "--object", "spaceship", "--out", str(tmp_path / "s"),
+                    cwd=tmp_path)
+    assert result.returncode == 1
+    assert "unknown object kind 'spaceship'" in _error_line(result)
+    assert not (tmp_path / "s").exists()
+
+
+def test_outside_any_workspace(tmp_path):
+    result = objreg("data", "status", cwd=tmp_path)
+    assert result.returncode == 1
+    assert "objreg init" in _error_line(result)
+
+
+def test_usage_errors_exit_2(tmp_path):
+    result = objreg("train-base", "--time-budget", "-5", cwd=tmp_path)
+    assert result.returncode == 2
+    assert "--time-budget" in result.stderr
+
+
+def test_sim_capture_writes_a_session(tmp_path):
+    (tmp_path / "params.yaml").write_text(
+        yaml.safe_dump({"sim": {"image_width": 128, "image_height": 96}}))
+    result = objreg("sim", "capture", "--object", "kiwi", "--views", "2", "--out",
+                    str(tmp_path / "kiwi"), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    session = tmp_path / "kiwi"
+    assert len(list((session / "front").iterdir())) == 2
+    assert len(list((session / "back").iterdir())) == 2
+    assert (session / "empty.png").is_file() and (session / "ground_truth.csv").is_file()
