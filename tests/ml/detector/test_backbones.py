@@ -39,6 +39,7 @@ def test_scratch_backbone_trains_everything():
     assert not convs[3].weight.requires_grad and convs[4].weight.requires_grad  # conv3_1 on
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")
 def test_bad_weights_files_are_refused(tmp_path):
     missing = tmp_path / "nope.pth"
     with pytest.raises(BackboneError, match="no such file"):

@@ -48,6 +48,7 @@ def test_round_trip_gives_the_same_model(tmp_path, images, head):
     assert read_sidecar(path)["sha256"] == meta["sha256"]
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")
 def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
     marker = tmp_path / "pwned"
 
