@@ -89,11 +89,13 @@ def test_resume_continues_exactly(runs):
     assert second.loss_history == full.loss_history  # steps 3-4 as if never interrupted
 
 
-def test_max_epochs_stops(small, tmp_path):
+def test_max_epochs_stops_and_the_bar_draws_when_asked(small, tmp_path, capsys):
     root, manifest = small
     torch.manual_seed(0)
     params = tiny_train_params(max_epochs=1, batch_size=4, time_budget_s=300.0)
-    result = train_detector(build_detector(CLASSES, _tiny()), manifest, root, params, out_dir=tmp_path / "o")
+    result = train_detector(build_detector(CLASSES, _tiny()), manifest, root, params,
+                            out_dir=tmp_path / "o", progress=True)
+    assert "loss" in capsys.readouterr().err  # the rich bar (off by default when not a TTY)
     assert result.stop_reason == "max_epochs" and result.epochs == 1.0
     assert result.steps == math.ceil(len(manifest) / 4)  # 10 single-object images
 
