@@ -181,6 +181,61 @@ class EvaluateParams(Section):
     backend: Literal["auto", "pycocotools", "faster_coco_eval"] = "auto"
 
 
+class LabelParams(Section):
+    """Automatic labelling of a new object's capture session (paper Sect. 5)."""
+
+    # classical: grey/colour threshold + morphology (the paper's first try); background:
+    # difference against the empty work area in chromaticity + brightness ratio (shadow-robust);
+    # learned: a class-agnostic Faster R-CNN ("object"), the paper's final choice.
+    labeler: Literal["classical", "background", "learned"] = "background"
+    # Post-processing (paper): merge the boxes of a single-object image, add slack, clip.
+    # all: union of every candidate (the paper's merge); cluster: of the best box's cluster;
+    # none: the best box; auto: all for the learned labeler, none for the mask labelers (their
+    # largest component already holds the object; merging adds the shadow or a cloth fold).
+    merge: Literal["auto", "all", "cluster", "none"] = "auto"
+    slack_px: int = Field(default=0, ge=0, le=64)  # added on every side, pixels
+    slack_pct: float = Field(default=0.0, ge=0.0, le=0.5)  # ... plus this share of the box side
+    # Quality-control flags.
+    min_confidence: float = Field(default=0.5, ge=0.0, le=1.0)  # below: low_confidence
+    area_outlier_factor: float = Field(default=2.5, gt=1.0)  # area vs session median: x or 1/x
+    border_margin_px: int = Field(default=1, ge=0)  # box within this of the edge: touches_border
+    cluster_gap_px: int = Field(default=6, ge=0)  # boxes further apart: several_objects
+    # Mask labelers (classical, background).
+    work_size: int = Field(default=320, ge=64)  # long side the masks are computed at (speed)
+    min_component_frac: float = Field(default=0.001, ge=0.0, lt=1.0)  # of the image: else noise
+    min_component_rel: float = Field(default=0.05, ge=0.0, le=1.0)  # of the largest: else noise
+    morph_open_px: int = Field(default=1, ge=1, le=31)  # opening kernel (1: none; a thin
+    # tool shaft is 2-3 working px wide and an opening would erase it)
+    morph_close_px: int = Field(default=5, ge=1, le=31)  # closing kernel, working px
+    # classical: auto = distance to the dominant border colour (white paper or blue cloth alike)
+    classical_space: Literal["auto", "grey", "colour"] = "auto"
+    classical_threshold: Literal["local", "otsu"] = "local"  # skimage threshold_local or Otsu
+    threshold_block_size: int = Field(default=51, ge=3)  # threshold_local block (odd), work px
+    threshold_offset: float = Field(default=-4.0)  # threshold_local offset (grey levels)
+    min_contrast: float = Field(default=12.0, ge=0.0)  # distance to background always needed
+    # background: differencing against empty.png (or a fitted estimate when there is none).
+    refine: bool = True  # redo the boxes at full resolution in a crop around them
+    chroma_threshold: float = Field(default=0.06, gt=0.0, le=2.0)  # normalised-rgb L1 distance
+    shadow_min_ratio: float = Field(default=0.5, gt=0.0, lt=1.0)  # darker than this: object
+    highlight_max_ratio: float = Field(default=1.2, gt=1.0)  # brighter than this: object
+    # Without an empty.png the reference is estimated from the image's margins, row by row,
+    # and looser thresholds apply (real shadows on cloth shift the colour a little).
+    estimated_chroma_threshold: float = Field(default=0.15, gt=0.0, le=2.0)
+    estimated_highlight_max_ratio: float = Field(default=1.6, gt=1.0)
+    # learned: a checkpoint of the class-agnostic detector (None: the registry's champion).
+    learned_checkpoint: str | None = None
+    learned_score_thresh: float = Field(default=0.3, ge=0.0, le=1.0)  # detections kept
+    # What the labeler trains on top of the base model: predictor (cls_score + bbox_pred),
+    # roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
+    learned_trainable: Literal["predictor", "roi_heads", "heads", "all"] = "roi_heads"
+
+    @model_validator(mode="after")
+    def _odd_block(self) -> LabelParams:
+        if self.threshold_block_size % 2 == 0:
+            raise ValueError("threshold_block_size must be odd")
+        return self
+
+
 class RegistryParams(Section):
     """MLflow registry names and the gates that decide whether ``champion`` moves."""
 
@@ -200,6 +255,14 @@ class ServeParams(Section):
     timezone: str = "UTC"
 
 
+class DemoParams(Section):
+    """``objreg demo``: the end-to-end run on the simulated cell."""
+
+    base_time_budget_s: float = Field(default=300.0, gt=0)  # base training inside the demo
+    scenes_per_class: int = Field(default=12, ge=1)  # fresh simulated scenes to detect on
+    seed: int = 1000  # for those scenes (the seed dataset uses seed.seed)
+
+
 class Params(Section):
     """The whole ``params.yaml``."""
 
@@ -209,8 +272,10 @@ class Params(Section):
     model: ModelParams = Field(default_factory=ModelParams)
     train: TrainParams = Field(default_factory=TrainParams)
     evaluate: EvaluateParams = Field(default_factory=EvaluateParams)
+    label: LabelParams = Field(default_factory=LabelParams)
     registry: RegistryParams = Field(default_factory=RegistryParams)
     serve: ServeParams = Field(default_factory=ServeParams)
+    demo: DemoParams = Field(default_factory=DemoParams)
 
 
 def _describe(err: ValidationError, source: str) -> str:

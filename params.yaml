@@ -1,0 +1,179 @@
+# objreg parameters: one section per flow/stage, validated by ml/config.py (unknown keys and
+# wrong types are errors naming the key). CPU-sized defaults; paper settings noted beside them.
+
+workspace:  # Where the workspace's state lives. Relative paths are relative to the workspace.
+  mlflow_tracking_uri: ''  # empty: sqlite:///<workspace>/mlflow.db
+  mlflow_artifacts: mlartifacts
+  prefect_home: .prefect
+  dvc_remote: .dvc-remote  # a folder, or s3://bucket/path, ssh://host/path
+  dvc_remote_name: local
+  git_commit_data: true  # commit data.dvc after every data change
+  data_lock_timeout_s: 600.0  # wait for another data change
+
+seed:  # The seed dataset ``objreg init`` generates (deterministic for ``seed``).
+  seed: 0
+  classes: [apple, tomato, lime, lemon, banana]
+  instances_per_class: 160
+  test_fraction: 0.15
+  unknown_kinds: 20
+  unknown_images_per_kind: 2
+  image_format: jpg
+  jpeg_quality: 92
+
+sim:  # The simulated robot cell (camera, light, paper, objects).
+  image_width: 576
+  image_height: 432
+  views_per_side: 30
+  objects_per_scene_min: 1
+  objects_per_scene_max: 4
+  shadow_strength: 0.45
+  light_gradient: 0.25
+  vignetting: 0.3
+  noise_sigma: 3.0
+  blur_max: 1.2
+  exposure_jitter: 0.15
+  light_elevation_min_deg: 35.0  # lamp above the table
+  light_elevation_max_deg: 65.0  # (low: long shadows)
+  shadow_softness: 0.006  # penumbra blur, fraction of width
+  shadow_penumbra: 0.04  # blur growth per px of shadow
+  paper_sheen: 0.12  # glossy lamp reflection on paper
+  paper_texture: 0.015  # paper grain/fibre contrast
+  object_size_min: 0.2  # apple size / image short side
+  object_size_max: 0.3  # (other kinds scale from it)
+  session_zoom: 1.5  # capture sessions: camera this much closer
+  tilt_max: 0.12  # perspective keystone strength
+  max_box_iou: 0.3  # base scenes: max IoU of two boxes
+
+model:  # The detector. CPU-sized defaults; the paper's settings are noted beside them.
+  backbone: mobilenet_v3_large_fpn
+  backbone_weights: null  # a local torchvision ImageNet state dict; never downloaded
+  head: conv  # conv = the paper's FPGA head (Fig. 2); mlp = torchvision's
+  head_channels: 256  # paper (VGG fc6/fc7): 4096
+  roi_size: 7  # paper: 7
+  min_size: 320  # short side; paper: 600
+  max_size: 427  # paper: 1000
+  rpn_pre_nms_top_n_train: 600  # paper/torchvision: 2000
+  rpn_post_nms_top_n_train: 300  # paper: 300 (keras-frcnn)
+  rpn_pre_nms_top_n_test: 300  # torchvision: 1000
+  rpn_post_nms_top_n_test: 150  # torchvision: 1000
+  rpn_batch_size_per_image: 128  # torchvision: 256
+  box_batch_size_per_image: 64  # torchvision: 512; keras-frcnn: 32
+  box_score_thresh: 0.05
+  box_nms_thresh: 0.5
+  box_detections_per_img: 50
+  anchor_sizes: [32, 64, 128, 256]
+  aspect_ratios: [0.5, 1.0, 2.0]
+  # Backbone stages left trainable (counted from the top). None: torchvision's rule, 3 when
+  # backbone_weights is set, all otherwise. Range: mobilenet 0-6, resnet18 0-5, vgg16 0-5 blocks.
+  trainable_backbone_layers: null
+
+train:  # The training engine (base training and learning a new object share it).
+  time_budget_s: 480.0
+  max_epochs: null
+  max_steps: null
+  batch_size: 4
+  optimizer: sgd
+  lr: 0.02
+  momentum: 0.9
+  weight_decay: 0.0001
+  warmup_steps: 50
+  seed: 0
+  num_threads: null  # None: all cores
+  num_workers: 0
+  hflip: 0.5
+  vflip: 0.0
+  # Random multiple of 90 degrees (keras-frcnn's rot_90, the rotation the paper trained with):
+  # boxes stay exact. rotation_deg is a further small free rotation whose boxes are the rotated
+  # corners' hull, i.e. loose (a disc rotated by 15 deg gets a box of IoU 0.67 with its true
+  # box), hence off by default.
+  rot90: true
+  rotation_deg: 0.0
+  scale_min: 0.8
+  scale_max: 1.2
+  color_jitter: 0.2
+  val_fraction: 0.1
+  eval_every_s: 60.0
+  early_stop_patience: 3
+  early_stop_min_delta: 0.005
+  checkpoint_every_s: 60.0
+  log_every_steps: 10
+  # "auto": cuda when available, else cpu; or an explicit torch device string.
+  device: auto
+  final_lr_factor: 0.01  # cosine ends at lr * this
+  grad_clip_norm: 10.0  # None: no clipping
+  early_stop_max_images: 40  # held-out images per evaluation
+
+evaluate:  # Evaluation and the operating point.
+  score_threshold: 0.5
+  iou_threshold: 0.5
+  batch_size: 4
+  # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
+  backend: auto
+
+label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
+  # classical: grey/colour threshold + morphology (the paper's first try); background:
+  # difference against the empty work area in chromaticity + brightness ratio (shadow-robust);
+  # learned: a class-agnostic Faster R-CNN ("object"), the paper's final choice.
+  labeler: background
+  # Post-processing (paper): merge the boxes of a single-object image, add slack, clip.
+  # all: union of every candidate (the paper's merge); cluster: of the best box's cluster;
+  # none: the best box; auto: all for the learned labeler, none for the mask labelers (their
+  # largest component already holds the object; merging adds the shadow or a cloth fold).
+  merge: auto
+  slack_px: 0  # added on every side, pixels
+  slack_pct: 0.0  # ... plus this share of the box side
+  # Quality-control flags.
+  # below: low_confidence
+  min_confidence: 0.5
+  area_outlier_factor: 2.5  # area vs session median: x or 1/x
+  border_margin_px: 1  # box within this of the edge: touches_border
+  cluster_gap_px: 6  # boxes further apart: several_objects
+  # Mask labelers (classical, background).
+  # long side the masks are computed at (speed)
+  work_size: 320
+  min_component_frac: 0.001  # of the image: else noise
+  min_component_rel: 0.05  # of the largest: else noise
+  morph_open_px: 1  # opening kernel (1: none; a thin
+  # tool shaft is 2-3 working px wide and an opening would erase it)
+  # closing kernel, working px
+  morph_close_px: 5
+  # classical: auto = distance to the dominant border colour (white paper or blue cloth alike)
+  classical_space: auto
+  classical_threshold: local  # skimage threshold_local or Otsu
+  threshold_block_size: 51  # threshold_local block (odd), work px
+  threshold_offset: -4.0  # threshold_local offset (grey levels)
+  min_contrast: 12.0  # distance to background always needed
+  # background: differencing against empty.png (or a fitted estimate when there is none).
+  # redo the boxes at full resolution in a crop around them
+  refine: true
+  chroma_threshold: 0.06  # normalised-rgb L1 distance
+  shadow_min_ratio: 0.5  # darker than this: object
+  highlight_max_ratio: 1.2  # brighter than this: object
+  # Without an empty.png the reference is estimated from the image's margins, row by row,
+  # and looser thresholds apply (real shadows on cloth shift the colour a little).
+  estimated_chroma_threshold: 0.15
+  estimated_highlight_max_ratio: 1.6
+  # learned: a checkpoint of the class-agnostic detector (None: the registry's champion).
+  learned_checkpoint: null
+  learned_score_thresh: 0.3  # detections kept
+  # What the labeler trains on top of the base model: predictor (cls_score + bbox_pred),
+  # roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
+  learned_trainable: roi_heads
+
+registry:  # MLflow registry names and the gates that decide whether ``champion`` moves.
+  detector_model_name: objreg-detector
+  labeler_model_name: objreg-labeler
+  experiment_base: base-training
+  experiment_learn: learn-object
+  base_min_map50: 0.5
+  new_class_min_ap50: 0.8
+  max_old_class_drop: 0.05
+
+serve:  # ``objreg serve``: the Prefect deployments and their schedules.
+  base_retrain_cron: 0 3 * * *  # nightly at 03:00
+  timezone: UTC
+
+demo:  # ``objreg demo``: the end-to-end run on the simulated cell.
+  base_time_budget_s: 300.0  # base training inside the demo
+  scenes_per_class: 12  # fresh simulated scenes to detect on
+  seed: 1000  # for those scenes (the seed dataset uses seed.seed)
