@@ -18,6 +18,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import time
@@ -187,7 +189,8 @@ def _per_class_ap(
         backend=_backend(backend),
     )
     metric.update(preds, gts)
-    result = metric.compute()
+    with contextlib.redirect_stdout(io.StringIO()):  # pycocotools prints its summary table
+        result = metric.compute()
     classes = result["classes"].reshape(-1).tolist()
     per_class = result["map_per_class"].reshape(-1).tolist()
     ap = {int(c): (float(v) if v >= 0 else math.nan) for c, v in zip(classes, per_class, strict=True)}

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.flows.conftest import TINY_PARAMS
+from tests.flows.tiny import TINY_PARAMS
 
 OBJREG = [sys.executable, "-m", "flows.cli"]
 REPO = Path(__file__).resolve().parents[2]
