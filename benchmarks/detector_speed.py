@@ -4,8 +4,9 @@
 
 A batch of 4 synthetic 576x432 images (the cell camera's size) with 1-3 boxes each, resized by
 the detector to ``min_size`` 320 (default ModelParams); SGD steps after 2 warm-up steps;
-inference one image at a time in eval mode. Prints min and median (a shared machine is noisy:
-the min is the machine's speed, the median what a run sees).
+inference one image at a time in eval mode. Prints min and median wall time (a shared machine is
+noisy: the min is the machine's speed, the median what a run sees) and the median CPU time of
+the process (with ``--threads 1`` a load-independent measure of the work).
 """
 
 from __future__ import annotations
@@ -48,10 +49,11 @@ def measure(backbone: str, head: str, steps: int, device: torch.device) -> dict[
     images = [im.to(device) for im in images]
     targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
     model.train()
-    times = []
+    times, cpu = [], []
     for i in range(steps + 2):
         _sync(device)
         t0 = time.perf_counter()
+        c0 = time.process_time()
         loss = sum(model(images, targets).values())
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -59,6 +61,7 @@ def measure(backbone: str, head: str, steps: int, device: torch.device) -> dict[
         _sync(device)
         if i >= 2:
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
     model.eval()
     infer = []
     with torch.inference_mode():
@@ -71,7 +74,8 @@ def measure(backbone: str, head: str, steps: int, device: torch.device) -> dict[
                 infer.append(time.perf_counter() - t0)
     params = sum(p.numel() for p in model.parameters()) / 1e6
     return {"step_min_s": min(times), "step_median_s": statistics.median(times),
-            "img_per_s": 4 / statistics.median(times), "infer_min_ms": 1000 * min(infer),
+            "img_per_s": 4 / statistics.median(times), "step_cpu_s": statistics.median(cpu),
+            "infer_min_ms": 1000 * min(infer),
             "infer_median_ms": 1000 * statistics.median(infer), "params_m": params}
 
 
@@ -87,12 +91,13 @@ def main() -> None:
     device = torch.device(args.device)
     print(f"device {device}, threads {torch.get_num_threads()}, batch 4 x 576x432 -> 320 short side")
     print(f"{'backbone':24} {'head':5} {'params M':>8} {'step min s':>10} {'step med s':>10} "
-          f"{'img/s':>6} {'infer min ms':>12} {'infer med ms':>12}")
+          f"{'img/s':>6} {'cpu s':>6} {'infer min ms':>12} {'infer med ms':>12}")
     for backbone in args.backbones.split(","):
         for head in HEADS:
             r = measure(backbone, head, args.steps, device)
             print(f"{backbone:24} {head:5} {r['params_m']:8.1f} {r['step_min_s']:10.2f} "
-                  f"{r['step_median_s']:10.2f} {r['img_per_s']:6.2f} {r['infer_min_ms']:12.0f} "
+                  f"{r['step_median_s']:10.2f} {r['img_per_s']:6.2f} {r['step_cpu_s']:6.2f} "
+                  f"{r['infer_min_ms']:12.0f} "
                   f"{r['infer_median_ms']:12.0f}", flush=True)
 
 

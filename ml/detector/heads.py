@@ -43,17 +43,43 @@ from torchvision.ops import boxes as box_ops
 HEADS: tuple[str, ...] = ("conv", "mlp")
 
 
+def _exporting() -> bool:
+    """True while ONNX export, tracing, scripting or ``torch.export`` runs the model."""
+    is_exporting = getattr(torch.compiler, "is_exporting", lambda: False)
+    return (
+        torch.onnx.is_in_onnx_export()
+        or torch.jit.is_tracing()
+        or torch.jit.is_scripting()
+        or is_exporting()
+    )
+
+
 class ConvBoxHead(nn.Module):
-    """fc6/fc7 as convolutions: ``[N, C, k, k] -> [N, channels, 1, 1]`` (no Linear, no Dropout)."""
+    """fc6/fc7 as convolutions: ``[N, C, k, k] -> [N, channels, 1, 1]`` (no Linear, no Dropout).
+
+    A ``k x k`` convolution without padding on a ``k x k`` input *is* one matrix product, and on
+    a CPU oneDNN runs this shape about 6x slower than the GEMM (0.82 s vs 0.14 s forward +
+    backward for 256 RoIs, 256 channels, k = 7, one core). So outside export, with
+    ``use_gemm`` (default), fc6 is computed as ``linear(x.flatten(1), fc6.weight.flatten(1))``:
+    the same function of the same ``fc6`` Conv2d weights (equal up to float rounding). ONNX
+    export, tracing and ``torch.export`` always run the convolution itself, so the exported
+    graph holds a Conv node for the DPU.
+    """
 
     def __init__(self, in_channels: int, roi_size: int, channels: int) -> None:
         super().__init__()
         self.fc6 = nn.Conv2d(in_channels, channels, kernel_size=roi_size, padding=0)
         self.fc7 = nn.Conv2d(channels, channels, kernel_size=1)
         self.out_channels = channels
+        self.use_gemm = True
 
     def forward(self, x: Tensor) -> Tensor:
-        return F.relu(self.fc7(F.relu(self.fc6(x))))
+        if self.use_gemm and not _exporting() and tuple(x.shape[-2:]) == self.fc6.kernel_size:
+            weight = self.fc6.weight.flatten(1)
+            x = F.linear(x.flatten(1), weight, self.fc6.bias)[:, :, None, None]
+        else:
+            x = self.fc6(x)
+        return F.relu(self.fc7(F.relu(x)))
 
 
 class GroupedLinear(nn.Linear):

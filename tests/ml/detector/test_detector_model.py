@@ -46,8 +46,15 @@ def test_conv_head_has_no_linear_and_no_dropout():
     assert isinstance(model.roi_heads.box_predictor, ConvPredictor)
     assert model.roi_heads.box_head.fc6.kernel_size == (7, 7)
     assert model.roi_heads.box_head.fc6.padding == (0, 0)
-    feats = model.roi_heads.box_head(torch.rand(5, 256, 7, 7))
+    head = model.roi_heads.box_head
+    x = torch.rand(5, 256, 7, 7)
+    feats = head(x)
     assert feats.shape == (5, 16, 1, 1)  # stays 4-D for the DPU
+    head.use_gemm = False  # the convolution op itself (what export runs) computes the same
+    assert torch.allclose(head(x), feats, atol=1e-5)
+    head.use_gemm = True
+    graph = str(torch.export.export(head.eval(), (x,)).graph)  # what the ONNX exporter sees
+    assert "aten.conv2d" in graph and "linear" not in graph and "addmm" not in graph
 
 
 def test_mlp_head_is_torchvisions():
