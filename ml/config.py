@@ -114,6 +114,8 @@ class ModelParams(Section):
     # Backbone stages left trainable (counted from the top). None: torchvision's rule, 3 when
     # backbone_weights is set, all otherwise. Range: mobilenet 0-6, resnet18 0-5, vgg16 0-5 blocks.
     trainable_backbone_layers: int | None = Field(default=None, ge=0, le=6)
+    # Seed of the initial weights (drawn on a private RNG: the same params give the same model).
+    init_seed: int = 0
 
     @model_validator(mode="after")
     def _anchors(self) -> ModelParams:

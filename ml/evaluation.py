@@ -235,6 +235,8 @@ def evaluate_predictions(
     """
     if len(predictions) != len(targets):
         raise ValueError(f"{len(predictions)} predictions for {len(targets)} targets")
+    if not targets:
+        raise ValueError("nothing to evaluate: no images")
     classes = list(classes)
     names = list(image_names) if image_names is not None else [str(i) for i in range(len(targets))]
     preds = [

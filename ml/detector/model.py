@@ -75,6 +75,22 @@ class Detector(FasterRCNN):
         roi_heads_cls: type[ObjregRoIHeads] = ObjregRoIHeads,
     ) -> None:
         classes = _check_classes(classes)
+        # Initial weights from params.init_seed on a forked RNG: deterministic, and the
+        # caller's global RNG stream is left as it was.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(params.init_seed)
+            self._build(classes, params, pretrained_backbone, roi_heads_cls)
+        self.classes: list[str] = classes
+        self.params: ModelParams = params
+        self.checkpoint_meta: dict | None = None  # the sidecar, when loaded from a checkpoint
+
+    def _build(
+        self,
+        classes: list[str],
+        params: ModelParams,
+        pretrained_backbone: bool,
+        roi_heads_cls: type[ObjregRoIHeads],
+    ) -> None:
         spec = build_backbone(
             params.backbone,
             weights_path=params.backbone_weights if pretrained_backbone else None,
@@ -123,9 +139,6 @@ class Detector(FasterRCNN):
             params.box_nms_thresh,
             params.box_detections_per_img,
         )
-        self.classes: list[str] = classes
-        self.params: ModelParams = params
-        self.checkpoint_meta: dict | None = None  # the sidecar, when loaded from a checkpoint
 
     @property
     def num_classes(self) -> int:

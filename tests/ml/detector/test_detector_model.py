@@ -76,6 +76,19 @@ def test_label_mapping_and_class_list():
         build_detector([], tiny_params())
 
 
+def test_initial_weights_follow_init_seed_not_the_global_rng():
+    torch.manual_seed(1)
+    a = build_detector(["a"], tiny_params())
+    torch.manual_seed(2)
+    before = torch.get_rng_state()
+    b = build_detector(["a"], tiny_params())
+    assert torch.equal(before, torch.get_rng_state())  # the caller's RNG stream is untouched
+    c = build_detector(["a"], tiny_params(init_seed=1))
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
 def test_unknown_names_are_errors():
     with pytest.raises(ValueError):
         tiny_params(backbone="resnet50")
