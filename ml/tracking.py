@@ -18,8 +18,11 @@ from pathlib import Path
 
 import mlflow
 from mlflow import MlflowClient
+from mlflow.data.dataset import Dataset
+from mlflow.entities import DatasetInput, InputTag
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
+from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
 
 CHAMPION = "champion"
 CHALLENGER = "challenger"
@@ -36,10 +39,18 @@ class RegistryError(RuntimeError):
 
 
 def connect(tracking_uri: str) -> MlflowClient:
-    """A client for ``tracking_uri``; also makes it the process default for the fluent API."""
-    mlflow.set_tracking_uri(tracking_uri)
-    mlflow.set_registry_uri(tracking_uri)
+    """A client for ``tracking_uri``.
+
+    Deliberately not ``mlflow.set_tracking_uri``: that also exports ``MLFLOW_TRACKING_URI``,
+    which would then point every later workspace (and every subprocess) at this store.
+    """
     return MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri)
+
+
+def log_dataset(client: MlflowClient, run_id: str, dataset: Dataset, context: str) -> None:
+    """``mlflow.log_input`` through an explicit client (no fluent active run needed)."""
+    tag = InputTag(key=MLFLOW_DATASET_CONTEXT, value=context)
+    client.log_inputs(run_id, datasets=[DatasetInput(dataset._to_mlflow_entity(), tags=[tag])])
 
 
 def ensure_store(tracking_uri: str) -> None:

@@ -11,7 +11,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 from prefect.runtime import flow_run
 
-from ml.tracking import connect, ensure_experiment
+from ml.tracking import connect, ensure_experiment, log_dataset
 from ml.workspace import Workspace
 
 
@@ -49,8 +49,7 @@ def start_run(
             manifest, source=str(ws.data_dvc), name=f"data-{data_version[:8]}",
             digest=data_version[:36],
         )
-        with mlflow.start_run(run_id=run.info.run_id):
-            mlflow.log_input(dataset, context="training")
+        log_dataset(client, run.info.run_id, dataset, context="training")
     return run.info.run_id
 
 

@@ -31,6 +31,8 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     run = client.get_run(info["run_id"])
     assert run.info.status == "FINISHED"
     assert run.data.tags["data.version"] == info["data_version"]
+    (dataset,) = run.inputs.dataset_inputs
+    assert dataset.dataset.digest == info["data_version"][:36]
     assert run.data.params["train.time_budget_s"] == "5.0"
     assert "test/map50" in run.data.metrics and "test/ap50/apple" in run.data.metrics
     # training itself ends inside the budget (ml.engine's tests pin the 5 %); the rest of the

@@ -1,4 +1,5 @@
 import json
+import os
 
 import pytest
 
@@ -29,6 +30,12 @@ def _fake_checkpoint(folder, value):
     folder.mkdir(parents=True)
     (folder / "model.json").write_text(json.dumps({"value": value}))
     return folder
+
+
+def test_connect_leaves_the_process_environment_alone(mlflow_uri, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    connect(mlflow_uri)
+    assert "MLFLOW_TRACKING_URI" not in os.environ  # else the next workspace would use this store
 
 
 def test_register_alias_and_download(mlflow_uri, tmp_path):
