@@ -192,8 +192,8 @@ class LabelParams(Section):
     labeler: Literal["classical", "background", "learned"] = "background"
     # Post-processing (paper): merge the boxes of a single-object image, add slack, clip.
     # all: union of every candidate (the paper's merge); cluster: of the best box's cluster;
-    # none: the best box; auto: all for the learned labeler, none for the mask labelers (their
-    # largest component already holds the object; merging adds the shadow or a cloth fold).
+    # none: the best box; auto: all for learned (the paper), cluster for background (joins a
+    # thin shaft's fragments), none for classical (its other components are shadows or folds).
     merge: Literal["auto", "all", "cluster", "none"] = "auto"
     slack_px: int = Field(default=0, ge=0, le=64)  # added on every side, pixels
     slack_pct: float = Field(default=0.0, ge=0.0, le=0.5)  # ... plus this share of the box side
@@ -202,6 +202,7 @@ class LabelParams(Section):
     area_outlier_factor: float = Field(default=2.5, gt=1.0)  # area vs session median: x or 1/x
     border_margin_px: int = Field(default=1, ge=0)  # box within this of the edge: touches_border
     cluster_gap_px: int = Field(default=6, ge=0)  # boxes further apart: several_objects
+    several_min_rel: float = Field(default=0.25, ge=0.0, le=1.0)  # 2nd cluster's weight vs 1st
     # Mask labelers (classical, background).
     work_size: int = Field(default=320, ge=64)  # long side the masks are computed at (speed)
     min_component_frac: float = Field(default=0.001, ge=0.0, lt=1.0)  # of the image: else noise

@@ -1,0 +1,21 @@
+"""``python -m benchmarks``: run every benchmark module listed in MODULES, in order.
+
+Each module has ``main(argv: list[str] | None = None)``; it is called with no arguments (its
+defaults). Add a module here when you add a benchmark.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+MODULES = ["labeling"]
+
+
+def main() -> None:
+    for name in MODULES:
+        print(f"== benchmarks.{name}", flush=True)
+        importlib.import_module(f"benchmarks.{name}").main([])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,42 @@
+"""The learned labeler in the MLflow registry, as its own model (``objreg-labeler``)."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from mlflow import MlflowClient
+
+from ml.detector.checkpoint import load_checkpoint, save_checkpoint
+from ml.tracking import CHAMPION, RegisteredModel, register_checkpoint, set_alias
+
+LABELER_MODEL_NAME = "objreg-labeler"
+WEIGHTS_FILE = "model.pt"
+
+
+def register_labeler(
+    client: MlflowClient,
+    run_id: str,
+    checkpoint: str | Path,
+    model_name: str = LABELER_MODEL_NAME,
+    tags: dict[str, str] | None = None,
+    alias: str | None = CHAMPION,
+) -> RegisteredModel:
+    """Register the labeler checkpoint (a weights file with its sidecar) as a new version of
+    ``model_name`` under run ``run_id``, and point ``alias`` at it (None: no alias).
+
+    The checkpoint is loaded first (hash-checked; a one-class "object" detector is required)
+    and saved again as ``model.pt`` + ``model.json``, the layout every registered model has.
+    """
+    model = load_checkpoint(checkpoint)
+    if len(model.classes) != 1:
+        raise ValueError(
+            f"{checkpoint}: a labeler has one class ('object'), this one has {model.classes}"
+        )
+    tags = {"role": "labeler", **{k: str(v) for k, v in (tags or {}).items()}}
+    with tempfile.TemporaryDirectory() as folder:
+        save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
+        version = register_checkpoint(client, run_id, model_name, Path(folder), tags)
+    if alias is not None:
+        set_alias(client, model_name, alias, version.version)
+    return version

@@ -1,0 +1,132 @@
+"""Prefect tasks over automatic labelling (:mod:`ml.labeling`). Thin wrappers: the logic lives
+in ``ml/``. All have side effects (files, MLflow, artifacts) or read files that change, so none
+is cached (``NO_CACHE``)."""
+
+from __future__ import annotations
+
+import base64
+from pathlib import Path
+from typing import Any
+
+import cv2
+import pandas as pd
+from prefect import task
+from prefect.artifacts import create_markdown_artifact
+from prefect.cache_policies import NO_CACHE
+
+from ml.config import LabelParams, TrainParams
+from ml.labeling import LabelResult, contact_sheet, make_labeler, split_flagged, write_boxes_csv
+
+_ARTIFACT_WIDTH = 1200  # px: the sheet embedded in the Prefect artifact is shrunk to this
+
+
+@task(name="label-images", cache_policy=NO_CACHE)
+def label_images(
+    images: list[Path],
+    reference: Path | None,
+    params: LabelParams,
+    labeler: str | None = None,
+    checkpoint: Path | None = None,
+) -> list[LabelResult]:
+    """Label ``images`` (one object each) with ``labeler`` (default ``params.labeler``)."""
+    return make_labeler(params, labeler, checkpoint).label(images, reference)
+
+
+@task(name="write-labels", cache_policy=NO_CACHE)
+def write_labels(results: list[LabelResult], out_csv: Path, root: Path | None = None) -> Path:
+    """Write ``boxes.csv`` (file, x1, y1, x2, y2, confidence, flags)."""
+    return write_boxes_csv(results, out_csv, root)
+
+
+def _embedded(sheet: Path) -> str:
+    image = cv2.imread(str(sheet))
+    if image is None:
+        return ""
+    if image.shape[1] > _ARTIFACT_WIDTH:
+        scale = _ARTIFACT_WIDTH / image.shape[1]
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    return base64.b64encode(buf.tobytes()).decode("ascii") if ok else ""
+
+
+def sheet_markdown(results: list[LabelResult], sheet: Path, title: str) -> str:
+    """Markdown for the artifact: counts, the flagged images as a table, the sheet inline."""
+    accepted, flagged = split_flagged(results)
+    lines = [f"# {title}", "", f"{len(accepted)} accepted, {len(flagged)} flagged "
+             f"(left out of training unless accepted). Sheet: `{sheet}`", ""]
+    if flagged:
+        lines += ["| image | flags | confidence |", "| --- | --- | --- |"]
+        lines += [f"| {r.image.name} | {r.flags_text} | {r.confidence:.2f} |" for r in flagged]
+        lines.append("")
+    data = _embedded(sheet)
+    if data:
+        lines.append(f"![contact sheet](data:image/jpeg;base64,{data})")
+    return "\n".join(lines)
+
+
+@task(name="label-contact-sheet", cache_policy=NO_CACHE)
+def publish_contact_sheet(
+    results: list[LabelResult],
+    out_path: Path,
+    title: str = "labels",
+    artifact_key: str | None = "label-contact-sheet",
+    tracking_uri: str | None = None,
+    run_id: str | None = None,
+) -> Path:
+    """Draw the contact sheet, show it as a Prefect markdown artifact (``artifact_key``; None:
+    none) and log it to the MLflow run (``tracking_uri`` + ``run_id``) under ``labels/``."""
+    sheet = contact_sheet(results, out_path, title=title)
+    if artifact_key is not None:
+        create_markdown_artifact(sheet_markdown(results, sheet, title), key=artifact_key,
+                                 description=f"automatic labels: {title}")
+    if tracking_uri is not None and run_id is not None:
+        from ml.tracking import connect
+
+        connect(tracking_uri).log_artifact(run_id, str(sheet), artifact_path="labels")
+    return sheet
+
+
+@task(name="train-labeler", cache_policy=NO_CACHE)
+def train_labeler(
+    base_checkpoint: Path,
+    manifest: pd.DataFrame,
+    data_root: Path,
+    train_params: TrainParams,
+    out_dir: Path,
+    label_params: LabelParams,
+    tracking_uri: str | None = None,
+    run_id: str | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train the class-agnostic labeler from the base checkpoint on the base data."""
+    from ml.labeling.learned import train_learned_labeler
+
+    client = None
+    if tracking_uri is not None and run_id is not None:
+        from ml.tracking import connect
+
+        client = connect(tracking_uri)
+    trained = train_learned_labeler(
+        base_checkpoint, manifest, data_root, train_params, out_dir,
+        trainable=label_params.learned_trainable, mlflow_client=client,
+        run_id=run_id if client is not None else None, extra=extra,
+    )
+    return {"checkpoint": str(trained.checkpoint), "steps": trained.result.steps,
+            "seconds": trained.result.seconds, "stop_reason": trained.result.stop_reason,
+            "images": trained.images, "trainable": trained.trainable}
+
+
+@task(name="register-labeler", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
+def register_labeler(
+    tracking_uri: str,
+    run_id: str,
+    checkpoint: Path,
+    model_name: str,
+    tags: dict[str, str],
+) -> dict[str, str]:
+    """Register the labeler checkpoint as a new ``model_name`` version, alias ``champion``."""
+    from ml.labeling.registry import register_labeler as register
+    from ml.tracking import connect
+
+    version = register(connect(tracking_uri), run_id, checkpoint, model_name, tags)
+    return {"model": model_name, "version": version.version, "alias": "champion"}
