@@ -20,6 +20,10 @@ def environment(ws: Workspace, params: Params) -> dict[str, str]:
         "OBJREG_WORKSPACE": str(ws.root),
         "PREFECT_HOME": str(ws.prefect_home(params)),
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        # The first start migrates a new database: on a busy 2-core box that exceeds the 20 s
+        # default, and the command would fail before doing anything.
+        "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": os.environ.get(
+            "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120"),
         "PREFECT_LOGGING_EXTRA_LOGGERS": "ml",
         # Servers objreg starts listen on loopback unless configured otherwise.
         "PREFECT_SERVER_API_HOST": os.environ.get("PREFECT_SERVER_API_HOST", "127.0.0.1"),

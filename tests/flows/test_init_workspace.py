@@ -1,5 +1,7 @@
 import subprocess
+from pathlib import Path
 
+import pytest
 import yaml
 
 from flows.init_workspace import init_workspace, prepare_folder
@@ -52,3 +54,18 @@ def test_prepare_folder_writes_default_params(tmp_path, monkeypatch):
     (root / "params.yaml").write_text(yaml.safe_dump({"train": {"lr": 0.5}}))
     prepare_folder(root)  # an existing params.yaml is never overwritten
     assert load_params(root / "params.yaml").train.lr == 0.5
+
+
+@pytest.mark.slow
+def test_this_repository_is_a_workspace_whose_seed_matches_its_data_dvc(prefect_api, tmp_path):
+    """A fresh clone of objreg itself: `objreg init` regenerates exactly the committed seed."""
+    repo_root = Path(__file__).resolve().parents[2]
+    if not (repo_root / ".git").exists() or not (repo_root / "data.dvc").is_file():
+        pytest.skip("not running from a git checkout of objreg with its data.dvc")
+    clone = tmp_path / "objreg"
+    subprocess.run(["git", "clone", "-q", str(repo_root), str(clone)], check=True)
+    committed = (clone / "data.dvc").read_text()
+    init_workspace(str(clone))
+    assert (clone / "data.dvc").read_text() == committed
+    ws = Workspace(clone)
+    assert DataRepo(ws, ws.load_params().workspace).status().clean
