@@ -161,6 +161,32 @@ def data_export(
     out.print(run(str(ws.root), str(out_file), split))
 
 
+# ---------------------------------------------------------------------------- labelling
+@app.command()
+def label(
+    folder: Annotated[Path, typer.Argument(help="Pictures of one object (empty.png beside them: "
+                                           "the empty work area, for the background labeler).")],
+    out_csv: Annotated[Path, typer.Option("--out", "-o", help="boxes.csv to write.")],
+    labeler: Annotated[str | None, typer.Option(help="classical | background | learned "
+                                                "(default: label.labeler).")] = None,
+    sheet: Annotated[Path | None, typer.Option(help="Contact sheet image (default: beside "
+                                               "--out).")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Box every picture in a folder automatically; writes boxes.csv and a contact sheet."""
+    from flows.label import label_folder
+    from ml.workspace import WorkspaceError, find_workspace
+
+    try:
+        root = str(find_workspace(workspace).root)
+    except WorkspaceError:
+        if workspace is not None:
+            raise
+        root = None  # outside a workspace: the default label params
+    out.print(label_folder(root, str(folder), str(out_csv), labeler,
+                           str(sheet) if sheet else None))
+
+
 # ---------------------------------------------------------------------------- models
 ModelOpt = Annotated[
     str, typer.Option("--model", "-m", help="A registry alias (champion), a version number or a "
