@@ -220,6 +220,10 @@ class LabelParams(Section):
     refine: bool = True  # redo the boxes at full resolution in a crop around them
     chroma_threshold: float = Field(default=0.06, gt=0.0, le=2.0)  # normalised-rgb L1 distance
     shadow_min_ratio: float = Field(default=0.5, gt=0.0, lt=1.0)  # darker than this: object
+    # session: lower that floor for a session whose shadows are darker (a low or strong lamp),
+    # calibrated on its views; fixed: always shadow_min_ratio.
+    shadow_floor: Literal["session", "fixed"] = "session"
+    shadow_floor_margin: float = Field(default=0.1, ge=0.0, lt=1.0)  # below the shadows' median
     highlight_max_ratio: float = Field(default=1.2, gt=1.0)  # brighter than this: object
     # Without an empty.png the reference is estimated from the image's margins, row by row,
     # and looser thresholds apply (real shadows on cloth shift the colour a little).

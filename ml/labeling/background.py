@@ -30,11 +30,15 @@ from ml.config import LabelParams
 from ml.labeling.base import BaseLabeler
 from ml.labeling.masks import clean, proposal_from_mask, to_work, work_scale
 from ml.labeling.postprocess import union
-from ml.labeling.types import Proposal
+from ml.labeling.types import Proposal, read_bgr
 
 _EPS = np.float32(3.0)  # grey levels added before dividing (dark-pixel noise)
 _SAMPLE_STEP = 3  # pixel stride of the median estimates
 _BORDER_FRAC = 0.08  # side margins the reference estimate starts from
+_CALIBRATION_VIEWS = 12  # views of a session the shadow floor is calibrated on
+_SHADOW_TO_OBJECT = 0.6  # neutral dark area / coloured area that says "dark shadows"
+_DARKEST_SHADOW = 0.25  # median ratio below which the neutral dark pixels are object
+_SHADOW_SAME_SIDE = 0.7  # resultant length of the shadow directions over the views
 
 
 def _median_gain(view: np.ndarray, ref: np.ndarray, keep: np.ndarray | None) -> np.ndarray:
@@ -139,6 +143,48 @@ def _estimated(params: LabelParams) -> LabelParams:
     })
 
 
+def session_shadow_floor(views, reference, params: LabelParams, work_reference) -> float:
+    """The brightness-ratio floor for one capture session (the lamp rides with the camera, so
+    all its views share the shadows' darkness).
+
+    In each view, coloured foreground ``C`` (chromaticity differs) and neutral dark pixels ``N``
+    (paper chromaticity, ratio below ``shadow_min_ratio``) are counted. The floor drops to the
+    median ratio of ``N`` minus ``shadow_floor_margin`` (never below 0.1) when, in most views,
+    the object is coloured (``C`` >= 0.5 % of the image) and ``N`` >= 0.6 x ``C``, and
+    ``N``'s median ratio is that of a shadow (>= 0.25; darker is the object's own dark part),
+    and ``N`` lies on the same side of ``C`` in the views (a shadow keeps its direction, the
+    object's dark parts turn with it). Otherwise it stays. A dark neutral object part in a
+    session calibrated down is lost with the shadow: the price of the lower floor.
+    """
+    heavy, ratios, offsets = 0, [], []
+    for image in views:
+        h, w = image.shape[:2]
+        scale = work_scale(w, h, params.work_size)
+        view = to_work(image, scale).astype(np.float32) + _EPS
+        _, work_ref = work_reference(reference, image.shape, scale)
+        chroma, ratio = difference(view, work_ref * reference_gain(view, work_ref, params))
+        coloured = chroma > params.chroma_threshold
+        neutral_dark = ~coloured & (ratio < params.shadow_min_ratio)
+        c, n = int(coloured.sum()), int(neutral_dark.sum())
+        if c >= 0.005 * coloured.size and n >= _SHADOW_TO_OBJECT * c:
+            heavy += 1
+            ratios.append(ratio[neutral_dark])
+            cy, cx = np.argwhere(coloured).mean(axis=0)
+            ny, nx = np.argwhere(neutral_dark).mean(axis=0)
+            offset = np.array([nx - cx, ny - cy])
+            offsets.append(offset / (np.linalg.norm(offset) + 1e-9))
+    if not views or heavy * 2 <= len(views):
+        return params.shadow_min_ratio
+    # A shadow lies on the same side of the object in every view (the lamp rides with the
+    # camera); dark parts of the object itself turn with it.
+    if float(np.linalg.norm(np.mean(offsets, axis=0))) < _SHADOW_SAME_SIDE:
+        return params.shadow_min_ratio
+    median = float(np.median(np.concatenate(ratios)))
+    if median < _DARKEST_SHADOW:  # that dark: the object itself (a dark part), not its shadow
+        return params.shadow_min_ratio
+    return max(0.1, min(params.shadow_min_ratio, median - params.shadow_floor_margin))
+
+
 class BackgroundLabeler(BaseLabeler):
     """Difference against the empty work area in chromaticity + brightness ratio.
 
@@ -153,6 +199,20 @@ class BackgroundLabeler(BaseLabeler):
     def __init__(self, params: LabelParams | None = None) -> None:
         super().__init__(params)
         self._cache: dict[tuple, np.ndarray] = {}
+        self._session = self.params  # params with the session's shadow floor
+        self.shadow_floor = self.params.shadow_min_ratio
+
+    def prepare(self, images, reference) -> None:
+        """With ``shadow_floor: session``, lower the shadow floor when this session's shadows
+        are darker than ``shadow_min_ratio`` (see :func:`session_shadow_floor`)."""
+        floor = self.params.shadow_min_ratio
+        if reference is not None and self.params.shadow_floor == "session" and images:
+            step = max(1, len(images) // _CALIBRATION_VIEWS)
+            floor = session_shadow_floor(
+                [read_bgr(p) for p in list(images)[::step][:_CALIBRATION_VIEWS]], reference,
+                self.params, self._reference)
+        self.shadow_floor = floor
+        self._session = self.params.model_copy(update={"shadow_min_ratio": floor})
 
     def _reference(self, reference: np.ndarray, shape: tuple[int, ...], scale: float):
         """(full-size float32 reference, working-size one), computed once per reference."""
@@ -166,12 +226,12 @@ class BackgroundLabeler(BaseLabeler):
         return self._cache[key]
 
     def propose(self, image: np.ndarray, reference: np.ndarray | None) -> Proposal:
-        p = self.params
+        p = self._session
         h, w = image.shape[:2]
         scale = work_scale(w, h, p.work_size)
         view = to_work(image, scale).astype(np.float32) + _EPS
         if reference is None:
-            p = _estimated(p)
+            p = _estimated(self.params)
             ref = estimate_reference(view, self.params)
             full_ref, gain = None, None
         else:

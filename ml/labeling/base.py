@@ -49,6 +49,9 @@ class BaseLabeler:
         """Raw candidate boxes for one BGR uint8 image (``reference``: the empty work area)."""
         raise NotImplementedError
 
+    def prepare(self, images: Sequence[Path], reference: np.ndarray | None) -> None:
+        """Called once per :meth:`label` call before any image (session-level calibration)."""
+
     def propose_many(
         self, images: Sequence[np.ndarray], reference: np.ndarray | None
     ) -> list[Proposal]:
@@ -65,6 +68,7 @@ class BaseLabeler:
         """Label ``images`` (one object each); ``reference`` = the empty work area, if any."""
         ref = read_bgr(reference) if reference is not None else None
         paths = [Path(p) for p in images]
+        self.prepare(paths, ref)
         results: list[LabelResult] = []
         for start in range(0, len(paths), max(1, batch_size)):
             chunk = paths[start : start + max(1, batch_size)]

@@ -108,3 +108,38 @@ def test_refinement_recovers_full_resolution(tmp_path, work_size):
     result = BackgroundLabeler(LabelParams(work_size=work_size)).label(
         [_write(tmp_path, "v.png", _scene())], _write(tmp_path, "empty.png", ref))[0]
     assert iou(result.box, OBJECT) > 0.93, result
+
+
+def _session(tmp_path, shadow_factor, offsets, n=6):
+    """Views of the square at moving places, its shadow displaced by ``offsets[i]`` (dx, dy)."""
+    paths, truths = [], []
+    for i in range(n):
+        img = _paper(10 + i)
+        shade = np.ones((H, W), np.float32)
+        mx, my = 10 * (i % 3) - 10, 8 * (i // 3) - 4
+        dx, dy = offsets[i]
+        x1, y1, x2, y2 = OBJECT[0] + mx, OBJECT[1] + my, OBJECT[2] + mx, OBJECT[3] + my
+        shade[y1 + dy:y2 + dy, x1 + dx:x2 + dx] = shadow_factor
+        img *= cv2.GaussianBlur(shade, (0, 0), 2.0)[..., None]
+        img[y1:y2, x1:x2] = (40, 60, 200)
+        paths.append(_write(tmp_path, f"v{i}.png", np.clip(img, 0, 255).astype(np.uint8)))
+        truths.append((x1, y1, x2, y2))
+    return paths, truths, _write(tmp_path, "empty.png", _paper(0).clip(0, 255).astype(np.uint8))
+
+
+def test_a_session_with_dark_shadows_lowers_the_shadow_floor(tmp_path):
+    paths, truths, ref = _session(tmp_path, 0.35, [(40, 30)] * 6)  # darker than the 0.5 floor
+    fixed = BackgroundLabeler(LabelParams(shadow_floor="fixed")).label(paths, ref)
+    assert np.mean([iou(r.box, t) for r, t in zip(fixed, truths, strict=True)]) < 0.7
+    labeler = BackgroundLabeler()
+    results = labeler.label(paths, ref)
+    assert 0.15 < labeler.shadow_floor < 0.35
+    assert min(iou(r.box, t) for r, t in zip(results, truths, strict=True)) > 0.9
+
+
+def test_dark_regions_that_turn_with_the_object_keep_the_floor(tmp_path):
+    turning = [(40, 30), (-40, 30), (40, -30), (-40, -30), (0, 45), (0, -45)]
+    paths, _, ref = _session(tmp_path, 0.35, turning)
+    labeler = BackgroundLabeler()
+    labeler.label(paths, ref)
+    assert labeler.shadow_floor == LabelParams().shadow_min_ratio
