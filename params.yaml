@@ -66,6 +66,8 @@ model:  # The detector. CPU-sized defaults; the paper's settings are noted besid
   # Backbone stages left trainable (counted from the top). None: torchvision's rule, 3 when
   # backbone_weights is set, all otherwise. Range: mobilenet 0-6, resnet18 0-5, vgg16 0-5 blocks.
   trainable_backbone_layers: null
+  # Seed of the initial weights (drawn on a private RNG: the same params give the same model).
+  init_seed: 0
 
 train:  # The training engine (base training and learning a new object share it).
   time_budget_s: 480.0
@@ -117,8 +119,8 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   labeler: background
   # Post-processing (paper): merge the boxes of a single-object image, add slack, clip.
   # all: union of every candidate (the paper's merge); cluster: of the best box's cluster;
-  # none: the best box; auto: all for the learned labeler, none for the mask labelers (their
-  # largest component already holds the object; merging adds the shadow or a cloth fold).
+  # none: the best box; auto: all for learned (the paper), cluster for background (joins a
+  # thin shaft's fragments), none for classical (its other components are shadows or folds).
   merge: auto
   slack_px: 0  # added on every side, pixels
   slack_pct: 0.0  # ... plus this share of the box side
@@ -128,6 +130,7 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   area_outlier_factor: 2.5  # area vs session median: x or 1/x
   border_margin_px: 1  # box within this of the edge: touches_border
   cluster_gap_px: 6  # boxes further apart: several_objects
+  several_min_rel: 0.25  # 2nd cluster's weight vs 1st
   # Mask labelers (classical, background).
   # long side the masks are computed at (speed)
   work_size: 320
@@ -148,6 +151,10 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   refine: true
   chroma_threshold: 0.06  # normalised-rgb L1 distance
   shadow_min_ratio: 0.5  # darker than this: object
+  # session: lower that floor for a session whose shadows are darker (a low or strong lamp),
+  # calibrated on its views; fixed: always shadow_min_ratio.
+  shadow_floor: session
+  shadow_floor_margin: 0.1  # below the shadows' median
   highlight_max_ratio: 1.2  # brighter than this: object
   # Without an empty.png the reference is estimated from the image's margins, row by row,
   # and looser thresholds apply (real shadows on cloth shift the colour a little).
