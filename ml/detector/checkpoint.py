@@ -19,7 +19,6 @@ arbitrary object (a crafted file raises :class:`CheckpointError`, and its payloa
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -34,6 +33,7 @@ import torchvision
 from pydantic import ValidationError
 
 from ml.config import ModelParams
+from ml.dataset.fsutil import sha256_file
 from ml.detector.heads import ObjregRoIHeads
 from ml.detector.model import Detector, build_detector
 
@@ -48,14 +48,6 @@ class CheckpointError(RuntimeError):
 def sidecar_path(path: str | Path) -> Path:
     """The JSON sidecar beside weights file ``path`` (``model.pt`` -> ``model.json``)."""
     return Path(path).with_suffix(".json")
-
-
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _versions() -> dict[str, str]:
@@ -105,7 +97,7 @@ def save_checkpoint(model: Detector, path: str | Path, extra: dict[str, Any] | N
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "weights": path.name,
-        "sha256": file_sha256(path),
+        "sha256": sha256_file(path),
         "classes": list(model.classes),
         "class_groups": model.class_groups,
         "model": model.params.model_dump(mode="json"),
@@ -175,7 +167,7 @@ def load_checkpoint(
     meta = read_sidecar(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: weights file missing")
-    digest = file_sha256(path)
+    digest = sha256_file(path)
     if digest != meta["sha256"]:
         raise CheckpointError(
             f"{path}: sha256 {digest[:12]}... differs from the sidecar's {str(meta['sha256'])[:12]}"

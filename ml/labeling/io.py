@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from ml.dataset.fsutil import sha256_file
 from ml.labeling.types import LabelResult
 
 BOXES_COLUMNS: tuple[str, ...] = ("file", "x1", "y1", "x2", "y2", "confidence", "flags")
@@ -55,14 +55,6 @@ def write_boxes_csv(results: Sequence[LabelResult], out_csv: str | Path,
     return out_csv
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def manifest_rows(
     results: Sequence[LabelResult],
     class_name: str,
@@ -84,7 +76,7 @@ def manifest_rows(
         x1, y1, x2, y2 = r.box
         rel = image_path(r) if image_path is not None else Path(r.image).name
         rows += make_rows(
-            rel, _sha256(Path(r.image)), r.width, r.height,
+            rel, sha256_file(Path(r.image)), r.width, r.height,
             [{"class_name": class_name, "x1": x1, "y1": y1, "x2": x2, "y2": y2,
               "flags": r.flags_text}],
             split=split, session=session, box_source=f"auto:{labeler}",
