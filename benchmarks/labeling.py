@@ -20,7 +20,8 @@ Labelers: ``classical``, ``background`` (the default; on sim also ``background@0
 with ``shadow_min_ratio`` 0.25, what a cell with darker shadows would set), ``learned``
 (one-class Faster R-CNN from
 the base checkpoint, RoI heads trained on the base scenes relabelled "object"; on eth80 also
-``learned-eth80``, the same further trained on ETH-80 instances 1-3). Metrics per labeler and
+``learned-eth80``, the same further trained on ETH-80 instances 1-3 (RoI heads only), and
+``learned-eth80+rpn``, the same with the RPN trained too). Metrics per labeler and
 source: mean IoU, share of images with IoU >= 0.8, CorLoc (IoU >= 0.5), each before (the best
 raw candidate) and after post-processing (merge, slack, clip), the flagged share, the mean IoU
 of the accepted images, and images/s on this machine (wall time, reading included).
@@ -141,7 +142,7 @@ def eth80_manifest(frame: pd.DataFrame) -> pd.DataFrame:
 
 # ---------------------------------------------------------------------------- learned
 def train_labeler(base: Path, manifest: pd.DataFrame, root: Path, out: Path, budget_s: float,
-                  snapshots: Sequence[int]) -> dict[str, Any]:
+                  snapshots: Sequence[int], trainable: str = "roi_heads") -> dict[str, Any]:
     """Train (or reuse) a labeler; ``snapshots``: steps at which a copy is kept."""
     from ml.detector import save_checkpoint
     from ml.engine.trainer import HookBase
@@ -161,7 +162,7 @@ def train_labeler(base: Path, manifest: pd.DataFrame, root: Path, out: Path, bud
         base, manifest, root,
         TrainParams(time_budget_s=budget_s, eval_every_s=1e9, checkpoint_every_s=120.0,
                     warmup_steps=10, lr=0.01, val_fraction=0.0),
-        out, trainable="roi_heads", hooks=[Snapshots()])
+        out, trainable=trainable, hooks=[Snapshots()])
     info = {"checkpoint": str(out / "last.pt"), "steps": trained.result.steps,
             "seconds": round(time.perf_counter() - started, 1), "images": trained.images,
             "epochs": round(trained.result.epochs, 2), "trainable": trained.trainable,
@@ -230,7 +231,7 @@ COLUMNS = [("mean_iou", "IoU"), ("share_iou_0.8", ">=.8"), ("corloc", "CorLoc"),
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    head = f"| {'data':17s} | {'labeler':14s} | {'n':>4s} | " + " | ".join(
+    head = f"| {'data':17s} | {'labeler':17s} | {'n':>4s} | " + " | ".join(
         f"{name:>9s}" for _, name in COLUMNS) + " |"
     lines = [head, "|" + "|".join("-" * (len(c) + 0) for c in head.split("|")[1:-1]) + "|"]
     for r in rows:
@@ -238,7 +239,7 @@ def table(rows: list[dict[str, Any]]) -> str:
         for key, _ in COLUMNS:
             v = r[key]
             cells.append(f"{v:9.1f}" if key == "images_per_s" else f"{v:9.3f}")
-        lines.append(f"| {r['data']:17s} | {r['labeler']:14s} | {r['n']:4d} | "
+        lines.append(f"| {r['data']:17s} | {r['labeler']:17s} | {r['n']:4d} | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -342,6 +343,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             from ml.labeling.learned import LearnedLabeler
 
             eth_labelers.append(("learned-eth80", LearnedLabeler(params, info_eth["checkpoint"])))
+            # The base RPN never saw objects this big on cloth: train it too ("heads").
+            info_rpn = train_labeler(Path(info["checkpoint"]),
+                                     eth80_manifest(frame[frame["rank"].isin(ETH_TRAIN)]),
+                                     ETH80, CACHE / "labeler-eth80-heads", args.eth_budget, [],
+                                     trainable="heads")
+            report["learned_eth80_heads_training"] = info_rpn
+            eth_labelers.append(("learned-eth80+rpn", LearnedLabeler(params, info_rpn["checkpoint"])))
         for name, labeler in eth_labelers:
             results, truth, seconds = run_eth80(labeler, test)
             per[name] = results
