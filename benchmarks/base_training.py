@@ -117,8 +117,7 @@ def main(argv: list[str] | None = None) -> dict:
     RESULTS.mkdir(exist_ok=True)
     name = f"base_training_{model_params.backbone}_{model_params.head}.json"
     (RESULTS / name).write_text(json.dumps(summary, indent=2) + "\n")
-    print("\n| backbone | head | time to mAP50 >= {t} | best mAP50 (at s) | steps | img/s |".format(
-        t=args.target))
+    print(f"\n| backbone | head | time to mAP50 >= {args.target} | best mAP50 (at s) | steps | img/s |")
     print("|---|---|---|---|---|---|")
     to_target = f"{reached['train_s']:.0f} s" if reached else f"not reached in {args.budget:.0f} s"
     best_txt = f"{best['map50']:.3f} ({best['train_s']:.0f} s)" if best else "-"
