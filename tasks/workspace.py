@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
@@ -32,10 +34,4 @@ def seed_dataset(ws: Workspace, params: Params) -> str | None:
     try:
         return repo.commit_change("seed dataset", change)
     finally:
-        _remove_tree(staging)
-
-
-def _remove_tree(folder) -> None:
-    import shutil
-
-    shutil.rmtree(folder, ignore_errors=True)
+        shutil.rmtree(staging, ignore_errors=True)
