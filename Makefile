@@ -26,4 +26,4 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks
 
 lint: $(STAMP)
-	$(BIN)/ruff check ml tasks flows tests benchmarks
+	$(BIN)/ruff check ml tasks flows tests benchmarks tools

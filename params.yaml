@@ -167,6 +167,53 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   # roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
   learned_trainable: roi_heads
 
+loss:  # The box classifier's loss (paper Sect. 6): closed-set or open-set.
+  # standard: torchvision's softmax cross-entropy; entropic: unknowns/background pushed to a
+  # uniform known-class softmax; objectosphere: + feature-magnitude terms; intraspread_...: +
+  # pull towards the class mean (the paper's loss).
+  kind: standard
+  xi: 300.0  # objectosphere margin on ||F(x)|| (paper: 300)
+  lambda_o: 0.0001  # objectosphere weight (paper: 1e-4)
+  lambda_i: 0.01  # intraspread weight (paper: 1e-2)
+
+ingest:  # Checks on a new object's captures before anything is labelled or stored.
+  min_images: 20  # good images needed (paper: ~25 were enough)
+  max_files: 2000  # a captures folder holding more is refused
+  min_side_px: 64
+  max_aspect: 4.0  # long side / short side
+  max_pixels: 40000000  # decompression-bomb limit, before decoding
+  min_std: 3.0  # grey-level std below this: one colour
+  min_sharpness: 20.0  # Laplacian variance (work size); blurred
+  min_brightness: 25.0  # mean grey; underexposed
+  max_brightness: 245.0  # overexposed
+  max_clipped_frac: 0.5  # share at 0 or 255
+  duplicate_max_distance: 0  # perceptual-hash Hamming bits
+  camera_frames: 30  # ``--camera``: frames per side
+  camera_interval_s: 0.5
+
+learn:  # The learn-object flow: one new object, from its captures to a registered model.
+  time_budget_s: 60.0  # the whole registration
+  holdout_fraction: 0.2  # new views kept for evaluation
+  # Old data replayed against forgetting: all, memory (replay_per_class chosen by
+  # replay_selection), or none (naive fine-tuning; shows the forgetting).
+  replay: memory
+  replay_per_class: 20
+  replay_selection: herding
+  new_share: 0.5  # share of each epoch from the new object
+  # What trains: all (the paper found the whole network best), or freeze the backbone
+  # (backbone: its body; backbone_fpn: body + FPN).
+  freeze: none
+  lr: 0.01
+  warmup_steps: 5
+  old_eval_max_images: 60  # old-class test images evaluated
+  reserve_s: 12.0  # kept from the budget for evaluate + register
+
+export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8.
+  enabled: false  # the learn flow exports after promotion
+  opset: 17
+  num_rois: 100  # the box head's fixed RoI batch
+  calibration_images: 32  # INT8 calibration, from the train split
+
 registry:  # MLflow registry names and the gates that decide whether ``champion`` moves.
   detector_model_name: objreg-detector
   labeler_model_name: objreg-labeler

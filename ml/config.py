@@ -243,6 +243,65 @@ class LabelParams(Section):
         return self
 
 
+class LossParams(Section):
+    """The box classifier's loss (paper Sect. 6): closed-set or open-set."""
+
+    # standard: torchvision's softmax cross-entropy; entropic: unknowns/background pushed to a
+    # uniform known-class softmax; objectosphere: + feature-magnitude terms; intraspread_...: +
+    # pull towards the class mean (the paper's loss).
+    kind: Literal["standard", "entropic", "objectosphere", "intraspread_objectosphere"] = "standard"
+    xi: float = Field(default=300.0, gt=0)  # objectosphere margin on ||F(x)|| (paper: 300)
+    lambda_o: float = Field(default=1e-4, ge=0)  # objectosphere weight (paper: 1e-4)
+    lambda_i: float = Field(default=1e-2, ge=0)  # intraspread weight (paper: 1e-2)
+
+
+class IngestParams(Section):
+    """Checks on a new object's captures before anything is labelled or stored."""
+
+    min_images: int = Field(default=20, ge=1)  # good images needed (paper: ~25 were enough)
+    max_files: int = Field(default=2000, ge=1)  # a captures folder holding more is refused
+    min_side_px: int = Field(default=64, ge=8)
+    max_aspect: float = Field(default=4.0, ge=1.0)  # long side / short side
+    max_pixels: int = Field(default=40_000_000, ge=1)  # decompression-bomb limit, before decoding
+    min_std: float = Field(default=3.0, ge=0.0)  # grey-level std below this: one colour
+    min_sharpness: float = Field(default=20.0, ge=0.0)  # Laplacian variance (work size); blurred
+    min_brightness: float = Field(default=25.0, ge=0.0, le=255.0)  # mean grey; underexposed
+    max_brightness: float = Field(default=245.0, ge=0.0, le=255.0)  # overexposed
+    max_clipped_frac: float = Field(default=0.5, ge=0.0, le=1.0)  # share at 0 or 255
+    duplicate_max_distance: int = Field(default=0, ge=0, le=64)  # perceptual-hash Hamming bits
+    camera_frames: int = Field(default=30, ge=1)  # ``--camera``: frames per side
+    camera_interval_s: float = Field(default=0.5, ge=0.0)
+
+
+class LearnParams(Section):
+    """The learn-object flow: one new object, from its captures to a registered model."""
+
+    time_budget_s: float = Field(default=60.0, gt=0, le=3600)  # the whole registration
+    holdout_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)  # new views kept for evaluation
+    # Old data replayed against forgetting: all, memory (replay_per_class chosen by
+    # replay_selection), or none (naive fine-tuning; shows the forgetting).
+    replay: Literal["all", "memory", "none"] = "memory"
+    replay_per_class: int = Field(default=20, ge=1)
+    replay_selection: Literal["herding", "random"] = "herding"
+    new_share: float = Field(default=0.5, gt=0.0, lt=1.0)  # share of each epoch from the new object
+    # What trains: all (the paper found the whole network best), or freeze the backbone
+    # (backbone: its body; backbone_fpn: body + FPN).
+    freeze: Literal["none", "backbone", "backbone_fpn"] = "none"
+    lr: float = Field(default=0.01, gt=0)
+    warmup_steps: int = Field(default=5, ge=0)
+    old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated
+    reserve_s: float = Field(default=12.0, ge=0.0)  # kept from the budget for evaluate + register
+
+
+class ExportParams(Section):
+    """``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8."""
+
+    enabled: bool = False  # the learn flow exports after promotion
+    opset: int = Field(default=17, ge=11)
+    num_rois: int = Field(default=100, ge=1)  # the box head's fixed RoI batch
+    calibration_images: int = Field(default=32, ge=1)  # INT8 calibration, from the train split
+
+
 class RegistryParams(Section):
     """MLflow registry names and the gates that decide whether ``champion`` moves."""
 
@@ -280,6 +339,10 @@ class Params(Section):
     train: TrainParams = Field(default_factory=TrainParams)
     evaluate: EvaluateParams = Field(default_factory=EvaluateParams)
     label: LabelParams = Field(default_factory=LabelParams)
+    loss: LossParams = Field(default_factory=LossParams)
+    ingest: IngestParams = Field(default_factory=IngestParams)
+    learn: LearnParams = Field(default_factory=LearnParams)
+    export: ExportParams = Field(default_factory=ExportParams)
     registry: RegistryParams = Field(default_factory=RegistryParams)
     serve: ServeParams = Field(default_factory=ServeParams)
     demo: DemoParams = Field(default_factory=DemoParams)
