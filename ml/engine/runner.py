@@ -25,6 +25,7 @@ from ml.detector.model import Detector
 from ml.engine.data import (
     DetectionDataset,
     EpochSampler,
+    ImageRecord,
     collate,
     holdout_split,
     image_records,
@@ -87,6 +88,17 @@ def split_records(manifest: pd.DataFrame, classes: Sequence[str], train: TrainPa
     return holdout_split(records, train.val_fraction, train.seed)
 
 
+def repeat_records(records: Sequence[ImageRecord], repeats: Mapping[str, int]) -> list[ImageRecord]:
+    """``records`` with each record of group ``g`` listed ``repeats.get(g, 1)`` times (in place)."""
+    out: list[ImageRecord] = []
+    for record in records:
+        n = repeats.get(record.group, 1)
+        if n < 1:
+            raise ValueError(f"repeat_groups[{record.group!r}] must be >= 1, got {n}")
+        out.extend([record] * n)
+    return out
+
+
 def train_detector(
     model: Detector,
     manifest: pd.DataFrame,
@@ -103,6 +115,7 @@ def train_detector(
     hooks: Sequence[HookBase] = (),
     checkpoint_extra: Mapping[str, Any] | None = None,
     eval_backend: str = "auto",
+    repeat_groups: Mapping[str, int] | None = None,
 ) -> TrainResult:
     """Train ``model`` in place on the manifest's train split under ``train``'s limits.
 
@@ -122,6 +135,8 @@ def train_detector(
         hooks: extra hooks, run after the built-in ones.
         checkpoint_extra: JSON facts stored in every checkpoint sidecar.
         eval_backend: COCO backend for the held-out evaluations.
+        repeat_groups: image group (the first box's class, "unknown", "background") -> how many
+            times its training images appear per epoch (balanced sampling; default once).
     """
     started = time.perf_counter()
     if (mlflow_client is None) != (run_id is None):
@@ -133,6 +148,8 @@ def train_detector(
     train_records, val_records = split_records(manifest, model.classes, train)
     if not train_records:
         raise ValueError(f"no training images for classes {model.classes}")
+    if repeat_groups:
+        train_records = repeat_records(train_records, repeat_groups)
     dataset = DetectionDataset(train_records, data_root, train_transforms(train), seed=train.seed)
     loader = DataLoader(
         dataset,

@@ -1,0 +1,108 @@
+"""Judging a candidate against the champion: the gate images, the forgetting table, the gates.
+
+Old classes are judged on a bounded, deterministic subset of the test split (``per_class``
+images of each class, lowest sha256 first) so that a registration's evaluation takes seconds.
+Champion and candidate are scored on the very same images; the champion's detections are cached
+per model version (:class:`PredictionCache`), so only the images it has not seen yet (the new
+object's held-out views) cost it an inference.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from ml.config import RegistryParams
+from ml.dataset.fsutil import atomic_write_text
+from ml.registry import GateResult
+
+TABLE_COLUMNS = ("class", "status", "champion_ap50", "candidate_ap50", "drop", "n_gt")
+
+
+def gate_images(manifest: pd.DataFrame, classes: Sequence[str], per_class: int) -> list[str]:
+    """Test images to judge on: for each class, its ``per_class`` test images with the lowest
+    sha256 (stable as data is added), plus as many unknown-object test images; sorted."""
+    test = manifest[manifest["split"] == "test"]
+    chosen: set[str] = set()
+    for name in classes:
+        rows = test[(test["role"] == "known") & (test["class_name"] == name)]
+        chosen.update(rows.sort_values("sha256").drop_duplicates("image")["image"].head(per_class))
+    unknown = test[test["role"] == "unknown"].sort_values("sha256").drop_duplicates("image")
+    chosen.update(unknown["image"].head(per_class))
+    return sorted(chosen)
+
+
+def forgetting_table(
+    candidate: Mapping[str, float],
+    champion: Mapping[str, float],
+    new_classes: Iterable[str],
+    n_gt: Mapping[str, int] | None = None,
+) -> pd.DataFrame:
+    """One row per candidate class: status (new/old), champion and candidate AP50, the drop
+    (champion - candidate, old classes only) and the ground-truth box count."""
+    new = set(new_classes)
+    rows = []
+    for name, ap in candidate.items():
+        before = None if name in new else champion.get(name)
+        rows.append({
+            "class": name, "status": "new" if name in new else "old",
+            "champion_ap50": before, "candidate_ap50": float(ap),
+            "drop": None if before is None else round(float(before) - float(ap), 4),
+            "n_gt": int((n_gt or {}).get(name, 0)),
+        })
+    return pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
+
+
+def learn_gate(table: pd.DataFrame, gates: RegistryParams) -> GateResult:
+    """Every new class reaches ``new_class_min_ap50``; no old class drops more than
+    ``max_old_class_drop`` AP50. One reason per failed class."""
+    reasons = []
+    for row in table.to_dict("records"):
+        name, ap, drop = row["class"], row["candidate_ap50"], row["drop"]
+        if row["status"] == "new" and ap < gates.new_class_min_ap50:
+            reasons.append(f"new class {name}: AP50 {ap:.3f} < gate {gates.new_class_min_ap50:.3f}")
+        elif row["status"] == "old" and drop is not None and not pd.isna(drop) \
+                and drop > gates.max_old_class_drop:
+            reasons.append(f"old class {name}: AP50 fell {drop:.3f} ({row['champion_ap50']:.3f} -> "
+                           f"{ap:.3f}) > allowed {gates.max_old_class_drop:.3f}")
+    return GateResult(not reasons, tuple(reasons))
+
+
+class PredictionCache:
+    """A model version's detections per image (``.objreg/cache/predictions/<model>-v<N>.json``),
+    so a registration runs only its candidate on the gate images the champion has already
+    seen. Detections are stored unthresholded, as :func:`ml.evaluation.predict_dataset` gives
+    them; labels are 1-based into that model's class list (stored beside them)."""
+
+    def __init__(self, folder: Path, model_name: str, version: str) -> None:
+        self.path = Path(folder) / f"{model_name}-v{version}.json"
+        try:
+            saved = json.loads(self.path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            saved = {}
+        self.classes: list[str] = list(saved.get("classes", []))
+        self.images: dict[str, dict[str, list]] = dict(saved.get("images", {}))
+
+    def lookup(self, images: Sequence[str], classes: Sequence[str]) -> dict[str, dict[str, torch.Tensor]]:
+        """The cached predictions of those ``images`` (when the cache's classes are ``classes``)."""
+        if self.classes != list(classes):
+            return {}
+        return {name: _as_tensors(self.images[name]) for name in images if name in self.images}
+
+    def store(self, classes: Sequence[str], predictions: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
+        if self.classes != list(classes):
+            self.classes, self.images = list(classes), {}
+        for name, p in predictions.items():
+            self.images[name] = {k: p[k].tolist() for k in ("boxes", "labels", "scores")}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.path, json.dumps({"classes": self.classes, "images": self.images}))
+
+
+def _as_tensors(saved: Mapping[str, list]) -> dict[str, torch.Tensor]:
+    return {"boxes": torch.tensor(saved["boxes"], dtype=torch.float32).reshape(-1, 4),
+            "labels": torch.tensor(saved["labels"], dtype=torch.int64),
+            "scores": torch.tensor(saved["scores"], dtype=torch.float32)}

@@ -1,0 +1,98 @@
+"""Candidate vs champion on the same gate images: reports, the forgetting table, the verdict."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from ml.config import EvaluateParams, RegistryParams
+from ml.detector.model import Detector
+from ml.engine.data import DetectionDataset, ImageRecord, image_records
+from ml.evaluation import EvaluationReport, evaluate_predictions, predict_dataset
+from ml.learn.gates import PredictionCache, forgetting_table, learn_gate
+from ml.registry import GateResult
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """What :func:`judge` found."""
+
+    candidate: EvaluationReport
+    champion: EvaluationReport
+    table: pd.DataFrame  # ml.learn.gates.TABLE_COLUMNS
+    gate: GateResult
+    candidate_predictions: dict[str, dict[str, torch.Tensor]]  # image -> detections
+    seconds: float
+    champion_images_run: int  # gate images the champion had to be run on (cache misses)
+
+
+def records_for(manifest: pd.DataFrame, images: Sequence[str], classes: Sequence[str]) -> list[ImageRecord]:
+    """Records of ``images`` with ``classes`` as targets; other objects count as unknown."""
+    return image_records(manifest[manifest["image"].isin(set(images))], classes, other_known="unknown")
+
+
+def _targets(records: Sequence[ImageRecord]) -> list[dict[str, torch.Tensor]]:
+    return [{"boxes": torch.as_tensor(r.boxes), "labels": torch.as_tensor(r.labels),
+             "unknown_boxes": torch.as_tensor(r.unknown_boxes)} for r in records]
+
+
+def predictions_on(
+    model: Detector, records: Sequence[ImageRecord], data_root: Path, batch_size: int,
+    cache: PredictionCache | None = None,
+) -> tuple[dict[str, dict[str, torch.Tensor]], int]:
+    """``(image -> detections, images run)``: cached ones reused, the rest predicted."""
+    known = cache.lookup([r.image for r in records], model.classes) if cache is not None else {}
+    todo = [r for r in records if r.image not in known]
+    if todo:
+        dataset = DetectionDataset(todo, data_root, include_unknown=True)
+        predictions, _, _ = predict_dataset(model, dataset, batch_size=batch_size)
+        known.update({r.image: p for r, p in zip(todo, predictions, strict=True)})
+    return known, len(todo)
+
+
+def _report(model: Detector, records: Sequence[ImageRecord], predictions: dict, params: EvaluateParams,
+            seconds_per_image: float) -> EvaluationReport:
+    return evaluate_predictions(
+        [predictions[r.image] for r in records], _targets(records), model.classes,
+        score_threshold=params.score_threshold, iou_threshold=params.iou_threshold,
+        backend=params.backend, image_names=[r.image for r in records],
+        seconds_per_image=[seconds_per_image] * len(records),
+    )
+
+
+def _column(report: EvaluationReport, name: str) -> dict[str, float]:
+    return dict(zip(report.per_class["class"], report.per_class[name], strict=True))
+
+
+def judge(
+    candidate: Detector,
+    champion: Detector,
+    manifest: pd.DataFrame,
+    images: Sequence[str],
+    data_root: Path,
+    evaluate: EvaluateParams,
+    gates: RegistryParams,
+    new_classes: Sequence[str],
+    champion_cache: PredictionCache | None = None,
+) -> Judgement:
+    """Evaluate both models on ``images`` (the gate images) and apply the learn gates."""
+    started = time.perf_counter()
+    cand_records = records_for(manifest, images, candidate.classes)
+    cand_pred, _ = predictions_on(candidate, cand_records, data_root, evaluate.batch_size)
+    per_image = (time.perf_counter() - started) / max(len(cand_records), 1)
+    champ_records = records_for(manifest, images, champion.classes)
+    champ_pred, ran = predictions_on(champion, champ_records, data_root, evaluate.batch_size,
+                                     champion_cache)
+    if champion_cache is not None and ran:
+        champion_cache.store(champion.classes, champ_pred)
+    cand_report = _report(candidate, cand_records, cand_pred, evaluate, per_image)
+    champ_report = _report(champion, champ_records, champ_pred, evaluate, per_image)
+    table = forgetting_table(_column(cand_report, "ap50"), _column(champ_report, "ap50"), new_classes,
+                             _column(cand_report, "n_gt"))
+    return Judgement(cand_report, champ_report, table, learn_gate(table, gates), cand_pred,
+                     time.perf_counter() - started, ran)

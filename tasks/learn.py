@@ -1,0 +1,163 @@
+"""Prefect tasks of the learn-object flow (thin wrappers: the logic lives in ``ml.learn``).
+
+None is cached: each reads or changes live workspace state (data, registry, files).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from ml.config import EvaluateParams, LearnParams, Params, RegistryParams, TrainParams
+from ml.detector.checkpoint import load_checkpoint
+from ml.engine.data import image_records
+from ml.engine.runner import TrainResult, train_detector
+from ml.learn import (
+    KeepFrozenInEval,
+    ReplayMemory,
+    balance_repeats,
+    by_class,
+    freeze,
+    gate_images,
+    training_manifest,
+)
+from ml.learn.candidate import grow_to
+from ml.learn.gates import PredictionCache
+from ml.learn.judge import Judgement, judge, predictions_on, records_for
+from ml.progress import progress_bar
+from ml.tracking import connect
+from ml.workspace import Workspace
+
+
+def replay_memory_file(ws: Workspace) -> Path:
+    return ws.state_dir / "replay-memory.json"
+
+
+def prediction_cache(ws: Workspace, model_name: str, version: str) -> PredictionCache:
+    return PredictionCache(ws.state_dir / "cache" / "predictions", model_name, version)
+
+
+@task(name="replay-memory", cache_policy=NO_CACHE)
+def update_replay_memory(
+    ws: Workspace,
+    manifest: pd.DataFrame,
+    classes: list[str],
+    learn: LearnParams,
+    model_path: Path,
+    model_version: str,
+    seed: int = 0,
+) -> dict[str, list[str]]:
+    """The replay memory of ``classes`` (chosen now for those missing or stale); saved."""
+    memory = ReplayMemory.load(replay_memory_file(ws))
+    records = image_records(manifest[manifest["split"] == "train"], classes, other_known="unknown")
+    groups = by_class(records, classes)
+    stale = memory.missing(groups, learn.replay_per_class, learn.replay_selection)
+    if stale:
+        model = load_checkpoint(model_path) if learn.replay_selection == "herding" else None
+        with progress_bar("replay memory") as progress:
+            for name in stale:
+                memory.choose(name, groups[name], learn.replay_per_class, learn.replay_selection,
+                              model=model, data_root=ws.data_dir, model_version=model_version,
+                              seed=seed, progress=progress)
+        memory.save(replay_memory_file(ws))
+    return {name: memory.images(name) for name in classes}
+
+
+@task(name="train-candidate", cache_policy=NO_CACHE)
+def train_candidate(
+    champion_path: Path,
+    manifest: pd.DataFrame,
+    data_root: Path,
+    classes: list[str],
+    params: Params,
+    train_s: float,
+    replay_images: list[str],
+    out_dir: Path,
+    tracking_uri: str,
+    run_id: str,
+    checkpoint_extra: dict[str, Any],
+) -> dict[str, Any]:
+    """Grow the champion by the classes it lacks and train it on the merged data for
+    ``train_s`` seconds; returns the checkpoint and what the training did."""
+    learn = params.learn
+    champion = load_checkpoint(champion_path)
+    model, added = grow_to(champion, classes, seed=params.model.init_seed)
+    frozen = freeze(model, learn.freeze)
+    frame = training_manifest(manifest, added, learn.replay, replay_images)
+    n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
+    n_other = frame["image"].nunique() - n_new
+    repeats = {name: balance_repeats(n_new, n_other, learn.new_share) for name in added} if n_other else {}
+    train = learn_train_params(params.train, learn, train_s)
+    result: TrainResult = train_detector(
+        model, frame, data_root, train, out_dir=out_dir, new_classes=added,
+        mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
+        repeat_groups=repeats, hooks=[KeepFrozenInEval(frozen)] if frozen else (),
+        log_params={},
+    )
+    return {"checkpoint": str(result.checkpoint_path), "added": added, "steps": result.steps,
+            "epochs": round(result.epochs, 2), "seconds": round(result.seconds, 1),
+            "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
+            "train_images": int(frame["image"].nunique()), "new_images": int(n_new),
+            "repeats": repeats, "final_losses": result.final_losses}
+
+
+def learn_train_params(train: TrainParams, learn: LearnParams, seconds: float) -> TrainParams:
+    """The ``train`` section as a registration trains: its budget, its learning rate and
+    warm-up, no held-out split (the gate evaluates afterwards) and no mid-run checkpoints."""
+    return train.model_copy(update={
+        "time_budget_s": float(seconds), "lr": learn.lr, "warmup_steps": learn.warmup_steps,
+        "val_fraction": 0.0, "checkpoint_every_s": max(train.checkpoint_every_s, seconds + 60.0),
+        "max_epochs": None, "max_steps": None,
+    })
+
+
+@task(name="judge-candidate", cache_policy=NO_CACHE)
+def judge_candidate(
+    ws: Workspace,
+    candidate_path: Path,
+    champion_path: Path,
+    champion: dict[str, str],
+    manifest: pd.DataFrame,
+    images: list[str],
+    evaluate: EvaluateParams,
+    gates: RegistryParams,
+    new_classes: list[str],
+) -> Judgement:
+    """Candidate and champion on the gate images (the champion's detections cached)."""
+    cache = prediction_cache(ws, champion["model"], champion["version"])
+    return judge(load_checkpoint(candidate_path), load_checkpoint(champion_path), manifest, images,
+                 ws.data_dir, evaluate, gates, new_classes, cache)
+
+
+@task(name="remember-predictions", cache_policy=NO_CACHE)
+def remember_predictions(ws: Workspace, model_name: str, version: str, classes: list[str],
+                         predictions: dict) -> None:
+    """Keep a registered version's gate-image detections for the next registration."""
+    prediction_cache(ws, model_name, version).store(classes, predictions)
+
+
+@task(name="prime-learning", cache_policy=NO_CACHE)
+def prime_learning(
+    ws: Workspace,
+    manifest: pd.DataFrame,
+    classes: list[str],
+    learn: LearnParams,
+    evaluate: EvaluateParams,
+    checkpoint: Path,
+    registered: dict[str, str],
+    seed: int = 0,
+) -> dict[str, int]:
+    """After a base model is promoted: choose its classes' replay memory and cache its
+    detections on the gate images, so the first registration spends its minute on learning."""
+    update_replay_memory.fn(ws, manifest, classes, learn, checkpoint, registered["version"], seed)
+    model = load_checkpoint(checkpoint)
+    images = gate_images(manifest, classes, learn.old_eval_max_images // max(len(classes), 1))
+    cache = prediction_cache(ws, registered["model"], registered["version"])
+    predictions, ran = predictions_on(model, records_for(manifest, images, model.classes), ws.data_dir,
+                                      evaluate.batch_size, cache)
+    cache.store(model.classes, predictions)
+    return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran}

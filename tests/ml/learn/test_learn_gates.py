@@ -1,0 +1,58 @@
+"""Gate images, the forgetting table, the learn gates, the budget split, the prediction cache."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+import torch
+
+from ml.config import RegistryParams
+from ml.learn import BudgetError, forgetting_table, gate_images, learn_gate, training_seconds
+from ml.learn.gates import PredictionCache
+
+GATES = RegistryParams(new_class_min_ap50=0.8, max_old_class_drop=0.05)
+
+
+def test_gate_images_bounded_per_class_and_stable():
+    rows = [{"image": f"a{i}", "sha256": f"{i:02d}", "role": "known", "class_name": "apple",
+             "split": "test"} for i in range(6)]
+    rows += [{"image": "k0", "sha256": "99", "role": "known", "class_name": "kiwi", "split": "test"},
+             {"image": "t0", "sha256": "00", "role": "known", "class_name": "apple", "split": "train"},
+             {"image": "u0", "sha256": "50", "role": "unknown", "class_name": "saw", "split": "test"}]
+    frame = pd.DataFrame(rows)
+    chosen = gate_images(frame, ["apple", "kiwi"], per_class=2)
+    assert chosen == ["a0", "a1", "k0", "u0"]  # lowest sha256 first; train rows never
+    more = pd.concat([frame, pd.DataFrame([{"image": "a9", "sha256": "77", "role": "known",
+                                            "class_name": "apple", "split": "test"}])])
+    assert gate_images(more, ["apple", "kiwi"], per_class=2) == chosen  # adding data keeps it
+
+
+def test_forgetting_table_and_gates():
+    table = forgetting_table({"apple": 0.90, "lime": 0.70, "kiwi": 0.95},
+                             {"apple": 0.92, "lime": 0.80}, ["kiwi"], {"kiwi": 5})
+    assert list(table["status"]) == ["old", "old", "new"]
+    assert table.loc[table["class"] == "lime", "drop"].item() == pytest.approx(0.10)
+    assert pd.isna(table.loc[table["class"] == "kiwi", "champion_ap50"]).item()
+    verdict = learn_gate(table, GATES)
+    assert not verdict.passed and len(verdict.reasons) == 1 and "lime" in verdict.reasons[0]
+    ok = forgetting_table({"apple": 0.90, "kiwi": 0.85}, {"apple": 0.92}, ["kiwi"])
+    assert learn_gate(ok, GATES).passed
+    weak = forgetting_table({"apple": 0.92, "kiwi": 0.5}, {"apple": 0.92}, ["kiwi"])
+    assert "new class kiwi" in learn_gate(weak, GATES).describe()
+
+
+def test_training_seconds_leaves_room_for_judging():
+    assert training_seconds(60, elapsed_s=10, eval_images=50, seconds_per_image=0.2,
+                            reserve_s=10) == pytest.approx(30)
+    with pytest.raises(BudgetError, match="raise --time-budget"):
+        training_seconds(20, elapsed_s=10, eval_images=50, seconds_per_image=0.2, reserve_s=5)
+
+
+def test_prediction_cache_round_trip(tmp_path):
+    cache = PredictionCache(tmp_path, "det", "3")
+    cache.store(["apple"], {"x.jpg": {"boxes": torch.tensor([[1.0, 2.0, 3.0, 4.0]]),
+                                      "labels": torch.tensor([1]), "scores": torch.tensor([0.9])}})
+    again = PredictionCache(tmp_path, "det", "3")
+    got = again.lookup(["x.jpg", "y.jpg"], ["apple"])
+    assert list(got) == ["x.jpg"] and got["x.jpg"]["boxes"].shape == (1, 4)
+    assert again.lookup(["x.jpg"], ["apple", "kiwi"]) == {}  # other classes: not comparable
