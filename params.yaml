@@ -176,18 +176,24 @@ loss:  # The box classifier's loss (paper Sect. 6): closed-set or open-set.
   lambda_o: 0.0001  # objectosphere weight (paper: 1e-4)
   lambda_i: 0.01  # intraspread weight (paper: 1e-2)
 
-ingest:  # Checks on a new object's captures before anything is labelled or stored.
+ingest:  # Checks on a new object's captures before anything is labelled or stored (ml.ingest).
   min_images: 20  # good images needed (paper: ~25 were enough)
   max_files: 2000  # a captures folder holding more is refused
+  max_file_mb: 100.0  # a bigger file is quarantined unread
+  max_label_chars: 64  # the new object's label
   min_side_px: 64
   max_aspect: 4.0  # long side / short side
   max_pixels: 40000000  # decompression-bomb limit, before decoding
-  min_std: 3.0  # grey-level std below this: one colour
-  min_sharpness: 20.0  # Laplacian variance (work size); blurred
-  min_brightness: 25.0  # mean grey; underexposed
-  max_brightness: 245.0  # overexposed
-  max_clipped_frac: 0.5  # share at 0 or 255
-  duplicate_max_distance: 0  # perceptual-hash Hamming bits
+  work_side_px: 320  # checks run on this long side (never upscaled)
+  min_std: 6.0  # grey-level std below this: one colour
+  min_sharpness: 12.0  # Laplacian variance (work size); blurred
+  min_brightness: 45.0  # mean grey; underexposed
+  max_brightness: 252.0  # overexposed
+  max_clipped_frac: 0.75  # share clipped (any channel)
+  # Duplicates: perceptual hash (256 bits) within this Hamming distance AND the 64 x 64 grey
+  # thumbnails within duplicate_max_diff grey levels everywhere (after removing the median).
+  duplicate_max_distance: 32
+  duplicate_max_diff: 30.0
   camera_frames: 30  # ``--camera``: frames per side
   camera_interval_s: 0.5
 

@@ -256,19 +256,29 @@ class LossParams(Section):
 
 
 class IngestParams(Section):
-    """Checks on a new object's captures before anything is labelled or stored."""
+    """Checks on a new object's captures before anything is labelled or stored (ml.ingest).
+
+    The image checks run on a "work size" copy (long side at most ``work_side_px``); the
+    defaults were calibrated on simulated sessions and all ETH-80 views (README, Ingest checks).
+    """
 
     min_images: int = Field(default=20, ge=1)  # good images needed (paper: ~25 were enough)
     max_files: int = Field(default=2000, ge=1)  # a captures folder holding more is refused
+    max_file_mb: float = Field(default=100.0, gt=0)  # a bigger file is quarantined unread
+    max_label_chars: int = Field(default=64, ge=1)  # the new object's label
     min_side_px: int = Field(default=64, ge=8)
     max_aspect: float = Field(default=4.0, ge=1.0)  # long side / short side
     max_pixels: int = Field(default=40_000_000, ge=1)  # decompression-bomb limit, before decoding
-    min_std: float = Field(default=3.0, ge=0.0)  # grey-level std below this: one colour
-    min_sharpness: float = Field(default=20.0, ge=0.0)  # Laplacian variance (work size); blurred
-    min_brightness: float = Field(default=25.0, ge=0.0, le=255.0)  # mean grey; underexposed
-    max_brightness: float = Field(default=245.0, ge=0.0, le=255.0)  # overexposed
-    max_clipped_frac: float = Field(default=0.5, ge=0.0, le=1.0)  # share at 0 or 255
-    duplicate_max_distance: int = Field(default=0, ge=0, le=64)  # perceptual-hash Hamming bits
+    work_side_px: int = Field(default=320, ge=32)  # checks run on this long side (never upscaled)
+    min_std: float = Field(default=6.0, ge=0.0)  # grey-level std below this: one colour
+    min_sharpness: float = Field(default=12.0, ge=0.0)  # Laplacian variance (work size); blurred
+    min_brightness: float = Field(default=45.0, ge=0.0, le=255.0)  # mean grey; underexposed
+    max_brightness: float = Field(default=252.0, ge=0.0, le=255.0)  # overexposed
+    max_clipped_frac: float = Field(default=0.75, ge=0.0, le=1.0)  # share clipped (any channel)
+    # Duplicates: perceptual hash (256 bits) within this Hamming distance AND the 64 x 64 grey
+    # thumbnails within duplicate_max_diff grey levels everywhere (after removing the median).
+    duplicate_max_distance: int = Field(default=32, ge=0, le=256)
+    duplicate_max_diff: float = Field(default=30.0, ge=0.0, le=255.0)
     camera_frames: int = Field(default=30, ge=1)  # ``--camera``: frames per side
     camera_interval_s: float = Field(default=0.5, ge=0.0)
 
