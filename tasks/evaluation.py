@@ -20,7 +20,7 @@ def _metric_name(text: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "._-/" else "_" for ch in text)
 
 
-@task(name="evaluate-detector", cache_policy=NO_CACHE)
+@task(name="evaluate-detector", cache_policy=NO_CACHE, log_prints=False)  # pycocotools prints
 def evaluate_checkpoint(
     checkpoint: Path,
     manifest: pd.DataFrame,

@@ -15,7 +15,7 @@ from ml.engine.runner import train_detector
 from ml.tracking import connect
 
 
-@task(name="train-detector", cache_policy=NO_CACHE)
+@task(name="train-detector", cache_policy=NO_CACHE, log_prints=False)  # pycocotools prints
 def train_base_detector(
     classes: list[str],
     manifest: pd.DataFrame,

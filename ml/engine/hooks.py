@@ -201,8 +201,8 @@ class EarlyStopping(HookBase):
     A group *improves* when its mean AP50 beats its best by more than ``min_delta``. Training
     stops when every watched group (old, and new when there is one) has gone ``patience``
     evaluations without improving: new-object learning must neither stall on the new class nor
-    keep eroding the old ones. An evaluation that would not finish inside the time budget is
-    skipped. Each evaluation is appended to ``trainer.evals`` as ``{"step", "epoch",
+    keep eroding the old ones; never before ``min_fraction`` of the time budget. An evaluation
+    that would not finish inside the time budget is skipped. Each evaluation is appended to ``trainer.evals`` as ``{"step", "epoch",
     "elapsed_s", "seconds", "per_class": {class: ap50}, "old", "new", "score", "is_best"}``
     (``score``: mean of the watched groups; ``is_best``: ``score`` is the best so far).
     """
@@ -218,8 +218,10 @@ class EarlyStopping(HookBase):
         batch_size: int = 4,
         max_images: int | None = None,
         backend: str = "auto",
+        min_fraction: float = 0.0,
     ) -> None:
         self.dataset = dataset
+        self.min_fraction = float(min_fraction)
         self.new_classes = list(new_classes)
         self.every_s = float(every_s)
         self.patience = int(patience)
@@ -306,7 +308,13 @@ class EarlyStopping(HookBase):
         return record
 
     def should_stop(self) -> bool:
-        """Every watched group has gone ``patience`` evaluations without improving."""
+        """Every watched group has gone ``patience`` evaluations without improving, and at least
+        ``min_fraction`` of the time budget is spent (a model from scratch can sit at AP 0 for
+        minutes before it takes off: stopping there would keep a useless model)."""
+        t = self.trainer
+        budget = getattr(t, "time_budget_s", None)
+        if budget and t.elapsed_s() < self.min_fraction * budget:
+            return False
         watched = [g for g in self.groups() if g in self.bad]
         return bool(watched) and all(self.bad[g] >= self.patience for g in watched)
 

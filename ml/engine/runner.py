@@ -201,6 +201,7 @@ def train_detector(
             batch_size=train.batch_size,
             max_images=train.early_stop_max_images,
             backend=eval_backend,
+            min_fraction=train.early_stop_min_fraction,
         )
     mlflow_hook = None
     if mlflow_client is not None:

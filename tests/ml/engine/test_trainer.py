@@ -144,6 +144,19 @@ def test_early_stopping_watches_old_only_in_base_training():
     assert hook.update({"disc": 0.9, "square": 0.9})["is_best"] and not hook.should_stop()
 
 
+def test_early_stopping_never_before_its_share_of_the_budget():
+    hook = _early(new=())
+    hook.min_fraction = 0.5
+    clock = {"now": 10.0}
+    hook.trainer.time_budget_s = 100.0
+    hook.trainer.elapsed_s = lambda: clock["now"]
+    for _ in range(4):
+        hook.update({"disc": 0.0, "square": 0.0})  # a model from scratch, still at AP 0
+    assert not hook.should_stop()
+    clock["now"] = 60.0
+    assert hook.should_stop()
+
+
 class FakeMlflow:
     """Records what the MLflow hook sends (the real client needs a store: seconds to set up)."""
 
@@ -174,7 +187,8 @@ def test_early_stopping_and_mlflow_logging_in_a_run(tmp_path):
     client = FakeMlflow()
     # min_delta > 1: nothing improves after the first evaluation -> stops after 1 + patience
     params = tiny_train_params(batch_size=2, eval_every_s=1e-6, early_stop_patience=1,
-                               early_stop_min_delta=2.0, log_every_steps=1, time_budget_s=120.0)
+                               early_stop_min_delta=2.0, log_every_steps=1, time_budget_s=120.0,
+                               early_stop_min_fraction=0.0)
     result = train_detector(model, manifest, root, params, out_dir=tmp_path / "o",
                             new_classes=["square"], mlflow_client=client, run_id="run-1")
     assert result.stop_reason == "early_stopping"
