@@ -104,6 +104,7 @@ train:  # The training engine (base training and learning a new object share it)
   final_lr_factor: 0.01  # cosine ends at lr * this
   grad_clip_norm: 10.0  # None: no clipping
   early_stop_max_images: 40  # held-out images per evaluation
+  early_stop_min_fraction: 0.5  # of the budget, first
 
 evaluate:  # Evaluation and the operating point.
   score_threshold: 0.5
@@ -213,12 +214,18 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   warmup_steps: 5
   old_eval_max_images: 60  # old-class test images evaluated
   reserve_s: 12.0  # kept from the budget for evaluate + register
+  max_train_s: null  # cap on the training's share (None: all)
 
 export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8.
   enabled: false  # the learn flow exports after promotion
   opset: 17
-  num_rois: 100  # the box head's fixed RoI batch
-  calibration_images: 32  # INT8 calibration, from the train split
+  # the box head's fixed RoI batch (= model.rpn_post_nms_top_n_test:
+  num_rois: 150
+  # one DPU call per image; more proposals run in several calls)
+  # INT8 calibration, from the train split
+  calibration_images: 32
+  # onnxruntime calibration before the scales are rounded up to powers of two
+  calibration_method: minmax
 
 registry:  # MLflow registry names and the gates that decide whether ``champion`` moves.
   detector_model_name: objreg-detector

@@ -165,6 +165,7 @@ class TrainParams(Section):
     final_lr_factor: float = Field(default=0.01, ge=0.0, le=1.0)  # cosine ends at lr * this
     grad_clip_norm: float | None = Field(default=10.0, gt=0)  # None: no clipping
     early_stop_max_images: int = Field(default=40, ge=1)  # held-out images per evaluation
+    early_stop_min_fraction: float = Field(default=0.5, ge=0.0, le=1.0)  # of the budget, first
 
     @model_validator(mode="after")
     def _scale_range(self) -> TrainParams:
@@ -301,6 +302,7 @@ class LearnParams(Section):
     warmup_steps: int = Field(default=5, ge=0)
     old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated
     reserve_s: float = Field(default=12.0, ge=0.0)  # kept from the budget for evaluate + register
+    max_train_s: float | None = Field(default=None, gt=0)  # cap on the training's share (None: all)
 
 
 class ExportParams(Section):
@@ -308,8 +310,11 @@ class ExportParams(Section):
 
     enabled: bool = False  # the learn flow exports after promotion
     opset: int = Field(default=17, ge=11)
-    num_rois: int = Field(default=100, ge=1)  # the box head's fixed RoI batch
+    num_rois: int = Field(default=150, ge=1)  # the box head's fixed RoI batch (= model.rpn_post_nms_top_n_test:
+    # one DPU call per image; more proposals run in several calls)
     calibration_images: int = Field(default=32, ge=1)  # INT8 calibration, from the train split
+    # onnxruntime calibration before the scales are rounded up to powers of two
+    calibration_method: Literal["minmax", "percentile", "entropy"] = "minmax"
 
 
 class RegistryParams(Section):
