@@ -3,8 +3,8 @@
 Order: size on disk -> header (format, pixel count *before decoding*: a decompression bomb is
 refused unread, size, aspect) -> full decode (truncated / corrupt files fail here) -> EXIF
 orientation applied -> any mode (16-bit, grey, palette, RGBA, CMYK, float) to 3-channel 8-bit
--> content checks on a work-size grey copy: one colour (std), exposure (mean grey, clipped
-share), blur (variance of the Laplacian). Duplicates: :mod:`ml.ingest.dedup`.
+-> content checks on a work-size grey copy: exposure (mean grey, clipped share), one colour
+(std), blur (variance of the Laplacian). Duplicates: :mod:`ml.ingest.dedup`.
 """
 
 from __future__ import annotations
@@ -143,10 +143,7 @@ def measure(work: np.ndarray) -> Quality:
 
 
 def judge(q: Quality, params: IngestParams) -> None:
-    """:class:`BadImage` naming the first content check ``q`` fails (one colour, exposure, blur)."""
-    if q.contrast < params.min_std:
-        raise BadImage("one-colour", f"one colour (grey std {q.contrast:.1f} < "
-                       f"ingest.min_std {params.min_std})")
+    """:class:`BadImage` naming the first content check ``q`` fails (exposure, one colour, blur)."""
     if q.brightness < params.min_brightness:
         raise BadImage("underexposed", f"underexposed (mean grey {q.brightness:.0f} < "
                        f"ingest.min_brightness {params.min_brightness})")
@@ -157,6 +154,9 @@ def judge(q: Quality, params: IngestParams) -> None:
         kind = "overexposed" if q.brightness >= 128 else "underexposed"
         raise BadImage(kind, f"{kind}: {q.clipped:.0%} of pixels clipped "
                        f"(> ingest.max_clipped_frac {params.max_clipped_frac})")
+    if q.contrast < params.min_std:
+        raise BadImage("one-colour", f"one colour (grey std {q.contrast:.1f} < "
+                       f"ingest.min_std {params.min_std})")
     if q.sharpness < params.min_sharpness:
         raise BadImage("blurred", f"blurred (Laplacian variance {q.sharpness:.1f} < "
                        f"ingest.min_sharpness {params.min_sharpness})")

@@ -109,8 +109,6 @@ def _read(capture: Capture, params: IngestParams) -> bytes:
     if capture.problem:
         raise BadImage("file", capture.problem)
     size = os.stat(capture.path).st_size
-    if size == 0:
-        raise BadImage("empty-file", "empty file (0 bytes)")
     if size > params.max_file_mb * 1e6:
         raise BadImage("file-size", f"{size / 1e6:.0f} MB is over ingest.max_file_mb {params.max_file_mb}")
     try:
@@ -156,6 +154,8 @@ def _one(run: _Run, capture: Capture) -> None:
     data = None
     try:
         data = _read(capture, run.params)
+        if not data:
+            raise BadImage("empty-file", "empty file (0 bytes)")
         decoded = decode(data, run.params)
         work = work_copy(decoded.bgr, run.params.work_side_px)
         quality = measure(work)
