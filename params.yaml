@@ -219,11 +219,8 @@ learn:  # The learn-object flow: one new object, from its captures to a register
 export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8.
   enabled: false  # the learn flow exports after promotion
   opset: 17
-  # the box head's fixed RoI batch (= model.rpn_post_nms_top_n_test:
-  num_rois: 150
-  # one DPU call per image; more proposals run in several calls)
-  # INT8 calibration, from the train split
-  calibration_images: 32
+  num_rois: 150  # box head's fixed RoI batch (150 = one call per image)
+  calibration_images: 32  # INT8 calibration, from the train split
   # onnxruntime calibration before the scales are rounded up to powers of two
   calibration_method: minmax
 
@@ -244,3 +241,4 @@ demo:  # ``objreg demo``: the end-to-end run on the simulated cell.
   base_time_budget_s: 300.0  # base training inside the demo
   scenes_per_class: 12  # fresh simulated scenes to detect on
   seed: 1000  # for those scenes (the seed dataset uses seed.seed)
+  new_object: pear  # the kind the demo teaches (not among seed.classes)

@@ -310,8 +310,7 @@ class ExportParams(Section):
 
     enabled: bool = False  # the learn flow exports after promotion
     opset: int = Field(default=17, ge=11)
-    num_rois: int = Field(default=150, ge=1)  # the box head's fixed RoI batch (= model.rpn_post_nms_top_n_test:
-    # one DPU call per image; more proposals run in several calls)
+    num_rois: int = Field(default=150, ge=1)  # box head's fixed RoI batch (150 = one call per image)
     calibration_images: int = Field(default=32, ge=1)  # INT8 calibration, from the train split
     # onnxruntime calibration before the scales are rounded up to powers of two
     calibration_method: Literal["minmax", "percentile", "entropy"] = "minmax"
@@ -342,6 +341,7 @@ class DemoParams(Section):
     base_time_budget_s: float = Field(default=300.0, gt=0)  # base training inside the demo
     scenes_per_class: int = Field(default=12, ge=1)  # fresh simulated scenes to detect on
     seed: int = 1000  # for those scenes (the seed dataset uses seed.seed)
+    new_object: str = "pear"  # the kind the demo teaches (not among seed.classes)
 
 
 class Params(Section):

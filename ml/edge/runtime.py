@@ -1,0 +1,225 @@
+"""The edge runtime: run an export bundle with onnxruntime + numpy (no torch).
+
+A bundle (written by :func:`ml.export.bundle.export_bundle`) is a folder holding
+``manifest.json``, the two DPU parts as ONNX (FP32 and INT8) and the DPU checker report. On the
+board the ONNX parts would be compiled for the DPU; here onnxruntime's CPU provider runs them and
+:mod:`ml.edge.ops` is the ARM core's share.
+
+Per image: RGB ``uint8 [H, W, 3]`` -> normalise, resize (torchvision's rule: short side to
+``min_size``, long side at most ``max_size``), zero-pad to the fixed input -> **DPU part 1**
+(backbone + FPN + RPN head) -> anchors, decoding, top-n, NMS (RPN proposals) -> RoIAlign per
+FPN level -> **DPU part 2** (the box head, ``num_rois`` RoIs a call) -> softmax, decoding,
+per-class NMS -> boxes in the input image's pixels.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from ml.edge import ops
+
+MANIFEST = "manifest.json"
+FORMAT = "objreg-edge-bundle"
+PRECISIONS = ("fp32", "int8")
+
+
+class BundleError(ValueError):
+    """A bundle folder that is missing, incomplete or of another format."""
+
+
+@dataclass
+class Detections:
+    """One image's detections: ``boxes`` float32 ``[n, 4]`` (x1, y1, x2, y2 input pixels),
+    ``labels`` int64 ``[n]`` (1-based into the manifest's classes), ``scores`` float32 ``[n]``,
+    and seconds spent in the DPU parts and on the CPU part."""
+
+    boxes: np.ndarray
+    labels: np.ndarray
+    scores: np.ndarray
+    dpu_s: float = 0.0
+    cpu_s: float = 0.0
+    class_names: list[str] = field(default_factory=list)
+
+
+def read_manifest(bundle: str | Path) -> dict:
+    """The bundle's manifest, after checking its format."""
+    path = Path(bundle) / MANIFEST
+    if not path.is_file():
+        raise BundleError(f"{bundle}: not an export bundle (no {MANIFEST})")
+    manifest = json.loads(path.read_text(encoding="utf-8"))
+    if manifest.get("format") != FORMAT:
+        raise BundleError(f"{path}: format is {manifest.get('format')!r}, expected {FORMAT!r}")
+    return manifest
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """An image file as RGB ``uint8 [H, W, 3]`` (OpenCV decodes, as on the board)."""
+    import cv2  # the board has OpenCV; importing it lazily keeps ml.edge.ops light
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+class EdgeDetector:
+    """The bundle at ``bundle`` in ``precision`` ``fp32`` or ``int8``; call :meth:`detect`."""
+
+    def __init__(self, bundle: str | Path, precision: str = "fp32", *, threads: int = 0) -> None:
+        if precision not in PRECISIONS:
+            raise BundleError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.root = Path(bundle)
+        self.manifest = read_manifest(self.root)
+        self.precision = precision
+        self.classes: list[str] = list(self.manifest["classes"])
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        self.backbone = self._session("backbone", options)
+        self.box_head = self._session("box_head", options)
+        self._anchors: list[np.ndarray] | None = None
+
+    def _session(self, part: str, options: ort.SessionOptions) -> ort.InferenceSession:
+        name = self.manifest[part]["files"].get(self.precision)
+        if not name or not (self.root / name).is_file():
+            raise BundleError(f"{self.root}: the {self.precision} {part} part is missing")
+        return ort.InferenceSession(str(self.root / name), options, providers=["CPUExecutionProvider"])
+
+    # -- stages ---------------------------------------------------------------------------
+    def preprocess(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+        """``uint8 [H, W, 3]`` -> the padded input ``[1, 3, IH, IW]`` and the resized (h, w)."""
+        spec = self.manifest["input"]
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"expected an RGB uint8 [H, W, 3] image, got {rgb.dtype} {rgb.shape}")
+        h, w = rgb.shape[:2]
+        scale = min(spec["min_size"] / min(h, w), spec["max_size"] / max(h, w))
+        out_h, out_w = int(np.floor(h * scale)), int(np.floor(w * scale))
+        if out_h > spec["height"] or out_w > spec["width"]:
+            raise ValueError(f"a {w}x{h} image resizes to {out_w}x{out_h}, larger than the bundle's "
+                             f"fixed input {spec['width']}x{spec['height']}")
+        image = rgb.transpose(2, 0, 1).astype(np.float32) / np.float32(255.0)
+        mean = np.asarray(spec["mean"], dtype=np.float32)[:, None, None]
+        std = np.asarray(spec["std"], dtype=np.float32)[:, None, None]
+        image = ops.resize_bilinear((image - mean) / std, out_h, out_w)
+        padded = np.zeros((1, 3, spec["height"], spec["width"]), dtype=np.float32)
+        padded[0, :, :out_h, :out_w] = image
+        return padded, (out_h, out_w)
+
+    def anchors(self) -> list[np.ndarray]:
+        """Anchors per RPN level, ``[h * w * A, 4]`` each (the input size is fixed: computed once)."""
+        if self._anchors is None:
+            spec = self.manifest["anchors"]
+            self._anchors = [
+                ops.grid_anchors(np.asarray(cell, dtype=np.float32), tuple(grid), tuple(stride))
+                for cell, grid, stride in zip(spec["cell_anchors"], spec["grid_sizes"], spec["strides"],
+                                              strict=True)
+            ]
+        return self._anchors
+
+    def proposals(self, objectness: list[np.ndarray], deltas: list[np.ndarray],
+                  image_hw: tuple[int, int]) -> np.ndarray:
+        """``RegionProposalNetwork.filter_proposals`` for one image: ``[n, 4]`` proposals."""
+        rpn = self.manifest["rpn"]
+        boxes, scores, levels = [], [], []
+        per_level = zip(objectness, deltas, self.anchors(), strict=True)
+        for level, (obj, delta, anchors) in enumerate(per_level):
+            a = obj.shape[1]
+            logits = obj[0].transpose(1, 2, 0).reshape(-1)  # (h, w, A) order, like the anchors
+            d = delta[0].reshape(a, 4, *delta.shape[2:]).transpose(2, 3, 0, 1).reshape(-1, 4)
+            top = np.argsort(-logits, kind="stable")[: min(rpn["pre_nms_top_n"], logits.size)]
+            boxes.append(ops.decode_boxes(d[top], anchors[top], tuple(rpn["box_coder_weights"]))[:, 0])
+            scores.append(ops.sigmoid(logits[top]))
+            levels.append(np.full(top.size, level))
+        boxes_all = ops.clip_boxes(np.concatenate(boxes), image_hw)
+        scores_all, levels_all = np.concatenate(scores), np.concatenate(levels)
+        keep = ops.remove_small(boxes_all, rpn["min_size"])
+        keep = keep[scores_all[keep] >= rpn["score_thresh"]]
+        kept = ops.batched_nms(boxes_all[keep], scores_all[keep], levels_all[keep], rpn["nms_thresh"])
+        return boxes_all[keep][kept[: rpn["post_nms_top_n"]]]
+
+    def pool(self, features: dict[str, np.ndarray], rois: np.ndarray,
+             image_hw: tuple[int, int]) -> np.ndarray:
+        """``MultiScaleRoIAlign`` for one image: ``[n, C, k, k]`` pooled features."""
+        spec = self.manifest["roi_align"]
+        maps = [features[name][0].transpose(1, 2, 0) for name in spec["featmap_names"]]  # HWC
+        # torchvision infers each map's scale from its size over the resized image's size
+        scales = [2.0 ** round(float(np.log2(m.shape[0] / image_hw[0]))) for m in maps]
+        k_min, k_max = int(-np.log2(scales[0])), int(-np.log2(scales[-1]))
+        levels = ops.roi_levels(rois, k_min, k_max)
+        out = np.zeros((rois.shape[0], maps[0].shape[2], spec["output_size"], spec["output_size"]),
+                       dtype=np.float32)
+        for level, (fmap, scale) in enumerate(zip(maps, scales, strict=True)):
+            idx = np.nonzero(levels == level)[0]
+            if idx.size:
+                out[idx] = ops.roi_align(fmap, rois[idx], spec["output_size"], scale, spec["sampling_ratio"])
+        return out
+
+    def run_box_head(self, pooled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """DPU part 2 in fixed batches of ``num_rois`` (the last one zero-padded)."""
+        n, r = pooled.shape[0], self.manifest["box_head"]["num_rois"]
+        logits, deltas = [], []
+        for start in range(0, max(n, 1), r):
+            chunk = pooled[start:start + r]
+            batch = np.zeros((r, *pooled.shape[1:]), dtype=np.float32)
+            batch[: chunk.shape[0]] = chunk
+            cls, box = self.box_head.run(None, {self.manifest["box_head"]["input"]: batch})
+            logits.append(cls.reshape(r, -1)[: chunk.shape[0]])
+            deltas.append(box.reshape(r, -1)[: chunk.shape[0]])
+        return np.concatenate(logits), np.concatenate(deltas)
+
+    def postprocess(self, logits: np.ndarray, deltas: np.ndarray, rois: np.ndarray,
+                    image_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``RoIHeads.postprocess_detections`` for one image, in resized-image pixels."""
+        spec = self.manifest["detections"]
+        k = logits.shape[1]
+        boxes = ops.clip_boxes(ops.decode_boxes(deltas, rois, tuple(spec["box_coder_weights"])), image_hw)
+        scores = ops.softmax(logits)
+        labels = np.broadcast_to(np.arange(k), scores.shape)
+        boxes, scores = boxes[:, 1:].reshape(-1, 4), scores[:, 1:].reshape(-1)
+        labels = labels[:, 1:].reshape(-1)
+        keep = np.nonzero(scores > spec["score_thresh"])[0]
+        keep = keep[ops.remove_small(boxes[keep], spec["min_size"])]
+        boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+        kept = ops.batched_nms(boxes, scores, labels, spec["nms_thresh"])[: spec["detections_per_img"]]
+        return boxes[kept], scores[kept].astype(np.float32), labels[kept].astype(np.int64)
+
+    # -- the whole pipeline ---------------------------------------------------------------
+    def run_backbone(self, padded: np.ndarray) -> tuple[dict[str, np.ndarray], list, list]:
+        """DPU part 1: feature maps by name, objectness and deltas per RPN level."""
+        spec = self.manifest["backbone"]
+        outputs = dict(zip(spec["outputs"], self.backbone.run(None, {spec["input"]: padded}), strict=True))
+        levels = range(len(spec["feature_names"]))
+        return ({n: outputs[f"feat_{n}"] for n in spec["feature_names"]},
+                [outputs[f"objectness_{i}"] for i in levels], [outputs[f"rpn_deltas_{i}"] for i in levels])
+
+    def pooled_rois(self, rgb: np.ndarray) -> np.ndarray:
+        """Up to the box head's input (what INT8 calibration of part 2 needs): ``[n, C, k, k]``."""
+        padded, hw = self.preprocess(rgb)
+        features, objectness, deltas = self.run_backbone(padded)
+        return self.pool(features, self.proposals(objectness, deltas, hw), hw)
+
+    def detect(self, rgb: np.ndarray) -> Detections:
+        """Detections of one RGB ``uint8 [H, W, 3]`` image, boxes in its pixels."""
+        t0 = time.perf_counter()
+        padded, hw = self.preprocess(rgb)
+        t1 = time.perf_counter()
+        features, objectness, deltas = self.run_backbone(padded)
+        t2 = time.perf_counter()
+        rois = self.proposals(objectness, deltas, hw)
+        pooled = self.pool(features, rois, hw)
+        t3 = time.perf_counter()
+        logits, box_deltas = self.run_box_head(pooled)
+        t4 = time.perf_counter()
+        boxes, scores, labels = self.postprocess(logits, box_deltas, rois, hw)
+        ratio = np.asarray([rgb.shape[1] / hw[1], rgb.shape[0] / hw[0]] * 2, dtype=np.float32)
+        boxes = (boxes * ratio).astype(np.float32)
+        t5 = time.perf_counter()
+        return Detections(boxes, labels, scores, dpu_s=(t2 - t1) + (t4 - t3),
+                          cpu_s=(t1 - t0) + (t3 - t2) + (t5 - t4),
+                          class_names=[self.classes[i - 1] for i in labels.tolist()])

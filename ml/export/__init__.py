@@ -1,0 +1,13 @@
+"""FPGA export: the detector split into DPU parts (ONNX, FP32 + INT8 power-of-two QDQ), the DPU
+compatibility checker and the bundle the edge runtime (:mod:`ml.edge`) runs.
+
+Public API::
+
+    export_bundle(model, out_dir, export_params, calibration_images, data_version=, model_info=)
+    check_model(onnx_path) -> report dict; describe(report) -> str
+"""
+
+from ml.export.bundle import ExportError, export_bundle, input_size
+from ml.export.dpu_check import check_model, describe
+
+__all__ = ["ExportError", "check_model", "describe", "export_bundle", "input_size"]

@@ -1,0 +1,161 @@
+"""The export bundle: both DPU parts in FP32 and INT8 ONNX, a manifest, the DPU checker report.
+
+Folder layout (``out_dir``)::
+
+    manifest.json            everything the edge runtime needs (see below)
+    backbone_rpn.fp32.onnx   DPU part 1, image [1, 3, H, W] -> feature maps, RPN maps
+    backbone_rpn.int8.onnx   the same, QDQ int8 with power-of-two scales
+    box_head.fp32.onnx       DPU part 2, pooled RoIs [R, C, k, k] -> logits, box deltas
+    box_head.int8.onnx
+    dpu_report.json          ml.export.dpu_check report per ONNX file + "passed"
+
+The manifest holds the class map, the fixed input size and normalisation, the anchors (cell
+anchors, strides and grid per RPN level), RPN and detection thresholds, RoIAlign settings, the
+INT8 fix positions per tensor, the data version and the model version it came from.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ml.config import ExportParams
+from ml.detector.model import Detector
+from ml.edge.runtime import FORMAT, MANIFEST, EdgeDetector
+from ml.export import dpu_check
+from ml.export.parts import BackboneRPNPart, BoxHeadPart, backbone_output_names, export_onnx, feature_names
+from ml.export.quantize import check_pow2, quantize_pow2, scales_of
+
+FORMAT_VERSION = 1
+FILES = {"backbone": "backbone_rpn.{}.onnx", "box_head": "box_head.{}.onnx"}
+REPORT = "dpu_report.json"
+
+
+class ExportError(ValueError):
+    """The model or the calibration images cannot be exported as asked."""
+
+
+def input_size(image_hw: tuple[int, int], min_size: int, max_size: int, divisible: int) -> tuple[int, int]:
+    """The fixed DPU input (H, W): the camera image resized as torchvision does, padded up to
+    ``divisible`` (what torch's batching pads to, so the features are the same)."""
+    h, w = image_hw
+    scale = min(min_size / min(h, w), max_size / max(h, w))
+    return tuple(int(math.ceil(math.floor(s * scale) / divisible) * divisible) for s in (h, w))
+
+
+def _manifest(model: Detector, hw: tuple[int, int], names: list[str], objectness_shapes: list,
+              num_rois: int, image_hw: tuple[int, int]) -> dict:
+    t, rpn, heads = model.transform, model.rpn, model.roi_heads
+    grids = [list(s[-2:]) for s in objectness_shapes]
+    return {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "classes": list(model.classes),
+        "class_map": {str(i + 1): name for i, name in enumerate(model.classes)},
+        "input": {"height": hw[0], "width": hw[1], "camera_height": image_hw[0],
+                  "camera_width": image_hw[1], "layout": "NCHW", "color": "RGB",
+                  "pixel_scale": 1 / 255, "mean": list(t.image_mean), "std": list(t.image_std),
+                  "min_size": int(t.min_size[-1]), "max_size": int(t.max_size)},
+        "backbone": {"files": {p: FILES["backbone"].format(p) for p in ("fp32", "int8")},
+                     "input": "image", "outputs": backbone_output_names(names), "feature_names": names},
+        "anchors": {"cell_anchors": [a.tolist() for a in rpn.anchor_generator.cell_anchors],
+                    "grid_sizes": grids, "strides": [[hw[0] // g[0], hw[1] // g[1]] for g in grids]},
+        "rpn": {"pre_nms_top_n": int(rpn._pre_nms_top_n["testing"]),
+                "post_nms_top_n": int(rpn._post_nms_top_n["testing"]), "nms_thresh": float(rpn.nms_thresh),
+                "score_thresh": float(rpn.score_thresh), "min_size": float(rpn.min_size),
+                "box_coder_weights": list(rpn.box_coder.weights)},
+        "roi_align": {"featmap_names": list(heads.box_roi_pool.featmap_names),
+                      "output_size": int(heads.box_roi_pool.output_size[0]),
+                      "sampling_ratio": int(heads.box_roi_pool.sampling_ratio)},
+        "box_head": {"files": {p: FILES["box_head"].format(p) for p in ("fp32", "int8")},
+                     "input": "pooled", "outputs": ["class_logits", "box_deltas"], "num_rois": num_rois},
+        "detections": {"score_thresh": float(heads.score_thresh), "nms_thresh": float(heads.nms_thresh),
+                       "detections_per_img": int(heads.detections_per_img), "min_size": 1e-2,
+                       "box_coder_weights": list(heads.box_coder.weights)},
+    }
+
+
+def _export_fp32(model: Detector, out: Path, hw: tuple[int, int], params: ExportParams,
+                 image_hw: tuple[int, int]) -> dict:
+    part1 = BackboneRPNPart(model).eval()
+    example = torch.zeros(1, 3, *hw)
+    names = feature_names(model, example)
+    with torch.no_grad():
+        outputs = part1(example)
+    objectness_shapes = [tuple(o.shape) for o in outputs[len(names):2 * len(names)]]
+    export_onnx(part1, example, out / FILES["backbone"].format("fp32"), opset=params.opset,
+                input_name="image", output_names=backbone_output_names(names))
+    pool = model.roi_heads.box_roi_pool
+    channels = outputs[0].shape[1]
+    pooled = torch.zeros(params.num_rois, channels, *pool.output_size)
+    export_onnx(BoxHeadPart(model).eval(), pooled, out / FILES["box_head"].format("fp32"),
+                opset=params.opset, input_name="pooled", output_names=["class_logits", "box_deltas"])
+    return _manifest(model, hw, names, objectness_shapes, params.num_rois, image_hw)
+
+
+def _box_head_batches(edge: EdgeDetector, images: Sequence[np.ndarray], num_rois: int):
+    """Pooled RoIs of the calibration images, in the box head's fixed batches."""
+    pooled = np.concatenate([edge.pooled_rois(im) for im in images])
+    for start in range(0, pooled.shape[0], num_rois):
+        batch = np.zeros((num_rois, *pooled.shape[1:]), dtype=np.float32)
+        chunk = pooled[start:start + num_rois]
+        batch[: chunk.shape[0]] = chunk
+        yield batch
+
+
+def _quantize(out: Path, manifest: dict, images: Sequence[np.ndarray], params: ExportParams) -> dict:
+    edge = EdgeDetector(out, "fp32")
+    files = {part: manifest[part]["files"] for part in ("backbone", "box_head")}
+    quantize_pow2(out / files["backbone"]["fp32"], out / files["backbone"]["int8"], "image",
+                  (edge.preprocess(im)[0] for im in images), method=params.calibration_method)
+    quantize_pow2(out / files["box_head"]["fp32"], out / files["box_head"]["int8"], "pooled",
+                  _box_head_batches(edge, images, params.num_rois), method=params.calibration_method)
+    problems = [p for part in files.values() for p in check_pow2(out / part["int8"])]
+    if problems:
+        raise ExportError(f"INT8 scales are not power-of-two symmetric: {problems[0]}")
+    return {"format": "QDQ", "dtype": "int8", "symmetric": True, "per_tensor": True,
+            "scale": "2 ** -fix_pos (rounded up from onnxruntime's calibration)",
+            "calibration_method": params.calibration_method, "calibration_images": len(images),
+            "fix_pos": {part: scales_of(out / f["int8"]) for part, f in files.items()}}
+
+
+def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
+                  calibration_images: Sequence[np.ndarray], *, data_version: str | None,
+                  model_info: dict | None) -> dict:
+    """Write the bundle for ``model`` into ``out_dir``; returns the manifest.
+
+    Args:
+        model: the detector (eval mode is set).
+        params: the ``export`` section (opset, num_rois, calibration method).
+        calibration_images: RGB ``uint8 [H, W, 3]`` training images, all of the camera's size
+            (which fixes the DPU input size); at least one.
+        data_version: the data version the calibration images came from.
+        model_info: where the model came from (registry name, version, run id, checkpoint sha256).
+    """
+    if not calibration_images:
+        raise ExportError("INT8 calibration needs at least one image")
+    shapes = {im.shape for im in calibration_images}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 3 or next(iter(shapes))[2] != 3:
+        raise ExportError(f"calibration images must be RGB [H, W, 3] of one size, got {sorted(shapes)}")
+    image_hw = calibration_images[0].shape[:2]
+    model.eval()
+    hw = input_size(image_hw, int(model.transform.min_size[-1]), int(model.transform.max_size),
+                    int(model.transform.size_divisible))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = _export_fp32(model, out, hw, params, image_hw)
+    manifest.update(data_version=data_version, model=model_info or {})
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+    manifest["quantization"] = _quantize(out, manifest, calibration_images, params)
+    reports = [dpu_check.check_model(out / f) for part in ("backbone", "box_head")
+               for f in manifest[part]["files"].values()]
+    report = {"target": dpu_check.TARGET, "passed": all(r["passed"] for r in reports), "parts": reports}
+    (out / REPORT).write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+    manifest["dpu_report"] = {"file": REPORT, "passed": report["passed"],
+                              "violations": sum(len(r["violations"]) for r in reports)}
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+    return manifest

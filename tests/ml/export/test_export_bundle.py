@@ -1,0 +1,171 @@
+"""The export bundle of a tiny detector: DPU parts, checker, INT8 scales, edge == torch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from ml.config import ExportParams
+from ml.detector import build_detector
+from ml.edge import BundleError, EdgeDetector
+from ml.evaluation import evaluate_predictions
+from ml.export import check_model, describe, export_bundle
+from ml.export.parts import BoxHeadPart, export_onnx
+from ml.export.quantize import check_pow2
+from ml.export.verify import match_report
+from tests.ml.detector.detector_params import tiny_params
+
+CLASSES = ["red", "green"]
+
+
+def _scenes(n: int, seed: int) -> tuple[list[np.ndarray], list[dict]]:
+    """Textured 96x72 images with one red and one green rectangle, and their boxes."""
+    rng = np.random.default_rng(seed)
+    images, targets = [], []
+    for _ in range(n):
+        im = rng.integers(120, 255, (72, 96, 3), dtype=np.uint8)
+        boxes = []
+        for colour in ((200, 30, 30), (30, 170, 40)):
+            w, h = rng.integers(14, 30, 2)
+            x, y = rng.integers(0, 96 - w), rng.integers(0, 72 - h)
+            im[y:y + h, x:x + w] = colour
+            boxes.append([x, y, x + w, y + h])
+        images.append(im)
+        targets.append({"boxes": torch.tensor(boxes, dtype=torch.float32), "labels": torch.tensor([1, 2])})
+    return images, targets
+
+
+def _model(head: str = "conv"):
+    """An untrained tiny detector made non-degenerate without training (which takes minutes on
+    this CPU): BatchNorm statistics recalibrated on the scenes (at init they squash every
+    feature map to a constant), logits spread out. Then no two detections tie in score."""
+    model = build_detector(CLASSES, tiny_params(head=head, box_score_thresh=0.2))
+    images, _ = _scenes(8, seed=0)
+    batch, _ = model.transform([torch.from_numpy(im).permute(2, 0, 1).float() / 255 for im in images])
+    for m in model.backbone.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None  # a plain average over the recalibration passes
+    model.backbone.train()
+    with torch.no_grad():
+        for _ in range(3):
+            model.backbone(batch.tensors)
+        model.roi_heads.box_predictor.cls_score.weight.mul_(10.0)
+        model.rpn.head.cls_logits.weight.mul_(10.0)
+    return model.eval()
+
+
+def _torch_dets(model, images):
+    with torch.no_grad():
+        outs = model([torch.from_numpy(im).permute(2, 0, 1).float() / 255 for im in images])
+    return [(o["boxes"].numpy(), o["labels"].numpy(), o["scores"].numpy()) for o in outs]
+
+
+def _edge_dets(bundle, precision, images):
+    edge = EdgeDetector(bundle, precision)
+    return [(d.boxes, d.labels, d.scores) for d in map(edge.detect, images)]
+
+
+def _map50(dets, targets):
+    preds = [{"boxes": torch.from_numpy(b), "labels": torch.from_numpy(lab), "scores": torch.from_numpy(s)}
+             for b, lab, s in dets]
+    return evaluate_predictions(preds, targets, CLASSES, backend="pycocotools").summary["map50"]
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    model = _model()
+    calibration, _ = _scenes(4, seed=1)
+    out = tmp_path_factory.mktemp("bundle")
+    manifest = export_bundle(model, out, ExportParams(num_rois=8), calibration, data_version="abc",
+                             model_info={"name": "tiny", "version": "1"})
+    return out, manifest, model
+
+
+def test_the_bundle_holds_both_parts_a_manifest_and_a_clean_dpu_report(bundle):
+    out, manifest, _ = bundle
+    for part in ("backbone", "box_head"):
+        for name in manifest[part]["files"].values():
+            assert (out / name).is_file()
+    saved = json.loads((out / "manifest.json").read_text())
+    assert saved["class_map"] == {"1": "red", "2": "green"} and saved["data_version"] == "abc"
+    assert saved["model"]["version"] == "1"
+    assert (saved["input"]["height"], saved["input"]["width"]) == (64, 96)
+    assert len(saved["anchors"]["cell_anchors"]) == len(saved["anchors"]["grid_sizes"])
+    report = json.loads((out / "dpu_report.json").read_text())
+    assert report["passed"], [describe(p) for p in report["parts"]]
+    assert saved["dpu_report"] == {"file": "dpu_report.json", "passed": True, "violations": 0}
+
+
+def test_int8_scales_are_symmetric_powers_of_two(bundle):
+    out, manifest, _ = bundle
+    for part in ("backbone", "box_head"):
+        assert check_pow2(out / manifest[part]["files"]["int8"]) == []
+        assert manifest["quantization"]["fix_pos"][part]  # fix position per tensor
+    assert manifest["quantization"]["per_tensor"] and manifest["quantization"]["symmetric"]
+
+
+def test_fp32_edge_detections_match_torch_and_int8_keeps_map50(bundle):
+    out, _, model = bundle
+    images, targets = _scenes(6, seed=2)
+    reference = _torch_dets(model, images)
+    fp32 = _edge_dets(out, "fp32", images)
+    report = match_report(reference, fp32, iou_min=0.99, score_tol=1e-3)
+    assert report["n_reference"] >= 10
+    assert report["match_rate"] == 1.0, report
+    assert report["n_candidate"] == report["n_reference"]
+    int8 = _edge_dets(out, "int8", images)
+    # weak here (an untrained model's mAP50 is near 0; the benchmark checks a trained one), and
+    # INT8 of a random MobileNetV3 agrees poorly with FP32: the quantizer itself is checked on a
+    # plain conv net in test_export_quantize.py
+    assert abs(_map50(int8, targets) - _map50(fp32, targets)) <= 0.01
+    assert sum(len(d[2]) for d in int8) > 0
+
+
+def test_the_mlp_head_is_reported_as_violating(tmp_path):
+    model = _model("mlp")
+    path = export_onnx(BoxHeadPart(model), torch.zeros(8, 256, 7, 7), tmp_path / "head.onnx", opset=17,
+                       input_name="pooled", output_names=["class_logits", "box_deltas"])
+    report = check_model(path)
+    assert not report["passed"]
+    ops = {v["op"] for v in report["violations"]}
+    assert {"Gemm", "Flatten"} & ops and "Gemm" in ops
+    assert any("graph input/output" == v["op"] and "2-D" in v["rule"] for v in report["violations"])
+    assert "Gemm" in describe(report)
+
+
+def test_bad_input_is_one_clear_error(bundle, tmp_path):
+    out, _, model = bundle
+    edge = EdgeDetector(out, "fp32")
+    with pytest.raises(ValueError, match="larger than the bundle's fixed input"):
+        edge.detect(np.zeros((72, 200, 3), np.uint8))
+    with pytest.raises(ValueError, match="RGB uint8"):
+        edge.detect(np.zeros((72, 96), np.uint8))
+    with pytest.raises(BundleError, match="not an export bundle"):
+        EdgeDetector(tmp_path)
+    with pytest.raises(ValueError, match="at least one image"):
+        export_bundle(model, tmp_path / "b", ExportParams(), [], data_version=None, model_info=None)
+
+
+def test_the_edge_runtime_runs_where_torch_cannot_be_imported(bundle):
+    out, _, _ = bundle
+    code = f"""
+import sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch.") or name.startswith("torchvision"):
+            raise ImportError("torch is blocked on the edge")
+sys.meta_path.insert(0, Block())
+import numpy as np
+from ml.edge import EdgeDetector
+d = EdgeDetector({str(out)!r}, "int8").detect(np.full((72, 96, 3), 200, np.uint8))
+assert "torch" not in sys.modules
+print("ok", len(d.scores))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.startswith("ok")
