@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-MODULES = ["detector_speed", "base_training", "labeling"]
+MODULES = ["detector_speed", "base_training", "labeling", "ingest"]
 
 
 def main() -> None:
