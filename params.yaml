@@ -187,7 +187,7 @@ ingest:  # Checks on a new object's captures before anything is labelled or stor
   max_pixels: 40000000  # decompression-bomb limit, before decoding
   work_side_px: 320  # checks run on this long side (never upscaled)
   min_std: 6.0  # grey-level std below this: one colour
-  min_sharpness: 12.0  # Laplacian variance (work size); blurred
+  min_sharpness: 20.0  # Laplacian variance (work size); blurred
   min_brightness: 45.0  # mean grey; underexposed
   max_brightness: 252.0  # overexposed
   max_clipped_frac: 0.75  # share clipped (any channel)

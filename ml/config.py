@@ -272,7 +272,7 @@ class IngestParams(Section):
     max_pixels: int = Field(default=40_000_000, ge=1)  # decompression-bomb limit, before decoding
     work_side_px: int = Field(default=320, ge=32)  # checks run on this long side (never upscaled)
     min_std: float = Field(default=6.0, ge=0.0)  # grey-level std below this: one colour
-    min_sharpness: float = Field(default=12.0, ge=0.0)  # Laplacian variance (work size); blurred
+    min_sharpness: float = Field(default=20.0, ge=0.0)  # Laplacian variance (work size); blurred
     min_brightness: float = Field(default=45.0, ge=0.0, le=255.0)  # mean grey; underexposed
     max_brightness: float = Field(default=252.0, ge=0.0, le=255.0)  # overexposed
     max_clipped_frac: float = Field(default=0.75, ge=0.0, le=1.0)  # share clipped (any channel)
