@@ -219,12 +219,19 @@ def detect(
     out_file: Annotated[Path, typer.Option("--out", "-o", help="COCO detections JSON to write.")],
     model: ModelOpt = "champion",
     score_threshold: Annotated[float | None, typer.Option(help="Default: evaluate.score_threshold.")] = None,
+    bundle: Annotated[Path | None, typer.Option(help="Run this FPGA export bundle (onnxruntime + "
+                                                "numpy, no torch) instead of --model.")] = None,
+    precision: Annotated[str, typer.Option(help="With --bundle: int8 (what the DPU runs) or fp32.")] = "int8",
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Detect objects in images; writes COCO-format detections (file, class, bbox xywh, score)."""
     from flows.inference import detect as run
+    from flows.inference import detect_bundle
 
     ws, params = _activate_env(workspace)
+    if bundle is not None:
+        out.print(detect_bundle(params, bundle, precision, images, out_file, score_threshold))
+        return
     out.print(run(ws, params, model, images, out_file, score_threshold))
 
 
@@ -262,6 +269,27 @@ def rollback(
 
     ws, params = _activate_env(workspace)
     out.print(run(ws, params, to))
+
+
+# ---------------------------------------------------------------------------- FPGA export
+@app.command("export")
+def export_fpga(
+    model: ModelOpt = "champion",
+    out_dir: Annotated[Path | None, typer.Option("--out", "-o", help="Bundle folder (default: "
+                                                 ".objreg/exports/<model>-v<version>).")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Export a model for the FPGA: DPU parts as ONNX (FP32 + INT8), manifest, DPU check report."""
+    ws, _ = activate(workspace)
+    from flows.export import export_fpga as run
+
+    info = run(str(ws.root), model, str(out_dir) if out_dir else None)
+    m = info["fp32_match"]
+    out.print("\n".join(info["dpu_report"]))
+    out.print(f"bundle {info['bundle']} (model v{info['model_version']}): DPU check "
+              f"{'clean' if info['dpu_passed'] else 'NOT clean'}; FP32 edge runtime matches torch on "
+              f"{m['matched']}/{m['n_reference']} detections"
+              + (f"; attached at {info['artifact_uri']}" if info["artifact_uri"] else ""))
 
 
 @app.command()

@@ -51,6 +51,25 @@ def detect(ws: Workspace, params: Params, ref: str, images: list[Path], out_file
     return f"{n} detections in {len(files)} images (score >= {threshold}) -> {out_file}"
 
 
+def detect_bundle(params: Params, bundle: Path, precision: str, images: list[Path], out_file: Path,
+                  score_threshold: float | None) -> str:
+    """:func:`detect` with an FPGA export bundle run by the edge runtime (onnxruntime + numpy)."""
+    from ml.edge import EdgeDetector, read_rgb
+
+    files = collect_images(images)
+    edge = EdgeDetector(bundle, precision)
+    threshold = params.evaluate.score_threshold if score_threshold is None else score_threshold
+    predictions = []
+    for f in files:
+        d = edge.detect(read_rgb(f))
+        keep = d.scores >= threshold
+        predictions.append({"boxes": d.boxes[keep], "labels": d.labels[keep], "scores": d.scores[keep]})
+    write_coco_detections(predictions, [str(f) for f in files], edge.classes, out_file)
+    n = sum(len(p["labels"]) for p in predictions)
+    return (f"{n} detections in {len(files)} images (score >= {threshold}, bundle {precision}) "
+            f"-> {out_file}")
+
+
 def evaluate_model(ws: Workspace, params: Params, ref: str, data: str) -> str:
     """The per-class table for a split of the workspace data, or a folder with ground_truth.csv."""
     model = _model(ws, params, ref)

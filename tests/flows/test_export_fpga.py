@@ -1,0 +1,65 @@
+"""``export-fpga`` on a registered tiny model: the bundle, its MLflow attachment, detect --bundle."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import pytest
+import yaml
+
+from flows.export import export_fpga
+from ml.detector import build_detector, save_checkpoint
+from ml.registry import WEIGHTS_FILE
+from ml.tracking import CHAMPION, connect, get_version, register_checkpoint, set_alias
+from ml.workspace import Workspace
+from tests.flows.test_cli import objreg
+
+pytestmark = pytest.mark.slow
+
+
+def _register_untrained(ws: Workspace) -> str:
+    """Register an untrained tiny detector as champion (export needs weights, not accuracy)."""
+    params = ws.load_params()
+    client = connect(ws.mlflow_tracking_uri(params))
+    experiment = client.create_experiment("export-test", artifact_location=str(ws.root / "mlartifacts" / "x"))
+    run_id = client.create_run(experiment).info.run_id
+    model = build_detector(["apple", "lime"], params.model)
+    with tempfile.TemporaryDirectory() as folder:
+        save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id})
+        version = register_checkpoint(client, run_id, params.registry.detector_model_name, Path(folder), {})
+    set_alias(client, params.registry.detector_model_name, CHAMPION, version.version)
+    return version.version
+
+
+def test_export_attaches_the_bundle_and_detect_runs_it(workspace, tmp_path):
+    raw = yaml.safe_load((workspace / "params.yaml").read_text())
+    raw["export"] = {"num_rois": 25, "calibration_images": 2}
+    (workspace / "params.yaml").write_text(yaml.safe_dump(raw))
+    ws = Workspace(workspace)
+    version = _register_untrained(ws)
+
+    info = export_fpga(str(workspace), CHAMPION, str(tmp_path / "bundle"))
+    bundle = Path(info["bundle"])
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    assert info["model_version"] == version and manifest["model"]["version"] == version
+    assert manifest["data_version"] == info["data_version"] != ""
+    assert info["dpu_passed"] and all(line.endswith("DPUCZDX8G_ISA1_B4096)") for line in info["dpu_report"])
+    assert info["fp32_match"]["n_reference"] == info["fp32_match"]["n_candidate"]
+
+    params = ws.load_params()
+    client = connect(ws.mlflow_tracking_uri(params))
+    tags = get_version(client, params.registry.detector_model_name, version).tags
+    assert tags["fpga_bundle"] == info["artifact_uri"] and tags["fpga_dpu_check"] == "clean"
+    run_id = get_version(client, params.registry.detector_model_name, version).run_id
+    listed = {Path(a.path).name for a in client.list_artifacts(run_id, f"fpga/v{version}")}
+    assert {"manifest.json", "dpu_report.json", "backbone_rpn.int8.onnx", "box_head.fp32.onnx"} <= listed
+
+    out = tmp_path / "dets.json"
+    done = objreg("detect", str(ws.data_dir / "images"), "--bundle", str(bundle), "--out", str(out),
+                  "--score-threshold", "0", cwd=workspace)
+    assert done.returncode == 0, done.stderr
+    assert "bundle int8" in done.stdout and isinstance(json.loads(out.read_text()), list)
+    with pytest.raises(Exception, match="has no version 99"):
+        export_fpga(str(workspace), "99", str(tmp_path / "none"))
