@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-MODULES = ["detector_speed", "base_training", "labeling", "ingest"]
+MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed"]
 
 
 def main() -> None:
