@@ -21,6 +21,7 @@ from ml.dataset.versioning import DataRepo
 from ml.registry import base_gate
 from ml.workspace import Workspace
 from tasks.evaluation import evaluate_checkpoint
+from tasks.learn import prime_learning
 from tasks.registry import register_model
 from tasks.tracking import end_run, start_run
 from tasks.training import train_base_detector
@@ -99,6 +100,9 @@ def base_training(
         status = "FINISHED"
     finally:
         end_run(uri, run_id, status)
+    if gate.passed:  # the new champion: prepare what each registration on top of it reuses
+        prime_learning(ws, manifest, classes, params.learn, params.evaluate,
+                       Path(training["checkpoint"]), registered, params.train.seed)
     info = {
         "data_version": version, "run_id": run_id, "classes": classes, "training": training,
         "evaluation": evaluation, "gate": gate.describe(), "registered": registered,

@@ -214,6 +214,37 @@ def train_base(
 
 
 @app.command()
+def learn(
+    label: Annotated[str, typer.Option("--label", "-l", help="The new object's class name.")],
+    captures: Annotated[Path | None, typer.Option(help="Folder of the views (front side).")] = None,
+    captures_back: Annotated[Path | None, typer.Option(help="Folder of the views after the flip.")] = None,
+    time_budget: Annotated[float | None, typer.Option("--time-budget", help="Seconds for the whole "
+                                                      "registration (default: learn.time_budget_s).")] = None,
+    update: Annotated[bool, typer.Option(help="Add views to an existing class.")] = False,
+    review: Annotated[bool, typer.Option(help="Pause for the operator to accept flagged labels "
+                                         "(Prefect UI).")] = False,
+    camera: Annotated[str | None, typer.Option(help="Capture from this OpenCV camera index or "
+                                               "video instead of --captures.")] = None,
+    replay: Annotated[str | None, typer.Option(help="all, memory or none (default: learn.replay).")] = None,
+    freeze: Annotated[str | None, typer.Option(help="none, backbone or backbone_fpn (default: "
+                                               "learn.freeze).")] = None,
+    export: Annotated[bool | None, typer.Option("--export/--no-export", help="Export for the FPGA "
+                                                "after promotion (default: export.enabled).")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Learn a new object from its capture session and register the model (about a minute)."""
+    if time_budget is not None and time_budget <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--time-budget")
+    ws, _ = activate(workspace)
+    from flows.learn_object import learn_object, result_table
+
+    info = learn_object(str(ws.root), label, str(captures) if captures else None,
+                        str(captures_back) if captures_back else None, time_budget, update, review,
+                        camera, replay, freeze, export)
+    out.print(result_table(info))
+
+
+@app.command()
 def detect(
     images: Annotated[list[Path], typer.Argument(help="Image files or folders.")],
     out_file: Annotated[Path, typer.Option("--out", "-o", help="COCO detections JSON to write.")],
@@ -233,6 +264,27 @@ def detect(
         out.print(detect_bundle(params, bundle, precision, images, out_file, score_threshold))
         return
     out.print(run(ws, params, model, images, out_file, score_threshold))
+
+
+# ---------------------------------------------------------------------------- FPGA export
+@app.command("export")
+def export_fpga(
+    model: ModelOpt = "champion",
+    out_dir: Annotated[Path | None, typer.Option("--out", "-o", help="Bundle folder (default: "
+                                                 ".objreg/exports/<model>-v<version>).")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Export a model for the FPGA: DPU parts as ONNX (FP32 + INT8), manifest, DPU check report."""
+    ws, _ = activate(workspace)
+    from flows.export import export_fpga as run
+
+    info = run(str(ws.root), model, str(out_dir) if out_dir else None)
+    m = info["fp32_match"]
+    out.print("\n".join(info["dpu_report"]))
+    out.print(f"bundle {info['bundle']} (model v{info['model_version']}): DPU check "
+              f"{'clean' if info['dpu_passed'] else 'NOT clean'}; FP32 edge runtime matches torch on "
+              f"{m['matched']}/{m['n_reference']} detections"
+              + (f"; attached at {info['artifact_uri']}" if info["artifact_uri"] else ""))
 
 
 @app.command()
@@ -271,27 +323,6 @@ def rollback(
     out.print(run(ws, params, to))
 
 
-# ---------------------------------------------------------------------------- FPGA export
-@app.command("export")
-def export_fpga(
-    model: ModelOpt = "champion",
-    out_dir: Annotated[Path | None, typer.Option("--out", "-o", help="Bundle folder (default: "
-                                                 ".objreg/exports/<model>-v<version>).")] = None,
-    workspace: WorkspaceOpt = None,
-) -> None:
-    """Export a model for the FPGA: DPU parts as ONNX (FP32 + INT8), manifest, DPU check report."""
-    ws, _ = activate(workspace)
-    from flows.export import export_fpga as run
-
-    info = run(str(ws.root), model, str(out_dir) if out_dir else None)
-    m = info["fp32_match"]
-    out.print("\n".join(info["dpu_report"]))
-    out.print(f"bundle {info['bundle']} (model v{info['model_version']}): DPU check "
-              f"{'clean' if info['dpu_passed'] else 'NOT clean'}; FP32 edge runtime matches torch on "
-              f"{m['matched']}/{m['n_reference']} detections"
-              + (f"; attached at {info['artifact_uri']}" if info["artifact_uri"] else ""))
-
-
 @app.command()
 def serve(workspace: WorkspaceOpt = None) -> None:
     """Serve the Prefect deployments (base-retrain on its cron schedule) until Ctrl-C."""
@@ -313,6 +344,39 @@ def demo(
     root = prepare_folder(path)
     activate(root)
     out.print(run(str(root)))
+
+
+# ---------------------------------------------------------------------------- experiments
+experiment_app = typer.Typer(help="Reproducible experiments (the paper's Sect. 6 open-set study).")
+app.add_typer(experiment_app, name="experiment", no_args_is_help=True)
+
+
+@experiment_app.command("open-set")
+def experiment_open_set_cmd(
+    data: Annotated[str, typer.Option(help="sim, eth80 or both.")] = "sim",
+    time_budget: Annotated[float, typer.Option("--time-budget", help="Training seconds per loss.")] = 150.0,
+    seed: Annotated[int, typer.Option(help="Training and simulator seed.")] = 0,
+    eth80: Annotated[Path | None, typer.Option(help="ETH-80 folder (default: ../shared/data/eth80 "
+                                               "beside the workspace).")] = None,
+    figures: Annotated[Path | None, typer.Option(help="Write t-SNE PNGs and the table here.")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Standard vs objectosphere vs intraspread-objectosphere loss: one MLflow parent run, 3 children."""
+    if data not in ("sim", "eth80", "both"):
+        raise typer.BadParameter("must be sim, eth80 or both", param_hint="--data")
+    if time_budget <= 0:
+        raise typer.BadParameter("must be > 0", param_hint="--time-budget")
+    ws, _ = activate(workspace)
+    from flows.experiment_open_set import experiment_open_set
+
+    eth80_root = eth80 or ws.root.parent / "shared" / "data" / "eth80"
+    for name in ("sim", "eth80") if data == "both" else (data,):
+        if name == "eth80" and not eth80_root.is_dir():
+            raise FileNotFoundError(f"{eth80_root}: ETH-80 folder not found (give --eth80)")
+        result = experiment_open_set(str(ws.root), data=name, time_budget_s=time_budget, seed=seed,
+                                     eth80_root=str(eth80_root) if name == "eth80" else None,
+                                     figures_dir=str(figures.resolve()) if figures else None)
+        out.print(result["markdown"])
 
 
 # ---------------------------------------------------------------------------- entry point

@@ -1,12 +1,14 @@
 """``objreg demo``: everything that exists, end to end, on the simulated cell.
 
 init (git, DVC, MLflow, seed dataset) -> base training under ``demo.base_time_budget_s`` ->
-fresh simulated scenes the model never saw -> detections + the per-class table, and a picture
-of the detections to look at.
+a capture session of ``demo.new_object`` (a kind the base model never saw), learned through
+the learn-object flow -> fresh simulated scenes with old and new objects -> detections + the
+per-class table, and a picture of the detections to look at.
 """
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import cv2
@@ -18,7 +20,7 @@ from flows.init_workspace import init_workspace
 from ml.dataset.ground_truth import read_ground_truth
 from ml.evaluation import draw_detections, evaluate, predict
 from ml.registry import load_model
-from ml.sim import render_base_scenes
+from ml.sim import capture_session, render_base_scenes
 from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect
 from ml.workspace import Workspace
 
@@ -39,6 +41,25 @@ def _picture(model, images: list[Path], out: Path, threshold: float) -> Path:
     return out
 
 
+def _learn_new_object(ws: Workspace, params, base: dict) -> str:
+    """Capture ``demo.new_object`` in the simulated cell and learn it; a report line (or why not)."""
+    if base["registered"]["alias"] != CHAMPION:
+        return (f"learn {params.demo.new_object}: skipped, the base model did not pass its gate "
+                f"({base['gate']}); train longer: objreg train-base --time-budget 900")
+    from rich.console import Console
+
+    from flows.learn_object import learn_object, result_table
+
+    captures = ws.state_dir / "demo" / f"captures-{params.demo.new_object}"
+    if not (captures / "front").is_dir():
+        capture_session(captures, params.demo.new_object, params.sim, params.demo.seed)
+    info = learn_object(str(ws.root), params.demo.new_object, str(captures / "front"),
+                        str(captures / "back"))
+    console = Console(width=110, record=True, file=io.StringIO())
+    console.print(result_table(info))
+    return console.export_text()
+
+
 @flow(name="demo", log_prints=True)
 def demo(root: str) -> str:
     """Run the demo in workspace ``root``; returns the report for the CLI to print."""
@@ -46,6 +67,7 @@ def demo(root: str) -> str:
     print(init_workspace(root))
     params = ws.load_params()
     info = base_training(root, time_budget_s=params.demo.base_time_budget_s)
+    learned = _learn_new_object(ws, params, info)
     client = connect(ws.mlflow_tracking_uri(params))
     name = params.registry.detector_model_name
     try:
@@ -53,7 +75,7 @@ def demo(root: str) -> str:
         which = CHAMPION
     except RegistryError:  # the gates held the new model back: show it anyway
         model, which = load_model(CHALLENGER, ws, client, name), CHALLENGER
-    scenes = ws.state_dir / "demo" / f"scenes-{params.demo.seed}"
+    scenes = ws.state_dir / "demo" / f"scenes-{params.demo.seed}-{'-'.join(model.classes)}"
     truth = render_base_scenes(scenes, model.classes, params.demo.scenes_per_class, params.sim,
                                params.demo.seed)
     report = evaluate(model, read_ground_truth(scenes / "ground_truth.csv"), scenes,
@@ -65,6 +87,7 @@ def demo(root: str) -> str:
     text = "\n".join([
         f"base training: {info['training']['steps']} steps in {info['training']['seconds']} s, "
         f"registered v{info['registered']['version']} as {info['registered']['alias']}",
+        learned,
         f"{which} on {truth['file'].nunique()} new simulated scenes: mAP50 {s['map50']:.3f}, "
         f"mAP50:95 {s['map50_95']:.3f}, {s['ms_per_image']:.0f} ms/image",
         report.per_class.round(3).to_string(index=False),

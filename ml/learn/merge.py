@@ -121,3 +121,22 @@ def session_change(
         add_classes=[label] if new_class else [],
     )
     return change, {"train": len(labelled) - len(held), "test": len(held)}
+
+
+def quarantine_flagged(results: Sequence, folder: Path) -> Path:
+    """Copy flagged views into the session's quarantine ``folder`` and append them to its
+    ``reasons.csv`` (file, reason, check, side, source, copy); returns the CSV."""
+    from ml.dataset.fsutil import atomic_copy, atomic_write_text
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    csv = folder / "reasons.csv"
+    old = pd.read_csv(csv) if csv.is_file() else pd.DataFrame()
+    rows = []
+    for r in results:
+        copy = folder / f"flagged_{Path(r.image).parent.name}_{Path(r.image).name}"
+        atomic_copy(Path(r.image), copy)
+        rows.append({"file": Path(r.image).name, "reason": f"label: {r.flags_text}", "check": "label",
+                     "side": Path(r.image).parent.name, "source": str(r.image), "copy": copy.name})
+    atomic_write_text(csv, pd.concat([old, pd.DataFrame(rows)], ignore_index=True).to_csv(index=False))
+    return csv

@@ -78,7 +78,7 @@ def test_base_training_without_classes_fails_clearly(workspace):
 def test_serve_registers_the_base_retrain_deployment_with_its_schedule(workspace):
     ws = Workspace(workspace)
     params = ws.load_params()
-    (deployment,) = build_deployments(ws, params)
+    deployment = next(d for d in build_deployments(ws, params) if d.name == BASE_RETRAIN)
     deployment_id = deployment.apply()
     with get_client(sync_client=True) as client:
         stored = client.read_deployment(deployment_id)

@@ -74,3 +74,49 @@ def test_repeat_records_lists_a_group_n_times():
     assert [r.image for r in out] == ["a", "k", "k", "k"]
     with pytest.raises(ValueError, match="must be >= 1"):
         repeat_records([rec("k", "kiwi")], {"kiwi": 0})
+
+
+def _labelled(staging, n, flagged=()):
+    import cv2
+
+    from ml.labeling import LabelResult
+
+    out = []
+    for i in range(n):
+        side = "front" if i < n // 2 else "back"
+        path = staging / side / f"{side}_{i:03d}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), np.full((20, 30, 3), 200 + i, np.uint8))
+        out.append(LabelResult(path, (2, 3, 12, 15), 0.9, flags=("several_objects",) if i in flagged else (),
+                               width=30, height=20))
+    return out
+
+
+def test_session_change_stores_views_with_held_out_ones(tmp_path):
+    from ml.learn.merge import session_change
+
+    results = _labelled(tmp_path / "staging", 10)
+    change, counts = session_change(results, "kiwi", "kiwi-1234abcd", "background", 0.2,
+                                    tmp_path / "staging", new_class=True)
+    assert counts == {"train": 8, "test": 2} and list(change.add_classes) == ["kiwi"]
+    rows = change.add_rows
+    assert set(rows["split"]) == {"train", "test"} and (rows["box_source"] == "auto:background").all()
+    assert set(change.add_files) == set(rows["image"])
+    assert all(p.startswith("images/kiwi-1234abcd/front/") or p.startswith("images/kiwi-1234abcd/back/")
+               for p in change.add_files)
+    update, _ = session_change(results, "kiwi", "s2", "background", 0.2, tmp_path / "staging",
+                               new_class=False)
+    assert list(update.add_classes) == []
+
+
+def test_flagged_views_are_copied_to_the_quarantine_with_their_reason(tmp_path):
+    from ml.learn.merge import quarantine_flagged
+
+    results = _labelled(tmp_path / "staging", 4, flagged=(1,))
+    csv = quarantine_flagged([results[1]], tmp_path / "q")
+    again = quarantine_flagged([results[1]], tmp_path / "q")  # appends, never overwrites
+    frame = pd.read_csv(again)
+    assert csv == again and len(frame) == 2
+    assert frame["reason"].iloc[0] == "label: several_objects"
+    assert (tmp_path / "q" / frame["copy"].iloc[0]).is_file()
+    assert results[1].image.is_file()  # copied, not moved

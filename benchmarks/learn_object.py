@@ -1,0 +1,297 @@
+"""Registering a new object: trigger to registered model, stage times, and the ways to not forget.
+
+    python -m benchmarks.learn_object [--workspace DIR] [--base-budget 600] [--kind pear]
+                                      [--second-kind plum] [--variant-train-s 30] [--no-served]
+
+1. A workspace with the default params (5 simulated fruit classes) and a base champion: made
+   with ``objreg init`` + ``objreg train-base --time-budget B`` when ``--workspace`` has none.
+2. A capture session of ``--kind`` (a kind the base model never saw; 30 views a side) is learned
+   with ``objreg learn`` in a fresh process, Prefect in ephemeral mode: wall time from the
+   command to its exit, and the flow's own stage times.
+3. Unless ``--no-served``: a Prefect server and ``objreg serve`` are started, and
+   ``--second-kind`` is registered through the ``learn-object`` deployment (trigger ->
+   completed run), on top of the first.
+4. Side by side, from the same base champion on the same merged data and gate images, each
+   training ``--variant-train-s`` seconds: naive fine-tuning (no replay), replay of all old
+   data, a replay memory chosen by herding, one chosen at random, a frozen backbone, and the
+   memory variant with 25 instead of 60 captured views.
+
+Prints the tables; writes ``benchmarks/results/learn_object.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).parent / "results"
+OBJREG = str(Path(sys.executable).with_name("objreg"))
+
+
+def _run(args: list[str], env: dict[str, str] | None = None, timeout: float = 3600) -> float:
+    """Run a command, streaming its output; its wall seconds (raises on failure)."""
+    started = time.perf_counter()
+    subprocess.run(args, check=True, env=env, timeout=timeout)
+    return time.perf_counter() - started
+
+
+def _has_champion(ws: Path) -> bool:
+    if not (ws / "params.yaml").is_file():
+        return False
+    from ml.tracking import connect, get_version
+    from ml.workspace import Workspace
+
+    w = Workspace(ws)
+    params = w.load_params()
+    try:
+        get_version(connect(w.mlflow_tracking_uri(params)), params.registry.detector_model_name,
+                    "champion")
+        return True
+    except Exception:  # noqa: BLE001 - no store, no model, no alias: all mean "train one"
+        return False
+
+
+def ensure_base(ws: Path, budget: float) -> dict[str, float]:
+    """``objreg init`` + ``objreg train-base`` unless the workspace already has a champion."""
+    if _has_champion(ws):
+        print(f"using the champion in {ws}", flush=True)
+        return {}
+    times = {"init_s": _run([OBJREG, "init", str(ws)])}
+    times["train_base_s"] = _run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
+    return times
+
+
+def capture(ws: Path, kind: str, seed: int, views: int | None = None) -> Path:
+    from ml.sim import capture_session
+    from ml.workspace import Workspace
+
+    folder = ws.parent / f"{ws.name}-captures" / kind
+    if not (folder / "front").is_dir():
+        capture_session(folder, kind, Workspace(ws).load_params().sim, seed, views_per_side=views)
+    return folder
+
+
+def _summary(ws: Path, label: str) -> dict[str, Any]:
+    """The newest registration summary of ``label``."""
+    found = sorted((ws / ".objreg" / "runs").glob(f"learn-{label}-*/summary.json"),
+                   key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise RuntimeError(f"no registration summary of {label} in {ws}")
+    return json.loads(found[-1].read_text())
+
+
+def learn_ephemeral(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
+    wall = _run([OBJREG, "learn", "--label", kind, "--captures", str(folder / "front"),
+                 "--captures-back", str(folder / "back"), "-w", str(ws)])
+    return {"mode": "ephemeral (objreg learn)", "wall_s": round(wall, 1), **_summary(ws, kind)}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_healthy(url: str, timeout: float = 180.0) -> None:
+    import urllib.request
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            with urllib.request.urlopen(f"{url}/health", timeout=2) as reply:
+                if reply.status == 200:
+                    return
+        except OSError:
+            time.sleep(1)
+    raise RuntimeError(f"the Prefect server at {url} did not come up in {timeout:.0f} s")
+
+
+def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
+    """Through the ``learn-object`` deployment of ``objreg serve`` on a real Prefect server."""
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}/api"
+    env = {**os.environ, "PREFECT_API_URL": url, "PREFECT_HOME": str(ws / ".prefect"),
+           "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
+    server = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host",
+                               "127.0.0.1", "--port", str(port)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    serving = None
+    try:
+        _wait_healthy(url)
+        serving = subprocess.Popen([OBJREG, "serve", "-w", str(ws)], env=env,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        os.environ["PREFECT_API_URL"] = url
+        from prefect.deployments import run_deployment
+
+        _wait_for_deployment(url, "learn-object/learn-object")
+        started = time.perf_counter()
+        run = run_deployment("learn-object/learn-object", timeout=1800, parameters={
+            "label": kind, "captures": str(folder / "front"), "captures_back": str(folder / "back")})
+        wall = time.perf_counter() - started
+        if not run.state.is_completed():
+            raise RuntimeError(f"the served run ended {run.state.type}: {run.state.message}")
+        return {"mode": "served (learn-object deployment)", "wall_s": round(wall, 1),
+                **_summary(ws, kind)}
+    finally:
+        for proc in (serving, server):
+            if proc is not None:
+                proc.terminate()
+                try:
+                    proc.wait(30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+def _wait_for_deployment(url: str, name: str, timeout: float = 120.0) -> None:
+    from prefect.client.orchestration import get_client
+
+    deadline = time.time() + timeout
+    with get_client(sync_client=True) as client:
+        while time.time() < deadline:
+            try:
+                client.read_deployment_by_name(name)
+                return
+            except Exception:  # noqa: BLE001 - not registered yet
+                time.sleep(1)
+    raise RuntimeError(f"deployment {name} did not appear on {url}")
+
+
+VARIANTS = [
+    ("naive fine-tuning (no replay)", {"replay": "none"}, None),
+    ("replay all old data", {"replay": "all"}, None),
+    ("replay memory, herding", {"replay": "memory", "replay_selection": "herding"}, None),
+    ("replay memory, random", {"replay": "memory", "replay_selection": "random"}, None),
+    ("memory + frozen backbone", {"replay": "memory", "freeze": "backbone"}, None),
+    ("memory, 25 views captured", {"replay": "memory"}, 25),
+]
+
+
+def _fewer_views(manifest, label: str, captured: int, holdout: float):
+    """Keep ``captured * (1 - holdout)`` of the new class's train views, evenly spaced."""
+    train = manifest[(manifest["class_name"] == label) & (manifest["split"] == "train")]
+    images = list(dict.fromkeys(train["image"]))
+    keep_n = max(1, round(captured * (1 - holdout)))
+    step = len(images) / keep_n
+    keep = {images[int(i * step)] for i in range(keep_n)}
+    drop = set(images) - keep
+    return manifest[~manifest["image"].isin(drop)], len(keep)
+
+
+def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[dict[str, Any]]:
+    """Each variant trained from base version ``base_version`` for ``train_s`` seconds."""
+    from ml.config import with_overrides
+    from ml.dataset.versioning import DataRepo
+    from ml.detector.checkpoint import load_checkpoint
+    from ml.learn import gate_images
+    from ml.learn.judge import judge
+    from ml.registry import resolve_checkpoint
+    from ml.tracking import connect, ensure_experiment
+    from ml.workspace import Workspace
+    from tasks.learn import prediction_cache, train_candidate, update_replay_memory
+
+    w = Workspace(ws)
+    params = w.load_params()
+    repo = DataRepo(w, params.workspace)
+    manifest = repo.manifest()
+    classes = [n for n, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
+    classes = classes[: classes.index(label) + 1]  # the classes as they were for this label
+    client = connect(w.mlflow_tracking_uri(params))
+    name = params.registry.detector_model_name
+    base_path, _ = resolve_checkpoint(base_version, w, client, name)
+    champion = load_checkpoint(base_path)
+    images = gate_images(manifest, classes, params.learn.old_eval_max_images // len(classes))
+    experiment = ensure_experiment(client, "benchmark-learn", w.mlflow_artifacts_dir(params))
+    rows = []
+    for title, learn, captured in VARIANTS:
+        p = with_overrides(params, {"learn": learn})
+        frame, n_new = manifest, None
+        if captured is not None:
+            frame, n_new = _fewer_views(manifest, label, captured, p.learn.holdout_fraction)
+        old = [c for c in classes if c != label]
+        memory = update_replay_memory.fn(w, frame, old, p.learn, base_path, base_version)
+        replay = sorted({i for imgs in memory.values() for i in imgs})
+        run = client.create_run(experiment, run_name=title)
+        started = time.perf_counter()
+        trained = train_candidate.fn(base_path, frame, w.data_dir, classes, p, train_s, replay,
+                                     w.runs_dir / "benchmark-variant", w.mlflow_tracking_uri(params),
+                                     run.info.run_id, {"variant": title})
+        train_wall = time.perf_counter() - started
+        client.set_terminated(run.info.run_id)
+        verdict = judge(load_checkpoint(Path(trained["checkpoint"])), champion, manifest, images,
+                        w.data_dir, p.evaluate, p.registry, [label],
+                        prediction_cache(w, name, base_version))
+        t = verdict.table
+        old_rows = t[t["status"] == "old"]
+        rows.append({
+            "variant": title, "train_s": round(train_wall, 1), "steps": trained["steps"],
+            "new_train_views": n_new or trained["new_images"],
+            "new_ap50": round(float(t.loc[t["status"] == "new", "candidate_ap50"].min()), 4),
+            "old_map50": round(float(old_rows["candidate_ap50"].mean()), 4),
+            "old_map50_before": round(float(old_rows["champion_ap50"].mean()), 4),
+            "worst_old_drop": round(float(old_rows["drop"].max()), 4),
+            "worst_old_class": str(old_rows.loc[old_rows["drop"].idxmax(), "class"]),
+            "gate": verdict.gate.describe(),
+        })
+        print(f"  {title}: new AP50 {rows[-1]['new_ap50']:.3f}, old mAP50 "
+              f"{rows[-1]['old_map50']:.3f}, worst drop {rows[-1]['worst_old_drop']:+.3f}", flush=True)
+    return rows
+
+
+def _flow_table(runs: list[dict[str, Any]]) -> str:
+    lines = ["| mode | object | wall s (trigger -> done) | registered at s (in flow) | stages (s) | "
+             "train s | new AP50 | old mAP50 (before) | worst old drop | alias |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stages_s"].items())
+        lines.append(
+            f"| {r['mode']} | {r['label']} | {r['wall_s']:.1f} | {r['registered_at_s']:.1f} | {stages} | "
+            f"{r['training']['seconds']:.1f} | {r['new_ap50']:.3f} | {r['old_map50']:.3f} "
+            f"({r['old_map50_before']:.3f}) | {r['worst_old_drop']:+.3f} | {r['registered']['alias']} |")
+    return "\n".join(lines)
+
+
+def _variant_table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| variant | train s | steps | new train views | new AP50 | old mAP50 (before) | "
+             "worst old drop (class) |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {r['train_s']:.1f} | {r['steps']} | {r['new_train_views']} | "
+                     f"{r['new_ap50']:.3f} | {r['old_map50']:.3f} ({r['old_map50_before']:.3f}) | "
+                     f"{r['worst_old_drop']:+.3f} ({r['worst_old_class']}) |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workspace", type=Path, default=Path("/tmp/objreg-bench-learn"))
+    parser.add_argument("--base-budget", type=float, default=600.0)
+    parser.add_argument("--kind", default="pear")
+    parser.add_argument("--second-kind", default="plum")
+    parser.add_argument("--variant-train-s", type=float, default=30.0)
+    parser.add_argument("--no-served", action="store_true")
+    args = parser.parse_args(argv)
+    ws = args.workspace.resolve()
+
+    base = ensure_base(ws, args.base_budget)
+    runs = [learn_ephemeral(ws, args.kind, capture(ws, args.kind, seed=11))]
+    if not args.no_served:
+        runs.append(learn_served(ws, args.second_kind, capture(ws, args.second_kind, seed=12)))
+    base_version = runs[0]["champion"]["version"]
+    rows = variants(ws, args.kind, base_version, args.variant_train_s)
+    result = {"workspace": str(ws), "base": base, "flows": runs, "variants": rows,
+              "variant_train_s": args.variant_train_s}
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "learn_object.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    print("\n" + _flow_table(runs) + "\n\n" + _variant_table(rows))
+    print(f"wrote {RESULTS / 'learn_object.json'}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

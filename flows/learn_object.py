@@ -1,0 +1,471 @@
+"""The ``learn-object`` flow: one run per new object, from its captures to a registered model.
+
+Stages (paper Sect. 2, 3.2, 5), each timed:
+
+1. **check** the request (label, captures, champion, budget) before anything changes;
+2. **ingest** the captures: validate every file, quarantine the bad ones with a reason;
+3. **label** them with the labeler from params (flagged views are left out, or reviewed);
+4. **merge**: the labelled views (some held out for evaluation) as one new data version;
+5. **train** the champion grown by the new class, on the new views + a replay of the old
+   classes, for whatever the registration's budget leaves;
+6. **judge** candidate against champion on the same gate images (new-class AP50, per-class
+   forgetting) and apply the gates;
+7. **register** a new model version: ``champion`` if the gates pass, else ``challenger``;
+8. **export** for the FPGA when ``export.enabled`` (after a promotion).
+
+One registration holds the workspace at a time (a file lock, so CLI runs and deployment runs
+queue alike); the second learns on top of the first. A failure after the data commit restores
+the previous data version; the champion alias only moves in stage 7.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+
+from ml.config import Params, with_overrides
+from ml.dataset.fsutil import atomic_write_text
+from ml.dataset.versioning import DataRepo
+from ml.learn import gate_images, training_seconds
+from ml.learn.lock import registration_lock
+from ml.learn.merge import quarantine_flagged, session_change
+from ml.workspace import Workspace
+from tasks.labeling import label_images, publish_contact_sheet
+from tasks.learn import judge_candidate, remember_predictions, train_candidate, update_replay_memory
+from tasks.registry import register_model
+from tasks.tracking import end_run, start_run
+from tasks.versioning import checkout_data, commit_data, recover_data
+
+LOCK_WAIT_S = 3600.0  # a queued registration waits this long for the one before it
+TIMING_FILE = "learn-timing.json"  # measured judging speed, for the next budget split
+SUMMARY_FILE = "summary.json"  # in .objreg/runs/learn-<session>/: what the registration did
+
+
+class LearnError(ValueError):
+    """The request cannot be carried out (bad label, captures, budget, no champion ...)."""
+
+
+class StageClock:
+    """Seconds per stage, from the flow's start."""
+
+    def __init__(self) -> None:
+        self.started = time.perf_counter()
+        self.stages: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        print(f"[{self.elapsed:5.1f} s] {name} ...")
+        try:
+            yield
+        finally:
+            self.stages[name] = round(self.stages.get(name, 0.0) + time.perf_counter() - t0, 2)
+            print(f"[{self.elapsed:5.1f} s] {name} done in {time.perf_counter() - t0:.1f} s")
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.started
+
+
+def _params(ws: Workspace, time_budget_s: float | None, replay: str | None, freeze: str | None,
+            export: bool | None) -> Params:
+    params = ws.load_params()
+    learn = {k: v for k, v in {"time_budget_s": time_budget_s, "replay": replay,
+                               "freeze": freeze}.items() if v is not None}
+    overrides: dict[str, dict[str, Any]] = {"learn": learn} if learn else {}
+    if export is not None:
+        overrides["export"] = {"enabled": bool(export)}
+    return with_overrides(params, overrides) if overrides else params
+
+
+def find_champion(ws: Workspace, params: Params) -> tuple[Path, dict[str, str]]:
+    """The champion's weights file and ``{"model", "version"}``; LearnError when there is none."""
+    from ml.registry import resolve_checkpoint
+    from ml.tracking import connect
+
+    name = params.registry.detector_model_name
+    client = connect(ws.mlflow_tracking_uri(params))
+    try:
+        path, version = resolve_checkpoint("champion", ws, client, name)
+    except Exception as err:  # noqa: BLE001 - any registry failure reads the same to the operator
+        raise LearnError(f"no champion yet ({_brief(err)})") from None
+    classes = version.tags.get("classes", "")
+    return path, {"model": name, "version": str(version.version),
+                  "classes": classes.split(",") if classes else []}
+
+
+def _brief(err: BaseException) -> str:
+    return " ".join(str(err).split())[:160] or type(err).__name__
+
+
+def session_id(label: str, folders: list[Path]) -> str:
+    """``<label slug>-<8 hex>`` from the label and the captures' names and sizes: the same
+    captures give the same id, so a rerun after a crash continues instead of adding twice."""
+    from ml.ingest import slug
+
+    digest = hashlib.sha256(label.encode())
+    for folder in folders:
+        if folder.is_dir():
+            for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+                digest.update(f"{path.relative_to(folder).as_posix()}:{path.stat().st_size}\n".encode())
+    return f"{slug(label) or 'object'}-{digest.hexdigest()[:8]}"
+
+
+def _check(ws: Workspace, params: Params, label: str, captures: Path, back: Path | None,
+           update: bool, repo: DataRepo) -> tuple[str, bool]:
+    """``(label, resuming)``. Resuming: the label is a class because this very session's views
+    are already stored, but no champion knows it yet (an interrupted registration): train on."""
+    from ml.ingest import IngestError, validate_label
+
+    names = repo.classes().names
+    try:
+        return validate_label(label, names, update=update, max_chars=params.ingest.max_label_chars), False
+    except IngestError:
+        if update or label not in names:
+            raise
+        if not (repo.manifest()["session"] == session_id(label, [p for p in (captures, back) if p])).any():
+            raise
+        try:
+            if label in find_champion(ws, params)[1]["classes"]:
+                raise  # registered already: nothing to resume
+        except LearnError:
+            pass  # no champion: the flow says so next
+        return label, True
+
+
+@flow(name="learn-object", flow_run_name="learn-{label}", log_prints=True)
+def learn_object(
+    workspace: str,
+    label: str,
+    captures: str | None = None,
+    captures_back: str | None = None,
+    time_budget_s: float | None = None,
+    update: bool = False,
+    review: bool = False,
+    camera: str | None = None,
+    replay: str | None = None,
+    freeze: str | None = None,
+    export: bool | None = None,
+) -> dict[str, Any]:
+    """Learn the object ``label`` from its capture session and register the model.
+
+    Args:
+        workspace: the workspace root.
+        label: the new object's class name (``update``: an existing class gets more views).
+        captures: folder of the front-side views (or None with ``camera``).
+        captures_back: folder of the views after the flip.
+        time_budget_s: the whole registration's wall-clock budget (default ``learn.time_budget_s``).
+        review: pause for the operator to accept flagged labels (Prefect UI), else leave them out.
+        camera: an OpenCV device index ("0") or video path to capture from instead of a folder.
+        replay / freeze / export: override ``learn.replay``, ``learn.freeze``, ``export.enabled``.
+    Returns:
+        A JSON-able summary: stage times, counts, versions, the forgetting table, the gate.
+    """
+    clock = StageClock()
+    ws = Workspace(Path(workspace))
+    with clock("check"):
+        params = _params(ws, time_budget_s, replay, freeze, export)
+        repo = DataRepo(ws, params.workspace)
+        front, back = _capture_folders(ws, params, label, captures, captures_back, camera)
+        label, _ = _check(ws, params, label, front, back, update, repo)
+        find_champion(ws, params)
+    with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S) as waited:
+        clock.started += waited  # the budget counts from when this registration may start
+        clock.stages["queued"] = round(waited, 2)
+        info = _register(ws, params, clock, repo, label, front, back, update, review)
+    _publish(info)
+    return info
+
+
+def _capture_folders(ws: Workspace, params: Params, label: str, captures: str | None,
+                     captures_back: str | None, camera: str | None) -> tuple[Path, Path | None]:
+    if camera is not None:
+        if captures is not None:
+            raise LearnError("give --captures or --camera, not both")
+        from ml.ingest import slug
+        from tasks.ingest import capture_camera
+
+        folder = ws.state_dir / "captures" / f"{slug(label) or 'object'}-{time.strftime('%Y%m%dT%H%M%S')}"
+        device: int | str = int(camera) if camera.isdigit() else camera
+        capture_camera(device, folder / "front", params.ingest)
+        return folder / "front", None
+    if captures is None:
+        raise LearnError("no captures: give --captures DIR or --camera N")
+    folders = [Path(c).expanduser() for c in (captures, captures_back) if c]
+    for folder in folders:
+        if not folder.is_dir():
+            problem = "not a folder" if folder.exists() else "no such folder"
+            raise LearnError(f"{folder}: {problem}")
+    return folders[0], folders[1] if len(folders) > 1 else None
+
+
+def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, label: str,
+              front: Path, back: Path | None, update: bool, review: bool) -> dict[str, Any]:
+    """Stages 2-8 under the registration lock."""
+    recover_data(ws, params.workspace)
+    label, resuming = _check(ws, params, label, front, back, update, repo)  # again: after the queue
+    champion_path, champion = find_champion(ws, params)
+    session = session_id(label, [p for p in (front, back) if p is not None])
+    work = ws.runs_dir / f"learn-{session}"
+    prior = repo.current_version() or ""
+    info: dict[str, Any] = {"label": label, "session": session, "champion": champion,
+                            "data_version_before": prior, "resumed": resuming}
+    if not resuming:
+        results, ingest = _ingest_and_label(ws, params, clock, front, back, session, work, review)
+        info["ingest"] = ingest
+        with clock("merge"):
+            change, counts = session_change(results, label, session, ingest["labeler"],
+                                            params.learn.holdout_fraction, Path(ingest["staging"]),
+                                            new_class=label not in repo.classes().names)
+            version = commit_data(ws, params.workspace, f"learn {label} ({session})", change)
+        info["views"] = counts
+    else:
+        print(f"session {session} is already in the data: continuing its registration")
+        version = prior
+    info["data_version"] = version
+    try:
+        info.update(_train_judge_register(ws, params, clock, repo, label, session, version,
+                                          champion_path, champion, work))
+    except BaseException:
+        if not resuming and version != prior and prior:
+            print(f"registration failed: restoring data version {prior[:8]}")
+            checkout_data(ws, params.workspace, prior)
+        raise
+    info["stages_s"] = dict(clock.stages)
+    info["seconds"] = round(clock.elapsed, 1)
+    atomic_write_text(work / SUMMARY_FILE, json.dumps(info, indent=1, default=str))
+    return info
+
+
+def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: Path,
+                      back: Path | None, session: str, work: Path, review: bool):
+    """Stages 2-3: the accepted, labelled views (capture order) and a JSON-able summary."""
+    from tasks.ingest import ingest_captures_task
+
+    _set_aside(ws.staging_dir / session)  # left by an earlier, interrupted attempt
+    _set_aside(ws.quarantine_dir / session)
+    with clock("ingest"):
+        ingested = ingest_captures_task(ws, front, back, params.ingest, session)
+    with clock("label"):
+        images = ingested.images
+        results = label_images(images, ingested.empty_image, params.label)
+        results, flagged = _keep_labelled(results, review)
+        if flagged:
+            quarantine_flagged(flagged, ws.quarantine_dir / session)
+        if len(results) < params.ingest.min_images:
+            raise LearnError(
+                f"only {len(results)} of {len(images)} views got a trusted box, ingest.min_images "
+                f"{params.ingest.min_images} needed: the labeler finds no clear single object in "
+                f"the others (see {ws.quarantine_dir / session})")
+        sheet = publish_contact_sheet(results + flagged, work / "contact_sheet.jpg",
+                                      title=session, artifact_key="learn-labels")
+    summary = {"accepted": ingested.n_accepted, "quarantined": ingested.n_quarantined + len(flagged),
+               "labelled": len(results), "flagged": len(flagged), "labeler": params.label.labeler,
+               "quarantine": [*ingested.quarantined[["file", "reason"]].to_dict("records"),
+                              *({"file": r.image.name, "reason": f"label: {r.flags_text}"}
+                                for r in flagged)],
+               "staging": str(ingested.staging), "contact_sheet": str(sheet)}
+    return results, summary
+
+
+def _set_aside(path: Path) -> None:
+    """Rename a leftover folder to ``<name>.<time>`` (never deleted: it may hold captures)."""
+    if path.exists():
+        path.rename(path.with_name(f"{path.name}.{time.strftime('%Y%m%dT%H%M%S')}"))
+
+
+def _keep_labelled(results, review: bool):
+    """``(kept, flagged)``: unflagged results plus the flagged ones the operator accepts in the
+    Prefect UI (``review``); by default flagged views are left out of training."""
+    from ml.labeling import split_flagged
+
+    accepted, flagged = split_flagged(results)
+    if review and flagged:
+        from flows.label import review_flagged
+
+        taken = review_flagged(flagged)
+        accepted += taken
+        flagged = [r for r in flagged if r not in taken]
+    order = {r.image: i for i, r in enumerate(results)}
+    return sorted(accepted, key=lambda r: order[r.image]), flagged
+
+
+def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo,
+                          label: str, session: str, version: str, champion_path: Path,
+                          champion: dict[str, str], work: Path) -> dict[str, Any]:
+    manifest = repo.manifest()
+    classes = [n for n, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
+    uri = ws.mlflow_tracking_uri(params)
+    run_id = start_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_learn,
+                       f"learn-{label}", {"objreg.flow": "learn-object", "objreg.label": label,
+                                          "objreg.session": session}, manifest, version)
+    status = "FAILED"
+    try:
+        with clock("replay"):
+            old = [c for c in classes if c != label]
+            memory = update_replay_memory(ws, manifest, old, params.learn, champion_path,
+                                          champion["version"], params.train.seed)
+        replay_images = sorted({img for imgs in memory.values() for img in imgs})
+        images = gate_images(manifest, classes, params.learn.old_eval_max_images // max(len(classes), 1))
+        train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
+                                   _seconds_per_image(ws), params.learn.reserve_s)
+        train_s = min(train_s, params.learn.max_train_s or train_s)
+        with clock("train"):
+            training = train_candidate(champion_path, manifest, ws.data_dir, classes, params, train_s,
+                                       replay_images, work / "train", uri, run_id,
+                                       {"data_version": version, "run_id": run_id, "label": label})
+        with clock("judge"):
+            verdict = judge_candidate(ws, Path(training["checkpoint"]), champion_path, champion,
+                                      manifest, images, params.evaluate, params.registry,
+                                      training["added"])
+        _log_judgement(uri, run_id, verdict, clock, params)
+        _save_seconds_per_image(ws, verdict.seconds / max(len(images), 1))
+        with clock("register"):
+            registered = register_model(
+                uri, run_id, params.registry.detector_model_name, Path(training["checkpoint"]),
+                {"data_version": version, "kind": "learn", "label": label, "session": session,
+                 "classes": ",".join(classes), "gate": verdict.gate.describe(),
+                 "seconds_to_register": f"{clock.elapsed:.1f}"},
+                promote=verdict.gate.passed)
+        status = "FINISHED"
+    finally:
+        end_run(uri, run_id, status)
+    registered_at = round(clock.elapsed, 1)
+    with clock("after"):
+        remember_predictions(ws, registered["model"], registered["version"], classes,
+                             verdict.candidate_predictions)
+        exported = _maybe_export(ws, params, registered, version)
+    table = verdict.table
+    new_rows = table[table["status"] == "new"]
+    old_rows = table[table["status"] == "old"]
+    return {
+        "run_id": run_id, "classes": classes, "training": training, "train_budget_s": round(train_s, 1),
+        "gate_images": len(images), "table": table.round(4).to_dict("records"),
+        "new_ap50": float(new_rows["candidate_ap50"].min()) if len(new_rows) else None,
+        "old_map50": float(old_rows["candidate_ap50"].mean()) if len(old_rows) else None,
+        "old_map50_before": float(old_rows["champion_ap50"].mean()) if len(old_rows) else None,
+        "worst_old_drop": float(old_rows["drop"].max()) if len(old_rows) else None,
+        "gate": verdict.gate.describe(), "promoted": verdict.gate.passed,
+        "registered": registered, "registered_at_s": registered_at, "export": exported,
+        "open_set": {k: v for k, v in verdict.candidate.summary.items() if k not in ("map50",)},
+    }
+
+
+def _seconds_per_image(ws: Workspace) -> float:
+    """Judging seconds per gate image, as the last registration measured (else a CPU guess)."""
+    try:
+        return float(json.loads((ws.state_dir / TIMING_FILE).read_text())["judge_s_per_image"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0.2
+
+
+def _save_seconds_per_image(ws: Workspace, seconds: float) -> None:
+    atomic_write_text(ws.state_dir / TIMING_FILE, json.dumps({"judge_s_per_image": round(seconds, 4)}))
+
+
+def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Params) -> None:
+    """Metrics named like every learn run's (comparable side by side in the MLflow UI)."""
+    from ml.tracking import connect, log_params
+
+    client = connect(uri)
+    metrics = {f"gate/{k}": float(v) for k, v in verdict.candidate.summary.items()
+               if isinstance(v, (int, float))}
+    for row in verdict.table.to_dict("records"):
+        metrics[f"gate/ap50/{row['class']}"] = float(row["candidate_ap50"])
+        if row["drop"] is not None and row["drop"] == row["drop"]:
+            metrics[f"gate/drop/{row['class']}"] = float(row["drop"])
+    metrics.update({f"time/{k}_s": float(v) for k, v in clock.stages.items()})
+    for name, value in metrics.items():
+        client.log_metric(run_id, name, value)
+    client.log_table(run_id, data=verdict.table, artifact_file="eval/forgetting.json")
+    log_params(client, run_id, {"learn": params.learn.model_dump(), "label": params.label.labeler,
+                                "loss": params.loss.model_dump()})
+
+
+def _maybe_export(ws: Workspace, params: Params, registered: dict[str, str], version: str) -> dict | None:
+    if not params.export.enabled or registered["alias"] != "champion":
+        return None
+    try:
+        from tasks.export import export_fpga_bundle
+    except ImportError:
+        return {"skipped": "the FPGA export is not available in this build"}
+    return export_fpga_bundle(ws, params, registered, version)
+
+
+def _publish(info: dict[str, Any]) -> None:
+    """The run's Prefect artifacts: the forgetting table and a markdown summary."""
+    create_table_artifact(key="learn-forgetting", table=info["table"],
+                          description=f"learn {info['label']}: new and old classes, champion vs candidate")
+    create_markdown_artifact(key="learn-object", markdown=summary_markdown(info),
+                             description=f"learn {info['label']}")
+    reg = info["registered"]
+    print(f"{reg['model']} v{reg['version']} -> {reg['alias']} in {info['registered_at_s']} s "
+          f"(new AP50 {_num(info['new_ap50'], '.3f')}, old mAP50 {_num(info['old_map50'], '.3f')}; "
+          f"{info['gate']})")
+
+
+def _num(value: float | None, spec: str) -> str:
+    return "" if value is None or value != value else format(value, spec)
+
+
+def summary_markdown(info: dict[str, Any]) -> str:
+    stages = " | ".join(f"{k} {v:.1f} s" for k, v in info["stages_s"].items())
+    rows = "\n".join(
+        f"| {r['class']} | {r['status']} | {_num(r['champion_ap50'], '.3f')} | "
+        f"{r['candidate_ap50']:.3f} | {_num(r['drop'], '+.3f')} | {r['n_gt']} |" for r in info["table"])
+    ingest = info.get("ingest", {})
+    quarantined = "\n".join(f"- `{q.get('source', q)}`: {q.get('reason', '')}"
+                            for q in ingest.get("quarantine", [])) or "- none"
+    reg = info["registered"]
+    t = info["training"]
+    return f"""# learn {info['label']}
+
+| | |
+|---|---|
+| session | `{info['session']}` |
+| registered | `{reg['model']}` v{reg['version']} as **{reg['alias']}** after {info['registered_at_s']} s |
+| gates | {info['gate']} |
+| data version | `{info['data_version_before'][:8]}` -> `{info['data_version'][:8]}` |
+| views | {ingest.get('accepted', '-')} accepted, {ingest.get('quarantined', '-')} quarantined, \
+{ingest.get('labelled', '-')} labelled ({info.get('views', {})}) |
+| training | {t['steps']} steps, {t['seconds']} s of {info['train_budget_s']} s, {t['train_images']} images \
+({t['new_images']} new, repeats {t['repeats']}) |
+| stages | {stages} |
+
+| class | status | champion AP50 | candidate AP50 | drop | boxes |
+|---|---|---|---|---|---|
+{rows}
+
+Quarantined:
+{quarantined}
+"""
+
+
+def result_table(info: dict[str, Any]):
+    """A rich table of the registration for the terminal: classes, stage times, the verdict."""
+    from rich.console import Group
+    from rich.table import Table
+
+    table = Table(title=f"learn {info['label']}: champion vs candidate on {info['gate_images']} "
+                        "gate images")
+    for col in ("class", "status", "champion AP50", "candidate AP50", "drop", "boxes"):
+        table.add_column(col, justify="left" if col in ("class", "status") else "right")
+    for r in info["table"]:
+        table.add_row(r["class"], r["status"], _num(r["champion_ap50"], ".3f"),
+                      f"{r['candidate_ap50']:.3f}", _num(r["drop"], "+.3f"), str(r["n_gt"]))
+    stages = Table(title="stage times (s)")
+    for name in info["stages_s"]:
+        stages.add_column(name, justify="right")
+    stages.add_row(*(f"{v:.1f}" for v in info["stages_s"].values()))
+    reg = info["registered"]
+    verdict = (f"{reg['model']} v{reg['version']} is [bold]{reg['alias']}[/bold], registered "
+               f"{info['registered_at_s']} s after the start ({info['gate']})")
+    return Group(table, stages, verdict)
