@@ -102,14 +102,19 @@ def test_the_staged_session_feeds_the_background_labeler(tmp_path, template):
         assert inter / union > 0.7
 
 
-def test_sixty_views_ingest_well_under_two_seconds(tmp_path_factory):
-    session = render_session(tmp_path_factory.mktemp("s60") / "s", "banana", seed=2, views=30)
-    ingest_captures(session, None, session.parent / "warm", session.parent / "q", params(min_images=1),
-                    "warm")  # first call imports scipy's FFT for the hash
+def test_sixty_views_ingest_well_under_two_seconds(tmp_path, template):
+    session = tmp_path / "s60"
+    for side in ("front", "back"):  # 60 distinct real views: each view as taken and mirrored twice
+        (session / side).mkdir(parents=True)
+        for k, path in enumerate(sorted((template / side).iterdir())):
+            view = cv2.imread(str(path))
+            for m, image in enumerate((view, cv2.flip(view, 1), cv2.flip(view, 0))):
+                cv2.imwrite(str(session / side / f"{side}_{m}{k:02d}.jpg"), image)
+    ingest_captures(template, None, tmp_path / "warm", tmp_path / "q", params(), "warm")  # imports
     t0 = time.perf_counter()
-    result = ingest_captures(session, None, session.parent / "st", session.parent / "q", params(), "s")
+    result = ingest_captures(session, None, tmp_path / "st", tmp_path / "q", params(), "s")
     seconds = time.perf_counter() - t0
-    assert result.n_accepted == 60 and seconds < 2.0, seconds
+    assert result.n_accepted == 60 and seconds < 2.0, (seconds, result.quarantined.reason.tolist())
 
 
 def test_an_eth80_instance_folder_is_a_session_with_its_masks_ignored(tmp_path):
