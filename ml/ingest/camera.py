@@ -78,6 +78,7 @@ def capture_from_camera(
 
 
 def _take(cap, frames: int, wait_s: float, step: int, out: Path, side: str, progress) -> list[Path]:
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
     deadline = time.monotonic()
@@ -94,6 +95,8 @@ def _take(cap, frames: int, wait_s: float, step: int, out: Path, side: str, prog
         if progress is not None:
             progress(k + 1, frames)
     if not paths:
+        if created:
+            out.rmdir()
         raise IngestError("camera: no frame could be read")
     if len(paths) < frames:
         log.warning("camera: the stream ended after %d of %d frames", len(paths), frames)
