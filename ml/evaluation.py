@@ -12,6 +12,9 @@
   ``unknown`` (an unmatched detection on an unknown object's box) and ``background`` (any other
   unmatched detection); columns are the predicted class, plus ``missed`` (an unmatched ground
   truth box).
+* Open-set metrics in every summary (additive keys): ``a_ose``, ``wi_r80``,
+  ``unknown_fp_s50/s80/s90``, ``unknown_obj_s50/s80/s90``, ``n_unknown_gt``, ``known_map50``
+  (= ``map50``); definitions in :mod:`ml.openset.metrics`.
 * ``ms_per_image``: model forward time (batched, ``torch.inference_mode``) per image, without
   image decoding.
 """
@@ -38,6 +41,7 @@ from torchvision.ops import box_iou
 
 from ml.config import EvaluateParams
 from ml.engine.data import DetectionDataset, image_records, read_image
+from ml.openset.metrics import open_set_summary
 
 Prediction = dict[str, Any]  # boxes [n, 4], labels [n], scores [n] (CPU tensors), class_names
 ImageInput = torch.Tensor | np.ndarray | str | Path
@@ -342,7 +346,16 @@ def evaluate_predictions(
         "score_threshold": float(score_threshold),
         "iou_threshold": float(iou_threshold),
     }
+    # Open-set metrics (A-OSE, Wilderness Impact, unknown FPs by score; see ml.openset.metrics).
+    unknown_targets = [{**g, "unknown_boxes": _unknown_of(t)} for g, t in zip(gts, targets, strict=True)]
+    summary.update(open_set_summary(preds, unknown_targets, k, iou_threshold=iou_threshold))
+    summary["known_map50"] = summary["map50"]
     return EvaluationReport(table, summary, confusion, pd.DataFrame(per_image))
+
+
+def _unknown_of(target: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    unknown = target.get("unknown_boxes")
+    return unknown.float().cpu().reshape(-1, 4) if unknown is not None else torch.zeros(0, 4)
 
 
 def evaluate(

@@ -9,7 +9,8 @@
      "weights": "model.pt", "sha256": "<hex digest of model.pt>",
      "classes": ["apple", ...], "class_groups": [6, 1],
      "model": {<ModelParams>}, "versions": {"torch": ..., "torchvision": ..., "objreg": ...},
-     "created_at": "<ISO-8601 UTC>", "extra": {<caller's JSON>}}
+     "created_at": "<ISO-8601 UTC>", "extra": {<caller's JSON>},
+     "loss": {<LossParams>}}   # only for open-set heads (ml.openset); absent = standard loss
 
 :func:`load_checkpoint` reads the sidecar, refuses weights whose sha256 differs from the
 sidecar's, rebuilds the architecture from ``model`` + ``classes`` + ``class_groups`` and loads
@@ -32,7 +33,7 @@ import torch
 import torchvision
 from pydantic import ValidationError
 
-from ml.config import ModelParams
+from ml.config import LossParams, ModelParams
 from ml.dataset.fsutil import sha256_file
 from ml.detector.heads import ObjregRoIHeads
 from ml.detector.model import Detector, build_detector
@@ -105,6 +106,9 @@ def save_checkpoint(model: Detector, path: str | Path, extra: dict[str, Any] | N
         "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "extra": extra,
     }
+    loss = getattr(model.roi_heads, "loss_params", None)  # open-set heads (ml.openset.heads)
+    if loss is not None:
+        sidecar["loss"] = loss.model_dump(mode="json")
     side = sidecar_path(path)
     _atomic_write(side, lambda tmp: tmp.write_text(json.dumps(sidecar, indent=2) + "\n"))
     return side
@@ -149,6 +153,16 @@ def load_state_dict_file(path: str | Path, map_location: str | torch.device = "c
     return state
 
 
+def _sidecar_loss(meta: dict[str, Any], path: Path) -> LossParams | None:
+    """The sidecar's ``loss`` section (None: a checkpoint from before open-set losses, standard)."""
+    if "loss" not in meta:
+        return None
+    try:
+        return LossParams.model_validate(meta["loss"])
+    except ValidationError as err:
+        raise CheckpointError(f"{sidecar_path(path)}: bad loss params: {err}") from None
+
+
 def load_checkpoint(
     path: str | Path,
     *,
@@ -178,9 +192,16 @@ def load_checkpoint(
         params = ModelParams.model_validate(meta["model"])
     except ValidationError as err:
         raise CheckpointError(f"{sidecar_path(path)}: bad model params: {err}") from None
+    loss = _sidecar_loss(meta, path)
+    if loss is not None and roi_heads_cls is ObjregRoIHeads:
+        from ml.openset.heads import OpenSetRoIHeads  # lazy: ml.openset builds on this package
+
+        roi_heads_cls = OpenSetRoIHeads
     model = build_detector(
         meta["classes"], params, pretrained_backbone=False, roi_heads_cls=roi_heads_cls
     )
+    if loss is not None and hasattr(model.roi_heads, "set_loss"):
+        model.roi_heads.set_loss(loss)
     model.set_class_groups(meta["class_groups"])
     try:
         model.load_state_dict(state, strict=True)

@@ -1,0 +1,126 @@
+"""The ``experiment-open-set`` flow: the paper's Sect. 6 experiment, rerunnable.
+
+For one dataset (``sim``: apple, tomato, lime + 20 unknown kinds x 2 images as background, test
+with kiwi and ficus never seen; ``eth80``: apple, cup, car + cow as background, pear never
+seen), one parent MLflow run in experiment ``open-set`` and one child run per loss (standard,
+objectosphere, intraspread-objectosphere), each trained with the same model params, budget and
+seed, then evaluated with the open-set metrics, with and without feature-magnitude rejection,
+and plotted with t-SNE. The comparison table goes to the parent run (``comparison.md``), to a
+Prefect markdown artifact and, with ``figures_dir``, next to the t-SNE PNGs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, get_args
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact
+
+from ml.config import LossParams, with_overrides
+from ml.openset.data import ETH80_KNOWN, SIM_KNOWN
+from ml.openset.experiment import LOSSES, comparison_markdown
+from ml.workspace import Workspace
+from tasks.openset import (
+    evaluate_open_set_model,
+    log_comparison,
+    prepare_open_set_data,
+    train_open_set_model,
+)
+from tasks.tracking import end_run, start_run
+
+EXPERIMENT = "open-set"
+
+
+@flow(name="experiment-open-set", flow_run_name="open-set-{data}", log_prints=True)
+def experiment_open_set(
+    workspace: str,
+    data: str = "sim",
+    time_budget_s: float = 150.0,
+    seed: int = 0,
+    min_size: int | None = None,
+    max_size: int | None = None,
+    warmup_steps: int = 10,
+    image_width: int = 320,
+    image_height: int = 240,
+    eth80_root: str | None = None,
+    figures_dir: str | None = None,
+    losses: tuple[str, ...] = LOSSES,
+    train_instances: int = 60,
+    test_instances: int = 30,
+) -> dict[str, Any]:
+    """Train and compare ``losses`` on ``data`` (``sim`` or ``eth80``).
+
+    Args:
+        workspace: the workspace root (params.yaml's ``model``/``train``/``loss``/``evaluate``
+            sections apply, with the overrides below).
+        time_budget_s: the training budget of *each* loss (same for all).
+        seed: training seed (and the simulator's).
+        min_size / max_size: the detector's input resize (small: this runs on a CPU; default
+            sim 240 / 320 for its 320 x 240 photos, eth80 160 / 160 for its 256 x 256 images).
+        warmup_steps: LR warm-up (short: the runs are a few hundred steps at most).
+        image_width / image_height: the simulated photos' size.
+        eth80_root: the ETH-80 folder (``eth80`` only).
+        figures_dir: also write ``tsne_<data>_<loss>.png`` and ``comparison_<data>.md`` here.
+        losses: the loss kinds to compare.
+        train_instances / test_instances: sim only, boxes per known class.
+    Returns:
+        ``{"parent_run_id", "rows", "markdown"}``.
+    """
+    min_size = min_size or (240 if data == "sim" else 160)
+    max_size = max_size or (320 if data == "sim" else 160)
+    ws = Workspace(Path(workspace))
+    params = ws.load_params()
+    params = with_overrides(params, {
+        "train": {"time_budget_s": float(time_budget_s), "seed": seed, "val_fraction": 0.0,
+                  "warmup_steps": warmup_steps},
+        "model": {"min_size": min_size, "max_size": max_size},
+        "sim": {"image_width": image_width, "image_height": image_height},
+    })
+    unknown = sorted(set(losses) - set(get_args(LossParams.model_fields["kind"].annotation)))
+    if unknown:
+        raise ValueError(f"unknown loss kind(s): {', '.join(unknown)}")
+    root = ws.runs_dir / "open-set" / data
+    manifest, data_root = prepare_open_set_data(
+        data, root / "data", params.sim, seed, Path(eth80_root) if eth80_root else None,
+        train_instances, test_instances)
+    classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
+    uri = ws.mlflow_tracking_uri(params)
+    artifacts = ws.mlflow_artifacts_dir(params)
+    parent = start_run(ws, uri, artifacts, EXPERIMENT, f"open-set-{data}", {"objreg.flow": EXPERIMENT})
+    figures = Path(figures_dir) if figures_dir else None
+    rows: list[dict[str, Any]] = []
+    status = "FAILED"
+    try:
+        for kind in losses:
+            loss = params.loss.model_copy(update={"kind": kind})
+            child = start_run(ws, uri, artifacts, EXPERIMENT, f"{data}-{kind}",
+                              {"objreg.flow": EXPERIMENT, "mlflow.parentRunId": parent, "loss": kind})
+            child_status = "FAILED"
+            try:
+                training = train_open_set_model(classes, manifest, data_root, params.model, params.train,
+                                                loss, root / kind, uri, child)
+                rows.append(evaluate_open_set_model(
+                    kind, training, manifest, data_root, params.evaluate, uri, child,
+                    f"{data}: {kind} ({training['steps']} steps)",
+                    figures / f"tsne_{data}_{kind}.png" if figures else None, seed))
+                child_status = "FINISHED"
+            finally:
+                end_run(uri, child, child_status)
+            print(f"{kind}: {rows[-1]}")
+        title = (f"{data}: {', '.join(classes)}; {time_budget_s:.0f} s per loss, seed {seed}, "
+                 f"input {min_size}-{max_size} px")
+        markdown = comparison_markdown(title, rows)
+        log_comparison(uri, parent, rows, markdown, {
+            "data": data, "time_budget_s": time_budget_s, "seed": seed, "losses": ",".join(losses),
+            "model": params.model.model_dump(), "loss": params.loss.model_dump()})
+        status = "FINISHED"
+    finally:
+        end_run(uri, parent, status)
+    if figures is not None:
+        figures.mkdir(parents=True, exist_ok=True)
+        (figures / f"comparison_{data}.md").write_text(markdown, encoding="utf-8")
+    create_markdown_artifact(key=f"open-set-{data}", markdown=markdown,
+                             description="Open-set loss comparison")
+    print(markdown)
+    return {"parent_run_id": parent, "rows": rows, "markdown": markdown}

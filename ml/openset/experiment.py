@@ -1,0 +1,158 @@
+"""The paper's open-set experiment, as library calls (the Prefect flow only orders them).
+
+One comparison = the same data, model params, training params (budget, seed) and three (or
+more) losses; for each: train (:func:`train_with_loss`), evaluate on the test split with the
+open-set metrics, with and without feature-magnitude rejection, and embed the test objects'
+RoI features with t-SNE (:func:`evaluate_open_set`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from ml.config import EvaluateParams, LossParams, ModelParams, TrainParams
+from ml.detector.checkpoint import load_checkpoint
+from ml.detector.model import Detector
+from ml.engine.data import DetectionDataset, image_records, read_image
+from ml.engine.runner import TrainResult, train_detector
+from ml.evaluation import EvaluationReport, evaluate_predictions
+from ml.openset.heads import build_open_set_detector, open_set_hooks
+from ml.openset.rejection import fit_magnitude_threshold, predict_with_features, reject_by_magnitude
+from ml.openset.tsne import object_embeddings, tsne_figure
+
+LOSSES: tuple[str, ...] = ("standard", "objectosphere", "intraspread_objectosphere")
+TABLE_KEYS: tuple[str, ...] = ("known_map50", "a_ose", "wi_r80", "unknown_fp_s50", "unknown_fp_s80",
+                               "unknown_fp_s90", "unknown_obj_s80", "n_unknown_gt")
+
+
+def train_with_loss(
+    classes: Sequence[str],
+    manifest: pd.DataFrame,
+    data_root: str | Path,
+    model: ModelParams,
+    train: TrainParams,
+    loss: LossParams,
+    out_dir: str | Path,
+    **train_kwargs: Any,
+) -> tuple[Detector, TrainResult]:
+    """A fresh detector for ``classes`` trained with ``loss`` (``train_detector`` under ``train``'s
+    budget; ``train_kwargs`` go to it, e.g. ``mlflow_client``/``run_id``)."""
+    detector = build_open_set_detector(classes, model, loss)
+    hooks = [*open_set_hooks(detector), *train_kwargs.pop("hooks", ())]
+    result = train_detector(detector, manifest, data_root, train, out_dir=out_dir, hooks=hooks,
+                            **train_kwargs)
+    return detector, result
+
+
+@dataclass(frozen=True)
+class OpenSetEvaluation:
+    """What :func:`evaluate_open_set` returns."""
+
+    report: EvaluationReport  # test split, every detection
+    rejected: EvaluationReport  # test split, detections with ||F|| >= threshold
+    threshold: float  # the magnitude threshold fitted on training images
+    features: np.ndarray  # [M, D] RoI features of the test objects (t-SNE input)
+    true_names: list[str]
+    pred_names: list[str]
+    figure: Any  # matplotlib Figure of the t-SNE
+
+
+def _object_items(manifest: pd.DataFrame, data_root: Path):
+    """Per test image ``(image, boxes [n, 4], names)`` of all its objects (known or unknown)."""
+    rows = manifest[manifest["split"] == "test"].dropna(subset=["x1", "y1", "x2", "y2"])
+    for image, group in rows.groupby("image", sort=False):
+        boxes = torch.tensor(group[["x1", "y1", "x2", "y2"]].to_numpy(np.float32))
+        yield read_image(data_root / str(image)), boxes, [str(n) for n in group["class_name"]]
+
+
+def evaluate_open_set(
+    model: Detector,
+    manifest: pd.DataFrame,
+    data_root: str | Path,
+    params: EvaluateParams,
+    *,
+    title: str,
+    fit_max_images: int = 40,
+    quantile: float = 0.05,
+    seed: int = 0,
+) -> OpenSetEvaluation:
+    """Evaluate ``model`` on the test split (open-set metrics in both reports' summaries); fit the
+    magnitude threshold on up to ``fit_max_images`` training images of known classes."""
+    data_root = Path(data_root)
+    classes = list(model.classes)
+    train_rows = manifest[(manifest["split"] == "train") & (manifest["role"] == "known")]
+    fit_set = DetectionDataset(image_records(train_rows, classes), data_root)
+    fit_preds, fit_targets = predict_with_features(model, fit_set, batch_size=params.batch_size,
+                                                   max_images=fit_max_images)
+    threshold = fit_magnitude_threshold(fit_preds, fit_targets, quantile=quantile,
+                                        score_threshold=params.score_threshold,
+                                        iou_threshold=params.iou_threshold)
+    test_records = image_records(manifest[manifest["split"] == "test"], classes, other_known="unknown")
+    test_set = DetectionDataset(test_records, data_root, include_unknown=True)
+    preds, targets = predict_with_features(model, test_set, batch_size=params.batch_size)
+    names = [r.image for r in test_records]
+
+    def report(p) -> EvaluationReport:
+        return evaluate_predictions(p, targets, classes, score_threshold=params.score_threshold,
+                                    iou_threshold=params.iou_threshold, backend=params.backend,
+                                    image_names=names)
+
+    features, true_names, pred_names, _ = object_embeddings(
+        model, list(_object_items(manifest, data_root)), score_threshold=params.score_threshold)
+    figure = tsne_figure(features, true_names, pred_names, title, seed=seed)
+    return OpenSetEvaluation(report(preds), report(reject_by_magnitude(preds, threshold)), threshold,
+                             features, true_names, pred_names, figure)
+
+
+def load_model(checkpoint: str | Path) -> Detector:
+    """The checkpoint's detector (its loss kind restored from the sidecar)."""
+    return load_checkpoint(checkpoint)
+
+
+def comparison_row(loss: str, training: Mapping[str, Any], summary: Mapping[str, float],
+                   rejected: Mapping[str, float], threshold: float) -> dict[str, Any]:
+    """One row of the comparison table (JSON-able)."""
+    row: dict[str, Any] = {"loss": loss, "steps": int(training["steps"]),
+                           "epochs": float(training["epochs"])}
+    row.update({k: float(summary[k]) for k in TABLE_KEYS})
+    row.update({"rej_threshold": float(threshold), "rej_known_map50": float(rejected["known_map50"]),
+                "rej_unknown_fp_s80": float(rejected["unknown_fp_s80"]),
+                "rej_a_ose": float(rejected["a_ose"])})
+    return row
+
+
+def goal_check(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The issue's goal, stated for the table: intraspread-objectosphere halves the unknown FPs at
+    score >= 0.8 against standard, with known mAP50 within 2 points."""
+    by = {r["loss"]: r for r in rows}
+    if "standard" not in by or "intraspread_objectosphere" not in by:
+        return "goal not checked (standard or intraspread_objectosphere missing)"
+    s, i = by["standard"], by["intraspread_objectosphere"]
+    halved = i["unknown_fp_s80"] <= 0.5 * s["unknown_fp_s80"] and s["unknown_fp_s80"] > 0
+    within = abs(i["known_map50"] - s["known_map50"]) <= 0.02
+    verdict = "met" if halved and within else "NOT met"
+    return (f"goal {verdict}: unknown FPs at score >= 0.8 {s['unknown_fp_s80']:.0f} -> "
+            f"{i['unknown_fp_s80']:.0f} ({'halved' if halved else 'not halved'}); known mAP50 "
+            f"{s['known_map50']:.3f} -> {i['known_map50']:.3f} "
+            f"({'within' if within else 'not within'} 2 points)")
+
+
+def comparison_markdown(title: str, rows: Sequence[Mapping[str, Any]]) -> str:
+    """The comparison table as markdown, with the goal check under it."""
+    head = ("| loss | steps | known mAP50 | A-OSE | WI@0.8 | unk. FP >=0.5 | >=0.8 | >=0.9 | "
+            "unk. objects >=0.8 | +‖F‖ rejection: thr. | mAP50 | unk. FP >=0.8 |")
+    lines = [f"**{title}**", "", head, "|" + "---|" * 12]
+    for r in rows:
+        lines.append(
+            f"| {r['loss']} | {r['steps']} | {r['known_map50']:.3f} | {r['a_ose']:.0f} | "
+            f"{r['wi_r80']:.3f} | {r['unknown_fp_s50']:.0f} | {r['unknown_fp_s80']:.0f} | "
+            f"{r['unknown_fp_s90']:.0f} | {r['unknown_obj_s80']:.0f}/{r['n_unknown_gt']:.0f} | "
+            f"{r['rej_threshold']:.1f} | {r['rej_known_map50']:.3f} | {r['rej_unknown_fp_s80']:.0f} |")
+    return "\n".join([*lines, "", goal_check(rows), ""])

@@ -1,0 +1,47 @@
+"""The open-set experiment flow on a tiny workspace: one parent run, a child per loss, figures."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from ml.tracking import connect
+from tests.flows.tiny import TINY_PARAMS
+
+
+@pytest.mark.slow
+def test_the_flow_compares_the_losses_in_one_parent_run(workspace, tmp_path):
+    from flows.experiment_open_set import experiment_open_set
+
+    figures = tmp_path / "figures"
+    result = experiment_open_set(
+        str(workspace), data="sim", time_budget_s=2.0, min_size=64, max_size=96, image_width=128,
+        image_height=96, figures_dir=str(figures), train_instances=2, test_instances=1)
+    assert [r["loss"] for r in result["rows"]] == ["standard", "objectosphere", "intraspread_objectosphere"]
+    assert all(r["n_unknown_gt"] == 31 for r in result["rows"])  # kiwi 13 + ficus 18, never trained
+    client = connect(f"sqlite:///{workspace / 'mlflow.db'}")
+    experiment = client.get_experiment_by_name("open-set")
+    runs = client.search_runs([experiment.experiment_id])
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == result["parent_run_id"]]
+    assert sorted(r.data.tags["loss"] for r in children) == sorted(r["loss"] for r in result["rows"])
+    for child in children:
+        assert "test/wi_r80" in child.data.metrics and "test_rejected/unknown_fp_s80" in child.data.metrics
+        assert "tsne.png" in [a.path for a in client.list_artifacts(child.info.run_id)]
+    assert sorted(p.name for p in figures.iterdir()) == [
+        "comparison_sim.md", "tsne_sim_intraspread_objectosphere.png", "tsne_sim_objectosphere.png",
+        "tsne_sim_standard.png"]
+    assert "goal" in (figures / "comparison_sim.md").read_text()
+
+
+def test_the_command_refuses_an_unknown_dataset(tmp_path):
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS))
+    done = subprocess.run([sys.executable, "-m", "flows.cli", "experiment", "open-set", "--data", "coco"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+    assert done.returncode != 0
+    assert "sim, eth80 or both" in done.stderr and "Traceback" not in done.stderr
