@@ -108,7 +108,10 @@ class _Run:
 def _read(capture: Capture, params: IngestParams) -> bytes:
     if capture.problem:
         raise BadImage("file", capture.problem)
-    size = os.stat(capture.path).st_size
+    try:
+        size = os.stat(capture.path).st_size
+    except OSError as err:  # gone or unreadable since the folder was listed
+        raise BadImage("file", f"cannot be read ({err.strerror})") from None
     if size > params.max_file_mb * 1e6:
         raise BadImage("file-size", f"{size / 1e6:.0f} MB is over ingest.max_file_mb {params.max_file_mb}")
     try:
