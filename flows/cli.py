@@ -356,6 +356,10 @@ def experiment_open_set_cmd(
     data: Annotated[str, typer.Option(help="sim, eth80 or both.")] = "sim",
     time_budget: Annotated[float, typer.Option("--time-budget", help="Training seconds per loss.")] = 150.0,
     seed: Annotated[int, typer.Option(help="Training and simulator seed.")] = 0,
+    max_steps: Annotated[int | None, typer.Option("--max-steps", help="Also stop each training after "
+                                                  "this many steps (fair under a varying load).")] = None,
+    min_size: Annotated[int | None, typer.Option(help="Detector input short side (default: sim 240, "
+                                                 "eth80 160).")] = None,
     eth80: Annotated[Path | None, typer.Option(help="ETH-80 folder (default: ../shared/data/eth80 "
                                                "beside the workspace).")] = None,
     figures: Annotated[Path | None, typer.Option(help="Write t-SNE PNGs and the table here.")] = None,
@@ -366,6 +370,8 @@ def experiment_open_set_cmd(
         raise typer.BadParameter("must be sim, eth80 or both", param_hint="--data")
     if time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
+    if max_steps is not None and max_steps < 1:
+        raise typer.BadParameter("must be >= 1", param_hint="--max-steps")
     ws, _ = activate(workspace)
     from flows.experiment_open_set import experiment_open_set
 
@@ -374,6 +380,9 @@ def experiment_open_set_cmd(
         if name == "eth80" and not eth80_root.is_dir():
             raise FileNotFoundError(f"{eth80_root}: ETH-80 folder not found (give --eth80)")
         result = experiment_open_set(str(ws.root), data=name, time_budget_s=time_budget, seed=seed,
+                                     max_steps=max_steps, min_size=min_size,
+                                     # sim photos are 4:3, ETH-80's square
+                                     max_size=min_size and (min_size * 4 // 3 if name == "sim" else min_size),
                                      eth80_root=str(eth80_root) if name == "eth80" else None,
                                      figures_dir=str(figures.resolve()) if figures else None)
         out.print(result["markdown"])

@@ -38,6 +38,7 @@ def experiment_open_set(
     data: str = "sim",
     time_budget_s: float = 150.0,
     seed: int = 0,
+    max_steps: int | None = None,
     min_size: int | None = None,
     max_size: int | None = None,
     warmup_steps: int = 10,
@@ -55,6 +56,9 @@ def experiment_open_set(
         workspace: the workspace root (params.yaml's ``model``/``train``/``loss``/``evaluate``
             sections apply, with the overrides below).
         time_budget_s: the training budget of *each* loss (same for all).
+        max_steps: also stop each training after this many steps (on a machine whose load
+            changes, a step budget keeps the losses' comparison fair; the time budget then only
+            caps it).
         seed: training seed (and the simulator's).
         min_size / max_size: the detector's input resize (small: this runs on a CPU; default
             sim 240 / 320 for its 320 x 240 photos, eth80 160 / 160 for its 256 x 256 images).
@@ -73,7 +77,7 @@ def experiment_open_set(
     params = ws.load_params()
     params = with_overrides(params, {
         "train": {"time_budget_s": float(time_budget_s), "seed": seed, "val_fraction": 0.0,
-                  "warmup_steps": warmup_steps},
+                  "warmup_steps": warmup_steps, "max_steps": max_steps},
         "model": {"min_size": min_size, "max_size": max_size},
         "sim": {"image_width": image_width, "image_height": image_height},
     })
@@ -108,7 +112,8 @@ def experiment_open_set(
             finally:
                 end_run(uri, child, child_status)
             print(f"{kind}: {rows[-1]}")
-        title = (f"{data}: {', '.join(classes)}; {time_budget_s:.0f} s per loss, seed {seed}, "
+        budget = f"{max_steps} steps (cap {time_budget_s:.0f} s)" if max_steps else f"{time_budget_s:.0f} s"
+        title = (f"{data}: {', '.join(classes)}; {budget} per loss, seed {seed}, "
                  f"input {min_size}-{max_size} px")
         markdown = comparison_markdown(title, rows)
         log_comparison(uri, parent, rows, markdown, {
