@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -241,7 +242,10 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
         raise
     info["stages_s"] = dict(clock.stages)
     info["seconds"] = round(clock.elapsed, 1)
+    work.mkdir(parents=True, exist_ok=True)
     atomic_write_text(work / SUMMARY_FILE, json.dumps(info, indent=1, default=str))
+    if not resuming:  # the views are in data/ now (and in the operator's folder)
+        shutil.rmtree(ws.staging_dir / session, ignore_errors=True)
     return info
 
 
