@@ -147,6 +147,23 @@ def roi_align(feature_hwc: np.ndarray, rois: np.ndarray, output_size: int, spati
     return np.ascontiguousarray(out.transpose(0, 3, 1, 2))
 
 
+def roi_align_model(output_size: int, spatial_scale: float, sampling_ratio: int) -> bytes:
+    """A one-node ONNX graph: ``RoiAlign(x [1, C, H, W], rois [n, 4], batch [n]) -> [n, C, k, k]``
+    with torchvision's ``aligned=False`` rule (``output_half_pixel``), serialised."""
+    from onnx import TensorProto, helper  # only the graph builder; no torch anywhere
+
+    node = helper.make_node("RoiAlign", ["x", "rois", "batch"], ["y"], mode="avg",
+                            output_height=output_size, output_width=output_size,
+                            sampling_ratio=sampling_ratio, spatial_scale=float(spatial_scale),
+                            coordinate_transformation_mode="output_half_pixel")
+    inputs = [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, None, None, None]),
+              helper.make_tensor_value_info("rois", TensorProto.FLOAT, [None, 4]),
+              helper.make_tensor_value_info("batch", TensorProto.INT64, [None])]
+    output = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    graph = helper.make_graph([node], "roi_align", inputs, [output])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 16)]).SerializeToString()
+
+
 def softmax(logits: np.ndarray) -> np.ndarray:
     """Row-wise softmax of ``[n, k]`` logits."""
     z = np.exp(logits - logits.max(axis=1, keepdims=True))

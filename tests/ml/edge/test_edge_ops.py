@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import onnxruntime as ort
 import torch
 import torch.nn.functional as F
 from torchvision.models.detection._utils import BoxCoder
@@ -40,6 +41,9 @@ def test_roi_align_matches_torchvision_inside_and_across_the_border():
     rois = rois.astype(np.float32)
     want = roi_align(torch.from_numpy(feature), [torch.from_numpy(rois)], 7, 1 / 8, 2, aligned=False)
     got = ops.roi_align(feature[0].transpose(1, 2, 0), rois, 7, 1 / 8, 2)
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-5)
+    session = ort.InferenceSession(ops.roi_align_model(7, 1 / 8, 2), providers=["CPUExecutionProvider"])
+    got = session.run(None, {"x": feature, "rois": rois, "batch": np.zeros(len(rois), np.int64)})[0]
     np.testing.assert_allclose(got, want.numpy(), atol=1e-5)
 
 

@@ -118,6 +118,8 @@ def test_fp32_edge_detections_match_torch_and_int8_keeps_map50(bundle):
     assert report["n_reference"] >= 10
     assert report["match_rate"] == 1.0, report
     assert report["n_candidate"] == report["n_reference"]
+    numpy_roi = EdgeDetector(out, "fp32", roi_backend="numpy").detect(images[0])
+    np.testing.assert_allclose(numpy_roi.scores, fp32[0][2], atol=1e-5)
     int8 = _edge_dets(out, "int8", images)
     # weak here (an untrained model's mAP50 is near 0; the benchmark checks a trained one), and
     # INT8 of a random MobileNetV3 agrees poorly with FP32: the quantizer itself is checked on a
@@ -142,7 +144,7 @@ def test_bad_input_is_one_clear_error(bundle, tmp_path):
     out, _, model = bundle
     edge = EdgeDetector(out, "fp32")
     with pytest.raises(ValueError, match="larger than the bundle's fixed input"):
-        edge.detect(np.zeros((72, 200, 3), np.uint8))
+        edge.detect(np.zeros((200, 72, 3), np.uint8))  # portrait: too tall once resized
     with pytest.raises(ValueError, match="RGB uint8"):
         edge.detect(np.zeros((72, 96), np.uint8))
     with pytest.raises(BundleError, match="not an export bundle"):
