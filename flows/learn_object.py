@@ -244,8 +244,7 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
     info["seconds"] = round(clock.elapsed, 1)
     work.mkdir(parents=True, exist_ok=True)
     atomic_write_text(work / SUMMARY_FILE, json.dumps(info, indent=1, default=str))
-    if not resuming:  # the views are in data/ now (and in the operator's folder)
-        shutil.rmtree(ws.staging_dir / session, ignore_errors=True)
+    shutil.rmtree(ws.staging_dir / session, ignore_errors=True)  # the views are in data/ now
     return info
 
 
