@@ -167,6 +167,10 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   # What the labeler trains on top of the base model: predictor (cls_score + bbox_pred),
   # roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
   learned_trainable: roi_heads
+  # Rebuild the learned labeler in the base-training flow when the base data changed: auto =
+  # only while ``labeler`` is learned (nothing else uses it), always, or never.
+  rebuild_labeler: auto
+  labeler_time_budget_s: 180.0  # its training, inside base training
 
 loss:  # The box classifier's loss (paper Sect. 6): closed-set or open-set.
   # standard: torchvision's softmax cross-entropy; entropic: unknowns/background pushed to a

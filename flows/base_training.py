@@ -21,6 +21,7 @@ from ml.dataset.versioning import DataRepo
 from ml.registry import base_gate
 from ml.workspace import Workspace
 from tasks.evaluation import evaluate_checkpoint
+from tasks.labeling import register_labeler, train_labeler
 from tasks.learn import prime_learning
 from tasks.registry import register_model
 from tasks.tracking import end_run, start_run
@@ -53,6 +54,38 @@ as **{info['registered']['alias']}** |
 |---|---|---|---|---|---|
 {rows}
 """
+
+
+def _rebuild_labeler(ws: Workspace, params, uri: str, manifest, version: str, checkpoint: Path,
+                     registered: dict[str, str]) -> dict[str, Any] | None:
+    """Train and register the learned labeler from the new champion when ``label.rebuild_labeler``
+    asks for it and the registered labeler was built on other data (paper Sect. 5)."""
+    mode = params.label.rebuild_labeler
+    if mode == "never" or (mode == "auto" and params.label.labeler != "learned"):
+        return None
+    from ml.tracking import connect, get_version
+
+    name = params.registry.labeler_model_name
+    try:
+        if get_version(connect(uri), name, "champion").tags.get("data_version") == version:
+            return None  # already built on this data
+    except Exception:  # noqa: BLE001 - none registered yet: build the first
+        pass
+    run_id = start_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
+                       f"labeler-{version[:8]}", {"objreg.flow": "base-training", "kind": "labeler"},
+                       manifest, version)
+    status = "FAILED"
+    try:
+        budget = with_overrides(params, {"train": {"time_budget_s": params.label.labeler_time_budget_s}})
+        trained = train_labeler(checkpoint, manifest, ws.data_dir, budget.train,
+                                ws.runs_dir / "labeler", params.label, uri, run_id,
+                                {"data_version": version, "base_version": registered["version"]})
+        reg = register_labeler(uri, run_id, Path(trained["checkpoint"]), name,
+                               {"data_version": version, "base_version": registered["version"]})
+        status = "FINISHED"
+    finally:
+        end_run(uri, run_id, status)
+    return {**trained, **reg}
 
 
 @flow(name="base-training", flow_run_name="base-training", log_prints=True)
@@ -103,10 +136,13 @@ def base_training(
     if gate.passed:  # the new champion: prepare what each registration on top of it reuses
         prime_learning(ws, manifest, classes, params.learn, params.evaluate,
                        Path(training["checkpoint"]), registered, params.train.seed)
+        labeler = _rebuild_labeler(ws, params, uri, manifest, version, Path(training["checkpoint"]),
+                                   registered)
     info = {
         "data_version": version, "run_id": run_id, "classes": classes, "training": training,
         "evaluation": evaluation, "gate": gate.describe(), "registered": registered,
         "seconds": round(time.perf_counter() - started, 1),
+        "labeler": labeler if gate.passed else None,
     }
     create_markdown_artifact(key="base-training", markdown=_summary_markdown(info),
                              description="Base training summary")

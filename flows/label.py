@@ -37,7 +37,7 @@ def _label_params(root: str | None) -> tuple[LabelParams, object | None]:
     return ws.load_params().label, ws
 
 
-def _learned_checkpoint(params: LabelParams, ws) -> str:
+def learned_checkpoint(params: LabelParams, ws) -> str:
     """``label.learned_checkpoint``, else the registry's ``champion`` labeler."""
     if params.learned_checkpoint:
         return params.learned_checkpoint
@@ -80,7 +80,7 @@ def label_folder(
         raise ValueError(f"{src}: no images (.jpg, .png, ...) in this folder")
     params, ws = _label_params(root)
     name = labeler or params.labeler
-    checkpoint = _learned_checkpoint(params, ws) if name == "learned" else None
+    checkpoint = learned_checkpoint(params, ws) if name == "learned" else None
     reference = src / REFERENCE_NAME
     with progress_bar(f"label ({name})") as progress:
         results = make_labeler(params, name, checkpoint).label(

@@ -259,7 +259,12 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
         ingested = ingest_captures_task(ws, front, back, params.ingest, session)
     with clock("label"):
         images = ingested.images
-        results = label_images(images, ingested.empty_image, params.label)
+        checkpoint = None
+        if params.label.labeler == "learned":  # the registry's champion labeler, or the param's
+            from flows.label import learned_checkpoint
+
+            checkpoint = Path(learned_checkpoint(params.label, ws))
+        results = label_images(images, ingested.empty_image, params.label, checkpoint=checkpoint)
         results, flagged = _keep_labelled(results, review)
         if flagged:
             quarantine_flagged(flagged, ws.quarantine_dir / session)

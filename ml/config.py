@@ -236,6 +236,10 @@ class LabelParams(Section):
     # What the labeler trains on top of the base model: predictor (cls_score + bbox_pred),
     # roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
     learned_trainable: Literal["predictor", "roi_heads", "heads", "all"] = "roi_heads"
+    # Rebuild the learned labeler in the base-training flow when the base data changed: auto =
+    # only while ``labeler`` is learned (nothing else uses it), always, or never.
+    rebuild_labeler: Literal["auto", "always", "never"] = "auto"
+    labeler_time_budget_s: float = Field(default=180.0, gt=0)  # its training, inside base training
 
     @model_validator(mode="after")
     def _odd_block(self) -> LabelParams:

@@ -86,3 +86,15 @@ def test_serve_registers_the_base_retrain_deployment_with_its_schedule(workspace
     assert stored.parameters == {"workspace": str(ws.root)}
     (schedule,) = stored.schedules
     assert schedule.schedule.cron == params.serve.base_retrain_cron
+
+
+def test_base_training_rebuilds_the_learned_labeler_when_the_data_changed(workspace):
+    _set(workspace, "label", labeler="learned", labeler_time_budget_s=2.0)
+    ws = Workspace(workspace)
+    first = base_training(str(workspace), time_budget_s=3.0)
+    assert first["labeler"]["model"] == "objreg-labeler" and first["labeler"]["version"] == "1"
+    client = connect(ws.mlflow_tracking_uri(ws.load_params()))
+    labeler = get_version(client, "objreg-labeler", CHAMPION)
+    assert labeler.tags["data_version"] == first["data_version"]
+    again = base_training(str(workspace), time_budget_s=3.0)  # same data: nothing to rebuild
+    assert again["labeler"] is None
