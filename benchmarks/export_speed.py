@@ -10,9 +10,10 @@ afford; the labelling benchmark made them, ``benchmarks/results/cache``):
   ``../shared/data/eth80``; calibrated on instances 1-3.
 
 Per image: wall time of torch eager (``model([image])``) and of the edge runtime (preprocess,
-DPU parts in onnxruntime, numpy CPU part; the CPU part's share shown), one image at a time,
-median over the images. Accuracy: mAP50 (``ml.evaluation.evaluate_predictions``) and the FP32
-edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3).
+DPU parts in onnxruntime, numpy CPU part; the CPU part's share of the wall time shown), one image
+at a time, median over the images; also the process CPU time (all threads), which a loaded
+machine disturbs less than the wall time. Accuracy: mAP50 (``ml.evaluation.evaluate_predictions``)
+and the FP32 edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3).
 
 ``python -m benchmarks.export_speed [--images 40] [--calibration 16] [--threads 2]``; prints a
 table, writes ``benchmarks/results/export_speed.json`` and ``.md``.
@@ -80,24 +81,28 @@ def eth80_data(n: int, n_cal: int) -> dict[str, Any] | None:
             "calibration": _spread([ETH80 / p for p in train["image"]], n_cal)}
 
 
-def _time_torch(model, images) -> tuple[list, list[float]]:
-    dets, secs = [], []
+def _time_torch(model, images) -> tuple[list, list[float], list[float]]:
+    """Detections, wall seconds and process CPU seconds (all threads) per image."""
+    dets, secs, proc = [], [], []
     for im in images:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         dets += torch_detections(model, [im])
         secs.append(time.perf_counter() - t0)
-    return dets, secs
+        proc.append(time.process_time() - c0)
+    return dets, secs, proc
 
 
-def _time_edge(edge: EdgeDetector, images) -> tuple[list, list[float], list[float]]:
-    dets, secs, cpu = [], [], []
+def _time_edge(edge: EdgeDetector, images) -> tuple[list, list[float], list[float], list[float]]:
+    """Detections, wall seconds, the CPU part's seconds, process CPU seconds per image."""
+    dets, secs, cpu, proc = [], [], [], []
     for im in images:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         d = edge.detect(im)
         secs.append(time.perf_counter() - t0)
+        proc.append(time.process_time() - c0)
         cpu.append(d.cpu_s)
         dets.append((d.boxes, d.labels, d.scores))
-    return dets, secs, cpu
+    return dets, secs, cpu, proc
 
 
 def _map50(dets, truth, classes) -> float:
@@ -114,16 +119,17 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
                              data_version=None, model_info={"checkpoint": str(data["checkpoint"])})
     export_s = time.perf_counter() - t0
     images = [read_rgb(p) for p in data["files"]]
-    ref, torch_s = _time_torch(model, images)
+    ref, torch_s, torch_proc = _time_torch(model, images)
     rows = [{"data": name, "runtime": "torch eager", "ms": 1000 * statistics.median(torch_s),
+             "cpu_ms": 1000 * statistics.median(torch_proc),
              "cpu_share": None, "map50": _map50(ref, data["boxes"], model.classes), "match": None}]
     for precision in ("fp32", "int8"):
         edge = EdgeDetector(out, precision, threads=threads)
         edge.detect(images[0])  # warm-up (session allocation)
-        dets, secs, cpu = _time_edge(edge, images)
+        dets, secs, cpu, proc = _time_edge(edge, images)
         match = match_report(ref, dets) if precision == "fp32" else None
         rows.append({"data": name, "runtime": f"ONNX {precision.upper()}",
-                     "ms": 1000 * statistics.median(secs),
+                     "ms": 1000 * statistics.median(secs), "cpu_ms": 1000 * statistics.median(proc),
                      "cpu_share": statistics.median(c / s for c, s in zip(cpu, secs, strict=True)),
                      "map50": _map50(dets, data["boxes"], model.classes),
                      "match": match and {k: match[k] for k in ("matched", "n_reference", "n_candidate",
@@ -135,13 +141,15 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| data | runtime | ms/image (median) | vs torch | CPU-part share | mAP50 | FP32 match |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| data | runtime | wall ms/image | vs torch | CPU-time ms/image | vs torch | CPU-part share "
+             "| mAP50 | FP32 match |", "|---|---|---|---|---|---|---|---|---|"]
     base = {r["data"]: r["ms"] for r in rows if r["runtime"] == "torch eager"}
+    base_cpu = {r["data"]: r["cpu_ms"] for r in rows if r["runtime"] == "torch eager"}
     for r in rows:
         share = "" if r["cpu_share"] is None else f"{100 * r['cpu_share']:.0f} %"
         match = "" if not r["match"] else f"{r['match']['matched']}/{r['match']['n_reference']}"
         lines.append(f"| {r['data']} | {r['runtime']} | {r['ms']:.0f} | {base[r['data']] / r['ms']:.2f}x | "
+                     f"{r['cpu_ms']:.0f} | {base_cpu[r['data']] / r['cpu_ms']:.2f}x | "
                      f"{share} | {r['map50']:.3f} | {match} |")
     return "\n".join(lines)
 
