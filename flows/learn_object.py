@@ -350,6 +350,7 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
     with clock("after"):
         remember_predictions(ws, registered["model"], registered["version"], classes,
                              verdict.candidate_predictions)
+    with clock("export"):
         exported = _maybe_export(ws, params, registered, version)
     table = verdict.table
     new_rows = table[table["status"] == "new"]
@@ -399,13 +400,16 @@ def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Pa
 
 
 def _maybe_export(ws: Workspace, params: Params, registered: dict[str, str], version: str) -> dict | None:
+    """Stage 8: the FPGA bundle of a newly promoted model, when ``export.enabled``."""
     if not params.export.enabled or registered["alias"] != "champion":
         return None
-    try:
-        from tasks.export import export_fpga_bundle
-    except ImportError:
-        return {"skipped": "the FPGA export is not available in this build"}
-    return export_fpga_bundle(ws, params, registered, version)
+    from flows.export import default_out_dir
+    from tasks.export import export_fpga_bundle
+
+    repo = DataRepo(ws, params.workspace)
+    out = default_out_dir(ws, registered["model"], registered["version"])
+    return export_fpga_bundle(ws.mlflow_tracking_uri(params), registered["model"], registered["version"],
+                              out, params.export, repo.manifest(), ws.data_dir, version)
 
 
 def _publish(info: dict[str, Any]) -> None:

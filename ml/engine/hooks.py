@@ -310,11 +310,14 @@ class EarlyStopping(HookBase):
     def should_stop(self) -> bool:
         """Every watched group has gone ``patience`` evaluations without improving, and at least
         ``min_fraction`` of the time budget is spent (a model from scratch can sit at AP 0 for
-        minutes before it takes off: stopping there would keep a useless model)."""
+        minutes before it takes off: stopping there would keep a useless model). With
+        ``min_fraction`` > 0 a run that has never scored above 0 is not stopped either."""
         t = self.trainer
         budget = getattr(t, "time_budget_s", None)
         if budget and t.elapsed_s() < self.min_fraction * budget:
             return False
+        if self.best_score <= 0 and self.min_fraction > 0:
+            return False  # nothing learned yet: only the budget ends such a run
         watched = [g for g in self.groups() if g in self.bad]
         return bool(watched) and all(self.bad[g] >= self.patience for g in watched)
 

@@ -154,6 +154,9 @@ def test_early_stopping_never_before_its_share_of_the_budget():
         hook.update({"disc": 0.0, "square": 0.0})  # a model from scratch, still at AP 0
     assert not hook.should_stop()
     clock["now"] = 60.0
+    assert not hook.should_stop()  # past its share, but it has never scored: the budget decides
+    for value in (0.3, 0.3, 0.3):
+        hook.update({"disc": value, "square": value})
     assert hook.should_stop()
 
 
