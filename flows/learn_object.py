@@ -240,6 +240,8 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
             print(f"registration failed: restoring data version {prior[:8]}")
             checkout_data(ws, params.workspace, prior)
         raise
+    with clock("export"):  # after registration: a failure here leaves data and model as they are
+        info["export"] = _maybe_export(ws, params, info["registered"], version)
     info["stages_s"] = dict(clock.stages)
     info["seconds"] = round(clock.elapsed, 1)
     work.mkdir(parents=True, exist_ok=True)
@@ -350,8 +352,6 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
     with clock("after"):
         remember_predictions(ws, registered["model"], registered["version"], classes,
                              verdict.candidate_predictions)
-    with clock("export"):
-        exported = _maybe_export(ws, params, registered, version)
     table = verdict.table
     new_rows = table[table["status"] == "new"]
     old_rows = table[table["status"] == "old"]
@@ -363,7 +363,7 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
         "old_map50_before": float(old_rows["champion_ap50"].mean()) if len(old_rows) else None,
         "worst_old_drop": float(old_rows["drop"].max()) if len(old_rows) else None,
         "gate": verdict.gate.describe(), "promoted": verdict.gate.passed,
-        "registered": registered, "registered_at_s": registered_at, "export": exported,
+        "registered": registered, "registered_at_s": registered_at,
         "open_set": {k: v for k, v in verdict.candidate.summary.items() if k not in ("map50",)},
     }
 
