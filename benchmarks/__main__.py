@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed"]
+MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed", "learn_object"]
 
 
 def main() -> None:

@@ -244,6 +244,49 @@ def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[di
     return rows
 
 
+ETH80 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "eth80"
+
+
+def learn_real(ws: Path, category: str, instance: str) -> dict[str, Any] | None:
+    """Learn an ETH-80 object from its 41 views (blue cloth, no empty shot) on top of the
+    champion, then find it in the *other* instances' views: ``objreg detect``'s model on
+    pictures it never saw."""
+    if not (ETH80 / "boxes.csv").is_file():
+        print(f"skipped the real object: {ETH80} is absent", flush=True)
+        return None
+    import pandas as pd
+
+    from ml.config import EvaluateParams
+    from ml.dataset.schema import COLUMNS
+    from ml.evaluation import evaluate
+    from ml.registry import load_model
+    from ml.tracking import connect
+    from ml.workspace import Workspace
+
+    wall = _run([OBJREG, "learn", "--label", category, "--captures", str(ETH80 / category / instance),
+                 "-w", str(ws)])
+    info = {"mode": "ephemeral (objreg learn), real ETH-80 views", "wall_s": round(wall, 1),
+            **_summary(ws, category)}
+    boxes = pd.read_csv(ETH80 / "boxes.csv")
+    others = boxes[(boxes["category"] == category) & (boxes["instance"] != instance)]
+    truth = pd.DataFrame({
+        "image": others["image"], "sha256": "", "width": others["width"], "height": others["height"],
+        "class_name": category, "class_id": 0, "role": "known", "x1": others["xmin"],
+        "y1": others["ymin"], "x2": others["xmax"], "y2": others["ymax"], "box_source": "mask",
+        "flags": "", "split": "test", "session": "eth80", "added_at": ""})[list(COLUMNS)]
+    w = Workspace(ws)
+    params = w.load_params()
+    model = load_model("champion", w, connect(w.mlflow_tracking_uri(params)),
+                       params.registry.detector_model_name)
+    report = evaluate(model, truth, ETH80, EvaluateParams(), split="test")
+    row = report.per_class[report.per_class["class"] == category].iloc[0]
+    info["other_instances"] = {"images": int(len(others)), "ap50": round(float(row["ap50"]), 4),
+                               "recall": round(float(row["recall"]), 4)}
+    print(f"  {category} on {len(others)} views of its other instances: AP50 {row['ap50']:.3f}, "
+          f"recall {row['recall']:.3f}", flush=True)
+    return info
+
+
 def _flow_table(runs: list[dict[str, Any]]) -> str:
     lines = ["| mode | object | wall s (trigger -> done) | registered at s (in flow) | stages (s) | "
              "train s | new AP50 | old mAP50 (before) | worst old drop | alias |",
@@ -275,6 +318,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--second-kind", default="plum")
     parser.add_argument("--variant-train-s", type=float, default=30.0)
     parser.add_argument("--no-served", action="store_true")
+    parser.add_argument("--real", default="cup/cup1", help="ETH-80 category/instance to learn "
+                        "('' to skip)")
     args = parser.parse_args(argv)
     ws = args.workspace.resolve()
 
@@ -284,11 +329,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         runs.append(learn_served(ws, args.second_kind, capture(ws, args.second_kind, seed=12)))
     base_version = runs[0]["champion"]["version"]
     rows = variants(ws, args.kind, base_version, args.variant_train_s)
+    if args.real:
+        real = learn_real(ws, *args.real.split("/"))
+        if real is not None:
+            runs.append(real)
     result = {"workspace": str(ws), "base": base, "flows": runs, "variants": rows,
               "variant_train_s": args.variant_train_s}
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "learn_object.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     print("\n" + _flow_table(runs) + "\n\n" + _variant_table(rows))
+    for r in runs:
+        if "other_instances" in r:
+            o = r["other_instances"]
+            print(f"\n{r['label']} ({args.real}) found in {o['images']} views of its other ETH-80 "
+                  f"instances: AP50 {o['ap50']:.3f}, recall {o['recall']:.3f}")
     print(f"wrote {RESULTS / 'learn_object.json'}")
     return result
 
