@@ -135,7 +135,10 @@ def goal_check(rows: Sequence[Mapping[str, Any]]) -> str:
     if "standard" not in by or "intraspread_objectosphere" not in by:
         return "goal not checked (standard or intraspread_objectosphere missing)"
     s, i = by["standard"], by["intraspread_objectosphere"]
-    halved = i["unknown_fp_s80"] <= 0.5 * s["unknown_fp_s80"] and s["unknown_fp_s80"] > 0
+    if s["unknown_fp_s80"] == 0:
+        return (f"goal not measurable: the standard loss makes no unknown false positive at score "
+                f">= 0.8 (known mAP50 {s['known_map50']:.3f}), so there is nothing to halve")
+    halved = i["unknown_fp_s80"] <= 0.5 * s["unknown_fp_s80"]
     within = abs(i["known_map50"] - s["known_map50"]) <= 0.02
     verdict = "met" if halved and within else "NOT met"
     return (f"goal {verdict}: unknown FPs at score >= 0.8 {s['unknown_fp_s80']:.0f} -> "

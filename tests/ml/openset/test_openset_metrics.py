@@ -62,3 +62,16 @@ def test_every_evaluation_summary_has_the_open_set_keys():
 def test_mismatched_lengths_are_an_error():
     with pytest.raises(ValueError, match="2 predictions for 1 targets"):
         open_set_summary(PREDS, TARGETS[:1], num_classes=3)
+
+
+def test_goal_check_states_each_outcome():
+    from ml.openset.experiment import goal_check
+
+    def rows(fp_std, fp_intra, map_std, map_intra):
+        return [{"loss": "standard", "unknown_fp_s80": fp_std, "known_map50": map_std},
+                {"loss": "intraspread_objectosphere", "unknown_fp_s80": fp_intra, "known_map50": map_intra}]
+
+    assert goal_check(rows(10, 5, 0.90, 0.89)).startswith("goal met")
+    assert goal_check(rows(10, 6, 0.90, 0.89)).startswith("goal NOT met")
+    assert goal_check(rows(10, 2, 0.90, 0.85)).startswith("goal NOT met")
+    assert goal_check(rows(0, 0, 0.0, 0.0)).startswith("goal not measurable")
