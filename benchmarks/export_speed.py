@@ -159,7 +159,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--images", type=int, default=40, help="test images per data source")
     ap.add_argument("--calibration", type=int, default=16, help="INT8 calibration images")
     ap.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
-    ap.add_argument("--method", default="minmax", choices=["minmax", "percentile", "entropy"])
+    ap.add_argument("--method", default=ExportParams().calibration_method,
+                    choices=["minmax", "percentile", "entropy"], help="INT8 calibration before pow2 rounding")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     params = ExportParams(calibration_images=args.calibration, calibration_method=args.method)
