@@ -121,7 +121,7 @@ def base_training(
         out_dir = ws.runs_dir / "base-training"  # --resume continues what was left here
         training = train_base_detector(
             classes, manifest, ws.data_dir, params.model, params.train, out_dir, uri, run_id,
-            {"data_version": version, "run_id": run_id}, resume=resume)
+            {"data_version": version, "run_id": run_id}, resume=resume, loss=params.loss)
         evaluation = evaluate_checkpoint(Path(training["checkpoint"]), manifest, ws.data_dir,
                                          params.evaluate, uri, run_id, split="test",
                                          artifact_key="base-training-evaluation")

@@ -424,6 +424,13 @@ def _publish(info: dict[str, Any]) -> None:
           f"{info['gate']})")
 
 
+def _open_set_text(summary: dict[str, Any]) -> str:
+    """A-OSE and unknown false positives (ml.openset.metrics) in one line."""
+    keys = (("a_ose", "A-OSE"), ("unknown_fp_s80", "unknown FPs at score >= 0.8"),
+            ("wi_r80", "WI@0.8"), ("n_unknown_gt", "unknown objects"))
+    return ", ".join(f"{name} {summary[k]:.3g}" for k, name in keys if k in summary) or "-"
+
+
 def _num(value: float | None, spec: str) -> str:
     return "" if value is None or value != value else format(value, spec)
 
@@ -451,6 +458,7 @@ def summary_markdown(info: dict[str, Any]) -> str:
 | training | {t['steps']} steps, {t['seconds']} s of {info['train_budget_s']} s, {t['train_images']} images \
 ({t['new_images']} new, repeats {t['repeats']}) |
 | stages | {stages} |
+| open set (gate images) | {_open_set_text(info.get('open_set', {}))} |
 
 | class | status | champion AP50 | candidate AP50 | drop | boxes |
 |---|---|---|---|---|---|
@@ -479,5 +487,6 @@ def result_table(info: dict[str, Any]):
     stages.add_row(*(f"{v:.1f}" for v in info["stages_s"].values()))
     reg = info["registered"]
     verdict = (f"{reg['model']} v{reg['version']} is [bold]{reg['alias']}[/bold], registered "
-               f"{info['registered_at_s']} s after the start ({info['gate']})")
+               f"{info['registered_at_s']} s after the start ({info['gate']})\n"
+               f"open set on the gate images: {_open_set_text(info.get('open_set', {}))}")
     return Group(table, stages, verdict)

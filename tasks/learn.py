@@ -12,8 +12,8 @@ import pandas as pd
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from ml.config import EvaluateParams, LearnParams, Params, RegistryParams, TrainParams
-from ml.detector.checkpoint import load_checkpoint
+from ml.config import EvaluateParams, LearnParams, LossParams, Params, RegistryParams, TrainParams
+from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.engine.data import image_records
 from ml.engine.runner import TrainResult, train_detector
 from ml.learn import (
@@ -28,6 +28,7 @@ from ml.learn import (
 from ml.learn.candidate import grow_to
 from ml.learn.gates import PredictionCache
 from ml.learn.judge import Judgement, judge, predictions_on, records_for
+from ml.openset.heads import open_set_hooks
 from ml.progress import progress_bar
 from ml.tracking import connect
 from ml.workspace import Workspace
@@ -67,7 +68,7 @@ def update_replay_memory(
     return {name: memory.images(name) for name in classes}
 
 
-@task(name="train-candidate", cache_policy=NO_CACHE)
+@task(name="train-candidate", cache_policy=NO_CACHE, log_prints=False)  # pycocotools prints
 def train_candidate(
     champion_path: Path,
     manifest: pd.DataFrame,
@@ -84,9 +85,11 @@ def train_candidate(
     """Grow the champion by the classes it lacks and train it on the merged data for
     ``train_s`` seconds; returns the checkpoint and what the training did."""
     learn = params.learn
-    champion = load_checkpoint(champion_path)
+    champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
     frozen = freeze(model, learn.freeze)
+    hooks = [KeepFrozenInEval(frozen)] if frozen else []
+    hooks += open_set_hooks(model)
     frame = training_manifest(manifest, added, learn.replay, replay_images)
     n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
     n_other = frame["image"].nunique() - n_new
@@ -95,7 +98,7 @@ def train_candidate(
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
-        repeat_groups=repeats, hooks=[KeepFrozenInEval(frozen)] if frozen else (),
+        repeat_groups=repeats, hooks=hooks,
         log_params={},
     )
     return {"checkpoint": str(result.checkpoint_path), "added": added, "steps": result.steps,
@@ -103,6 +106,18 @@ def train_candidate(
             "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
             "train_images": int(frame["image"].nunique()), "new_images": int(n_new),
             "repeats": repeats, "final_losses": result.final_losses}
+
+
+def load_with_loss(path: Path, loss: LossParams):
+    """The checkpoint at ``path`` with its classifier loss set to ``loss`` (params decide what a
+    registration trains with, whatever loss the champion was trained with)."""
+    if loss.kind == "standard" and "loss" not in read_sidecar(path):
+        return load_checkpoint(path)
+    from ml.openset.heads import OpenSetRoIHeads
+
+    model = load_checkpoint(path, roi_heads_cls=OpenSetRoIHeads)
+    model.roi_heads.set_loss(loss)
+    return model
 
 
 def learn_train_params(train: TrainParams, learn: LearnParams, seconds: float) -> TrainParams:
@@ -115,7 +130,7 @@ def learn_train_params(train: TrainParams, learn: LearnParams, seconds: float) -
     })
 
 
-@task(name="judge-candidate", cache_policy=NO_CACHE)
+@task(name="judge-candidate", cache_policy=NO_CACHE, log_prints=False)
 def judge_candidate(
     ws: Workspace,
     candidate_path: Path,
@@ -140,7 +155,7 @@ def remember_predictions(ws: Workspace, model_name: str, version: str, classes: 
     prediction_cache(ws, model_name, version).store(classes, predictions)
 
 
-@task(name="prime-learning", cache_policy=NO_CACHE)
+@task(name="prime-learning", cache_policy=NO_CACHE, log_prints=False)
 def prime_learning(
     ws: Workspace,
     manifest: pd.DataFrame,

@@ -9,7 +9,7 @@ import pandas as pd
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from ml.config import ModelParams, TrainParams
+from ml.config import LossParams, ModelParams, TrainParams
 from ml.detector.model import build_detector
 from ml.engine.runner import train_detector
 from ml.tracking import connect
@@ -27,14 +27,24 @@ def train_base_detector(
     run_id: str,
     checkpoint_extra: dict[str, Any],
     resume: bool = False,
+    loss: LossParams | None = None,
 ) -> dict[str, Any]:
-    """Build a fresh detector for ``classes`` and train it; a JSON-able summary of the run."""
-    model = build_detector(classes, model_params)
+    """Build a fresh detector for ``classes`` (classifier loss ``loss``; None: standard) and
+    train it; a JSON-able summary of the run."""
+    hooks = []
+    if loss is None or loss.kind == "standard":
+        model = build_detector(classes, model_params)
+    else:
+        from ml.openset.heads import build_open_set_detector, open_set_hooks
+
+        model = build_open_set_detector(classes, model_params, loss)
+        hooks = open_set_hooks(model)
     result = train_detector(
         model, manifest, data_root, train_params, out_dir=out_dir,
         mlflow_client=connect(tracking_uri), run_id=run_id,
         checkpoint_extra=checkpoint_extra,
         resume_from=out_dir if resume and (out_dir / "last.pt").is_file() else None,
+        hooks=hooks,
     )
     best = result.best_checkpoint_path or result.checkpoint_path
     return {

@@ -11,7 +11,9 @@ import yaml
 from flows.base_training import base_training
 from flows.learn_object import LearnError, learn_object
 from ml.dataset.versioning import DataRepo
+from ml.detector.checkpoint import read_sidecar
 from ml.learn import BudgetError
+from ml.registry import resolve_checkpoint
 from ml.sim import capture_session
 from ml.tracking import CHAMPION, connect, get_version
 from ml.workspace import Workspace
@@ -56,7 +58,8 @@ def trained(workspace: Path) -> Path:
 def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     cap = _captures(trained, tmp_path / "kiwi")
     before, _ = _state(trained)
-    _set(trained, {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}})
+    _set(trained, {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0},
+                   "loss": {"kind": "intraspread_objectosphere"}})  # the paper's loss, from params
     info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
 
     ws = Workspace(trained)
@@ -74,6 +77,9 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     champion = get_version(client, params.registry.detector_model_name, CHAMPION)
     assert champion.version == info["registered"]["version"] == "2"
     assert champion.tags["label"] == "kiwi" and champion.tags["data_version"] == info["data_version"]
+    weights, _ = resolve_checkpoint(CHAMPION, ws, client, params.registry.detector_model_name)
+    assert read_sidecar(weights)["loss"]["kind"] == "intraspread_objectosphere"
+    assert {"a_ose", "wi_r80", "unknown_fp_s80"} <= set(info["open_set"])  # open-set metrics
     table = {r["class"]: r for r in info["table"]}
     assert table["kiwi"]["status"] == "new" and table["apple"]["status"] == "old"
     run = client.get_run(info["run_id"])
