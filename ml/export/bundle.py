@@ -110,16 +110,17 @@ def _box_head_batches(edge: EdgeDetector, images: Sequence[np.ndarray], num_rois
 def _quantize(out: Path, manifest: dict, images: Sequence[np.ndarray], params: ExportParams) -> dict:
     edge = EdgeDetector(out, "fp32")
     files = {part: manifest[part]["files"] for part in ("backbone", "box_head")}
-    quantize_pow2(out / files["backbone"]["fp32"], out / files["backbone"]["int8"], "image",
-                  (edge.preprocess(im)[0] for im in images), method=params.calibration_method)
-    quantize_pow2(out / files["box_head"]["fp32"], out / files["box_head"]["int8"], "pooled",
-                  _box_head_batches(edge, images, params.num_rois), method=params.calibration_method)
+    inputs = {"backbone": ("image", (edge.preprocess(im)[0] for im in images)),
+              "box_head": ("pooled", _box_head_batches(edge, images, params.num_rois))}
+    methods = {part: quantize_pow2(out / files[part]["fp32"], out / files[part]["int8"], name, batches,
+                                   method=params.calibration_method)
+               for part, (name, batches) in inputs.items()}
     problems = [p for part in files.values() for p in check_pow2(out / part["int8"])]
     if problems:
         raise ExportError(f"INT8 scales are not power-of-two symmetric: {problems[0]}")
     return {"format": "QDQ", "dtype": "int8", "symmetric": True, "per_tensor": True,
             "scale": "2 ** -fix_pos (rounded up from onnxruntime's calibration)",
-            "calibration_method": params.calibration_method, "calibration_images": len(images),
+            "calibration_method": methods, "calibration_images": len(images),
             "fix_pos": {part: scales_of(out / f["int8"]) for part, f in files.items()}}
 
 

@@ -84,9 +84,29 @@ def round_scales_to_pow2(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 def quantize_pow2(fp32_path: str | Path, int8_path: str | Path, input_name: str,
-                  batches: Iterable[np.ndarray], *, method: str = "minmax") -> Path:
-    """Calibrate on ``batches`` (arrays of the fixed input shape), quantize, round the scales."""
+                  batches: Iterable[np.ndarray], *, method: str = "minmax") -> str:
+    """Calibrate on ``batches`` (arrays of the fixed input shape), quantize, round the scales.
+
+    Returns the calibration method used: a histogram method (percentile, entropy) cannot bin a
+    tensor that is constant over the calibration data (numpy: "Too many bins for data range"),
+    which happens in untrained models; then MinMax is used instead.
+    """
     int8_path = Path(int8_path)
+    batches = list(batches)  # a retry reads them again
+    try:
+        _quantize_static(fp32_path, int8_path, input_name, batches, method)
+    except ValueError as err:
+        if method == "minmax" or "bins" not in str(err):
+            raise
+        method = "minmax"
+        _quantize_static(fp32_path, int8_path, input_name, batches, method)
+    model = round_scales_to_pow2(onnx.load(str(int8_path)))
+    onnx.save(model, str(int8_path))
+    onnx.checker.check_model(str(int8_path), full_check=True)
+    return method
+
+
+def _quantize_static(fp32_path, int8_path, input_name: str, batches: list[np.ndarray], method: str) -> None:
     quantize_static(
         str(fp32_path), str(int8_path), _Reader(input_name, batches),
         quant_format=QuantFormat.QDQ, per_channel=False,
@@ -94,10 +114,6 @@ def quantize_pow2(fp32_path: str | Path, int8_path: str | Path, input_name: str,
         calibrate_method=CALIBRATION[method],
         extra_options={"ActivationSymmetric": True, "WeightSymmetric": True, "AddQDQPairToWeight": True},
     )
-    model = round_scales_to_pow2(onnx.load(str(int8_path)))
-    onnx.save(model, str(int8_path))
-    onnx.checker.check_model(str(int8_path), full_check=True)
-    return int8_path
 
 
 def scales_of(int8_path: str | Path) -> dict[str, int]:

@@ -23,7 +23,8 @@ def test_pow2_int8_of_a_small_conv_net_stays_close_to_fp32(tmp_path):
                        output_names=["y"])
     rng = np.random.default_rng(0)
     data = [rng.random((1, 3, 16, 16), dtype=np.float32) for _ in range(8)]
-    int8 = quantize_pow2(fp32, tmp_path / "n.int8.onnx", "x", data)
+    int8 = tmp_path / "n.int8.onnx"
+    assert quantize_pow2(fp32, int8, "x", data) == "minmax"
     assert check_pow2(int8) == []
     fix = scales_of(int8)
     assert fix and all(isinstance(v, int) for v in fix.values())
@@ -32,3 +33,25 @@ def test_pow2_int8_of_a_small_conv_net_stays_close_to_fp32(tmp_path):
     got = ort.InferenceSession(str(int8), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
     rel = np.linalg.norm(got - want) / np.linalg.norm(want)
     assert rel < 0.05, rel
+
+
+def test_a_histogram_calibration_that_cannot_bin_falls_back_to_minmax(tmp_path, monkeypatch):
+    """An untrained model's constant tensor makes numpy's histogram fail inside onnxruntime's
+    percentile calibrator (seen in tests/flows/test_export_fpga.py); MinMax is used then."""
+    import ml.export.quantize as q
+
+    real, calls = q._quantize_static, []
+
+    def flaky(fp32_path, int8_path, input_name, batches, method):
+        calls.append(method)
+        if method == "percentile":
+            raise ValueError("Too many bins for data range. Cannot create 2048 finite-sized bins.")
+        real(fp32_path, int8_path, input_name, batches, method)
+
+    monkeypatch.setattr(q, "_quantize_static", flaky)
+    net = nn.Sequential(nn.Conv2d(3, 4, 1), nn.ReLU()).eval()
+    fp32 = export_onnx(net, torch.zeros(1, 3, 8, 8), tmp_path / "c.onnx", opset=17, input_name="x",
+                       output_names=["y"])
+    data = [np.random.default_rng(i).random((1, 3, 8, 8), dtype=np.float32) for i in range(3)]
+    assert quantize_pow2(fp32, tmp_path / "c.int8.onnx", "x", data, method="percentile") == "minmax"
+    assert calls == ["percentile", "minmax"] and check_pow2(tmp_path / "c.int8.onnx") == []
