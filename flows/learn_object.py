@@ -142,6 +142,24 @@ def _check(ws: Workspace, params: Params, label: str, captures: Path, back: Path
         return label, True
 
 
+def check_request(workspace: str, label: str, captures: str | None = None,
+                  captures_back: str | None = None, time_budget_s: float | None = None,
+                  update: bool = False, camera: str | None = None, replay: str | None = None,
+                  freeze: str | None = None, export: bool | None = None) -> str:
+    """Stage 1 without Prefect (the CLI calls it before starting a flow run): raises the
+    request's first problem as a one-line error; returns the label as it will be stored."""
+    ws = Workspace(Path(workspace))
+    params = _params(ws, time_budget_s, replay, freeze, export)
+    repo = DataRepo(ws, params.workspace)
+    if camera is None:
+        front, back = _capture_folders(ws, params, label, captures, captures_back, None)
+    else:
+        front, back = Path("."), None
+    label, _ = _check(ws, params, label, front, back, update, repo)
+    find_champion(ws, params)
+    return label
+
+
 @flow(name="learn-object", flow_run_name="learn-{label}", log_prints=True)
 def learn_object(
     workspace: str,

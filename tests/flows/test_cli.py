@@ -98,3 +98,25 @@ def test_sim_capture_writes_a_session(tmp_path):
     assert len(list((session / "front").iterdir())) == 2
     assert len(list((session / "back").iterdir())) == 2
     assert (session / "empty.png").is_file() and (session / "ground_truth.csv").is_file()
+
+
+def test_learn_refuses_bad_requests_with_one_line_and_no_change(workspace, tmp_path):
+    before = (workspace / "data.dvc").read_text()
+    (tmp_path / "front").mkdir()
+    cases = [
+        (["--label", "../x", "--captures", str(tmp_path / "front")], 1, "label '../x'"),
+        (["--label", "kiwi", "--captures", str(tmp_path / "nowhere")], 1, "nowhere: no such folder"),
+        (["--label", "kiwi"], 1, "no captures"),
+    ]
+    for args, code, message in cases:
+        result = objreg("learn", *args, cwd=workspace)
+        assert result.returncode == code, result.stderr
+        assert message in _error_line(result)
+        assert "Flow run" not in result.stderr  # refused before any flow run
+    zero = objreg("learn", "--label", "kiwi", "--captures", str(tmp_path), "--time-budget", "0",
+                  cwd=workspace)
+    assert zero.returncode == 2 and "must be > 0" in zero.stderr
+    absurd = objreg("learn", "--label", "kiwi", "--captures", str(tmp_path), "--time-budget", "99999",
+                    cwd=workspace)
+    assert absurd.returncode == 1 and "learn.time_budget_s" in _error_line(absurd)
+    assert (workspace / "data.dvc").read_text() == before
