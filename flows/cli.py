@@ -1,8 +1,9 @@
 """``objreg``: the command line. It only parses arguments and calls flows.
 
 Errors reach the user as one line on stderr and a non-zero exit (set ``OBJREG_DEBUG=1`` for the
-traceback). Flow modules are imported inside the commands, after :func:`flows.runtime.activate`
-has pointed Prefect at the workspace.
+traceback). Flow modules are imported inside the commands, *after* :func:`flows.runtime.activate`
+has pointed Prefect at the workspace: Prefect reads its settings (home, server start timeout)
+once, when it is first imported.
 """
 
 from __future__ import annotations
@@ -54,10 +55,12 @@ def init(
                                                 "current workspace, else the current folder).")] = None,
 ) -> None:
     """Create whatever is missing: params.yaml, git + DVC, the remote, MLflow DB, seed dataset."""
-    from flows.init_workspace import init_workspace, prepare_folder
+    from flows.runtime import prepare_folder
 
     root = prepare_folder(path)
-    activate(root)
+    activate(root)  # before Prefect is imported: it reads PREFECT_HOME & co. once
+    from flows.init_workspace import init_workspace
+
     summary = init_workspace(str(root))
     out.print(summary)
 
@@ -73,9 +76,9 @@ def sim_base(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Render base scenes (1-4 objects each) with their true boxes."""
+    _, params = activate(workspace)
     from flows.simulate import simulate_base
 
-    _, params = activate(workspace)
     names = classes.split(",") if classes else list(params.seed.classes)
     result = simulate_base(out_dir, names, instances or params.seed.instances_per_class,
                            params.sim, seed)
@@ -91,9 +94,9 @@ def sim_capture(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Render one capture session: front/, back/, empty.png, poses.csv, ground_truth.csv."""
+    _, params = activate(workspace)
     from flows.simulate import simulate_capture
 
-    _, params = activate(workspace)
     out.print(simulate_capture(out_dir, object_kind, params.sim, seed, views))
 
 
@@ -101,18 +104,18 @@ def sim_capture(
 @data_app.command("status")
 def data_status(workspace: WorkspaceOpt = None) -> None:
     """The current data version, whether data/ matches it, and the class counts."""
+    ws, _ = activate(workspace)
     from flows.data import data_status as run
 
-    ws, _ = activate(workspace)
     out.print(run(str(ws.root)))
 
 
 @data_app.command("history")
 def data_history(workspace: WorkspaceOpt = None) -> None:
     """Every data version recorded in git, newest first."""
+    ws, _ = activate(workspace)
     from flows.data import data_history as run
 
-    ws, _ = activate(workspace)
     out.print(run(str(ws.root)))
 
 
@@ -122,11 +125,12 @@ def data_checkout(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Restore an older data version into data/ (recorded as a new git commit)."""
-    from flows.data import data_checkout as run
     from ml.dataset.versioning import normalize_version
 
     normalize_version(version)  # a malformed id fails here, before any flow run starts
     ws, _ = activate(workspace)
+    from flows.data import data_checkout as run
+
     out.print(run(str(ws.root), version))
 
 
@@ -142,9 +146,9 @@ def data_import(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Import hand-labelled images as one new data version."""
+    ws, _ = activate(workspace)
     from flows.data import data_import as run
 
-    ws, _ = activate(workspace)
     out.print(run(str(ws.root), str(source), fmt, split, session, role))
 
 
@@ -155,9 +159,9 @@ def data_export(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Export the manifest as COCO JSON."""
+    ws, _ = activate(workspace)
     from flows.data import data_export as run
 
-    ws, _ = activate(workspace)
     out.print(run(str(ws.root), str(out_file), split))
 
 
@@ -259,10 +263,10 @@ def detect(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Detect objects in images; writes COCO-format detections (file, class, bbox xywh, score)."""
+    ws, params = _activate_env(workspace)
     from flows.inference import detect as run
     from flows.inference import detect_bundle
 
-    ws, params = _activate_env(workspace)
     if bundle is not None:
         out.print(detect_bundle(params, bundle, precision, images, out_file, score_threshold))
         return
@@ -298,18 +302,18 @@ def evaluate(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Print the per-class evaluation table of a model."""
+    ws, params = _activate_env(workspace)
     from flows.inference import evaluate_model
 
-    ws, params = _activate_env(workspace)
     out.print(evaluate_model(ws, params, model, data))
 
 
 @app.command()
 def models(workspace: WorkspaceOpt = None) -> None:
     """The registered detector versions with their aliases and tags."""
+    ws, params = _activate_env(workspace)
     from flows.registry import list_models
 
-    ws, params = _activate_env(workspace)
     out.print(list_models(ws, params))
 
 
@@ -320,9 +324,9 @@ def rollback(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Move the champion alias back: to --to, or to the previously promoted version."""
+    ws, params = _activate_env(workspace)
     from flows.registry import rollback as run
 
-    ws, params = _activate_env(workspace)
     out.print(run(ws, params, to))
 
 
@@ -341,11 +345,12 @@ def demo(
     path: Annotated[Path | None, typer.Argument(help="Workspace folder (default: the current one).")] = None,
 ) -> None:
     """Run everything that exists, end to end, on the simulated cell."""
-    from flows.demo import demo as run
-    from flows.init_workspace import prepare_folder
+    from flows.runtime import prepare_folder
 
     root = prepare_folder(path)
-    activate(root)
+    activate(root)  # before Prefect is imported
+    from flows.demo import demo as run
+
     out.print(run(str(root)))
 
 

@@ -10,8 +10,10 @@ import logging
 import os
 from pathlib import Path
 
+import yaml
+
 from ml.config import Params
-from ml.workspace import Workspace, find_workspace
+from ml.workspace import PARAMS_FILE, Workspace, WorkspaceError, find_workspace
 
 
 def environment(ws: Workspace, params: Params) -> dict[str, str]:
@@ -78,3 +80,27 @@ def quiet_console_tracebacks() -> None:
             seen.add(id(handler))
             if not isinstance(handler.formatter, _NoTracebackFormatter):
                 handler.setFormatter(_NoTracebackFormatter(handler.formatter or logging.Formatter()))
+
+
+PARAMS_HEADER = "# objreg parameters: one section per flow/stage. See README.md, section Parameters.\n"
+
+
+def prepare_folder(path: Path | None) -> Path:
+    """The workspace root for ``init``/``demo``: ``path``, else the current workspace, else cwd.
+
+    A folder without ``params.yaml`` gets one holding the defaults.
+    """
+    if path is None:
+        try:
+            return find_workspace().root
+        except WorkspaceError:
+            path = Path.cwd()
+    root = Path(path).expanduser().resolve()
+    if root.exists() and not root.is_dir():
+        raise NotADirectoryError(f"{root}: not a folder")
+    root.mkdir(parents=True, exist_ok=True)
+    params_file = root / PARAMS_FILE
+    if not params_file.exists():
+        text = yaml.safe_dump(Params().model_dump(), sort_keys=False)
+        params_file.write_text(PARAMS_HEADER + text, encoding="utf-8")
+    return root

@@ -120,3 +120,26 @@ def test_learn_refuses_bad_requests_with_one_line_and_no_change(workspace, tmp_p
                     cwd=workspace)
     assert absurd.returncode == 1 and "learn.time_budget_s" in _error_line(absurd)
     assert (workspace / "data.dvc").read_text() == before
+
+
+def test_every_command_activates_the_workspace_before_importing_a_flow_module():
+    """Prefect reads PREFECT_HOME and its server timeout once, at import: a flow module imported
+    before ``activate`` runs its flows against ~/.prefect with the 20 s start timeout."""
+    import ast
+
+    tree = ast.parse((REPO / "flows" / "cli.py").read_text())
+    late = []
+    for fn in (n for n in tree.body if isinstance(n, ast.FunctionDef)):
+        activated = False
+        for node in ast.walk(fn):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", "") in ("activate", "_activate_env"):
+                activated = True
+        first_activate = min((n.lineno for n in ast.walk(fn) if isinstance(n, ast.Call)
+                              and getattr(n.func, "id", "") in ("activate", "_activate_env")),
+                             default=None)
+        for node in ast.walk(fn):
+            if (isinstance(node, ast.ImportFrom) and (node.module or "").startswith("flows.")
+                    and node.module not in ("flows.runtime", "flows.label") and activated
+                    and node.lineno < first_activate):
+                late.append(f"{fn.name}: {node.module}")
+    assert late == []
