@@ -130,16 +130,11 @@ def test_every_command_activates_the_workspace_before_importing_a_flow_module():
     tree = ast.parse((REPO / "flows" / "cli.py").read_text())
     late = []
     for fn in (n for n in tree.body if isinstance(n, ast.FunctionDef)):
-        activated = False
-        for node in ast.walk(fn):
-            if isinstance(node, ast.Call) and getattr(node.func, "id", "") in ("activate", "_activate_env"):
-                activated = True
-        first_activate = min((n.lineno for n in ast.walk(fn) if isinstance(n, ast.Call)
-                              and getattr(n.func, "id", "") in ("activate", "_activate_env")),
-                             default=None)
-        for node in ast.walk(fn):
-            if (isinstance(node, ast.ImportFrom) and (node.module or "").startswith("flows.")
-                    and node.module not in ("flows.runtime", "flows.label") and activated
-                    and node.lineno < first_activate):
-                late.append(f"{fn.name}: {node.module}")
+        calls = [n.lineno for n in ast.walk(fn) if isinstance(n, ast.Call)
+                 and getattr(n.func, "id", "") in ("activate", "_activate_env")]
+        late += [f"{fn.name}: {node.module}" for node in ast.walk(fn)
+                 if calls and isinstance(node, ast.ImportFrom)
+                 and (node.module or "").startswith("flows.")
+                 and node.module not in ("flows.runtime", "flows.label")  # no Prefect import
+                 and node.lineno < min(calls)]
     assert late == []
