@@ -90,7 +90,8 @@ def _rebuild_labeler(ws: Workspace, params, uri: str, manifest, version: str, ch
 
 @flow(name="base-training", flow_run_name="base-training", log_prints=True)
 def base_training(
-    workspace: str, time_budget_s: float | None = None, resume: bool = False
+    workspace: str, time_budget_s: float | None = None, resume: bool = False,
+    min_map50: float | None = None,
 ) -> dict[str, Any]:
     """Train, evaluate, register and (if the gates pass) promote a base detector.
 
@@ -98,6 +99,8 @@ def base_training(
         workspace: the workspace root.
         time_budget_s: overrides ``train.time_budget_s`` for this run.
         resume: continue the last interrupted base training from its checkpoint.
+        min_map50: overrides the gate ``registry.base_min_map50`` for this run (the demo's
+            short training).
     Returns:
         A JSON-able summary: data version, run id, training stats, test metrics, registration.
     """
@@ -106,6 +109,8 @@ def base_training(
     params = ws.load_params()
     if time_budget_s is not None:
         params = with_overrides(params, {"train": {"time_budget_s": float(time_budget_s)}})
+    if min_map50 is not None:
+        params = with_overrides(params, {"registry": {"base_min_map50": float(min_map50)}})
     recover_data(ws, params.workspace)
     repo = DataRepo(ws, params.workspace)
     version = repo.current_version() or ""

@@ -66,7 +66,8 @@ def demo(root: str) -> str:
     ws = Workspace(Path(root))
     print(init_workspace(root))
     params = ws.load_params()
-    info = base_training(root, time_budget_s=params.demo.base_time_budget_s)
+    info = base_training(root, time_budget_s=params.demo.base_time_budget_s,
+                         min_map50=params.demo.base_min_map50)
     learned = _learn_new_object(ws, params, info)
     client = connect(ws.mlflow_tracking_uri(params))
     name = params.registry.detector_model_name
