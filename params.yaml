@@ -214,6 +214,9 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # What trains: all (the paper found the whole network best), or freeze the backbone
   # (backbone: its body; backbone_fpn: body + FPN).
   freeze: none
+  # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
+  # close-up views of one object would otherwise pull them away from the old classes' scenes.
+  freeze_bn_stats: true
   lr: 0.01
   warmup_steps: 5
   old_eval_max_images: 60  # old-class test images evaluated

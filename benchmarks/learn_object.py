@@ -165,6 +165,7 @@ def _wait_for_deployment(url: str, name: str, timeout: float = 120.0) -> None:
 
 VARIANTS = [
     ("naive fine-tuning (no replay)", {"replay": "none"}, None),
+    ("memory, BN statistics updated", {"replay": "memory", "freeze_bn_stats": False}, None),
     ("replay all old data", {"replay": "all"}, None),
     ("replay memory, herding", {"replay": "memory", "replay_selection": "herding"}, None),
     ("replay memory, random", {"replay": "memory", "replay_selection": "random"}, None),
@@ -318,15 +319,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--second-kind", default="plum")
     parser.add_argument("--variant-train-s", type=float, default=30.0)
     parser.add_argument("--no-served", action="store_true")
+    parser.add_argument("--reuse-flows", action="store_true", help="Take the flow runs from the "
+                        "workspace's last registrations of --kind / --second-kind (no new runs).")
     parser.add_argument("--real", default="cup/cup1", help="ETH-80 category/instance to learn "
                         "('' to skip)")
     args = parser.parse_args(argv)
     ws = args.workspace.resolve()
 
     base = ensure_base(ws, args.base_budget)
-    runs = [learn_ephemeral(ws, args.kind, capture(ws, args.kind, seed=11))]
-    if not args.no_served:
-        runs.append(learn_served(ws, args.second_kind, capture(ws, args.second_kind, seed=12)))
+    if args.reuse_flows:
+        runs = [{"mode": "ephemeral (objreg learn)", "wall_s": float("nan"), **_summary(ws, args.kind)}]
+        if not args.no_served:
+            runs.append({"mode": "served (learn-object deployment)", "wall_s": float("nan"),
+                         **_summary(ws, args.second_kind)})
+    else:
+        runs = [learn_ephemeral(ws, args.kind, capture(ws, args.kind, seed=11))]
+        if not args.no_served:
+            runs.append(learn_served(ws, args.second_kind, capture(ws, args.second_kind, seed=12)))
     base_version = runs[0]["champion"]["version"]
     rows = variants(ws, args.kind, base_version, args.variant_train_s)
     if args.real:

@@ -302,6 +302,9 @@ class LearnParams(Section):
     # What trains: all (the paper found the whole network best), or freeze the backbone
     # (backbone: its body; backbone_fpn: body + FPN).
     freeze: Literal["none", "backbone", "backbone_fpn"] = "none"
+    # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
+    # close-up views of one object would otherwise pull them away from the old classes' scenes.
+    freeze_bn_stats: bool = True
     lr: float = Field(default=0.01, gt=0)
     warmup_steps: int = Field(default=5, ge=0)
     old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated

@@ -26,6 +26,7 @@ from ml.learn import (
     training_manifest,
 )
 from ml.learn.candidate import grow_to
+from ml.learn.freeze import batch_norms
 from ml.learn.gates import PredictionCache
 from ml.learn.judge import Judgement, judge, predictions_on, records_for
 from ml.openset.heads import open_set_hooks
@@ -88,6 +89,8 @@ def train_candidate(
     champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
     frozen = freeze(model, learn.freeze)
+    if learn.freeze_bn_stats:
+        frozen += batch_norms(model)  # weights still learn; running statistics stay
     hooks = [KeepFrozenInEval(frozen)] if frozen else []
     hooks += open_set_hooks(model)
     frame = training_manifest(manifest, added, learn.replay, replay_images)

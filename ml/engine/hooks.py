@@ -202,8 +202,9 @@ class EarlyStopping(HookBase):
     stops when every watched group (old, and new when there is one) has gone ``patience``
     evaluations without improving: new-object learning must neither stall on the new class nor
     keep eroding the old ones; never before ``min_fraction`` of the time budget. An evaluation
-    that would not finish inside the time budget is skipped. Each evaluation is appended to ``trainer.evals`` as ``{"step", "epoch",
-    "elapsed_s", "seconds", "per_class": {class: ap50}, "old", "new", "score", "is_best"}``
+    that would not finish inside the time budget is skipped. Each evaluation is appended to
+    ``trainer.evals`` as ``{"step", "epoch", "elapsed_s", "seconds", "per_class": {class:
+    ap50}, "old", "new", "score", "is_best"}``
     (``score``: mean of the watched groups; ``is_best``: ``score`` is the best so far).
     """
 

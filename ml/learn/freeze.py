@@ -33,6 +33,11 @@ def freeze(model: nn.Module, what: str) -> list[nn.Module]:
     return modules
 
 
+def batch_norms(model: nn.Module) -> list[nn.Module]:
+    """Every BatchNorm layer of ``model`` (a from-scratch body has plain BatchNorm2d)."""
+    return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
 class KeepFrozenInEval(HookBase):
     """Puts the frozen modules in eval mode before every step (the trainer and the early
     stopping evaluation switch the whole model to train mode)."""
