@@ -217,7 +217,8 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
   # close-up views of one object would otherwise pull them away from the old classes' scenes.
   freeze_bn_stats: true
-  lr: 0.01
+  lr: 0.01  # the heads' (RPN, box head, predictor)
+  backbone_lr_factor: 0.1  # backbone + FPN: lr * this
   warmup_steps: 5
   old_eval_max_images: 60  # old-class test images evaluated
   reserve_s: 12.0  # kept from the budget for evaluate + register

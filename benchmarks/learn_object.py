@@ -277,7 +277,8 @@ def learn_real(ws: Path, category: str, instance: str) -> dict[str, Any] | None:
         "flags": "", "split": "test", "session": "eth80", "added_at": ""})[list(COLUMNS)]
     w = Workspace(ws)
     params = w.load_params()
-    model = load_model("champion", w, connect(w.mlflow_tracking_uri(params)),
+    # the version this registration made, champion or not (the gates judge old classes too)
+    model = load_model(info["registered"]["version"], w, connect(w.mlflow_tracking_uri(params)),
                        params.registry.detector_model_name)
     report = evaluate(model, truth, ETH80, EvaluateParams(), split="test")
     row = report.per_class[report.per_class["class"] == category].iloc[0]

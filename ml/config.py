@@ -305,7 +305,8 @@ class LearnParams(Section):
     # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
     # close-up views of one object would otherwise pull them away from the old classes' scenes.
     freeze_bn_stats: bool = True
-    lr: float = Field(default=0.01, gt=0)
+    lr: float = Field(default=0.01, gt=0)  # the heads' (RPN, box head, predictor)
+    backbone_lr_factor: float = Field(default=0.1, gt=0, le=1.0)  # backbone + FPN: lr * this
     warmup_steps: int = Field(default=5, ge=0)
     old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated
     reserve_s: float = Field(default=12.0, ge=0.0)  # kept from the budget for evaluate + register

@@ -101,7 +101,7 @@ def train_candidate(
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
-        repeat_groups=repeats, hooks=hooks,
+        repeat_groups=repeats, hooks=hooks, lr_factors={"backbone.": learn.backbone_lr_factor},
         log_params={},
     )
     return {"checkpoint": str(result.checkpoint_path), "added": added, "steps": result.steps,

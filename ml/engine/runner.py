@@ -67,11 +67,22 @@ def resolve_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
-def build_optimizer(model: torch.nn.Module, train: TrainParams) -> torch.optim.Optimizer:
-    """SGD (momentum, weight decay) or AdamW over the trainable parameters."""
-    params = [p for p in model.parameters() if p.requires_grad]
-    if not params:
+def build_optimizer(
+    model: torch.nn.Module, train: TrainParams, lr_factors: Mapping[str, float] | None = None
+) -> torch.optim.Optimizer:
+    """SGD (momentum, weight decay) or AdamW over the trainable parameters.
+
+    ``lr_factors`` maps a parameter-name prefix (e.g. ``"backbone."``) to a multiple of
+    ``train.lr`` for the parameters under it (first matching prefix; the rest get ``train.lr``).
+    """
+    groups: dict[float, list[torch.nn.Parameter]] = {}
+    for name, param in model.named_parameters():
+        if param.requires_grad:
+            factor = next((f for p, f in (lr_factors or {}).items() if name.startswith(p)), 1.0)
+            groups.setdefault(factor, []).append(param)
+    if not groups:
         raise ValueError("the model has no trainable parameters")
+    params = [{"params": ps, "lr": train.lr * f} for f, ps in sorted(groups.items(), reverse=True)]
     if train.optimizer == "sgd":
         return torch.optim.SGD(params, lr=train.lr, momentum=train.momentum, weight_decay=train.weight_decay)
     return torch.optim.AdamW(params, lr=train.lr, weight_decay=train.weight_decay)
@@ -116,6 +127,7 @@ def train_detector(
     checkpoint_extra: Mapping[str, Any] | None = None,
     eval_backend: str = "auto",
     repeat_groups: Mapping[str, int] | None = None,
+    lr_factors: Mapping[str, float] | None = None,
 ) -> TrainResult:
     """Train ``model`` in place on the manifest's train split under ``train``'s limits.
 
@@ -137,6 +149,7 @@ def train_detector(
         eval_backend: COCO backend for the held-out evaluations.
         repeat_groups: image group (the first box's class, "unknown", "background") -> how many
             times its training images appear per epoch (balanced sampling; default once).
+        lr_factors: parameter-name prefix -> multiple of ``train.lr`` (see :func:`build_optimizer`).
     """
     started = time.perf_counter()
     if (mlflow_client is None) != (run_id is None):
@@ -167,7 +180,7 @@ def train_detector(
             raise ValueError(f"resume: checkpoint classes {saved.classes} != model's {model.classes}")
         model.load_state_dict(saved.state_dict())
     model.to(device)
-    optimizer = build_optimizer(model, train)
+    optimizer = build_optimizer(model, train, lr_factors)
     cap = [c for c in (train.max_steps, train.max_epochs and train.max_epochs * len(loader)) if c]
     scheduler = BudgetedCosineLR(
         optimizer,

@@ -69,3 +69,16 @@ def test_grow_to_adds_what_the_champion_lacks():
     assert none == [] and same is champion
     with pytest.raises(ValueError, match="no longer has active"):
         grow_to(grown, ["disc"])
+
+
+def test_the_backbone_learns_at_a_fraction_of_the_heads_rate():
+    from ml.config import TrainParams
+    from ml.engine.runner import build_optimizer
+
+    model = build_detector(["disc"], tiny_model_params())
+    optimizer = build_optimizer(model, TrainParams(lr=0.01), {"backbone.": 0.1})
+    lrs = sorted(g["lr"] for g in optimizer.param_groups)
+    assert lrs == pytest.approx([0.001, 0.01])
+    backbone = {id(p) for p in model.backbone.parameters()}
+    slow = next(g for g in optimizer.param_groups if g["lr"] == pytest.approx(0.001))
+    assert {id(p) for p in slow["params"]} == backbone
