@@ -70,7 +70,7 @@ model:  # The detector. CPU-sized defaults; the paper's settings are noted besid
   init_seed: 0
 
 train:  # The training engine (base training and learning a new object share it).
-  time_budget_s: 480.0
+  time_budget_s: 1200.0  # base training (learn: learn.time_budget_s)
   max_epochs: null
   max_steps: null
   batch_size: 4

@@ -131,7 +131,7 @@ class ModelParams(Section):
 class TrainParams(Section):
     """The training engine (base training and learning a new object share it)."""
 
-    time_budget_s: float = Field(default=480.0, gt=0)
+    time_budget_s: float = Field(default=1200.0, gt=0)  # base training (learn: learn.time_budget_s)
     max_epochs: int | None = Field(default=None, ge=1)
     max_steps: int | None = Field(default=None, ge=1)
     batch_size: int = Field(default=4, ge=1)
