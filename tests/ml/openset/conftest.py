@@ -4,17 +4,7 @@ import pytest
 import torch
 
 from ml.config import ModelParams
-
-
-def tiny_model_params(**overrides) -> ModelParams:
-    values = dict(
-        head_channels=16, min_size=64, max_size=96, rpn_pre_nms_top_n_train=60,
-        rpn_post_nms_top_n_train=20, rpn_pre_nms_top_n_test=60, rpn_post_nms_top_n_test=20,
-        rpn_batch_size_per_image=32, box_batch_size_per_image=16, box_score_thresh=0.0,
-        box_detections_per_img=20, anchor_sizes=[16, 32, 64],
-    )
-    values.update(overrides)
-    return ModelParams(**values)
+from tests.ml.detector.detector_params import tiny_params as tiny_model_params
 
 
 @pytest.fixture
