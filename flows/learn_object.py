@@ -88,7 +88,7 @@ def _params(ws: Workspace, time_budget_s: float | None, replay: str | None, free
 
 
 def find_champion(ws: Workspace, params: Params) -> tuple[Path, dict[str, str]]:
-    """The champion's weights file and ``{"model", "version"}``; LearnError when there is none."""
+    """The champion's weights file and ``{"model", "version", "classes"}``; LearnError when none."""
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect
 
