@@ -248,9 +248,9 @@ serve:  # ``objreg serve``: the Prefect deployments and their schedules.
 
 demo:  # ``objreg demo``: the end-to-end run on the simulated cell.
   base_time_budget_s: 300.0  # base training inside the demo
-  # The demo's gate for that short training (registry.base_min_map50 is for real use): low
-  # enough that 5 minutes on a 2-core CPU can pass it and the demo can go on to learning.
-  base_min_map50: 0.2
+  # The demo's gate for that short training (registry.base_min_map50 is for real use): 0, so
+  # the demo always goes on to learning; the mAP50 it prints says how good the base is.
+  base_min_map50: 0.0
   scenes_per_class: 12  # fresh simulated scenes to detect on
   seed: 1000  # for those scenes (the seed dataset uses seed.seed)
   new_object: pear  # the kind the demo teaches (not among seed.classes)
