@@ -190,7 +190,7 @@ def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[di
     from ml.config import with_overrides
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
-    from ml.learn import gate_images
+    from ml.learn import registration_gate_images
     from ml.learn.judge import judge
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect, ensure_experiment
@@ -207,7 +207,7 @@ def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[di
     name = params.registry.detector_model_name
     base_path, _ = resolve_checkpoint(base_version, w, client, name)
     champion = load_checkpoint(base_path)
-    images = gate_images(manifest, classes, params.learn.old_eval_max_images // len(classes))
+    images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images)
     experiment = ensure_experiment(client, "benchmark-learn", w.mlflow_artifacts_dir(params))
     rows = []
     for title, learn, captured in VARIANTS:

@@ -35,7 +35,7 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from ml.config import Params, with_overrides
 from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo
-from ml.learn import gate_images, training_seconds
+from ml.learn import registration_gate_images, training_seconds
 from ml.learn.lock import registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.workspace import Workspace
@@ -342,7 +342,7 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
             memory = update_replay_memory(ws, manifest, old, params.learn, champion_path,
                                           champion["version"], params.train.seed)
         replay_images = sorted({img for imgs in memory.values() for img in imgs})
-        images = gate_images(manifest, classes, params.learn.old_eval_max_images // max(len(classes), 1))
+        images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images)
         train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                    _seconds_per_image(ws), params.learn.reserve_s)
         train_s = min(train_s, params.learn.max_train_s or train_s)

@@ -22,7 +22,7 @@ from ml.learn import (
     balance_repeats,
     by_class,
     freeze,
-    gate_images,
+    registration_gate_images,
     training_manifest,
 )
 from ml.learn.candidate import grow_to
@@ -173,7 +173,7 @@ def prime_learning(
     detections on the gate images, so the first registration spends its minute on learning."""
     update_replay_memory.fn(ws, manifest, classes, learn, checkpoint, registered["version"], seed)
     model = load_checkpoint(checkpoint)
-    images = gate_images(manifest, classes, learn.old_eval_max_images // max(len(classes), 1))
+    images = registration_gate_images(manifest, classes, learn.old_eval_max_images)
     cache = prediction_cache(ws, registered["model"], registered["version"])
     predictions, ran = predictions_on(model, records_for(manifest, images, model.classes), ws.data_dir,
                                       evaluate.batch_size, cache)

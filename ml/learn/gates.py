@@ -36,6 +36,12 @@ def gate_images(manifest: pd.DataFrame, classes: Sequence[str], per_class: int) 
     return sorted(chosen)
 
 
+def registration_gate_images(manifest: pd.DataFrame, classes: Sequence[str], max_images: int) -> list[str]:
+    """:func:`gate_images` with ``max_images`` (``learn.old_eval_max_images``) shared out over
+    the classes: the one rule that base training (priming the cache) and registrations use."""
+    return gate_images(manifest, classes, max_images // max(len(classes), 1))
+
+
 def forgetting_table(
     candidate: Mapping[str, float],
     champion: Mapping[str, float],

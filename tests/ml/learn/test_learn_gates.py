@@ -25,6 +25,9 @@ def test_gate_images_bounded_per_class_and_stable():
     more = pd.concat([frame, pd.DataFrame([{"image": "a9", "sha256": "77", "role": "known",
                                             "class_name": "apple", "split": "test"}])])
     assert gate_images(more, ["apple", "kiwi"], per_class=2) == chosen  # adding data keeps it
+    from ml.learn import registration_gate_images
+
+    assert registration_gate_images(frame, ["apple", "kiwi"], max_images=5) == chosen  # 5 // 2 each
 
 
 def test_forgetting_table_and_gates():
