@@ -24,6 +24,8 @@ from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
 
+from ml.faults import failpoint
+
 CHAMPION = "champion"
 CHALLENGER = "challenger"
 PROMOTED_AT = "objreg.promoted_at"
@@ -131,6 +133,7 @@ def register_checkpoint(
         run_id=run_id,
         tags={k: str(v) for k, v in tags.items()},
     )
+    failpoint("register")
     return _as_registered(client.get_model_version(model_name, mv.version))
 
 

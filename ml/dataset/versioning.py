@@ -40,6 +40,7 @@ from ml.dataset.classes import ClassRegistry, utc_now
 from ml.dataset.fsutil import atomic_copy, atomic_write_text
 from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
 from ml.dataset.schema import CLASSES_FILE, IMAGES_DIR, MANIFEST_FILE
+from ml.faults import failpoint
 from ml.workspace import Workspace
 
 JOURNAL_FILE = "journal.json"
@@ -349,6 +350,7 @@ class DataRepo:
             stage, what = change, {"stage": getattr(change, "__qualname__", repr(change))}
         with self._transaction(reason, what):
             stage(self.ws.data_dir)
+            failpoint("data-write")
             check_data_dir(self.ws.data_dir)
             self._dvc("add", "-q", "data")
             version = self._finish(f"data: {reason}")
@@ -454,6 +456,7 @@ class DataRepo:
         version = self.current_version()
         journal.update(phase="versioned", new_version=version)
         self._write_journal(journal)
+        failpoint("data-versioned")
         if self.remote_url():
             self._dvc("push", "-q", "data.dvc")
         if self.params.git_commit_data:

@@ -24,6 +24,7 @@ from ml.detector.checkpoint import save_checkpoint
 from ml.engine.data import DetectionDataset
 from ml.engine.schedule import BudgetedCosineLR
 from ml.engine.trainer import STOP_EARLY, STOP_TIME_BUDGET, HookBase
+from ml.faults import failpoint
 
 log = logging.getLogger(__name__)
 
@@ -160,6 +161,7 @@ class Checkpointer(HookBase):
         self.last_path = self.last_weights
         self.end_reserve_s = time.perf_counter() - t0
         self._last_save = t.elapsed_s()
+        failpoint("train")
         return self.last_weights
 
     def after_step(self) -> None:

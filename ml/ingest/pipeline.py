@@ -31,6 +31,7 @@ import pandas as pd
 
 from ml.config import IngestParams
 from ml.dataset.fsutil import atomic_copy, atomic_write_bytes, atomic_write_text
+from ml.faults import failpoint
 from ml.ingest.checks import BadImage, Decoded, decode, judge, measure, work_copy
 from ml.ingest.collect import Capture, Collected, collect_captures
 from ml.ingest.dedup import DuplicateIndex, fingerprint
@@ -258,6 +259,8 @@ def ingest_captures(
         total = len(collected.captures)
         for done, capture in enumerate(collected.captures, 1):
             _one(run, capture)
+            if done == total // 2:
+                failpoint("ingest")
             if progress is not None:
                 progress(done, total)
         empty = _empty_image(run, run.accepted)
