@@ -21,7 +21,7 @@ from ml.dataset.ground_truth import read_ground_truth
 from ml.evaluation import draw_detections, evaluate, predict
 from ml.registry import load_model
 from ml.sim import capture_session, render_base_scenes
-from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect
+from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect, redact
 from ml.workspace import Workspace
 
 PICTURE_TILES = 6
@@ -93,6 +93,6 @@ def demo(root: str) -> str:
         f"mAP50:95 {s['map50_95']:.3f}, {s['ms_per_image']:.0f} ms/image",
         report.per_class.round(3).to_string(index=False),
         f"detections drawn: {picture}",
-        f"MLflow UI: mlflow ui --backend-store-uri {ws.mlflow_tracking_uri(params)}",
+        f"MLflow UI: mlflow ui --backend-store-uri {redact(ws.mlflow_tracking_uri(params))}",
     ])
     return text

@@ -7,6 +7,7 @@ from pathlib import Path
 from prefect import flow
 
 from flows.runtime import prepare_folder  # noqa: F401 - re-exported: init's entry point
+from ml.tracking import redact
 from ml.workspace import Workspace
 from tasks.versioning import init_data
 from tasks.workspace import ensure_tracking_store, seed_dataset
@@ -24,7 +25,8 @@ def init_workspace(root: str) -> str:
     lines = [
         f"workspace   {ws.root}",
         f"data        {version}{' (seed dataset generated)' if seeded else ''}",
-        f"mlflow      {uri}",
-        f"dvc remote  {ws.dvc_remote_url(params)}",
+        # printed and logged (log_prints): no URL password or token in it
+        f"mlflow      {redact(uri)}",
+        f"dvc remote  {redact(ws.dvc_remote_url(params))}",
     ]
     return "\n".join(lines)

@@ -6,7 +6,9 @@ one in :mod:`ml.edge.ops`); both give torchvision's numbers.
 A bundle (written by :func:`ml.export.bundle.export_bundle`) is a folder holding
 ``manifest.json``, the two DPU parts as ONNX (FP32 and INT8) and the DPU checker report. On the
 board the ONNX parts would be compiled for the DPU; here onnxruntime's CPU provider runs them and
-:mod:`ml.edge.ops` is the ARM core's share.
+:mod:`ml.edge.ops` is the ARM core's share. The manifest's ``sha256`` section
+(``{file name: hex digest}``) records every part file; a part whose bytes hash otherwise is
+refused before onnxruntime sees it.
 
 Per image: RGB ``uint8 [H, W, 3]`` -> normalise, resize (torchvision's rule: short side to
 ``min_size``, long side at most ``max_size``), zero-pad to the fixed input -> **DPU part 1**
@@ -17,6 +19,7 @@ per-class NMS -> boxes in the input image's pixels.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -61,6 +64,36 @@ def read_manifest(bundle: str | Path) -> dict:
     return manifest
 
 
+def file_sha256(path: str | Path) -> str:
+    """The hex sha256 of a file's bytes (hashlib only: the edge has no torch)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_part(bundle: str | Path, manifest: dict, name: str) -> bytes:
+    """The bytes of part file ``name`` once they hash to the manifest's ``sha256[name]``.
+
+    The checked bytes are the ones returned (and given to onnxruntime), so a file swapped after
+    the check is never run.
+    """
+    path = Path(bundle) / name
+    if "sha256" not in manifest:
+        raise BundleError(f"{Path(bundle) / MANIFEST}: no sha256 section (exported before part files "
+                          "were hashed): re-export the bundle")
+    want = manifest["sha256"].get(name)
+    if not want:
+        raise BundleError(f"{path}: the manifest records no sha256 for {name} (re-export the bundle)")
+    data = path.read_bytes()
+    got = hashlib.sha256(data).hexdigest()
+    if got != want:
+        raise BundleError(f"{path}: sha256 {got[:12]}... differs from the manifest's {want[:12]}... "
+                          "(the file was tampered with or comes from another export)")
+    return data
+
+
 def read_rgb(path: str | Path) -> np.ndarray:
     """An image file as RGB ``uint8 [H, W, 3]`` (OpenCV decodes, as on the board)."""
     import cv2  # the board has OpenCV; importing it lazily keeps ml.edge.ops light
@@ -98,7 +131,8 @@ class EdgeDetector:
         name = self.manifest[part]["files"].get(self.precision)
         if not name or not (self.root / name).is_file():
             raise BundleError(f"{self.root}: the {self.precision} {part} part is missing")
-        return ort.InferenceSession(str(self.root / name), options, providers=["CPUExecutionProvider"])
+        model = read_part(self.root, self.manifest, name)
+        return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
 
     # -- stages ---------------------------------------------------------------------------
     def preprocess(self, rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:

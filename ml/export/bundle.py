@@ -11,7 +11,9 @@ Folder layout (``out_dir``)::
 
 The manifest holds the class map, the fixed input size and normalisation, the anchors (cell
 anchors, strides and grid per RPN level), RPN and detection thresholds, RoIAlign settings, the
-INT8 fix positions per tensor, the data version and the model version it came from.
+INT8 fix positions per tensor, the data version and the model version it came from, and
+``sha256``: ``{file name: hex digest}`` of every ONNX part file, which the edge runtime checks
+before loading a part.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import torch
 
 from ml.config import ExportParams
 from ml.detector.model import Detector
-from ml.edge.runtime import FORMAT, MANIFEST, EdgeDetector
+from ml.edge.runtime import FORMAT, MANIFEST, PRECISIONS, EdgeDetector, file_sha256
 from ml.export import dpu_check
 from ml.export.parts import BackboneRPNPart, BoxHeadPart, backbone_output_names, export_onnx, feature_names
 from ml.export.quantize import check_pow2, quantize_pow2, scales_of
@@ -97,6 +99,16 @@ def _export_fp32(model: Detector, out: Path, hw: tuple[int, int], params: Export
     return _manifest(model, hw, names, objectness_shapes, params.num_rois, image_hw)
 
 
+def _part_hashes(out: Path, manifest: dict, precisions: Sequence[str]) -> dict[str, str]:
+    """``{file name: sha256 hex}`` of the manifest's part files in ``precisions``."""
+    names = [manifest[part]["files"][p] for part in ("backbone", "box_head") for p in precisions]
+    return {name: file_sha256(out / name) for name in names}
+
+
+def _write_manifest(out: Path, manifest: dict) -> None:
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+
+
 def _box_head_batches(edge: EdgeDetector, images: Sequence[np.ndarray], num_rois: int):
     """Pooled RoIs of the calibration images, in the box head's fixed batches."""
     pooled = np.concatenate([edge.pooled_rois(im) for im in images])
@@ -149,8 +161,10 @@ def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     manifest = _export_fp32(model, out, hw, params, image_hw)
-    manifest.update(data_version=data_version, model=model_info or {})
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+    # the FP32 parts are hashed now: calibration runs them through the (checking) edge runtime
+    manifest.update(data_version=data_version, model=model_info or {},
+                    sha256=_part_hashes(out, manifest, ["fp32"]))
+    _write_manifest(out, manifest)
     manifest["quantization"] = _quantize(out, manifest, calibration_images, params)
     reports = [dpu_check.check_model(out / f) for part in ("backbone", "box_head")
                for f in manifest[part]["files"].values()]
@@ -158,5 +172,6 @@ def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
     (out / REPORT).write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     manifest["dpu_report"] = {"file": REPORT, "passed": report["passed"],
                               "violations": sum(len(r["violations"]) for r in reports)}
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+    manifest["sha256"] = _part_hashes(out, manifest, PRECISIONS)
+    _write_manifest(out, manifest)
     return manifest

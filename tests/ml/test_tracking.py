@@ -13,6 +13,7 @@ from ml.tracking import (
     get_version,
     list_versions,
     log_params,
+    redact,
     register_checkpoint,
     set_alias,
 )
@@ -24,6 +25,45 @@ def test_flatten_nested_params():
         "train.opt.m": "0.9",
         "x": "1",
     }
+
+
+@pytest.mark.parametrize(("given", "want"), [
+    ("https://alice:s3cr%40t@mlflow.example.org:5000/api?x=1",
+     "https://alice:***@mlflow.example.org:5000/api?x=1"),
+    ("postgresql://mlflow:pw@db/mlflow", "postgresql://mlflow:***@db/mlflow"),
+    ("s3://bucket/dvc?X-Amz-Signature=abc&region=eu&X-Amz-Credential=AKIA1%2F2",
+     "s3://bucket/dvc?X-Amz-Signature=***&region=eu&X-Amz-Credential=***"),
+    ("https://host/p?Access_Token=t0k&api_key=k&sig=s#frag", "https://host/p?Access_Token=***&api_key=***&sig=***#frag"),
+    ("https://bob@host/repo.git", "https://bob@host/repo.git"),  # no password: nothing to hide
+    ("sqlite:////tmp/ws/mlflow.db", "sqlite:////tmp/ws/mlflow.db"),  # not rewritten
+    ("/srv/dvc-remote", "/srv/dvc-remote"),
+    ("mlflow      https://u:pw@h/x and ssh://git:pw2@h2/y", "mlflow      https://u:***@h/x and ssh://git:***@h2/y"),
+])
+def test_redact_masks_url_passwords_and_secret_query_values(given, want):
+    assert redact(given) == want
+
+
+def test_redact_masks_params_named_like_secrets():
+    assert redact("abc", "label.api_key") == "***"
+    assert redact("abc", "db.Password") == "***"
+    assert redact("abc", "auth.token") == "***"
+    assert redact("", "auth.token") == ""  # unset stays visibly unset
+    assert redact("0.1", "token.lr") == "0.1"  # only the last component counts
+
+
+def test_logged_params_hold_no_secret(mlflow_uri, tmp_path):
+    client = connect(mlflow_uri)
+    run = client.create_run(ensure_experiment(client, "test-redact", tmp_path / "artifacts"))
+    workspace = {"mlflow_tracking_uri": "https://alice:hunter2@mlflow.example.org/track",
+                 "dvc_remote": "https://dvc.example.org/store?token=T0KEN&v=2",
+                 "api_key": "K3Y"}
+    log_params(client, run.info.run_id, {"workspace": workspace, "train": {"lr": 0.1}})
+    params = client.get_run(run.info.run_id).data.params
+    assert params["workspace.mlflow_tracking_uri"] == "https://alice:***@mlflow.example.org/track"
+    assert params["workspace.dvc_remote"] == "https://dvc.example.org/store?token=***&v=2"
+    assert params["workspace.api_key"] == "***" and params["train.lr"] == "0.1"
+    stored = repr(params)
+    assert not any(secret in stored for secret in ("hunter2", "T0KEN", "K3Y"))
 
 
 def _fake_checkpoint(folder, value):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import subprocess
 import sys
 
@@ -125,6 +127,30 @@ def test_fp32_edge_detections_match_torch_and_int8_runs(bundle):
     # scales from 4 calibration images); the winning class agrees for most RoIs
     assert np.linalg.norm(got - want) / np.linalg.norm(want) < 0.3
     assert (got.argmax(1) == want.argmax(1)).mean() >= 0.8
+
+
+def test_a_part_file_that_differs_from_the_manifest_is_refused(bundle, tmp_path):
+    out, manifest, _ = bundle
+    names = {n for part in ("backbone", "box_head") for n in manifest[part]["files"].values()}
+    saved = json.loads((out / "manifest.json").read_text())
+    assert set(saved["sha256"]) == names  # every part file, INT8 ones included
+    copy = tmp_path / "bundle"
+    shutil.copytree(out, copy)
+    backbone = manifest["backbone"]["files"]["fp32"]
+    shutil.copyfile(copy / manifest["box_head"]["files"]["fp32"], copy / backbone)  # valid ONNX
+    with pytest.raises(BundleError, match=rf"{re.escape(backbone)}: sha256 .* differs from the manifest"):
+        EdgeDetector(copy, "fp32")
+    EdgeDetector(copy, "int8")  # untouched parts still load
+
+    head = manifest["box_head"]["files"]["int8"]
+    del saved["sha256"][head]
+    (copy / "manifest.json").write_text(json.dumps(saved))
+    with pytest.raises(BundleError, match=rf"no sha256 for {re.escape(head)}"):
+        EdgeDetector(copy, "int8")
+    del saved["sha256"]
+    (copy / "manifest.json").write_text(json.dumps(saved))
+    with pytest.raises(BundleError, match="no sha256 section.*re-export"):
+        EdgeDetector(copy, "int8")
 
 
 def test_the_mlp_head_is_reported_as_violating(tmp_path):
