@@ -223,6 +223,9 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   old_eval_max_images: 60  # old-class test images evaluated
   reserve_s: 12.0  # kept from the budget for evaluate + register
   max_train_s: null  # cap on the training's share (None: all)
+  # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
+  # after a crash instead of starting the training over.
+  checkpoint_every_s: 15.0
 
 export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8.
   enabled: false  # the learn flow exports after promotion

@@ -110,6 +110,15 @@ def data_status(workspace: WorkspaceOpt = None) -> None:
     out.print(run(str(ws.root)))
 
 
+@data_app.command("recover")
+def data_recover(workspace: WorkspaceOpt = None) -> None:
+    """Roll back a data change a killed process left half done (registrations do it first)."""
+    ws, _ = activate(workspace)
+    from flows.data import data_recover as run
+
+    out.print(run(str(ws.root)))
+
+
 @data_app.command("history")
 def data_history(workspace: WorkspaceOpt = None) -> None:
     """Every data version recorded in git, newest first."""
@@ -234,6 +243,8 @@ def learn(
                                                "learn.freeze).")] = None,
     export: Annotated[bool | None, typer.Option("--export/--no-export", help="Export for the FPGA "
                                                 "after promotion (default: export.enabled).")] = None,
+    resume: Annotated[bool, typer.Option(help="Rerun of an interrupted registration: continue its "
+                                         "training from the last checkpoint.")] = False,
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Learn a new object from its capture session and register the model (about a minute)."""
@@ -247,7 +258,7 @@ def learn(
                   replay, freeze, export)  # a bad request fails here, before any flow run
     info = learn_object(str(ws.root), label, str(captures) if captures else None,
                         str(captures_back) if captures_back else None, time_budget, update, review,
-                        camera, replay, freeze, export)
+                        camera, replay, freeze, export, resume=resume)
     out.print(result_table(info))
 
 

@@ -35,6 +35,7 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from ml.config import Params, with_overrides
 from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo
+from ml.faults import failpoint
 from ml.learn import registration_gate_images, training_seconds
 from ml.learn.lock import registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
@@ -173,6 +174,7 @@ def learn_object(
     replay: str | None = None,
     freeze: str | None = None,
     export: bool | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Learn the object ``label`` from its capture session and register the model.
 
@@ -185,6 +187,8 @@ def learn_object(
         review: pause for the operator to accept flagged labels (Prefect UI), else leave them out.
         camera: an OpenCV device index ("0") or video path to capture from instead of a folder.
         replay / freeze / export: override ``learn.replay``, ``learn.freeze``, ``export.enabled``.
+        resume: when this session's registration was interrupted while training, continue from
+            its last checkpoint (else the training starts again from the champion).
     Returns:
         A JSON-able summary: stage times, counts, versions, the forgetting table, the gate.
     """
@@ -199,7 +203,7 @@ def learn_object(
     with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S) as waited:
         clock.started += waited  # the budget counts from when this registration may start
         clock.stages["queued"] = round(waited, 2)
-        info = _register(ws, params, clock, repo, label, front, back, update, review)
+        info = _register(ws, params, clock, repo, label, front, back, update, review, resume)
     _publish(info)
     return info
 
@@ -227,7 +231,8 @@ def _capture_folders(ws: Workspace, params: Params, label: str, captures: str | 
 
 
 def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, label: str,
-              front: Path, back: Path | None, update: bool, review: bool) -> dict[str, Any]:
+              front: Path, back: Path | None, update: bool, review: bool,
+              resume: bool) -> dict[str, Any]:
     """Stages 2-8 under the registration lock."""
     recover_data(ws, params.workspace)
     label, resuming = _check(ws, params, label, front, back, update, repo)  # again: after the queue
@@ -250,9 +255,10 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
         print(f"session {session} is already in the data: continuing its registration")
         version = prior
     info["data_version"] = version
+    resume_from = _resume_from(work / "train") if resume and resuming else None
     try:
         info.update(_train_judge_register(ws, params, clock, repo, label, session, version,
-                                          champion_path, champion, work))
+                                          champion_path, champion, work, resume_from))
     except BaseException:
         if not resuming and version != prior and prior:
             print(f"registration failed: restoring data version {prior[:8]}")
@@ -285,6 +291,7 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
 
             checkpoint = Path(learned_checkpoint(params.label, ws))
         results = label_images(images, ingested.empty_image, params.label, checkpoint=checkpoint)
+        failpoint("label")
         results, flagged = _keep_labelled(results, review)
         if flagged:
             quarantine_flagged(flagged, ws.quarantine_dir / session)
@@ -302,6 +309,15 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
                                 for r in flagged)],
                "staging": str(ingested.staging), "contact_sheet": str(sheet)}
     return results, summary
+
+
+def _resume_from(train_dir: Path) -> Path | None:
+    """``train_dir`` when an interrupted training left its state there, else None (said)."""
+    if (train_dir / "last.state.pt").is_file() and (train_dir / "last.pt").is_file():
+        print(f"resuming the interrupted training from {train_dir / 'last.pt'}")
+        return train_dir
+    print(f"nothing to resume in {train_dir}: training starts again from the champion")
+    return None
 
 
 def _set_aside(path: Path) -> None:
@@ -328,7 +344,8 @@ def _keep_labelled(results, review: bool):
 
 def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo,
                           label: str, session: str, version: str, champion_path: Path,
-                          champion: dict[str, str], work: Path) -> dict[str, Any]:
+                          champion: dict[str, str], work: Path,
+                          resume_from: Path | None = None) -> dict[str, Any]:
     manifest = repo.manifest()
     classes = [n for n, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
     uri = ws.mlflow_tracking_uri(params)
@@ -349,7 +366,8 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
         with clock("train"):
             training = train_candidate(champion_path, manifest, ws.data_dir, classes, params, train_s,
                                        replay_images, work / "train", uri, run_id,
-                                       {"data_version": version, "run_id": run_id, "label": label})
+                                       {"data_version": version, "run_id": run_id, "label": label},
+                                       resume_from)
         with clock("judge"):
             verdict = judge_candidate(ws, Path(training["checkpoint"]), champion_path, champion,
                                       manifest, images, params.evaluate, params.registry,

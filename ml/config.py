@@ -311,6 +311,9 @@ class LearnParams(Section):
     old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated
     reserve_s: float = Field(default=12.0, ge=0.0)  # kept from the budget for evaluate + register
     max_train_s: float | None = Field(default=None, gt=0)  # cap on the training's share (None: all)
+    # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
+    # after a crash instead of starting the training over.
+    checkpoint_every_s: float = Field(default=15.0, gt=0)
 
 
 class ExportParams(Section):

@@ -82,9 +82,11 @@ def train_candidate(
     tracking_uri: str,
     run_id: str,
     checkpoint_extra: dict[str, Any],
+    resume_from: Path | None = None,
 ) -> dict[str, Any]:
     """Grow the champion by the classes it lacks and train it on the merged data for
-    ``train_s`` seconds; returns the checkpoint and what the training did."""
+    ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
+    that was); returns the checkpoint and what the training did."""
     learn = params.learn
     champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
@@ -102,13 +104,14 @@ def train_candidate(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
         repeat_groups=repeats, hooks=hooks, lr_factors={"backbone.": learn.backbone_lr_factor},
-        log_params={},
+        log_params={}, resume_from=resume_from,
     )
     return {"checkpoint": str(result.checkpoint_path), "added": added, "steps": result.steps,
             "epochs": round(result.epochs, 2), "seconds": round(result.seconds, 1),
             "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
             "train_images": int(frame["image"].nunique()), "new_images": int(n_new),
-            "repeats": repeats, "final_losses": result.final_losses}
+            "repeats": repeats, "final_losses": result.final_losses,
+            "resumed_from": str(resume_from) if resume_from else None}
 
 
 def load_with_loss(path: Path, loss: LossParams):
@@ -125,10 +128,10 @@ def load_with_loss(path: Path, loss: LossParams):
 
 def learn_train_params(train: TrainParams, learn: LearnParams, seconds: float) -> TrainParams:
     """The ``train`` section as a registration trains: its budget, its learning rate and
-    warm-up, no held-out split (the gate evaluates afterwards) and no mid-run checkpoints."""
+    warm-up, its checkpoint period and no held-out split (the gate evaluates afterwards)."""
     return train.model_copy(update={
         "time_budget_s": float(seconds), "lr": learn.lr, "warmup_steps": learn.warmup_steps,
-        "val_fraction": 0.0, "checkpoint_every_s": max(train.checkpoint_every_s, seconds + 60.0),
+        "val_fraction": 0.0, "checkpoint_every_s": learn.checkpoint_every_s,
         "max_epochs": None, "max_steps": None,
     })
 

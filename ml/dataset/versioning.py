@@ -83,7 +83,7 @@ class DataStatus:
         parts += [f"remote {k}: {v}" for k, v in self.remote_changes.items()]
         parts += ["data.dvc not committed to git"] if self.git_uncommitted else []
         if self.pending_journal:
-            parts.append("a change is in progress or was interrupted (recover)")
+            parts.append("a change is in progress or was interrupted (`objreg data recover`)")
         return f"dirty at {self.version}: " + "; ".join(parts)
 
 

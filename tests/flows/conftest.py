@@ -37,3 +37,12 @@ def workspace(initialised_template, tmp_path) -> Path:
     root = tmp_path / "ws"
     shutil.copytree(initialised_template, root, symlinks=True)
     return root
+
+
+@pytest.fixture(scope="session")
+def prefect_api_url(prefect_api) -> str:
+    """The test Prefect server's URL, for ``objreg`` subprocesses (saves each one starting its
+    own temporary server)."""
+    from prefect.settings import PREFECT_API_URL
+
+    return str(PREFECT_API_URL.value())

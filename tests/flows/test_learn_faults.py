@@ -1,4 +1,6 @@
-"""A registration killed (SIGKILL) while it trains: nothing half-done, and the rerun completes."""
+"""A registration SIGKILLed at every stage in turn (``ml.faults`` failpoints), as real ``objreg
+learn`` processes: after each kill the data is at the previous or the new version, whole; the
+champion is unmoved; no captured image is lost; and the same command, rerun, completes."""
 
 from __future__ import annotations
 
@@ -7,19 +9,21 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from flows.base_training import base_training
+from flows.data import data_recover
 from ml.dataset.versioning import DataRepo
-from ml.tracking import CHAMPION, connect, get_version
+from ml.faults import ENV, POINTS
+from ml.tracking import CHAMPION, connect, get_version, list_versions
 from ml.workspace import Workspace
 from tests.flows.test_learn_object import LEARN, _captures, _set
 
 pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
+BEFORE_THE_COMMIT = ("ingest", "label", "data-write", "data-versioned")
 
 
 def _digest(folder: Path) -> str:
@@ -30,51 +34,62 @@ def _digest(folder: Path) -> str:
     return h.hexdigest()
 
 
-def _learn(cap: Path, env: dict) -> subprocess.Popen:
-    return subprocess.Popen([OBJREG, "learn", "--label", "kiwi", "--captures", str(cap / "front"),
-                             "--captures-back", str(cap / "back")], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def _learn(cap: Path, env: dict, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([OBJREG, "learn", "--label", "kiwi", "--captures", str(cap / "front"),
+                           "--captures-back", str(cap / "back"), *extra], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600)
 
 
-def test_killed_while_training_then_the_rerun_completes(workspace, tmp_path):
+def _whole(repo: DataRepo, data_dir: Path) -> None:
+    """Manifest, files and data.dvc agree."""
+    assert repo.status().clean, repo.status().summary()
+    assert all((data_dir / image).is_file() for image in repo.manifest()["image"])
+
+
+def test_killed_at_every_stage_nothing_is_lost_and_the_rerun_completes(
+        workspace, tmp_path, prefect_api_url):
+    assert set(BEFORE_THE_COMMIT) < set(POINTS)
     _set(workspace, {**LEARN, "registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}})
+    _set(workspace, {"learn": {"checkpoint_every_s": 0.5}})  # "train" dies at the first one
     base_training(str(workspace), time_budget_s=3.0)
-    _set(workspace, {"learn": {"max_train_s": 120.0}})  # long enough to be killed in
     ws = Workspace(workspace)
-    repo = DataRepo(ws, ws.load_params().workspace)
+    params = ws.load_params()
+    repo = DataRepo(ws, params.workspace)
+    client = connect(ws.mlflow_tracking_uri(params))
+    model = params.registry.detector_model_name
     before = repo.current_version()
     cap = _captures(workspace, tmp_path / "kiwi")
     captured = _digest(cap)
-    env = {**os.environ, "OBJREG_WORKSPACE": str(workspace)}
-    env.pop("PREFECT_API_URL", None)
+    env = {**os.environ, "OBJREG_WORKSPACE": str(workspace), "PREFECT_API_URL": prefect_api_url}
+    committed, rows = None, None
 
-    proc = _learn(cap, env)
-    seen = []
-    deadline = time.time() + 300
-    for line in proc.stdout:
-        seen.append(line)
-        if "] train ..." in line or time.time() > deadline:
-            break
-    time.sleep(3)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(30)
-    assert any("] train ..." in line for line in seen), "".join(seen[-30:])
+    for point in POINTS:
+        run = _learn(cap, {**env, ENV: point}, "--resume")
+        assert run.returncode == -signal.SIGKILL, f"{point}: {run.stdout[-3000:]}"
+        assert _digest(cap) == captured, f"{point}: the captures changed"
+        assert get_version(client, model, CHAMPION).version == "1", point
+        if repo.journal_file.exists():  # killed inside the data change: one command explains it
+            assert "objreg data recover" in repo.status().summary()
+            assert "rolled back" in data_recover(str(workspace))
+        _whole(repo, ws.data_dir)
+        version = repo.current_version()
+        if point in BEFORE_THE_COMMIT:
+            assert version == before and "kiwi" not in repo.classes().names, point
+            continue
+        session = repo.manifest()["session"].str.startswith("kiwi-")
+        committed = committed or version
+        rows = rows or int(session.sum())
+        assert version == committed != before and int(session.sum()) == rows, point  # stored once
+        if point == "register":
+            assert "resuming the interrupted training" in run.stdout  # from the "train" kill
+            orphan = [v for v in list_versions(client, model) if v.version == "2"]
+            assert orphan and not orphan[0].aliases  # registered, never promoted
 
-    # the data holds the new version whole (committed before training), the champion is unmoved,
-    # and every captured image is still where the operator put it
-    after = repo.current_version()
-    assert after != before and "kiwi" in repo.classes().names
-    assert repo.status().clean
-    params = ws.load_params()
-    client = connect(ws.mlflow_tracking_uri(params))
-    assert get_version(client, "objreg-detector", CHAMPION).version == "1"
+    done = _learn(cap, env, "--resume")
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert "already in the data: continuing" in done.stdout
+    assert repo.current_version() == committed
+    champion = get_version(client, model, CHAMPION)
+    assert champion.version == "3" and champion.tags["label"] == "kiwi"
     assert _digest(cap) == captured
-
-    _set(workspace, {"learn": {"max_train_s": 4.0}})
-    rerun = _learn(cap, env)
-    out = rerun.communicate(timeout=600)[0]
-    assert rerun.returncode == 0, out[-3000:]
-    assert "already in the data: continuing" in out
-    assert repo.current_version() == after  # not stored twice
-    champion = get_version(client, "objreg-detector", CHAMPION)
-    assert champion.version == "2" and champion.tags["label"] == "kiwi"
+    _whole(repo, ws.data_dir)
