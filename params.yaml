@@ -9,6 +9,12 @@ workspace:  # Where the workspace's state lives. Relative paths are relative to 
   dvc_remote_name: local
   git_commit_data: true  # commit data.dvc after every data change
   data_lock_timeout_s: 600.0  # wait for another data change
+  # A service that does not answer (MLflow server, Prefect API, DVC remote) is retried this
+  # many times, waiting 1, 2, 4 ... s, then the command fails and says which one it was.
+  service_retries: 3
+  service_timeout_s: 30  # one MLflow HTTP request
+  # A registration refuses to start with less free disk than its copies need plus this.
+  min_free_mb: 200.0
 
 seed:  # The seed dataset ``objreg init`` generates (deterministic for ``seed``).
   seed: 0

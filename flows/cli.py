@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -251,14 +252,27 @@ def learn(
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
     ws, _ = activate(workspace)
-    from flows.learn_object import check_request, learn_object, result_table
+    from flows.learn_object import check_request, completed_registration, learn_object, result_table
 
-    check_request(str(ws.root), label, str(captures) if captures else None,
-                  str(captures_back) if captures_back else None, time_budget, update, camera,
-                  replay, freeze, export)  # a bad request fails here, before any flow run
-    info = learn_object(str(ws.root), label, str(captures) if captures else None,
-                        str(captures_back) if captures_back else None, time_budget, update, review,
-                        camera, replay, freeze, export, resume=resume)
+    front, back = (str(captures) if captures else None), (str(captures_back) if captures_back else None)
+    stored = check_request(str(ws.root), label, front, back, time_budget, update, camera, replay,
+                           freeze, export)  # a bad request fails here, before any flow run
+    started = time.time()
+    try:
+        info = learn_object(str(ws.root), label, front, back, time_budget, update, review, camera,
+                            replay, freeze, export, resume=resume)
+    except Exception as error:
+        info = completed_registration(str(ws.root), stored, front, back, started)
+        if info is None:
+            raise
+        err.print(f"warning: the registration completed, but Prefect did not record its end "
+                  f"({_one_line(error)})", style="bold yellow", markup=False, highlight=False)
+        out.print(result_table(info))
+        # Prefect would retry each queued event and log against the API that went away, one
+        # reconnect cycle each (minutes) before exiting; everything of ours is written already.
+        out.file.flush()
+        err.file.flush()
+        os._exit(0)
     out.print(result_table(info))
 
 

@@ -33,7 +33,7 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from ml.config import Params, with_overrides
-from ml.dataset.fsutil import atomic_write_text
+from ml.dataset.fsutil import atomic_write_text, folder_bytes, free_space_problem
 from ml.dataset.versioning import DataRepo
 from ml.faults import failpoint
 from ml.learn import registration_gate_images, training_seconds
@@ -91,13 +91,16 @@ def _params(ws: Workspace, time_budget_s: float | None, replay: str | None, free
 def find_champion(ws: Workspace, params: Params) -> tuple[Path, dict[str, str]]:
     """The champion's weights file and ``{"model", "version", "classes"}``; LearnError when none."""
     from ml.registry import resolve_checkpoint
-    from ml.tracking import connect
+    from ml.tracking import TrackingUnavailable, connect
 
     name = params.registry.detector_model_name
     client = connect(ws.mlflow_tracking_uri(params))
     try:
         path, version = resolve_checkpoint("champion", ws, client, name)
-    except Exception as err:  # noqa: BLE001 - any registry failure reads the same to the operator
+    except TrackingUnavailable as err:
+        raise LearnError(f"{err} (after {params.workspace.service_retries} retries); nothing was "
+                         "changed") from None
+    except Exception as err:  # noqa: BLE001 - any other registry failure reads the same
         raise LearnError(f"no champion yet ({_brief(err)})") from None
     classes = version.tags.get("classes", "")
     return path, {"model": name, "version": str(version.version),
@@ -157,8 +160,19 @@ def check_request(workspace: str, label: str, captures: str | None = None,
     else:
         front, back = Path("."), None
     label, _ = _check(ws, params, label, front, back, update, repo)
-    find_champion(ws, params)
+    _check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
     return label
+
+
+def _check_disk(ws: Workspace, params: Params, folders: list[Path], champion_path: Path) -> None:
+    """Refuse to start without room for what a registration writes: the captures twice
+    (staging, data/), the model four times (checkpoints, registry) and ``min_free_mb``."""
+    need = (2 * folder_bytes(folders) + 4 * champion_path.stat().st_size
+            + params.workspace.min_free_mb * 1e6)
+    problem = free_space_problem(ws.root, need, "this registration (workspace.min_free_mb "
+                                 f"{params.workspace.min_free_mb:g} included)")
+    if problem:
+        raise LearnError(f"{problem}; nothing was changed")
 
 
 @flow(name="learn-object", flow_run_name="learn-{label}", log_prints=True)
@@ -199,7 +213,7 @@ def learn_object(
         repo = DataRepo(ws, params.workspace)
         front, back = _capture_folders(ws, params, label, captures, captures_back, camera)
         label, _ = _check(ws, params, label, front, back, update, repo)
-        find_champion(ws, params)
+        _check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
     with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S) as waited:
         clock.started += waited  # the budget counts from when this registration may start
         clock.stages["queued"] = round(waited, 2)
@@ -235,6 +249,7 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
               resume: bool) -> dict[str, Any]:
     """Stages 2-8 under the registration lock."""
     recover_data(ws, params.workspace)
+    _require_untouched_data(repo)
     label, resuming = _check(ws, params, label, front, back, update, repo)  # again: after the queue
     champion_path, champion = find_champion(ws, params)
     session = session_id(label, [p for p in (front, back) if p is not None])
@@ -309,6 +324,17 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
                                 for r in flagged)],
                "staging": str(ingested.staging), "contact_sheet": str(sheet)}
     return results, summary
+
+
+def _require_untouched_data(repo: DataRepo) -> None:
+    """data/ must be exactly its recorded version (``dvc status``, ~1 s): a file edited, added
+    or deleted behind objreg's back would otherwise be trained on and versioned unnoticed."""
+    status = repo.status()
+    if not status.clean:
+        version = status.version or "none"
+        raise LearnError(f"data/ differs from its recorded version {version[:12]} ({status.summary()}): "
+                         f"restore it with `objreg data checkout {version}` (or commit the edit as a "
+                         "data change); nothing was changed")
 
 
 def _resume_from(train_dir: Path) -> Path | None:
@@ -503,6 +529,24 @@ def summary_markdown(info: dict[str, Any]) -> str:
 Quarantined:
 {quarantined}
 """
+
+
+def completed_registration(workspace: str, label: str, captures: str | None,
+                           captures_back: str | None, since: float) -> dict[str, Any] | None:
+    """The summary a registration of these captures wrote after ``since`` (epoch seconds), or
+    None. When the flow call failed, this tells whether the registration itself had completed
+    (the Prefect API went away before the run's final state was recorded). ``label`` as
+    :func:`check_request` returned it."""
+    if captures is None:
+        return None
+    folders = [Path(c).expanduser() for c in (captures, captures_back) if c]
+    path = Workspace(Path(workspace)).runs_dir / f"learn-{session_id(label, folders)}" / SUMMARY_FILE
+    try:
+        if path.stat().st_mtime < since:
+            return None
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
 
 
 def result_table(info: dict[str, Any]):

@@ -29,6 +29,11 @@ def environment(ws: Workspace, params: Params) -> dict[str, str]:
         "PREFECT_LOGGING_EXTRA_LOGGERS": "ml",
         # Servers objreg starts listen on loopback unless configured otherwise.
         "PREFECT_SERVER_API_HOST": os.environ.get("PREFECT_SERVER_API_HOST", "127.0.0.1"),
+        # Bounded retries: an unreachable server fails the command in seconds, not minutes.
+        "MLFLOW_HTTP_REQUEST_MAX_RETRIES": str(params.workspace.service_retries),
+        "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+        "MLFLOW_HTTP_REQUEST_TIMEOUT": str(params.workspace.service_timeout_s),
+        "PREFECT_CLIENT_MAX_RETRIES": str(params.workspace.service_retries),
         "MLFLOW_DISABLE_TELEMETRY": "true",
         "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false",
         "DO_NOT_TRACK": "1",

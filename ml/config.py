@@ -38,6 +38,12 @@ class WorkspaceParams(Section):
     dvc_remote_name: str = "local"
     git_commit_data: bool = True  # commit data.dvc after every data change
     data_lock_timeout_s: float = Field(default=600.0, gt=0)  # wait for another data change
+    # A service that does not answer (MLflow server, Prefect API, DVC remote) is retried this
+    # many times, waiting 1, 2, 4 ... s, then the command fails and says which one it was.
+    service_retries: int = Field(default=3, ge=0, le=10)
+    service_timeout_s: int = Field(default=30, ge=1)  # one MLflow HTTP request
+    # A registration refuses to start with less free disk than its copies need plus this.
+    min_free_mb: float = Field(default=200.0, ge=0)
 
 
 class SeedParams(Section):

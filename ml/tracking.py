@@ -42,6 +42,13 @@ class RegistryError(RuntimeError):
     """A registry lookup failed: no such model, version or alias."""
 
 
+class TrackingUnavailable(RegistryError):
+    """The tracking store did not answer (server down, unreachable, failing)."""
+
+
+_NOT_FOUND = {"RESOURCE_DOES_NOT_EXIST", "INVALID_PARAMETER_VALUE"}  # what a missing alias raises
+
+
 def connect(tracking_uri: str) -> MlflowClient:
     """A client for ``tracking_uri``.
 
@@ -218,7 +225,10 @@ def get_version(client: MlflowClient, model_name: str, ref: str) -> RegisteredMo
             mv = client.get_model_version(model_name, ref)
         else:
             mv = client.get_model_version_by_alias(model_name, ref)
-    except MlflowException:
+    except MlflowException as err:
+        if err.error_code not in _NOT_FOUND:
+            raise TrackingUnavailable(f"MLflow at {redact(client._registry_uri)} did not answer: "
+                                      f"{redact(' '.join(str(err).split()))[:240]}") from None
         what = f"version {ref}" if ref.isdigit() else f"alias '{ref}'"
         hint = " (run `objreg train-base`)" if ref == CHAMPION else ""
         raise RegistryError(f"model '{model_name}' has no {what}{hint}") from None

@@ -69,3 +69,17 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def folder_bytes(folders: list[Path]) -> int:
+    """Total size of the files under ``folders`` (a missing folder counts 0)."""
+    return sum(p.stat().st_size for f in folders if f.is_dir() for p in f.rglob("*") if p.is_file())
+
+
+def free_space_problem(folder: Path, need_bytes: float, what: str) -> str | None:
+    """None when ``folder``'s file system has ``need_bytes`` free, else a one-line account."""
+    free = shutil.disk_usage(folder).free
+    if free >= need_bytes:
+        return None
+    return (f"disk nearly full: {free / 1e6:,.0f} MB free on {folder}, {what} needs about "
+            f"{need_bytes / 1e6:,.0f} MB")

@@ -25,6 +25,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -358,10 +359,12 @@ class DataRepo:
 
     def checkout(self, version: str) -> str:
         """Restore ``data/`` to an older ``version`` (pulled from the remote when the cache
-        lacks it) and commit ``data.dvc`` ("data: checkout <version>"). Returns the version."""
+        lacks it) and commit ``data.dvc`` ("data: checkout <version>"). The current version
+        restores files edited, added or deleted behind objreg's back. Returns the version."""
         target = normalize_version(version)
         with self._transaction(f"checkout {target}", {"checkout": target}):
             if target == self.current_version():
+                self._restore_from_dvc(target)  # a no-op when data/ is clean
                 return target
             text = self._data_dvc_text(target)
             if not self._in_cache(target):
@@ -458,10 +461,22 @@ class DataRepo:
         self._write_journal(journal)
         failpoint("data-versioned")
         if self.remote_url():
-            self._dvc("push", "-q", "data.dvc")
+            self._push()
         if self.params.git_commit_data:
             self._git_commit(message, ["data.dvc", ".gitignore"])
         return str(version)
+
+    def _push(self) -> None:
+        """``dvc push``, retried with backoff (1, 2, 4 ... s): remotes are network services."""
+        retries = self.params.service_retries
+        for attempt in range(retries + 1):
+            try:
+                self._dvc("push", "-q", "data.dvc")
+                return
+            except DataRepoError as err:
+                if attempt == retries:
+                    raise DataRepoError(f"{err} (tried {retries + 1} times)") from None
+                time.sleep(2 ** attempt)
 
     def _recover_locked(self) -> bool:
         if not self.journal_file.exists():

@@ -68,7 +68,7 @@ def workspace_factory() -> Callable[..., Workspace]:
 def workspace_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from ml.dataset.versioning import DataRepo
 
-    ws = new_workspace(tmp_path_factory.mktemp("template") / "ws")
+    ws = new_workspace(tmp_path_factory.mktemp("template") / "ws", service_retries=1)  # 1 s backoff
     DataRepo(ws, ws.load_params().workspace).init()
     return ws.root
 

@@ -149,8 +149,11 @@ def test_failure_after_dvc_add_rolls_back(workspace, repo, tmp_path, image_facto
     shutil.rmtree(remote)
     remote.write_text("a file where the remote folder should be")  # dvc push must fail
     src = labelme_source(tmp_path / "src", image_factory, 2)
-    with pytest.raises(DataChangeError, match=r"rolled back: `dvc push -q data.dvc` failed"):
+    t0 = time.perf_counter()
+    with pytest.raises(DataChangeError,
+                       match=r"rolled back: `dvc push -q data.dvc` failed .*\(tried 2 times\)"):
         repo.commit_change("import s1", import_labelme(src, "s1").change())
+    assert time.perf_counter() - t0 >= 1.0  # it waited before the retry
     assert hash_tree(workspace.data_dir) == before
     assert workspace.data_dvc.read_bytes() == dvc_file
     assert git(workspace, "status", "--porcelain", "--", "data.dvc") == ""
@@ -196,6 +199,46 @@ def test_recover_rolls_back_a_killed_change(
     assert not repo.journal_file.exists()
     assert repo.recover() is False
     assert repo.status().clean and len(repo.manifest()) == 2
+
+
+DISK_FULL = textwrap.dedent("""
+    import resource, signal, sys
+    from pathlib import Path
+    from ml.workspace import Workspace
+    from ml.dataset.versioning import DataChangeError, DataRepo
+    from ml.dataset.importers import import_labelme
+    ws = Workspace(Path(sys.argv[1]))
+    repo = DataRepo(ws, ws.load_params().workspace)
+    change = import_labelme(Path(sys.argv[2]), "s2").change()
+    # the kernel refuses to grow any file past the limit (EFBIG), as a full disk refuses (ENOSPC)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[3]), resource.RLIM_INFINITY))
+    try:
+        repo.commit_change("disk full", change)
+    except DataChangeError as err:
+        print(err)
+        sys.exit(3)
+""")
+
+
+def test_a_write_that_fails_mid_change_leaves_the_data_as_it_was(
+        workspace, repo, tmp_path, image_factory, hash_tree):
+    add_session(repo, tmp_path, image_factory, "s1", n=2)
+    before, dvc_file = hash_tree(workspace.data_dir), workspace.data_dvc.read_bytes()
+    src = tmp_path / "big"
+    for i in range(3):  # ~60 kB each: past the limit; manifest and journal stay below it
+        image_factory(src / f"img{i}.jpg", 320, 240, seed=40 + i)
+        doc = {"shapes": [{"label": "apple", "points": [[5, 4], [40, 30]], "shape_type": "rectangle"}],
+               "imagePath": f"img{i}.jpg"}
+        (src / f"img{i}.json").write_text(json.dumps(doc))
+    assert min(p.stat().st_size for p in src.glob("*.jpg")) > 32_000
+    done = subprocess.run([sys.executable, "-c", DISK_FULL, str(workspace.root), str(src), "16000"],
+                          capture_output=True, text=True)
+    assert done.returncode == 3, done.stdout + done.stderr
+    assert "rolled back" in done.stdout and "File too large" in done.stdout
+    assert hash_tree(workspace.data_dir) == before
+    assert workspace.data_dvc.read_bytes() == dvc_file
+    assert not repo.journal_file.exists() and repo.status().clean
 
 
 def test_lock_makes_a_second_registration_wait_then_fail(workspace, hash_tree):
