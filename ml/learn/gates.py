@@ -38,8 +38,9 @@ def gate_images(manifest: pd.DataFrame, classes: Sequence[str], per_class: int) 
 
 def registration_gate_images(manifest: pd.DataFrame, classes: Sequence[str], max_images: int) -> list[str]:
     """:func:`gate_images` with ``max_images`` (``learn.old_eval_max_images``) shared out over
-    the classes: the one rule that base training (priming the cache) and registrations use."""
-    return gate_images(manifest, classes, max_images // max(len(classes), 1))
+    the classes, but at least one each: with more classes than ``max_images`` every class is
+    still judged. The one rule that base training (priming the cache) and registrations use."""
+    return gate_images(manifest, classes, max(1, max_images // max(len(classes), 1)))
 
 
 def forgetting_table(

@@ -1,49 +1,124 @@
-"""Two registrations started at the same moment, as two real ``objreg learn`` processes."""
+"""Registrations at the same moment: a CLI run beside a served deployment run, and ten queued.
+
+Both ways queue on the workspace's registration lock (the deployment also has concurrency
+limit 1): each learns on top of the one before, and none is lost.
+"""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
 
 from flows.base_training import base_training
+from flows.learn_object import learn_object
 from ml.dataset.versioning import DataRepo
 from ml.detector.checkpoint import load_checkpoint
 from ml.registry import resolve_checkpoint
+from ml.sim import KNOWN_KINDS
 from ml.tracking import connect, list_versions
 from ml.workspace import Workspace
 from tests.flows.test_learn_object import LEARN, _captures, _set
 
 pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
+QUICK = {"learn": {"max_train_s": 1.0}, "registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}}
 
 
-def test_two_learn_processes_at_once_both_register_and_the_last_knows_both(workspace, tmp_path):
-    _set(workspace, {**LEARN, "registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}})
+@pytest.fixture
+def trained(workspace: Path) -> Path:
+    _set(workspace, LEARN)
+    _set(workspace, QUICK)
     base_training(str(workspace), time_budget_s=3.0)
-    env = {**os.environ, "OBJREG_WORKSPACE": str(workspace)}
-    env.pop("PREFECT_API_URL", None)  # each process: its own ephemeral Prefect, as in the cell
-    procs = []
-    for kind, seed in (("kiwi", 1), ("pear", 2)):
-        cap = _captures(workspace, tmp_path / kind, kind=kind, seed=seed)
-        procs.append(subprocess.Popen(
-            [OBJREG, "learn", "--label", kind, "--captures", str(cap / "front"), "--captures-back",
-             str(cap / "back")], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-    outputs = [p.communicate(timeout=600)[0] for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-2000:] for o in outputs)
+    return workspace
 
+
+def _outcome(workspace: Path, labels: list[str], registrations: int) -> None:
+    """The data holds one session per label, the registry one version each, the champion all."""
     ws = Workspace(workspace)
     params = ws.load_params()
     repo = DataRepo(ws, params.workspace)
-    assert {"kiwi", "pear"} <= set(repo.classes().names)
+    assert set(labels) <= set(repo.classes().names)
     sessions = set(repo.manifest()["session"])
-    assert sum(s.startswith(("kiwi-", "pear-")) for s in sessions) == 2
+    assert sorted(s.rsplit("-", 1)[0] for s in sessions if s.rsplit("-", 1)[0] in labels) == sorted(labels)
     assert repo.status().clean
     client = connect(ws.mlflow_tracking_uri(params))
-    versions = list_versions(client, params.registry.detector_model_name)
-    assert len(versions) == 3  # the base and one per registration, none lost
+    assert len(list_versions(client, params.registry.detector_model_name)) == 1 + registrations
     last, _ = resolve_checkpoint("champion", ws, client, params.registry.detector_model_name)
-    assert {"kiwi", "pear"} <= set(load_checkpoint(last).classes)
+    assert set(labels) <= set(load_checkpoint(last).classes)
+
+
+def _wait_for_deployment(name: str, timeout: float = 120.0) -> None:
+    from prefect.client.orchestration import get_client
+
+    deadline = time.time() + timeout
+    with get_client(sync_client=True) as client:
+        while time.time() < deadline:
+            try:
+                client.read_deployment_by_name(name)
+                return
+            except Exception:  # noqa: BLE001 - not registered yet
+                time.sleep(0.5)
+    raise AssertionError(f"deployment {name} was not served within {timeout:g} s")
+
+
+def test_a_cli_run_and_a_deployment_run_at_once_both_register(trained, tmp_path, prefect_api_url):
+    from prefect.client.orchestration import get_client
+    from prefect.deployments import run_deployment
+
+    env = {**os.environ, "OBJREG_WORKSPACE": str(trained), "PREFECT_API_URL": prefect_api_url}
+    serving = subprocess.Popen([OBJREG, "serve", "-w", str(trained)], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    try:
+        _wait_for_deployment("learn-object/learn-object")
+        kiwi = _captures(trained, tmp_path / "kiwi", kind="kiwi", seed=1)
+        pear = _captures(trained, tmp_path / "pear", kind="pear", seed=2)
+        cli = subprocess.Popen([OBJREG, "learn", "--label", "kiwi", "--captures", str(kiwi / "front"),
+                                "--captures-back", str(kiwi / "back")], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        run = run_deployment("learn-object/learn-object", timeout=0, parameters={
+            "label": "pear", "captures": str(pear / "front"), "captures_back": str(pear / "back")})
+        out = cli.communicate(timeout=600)[0]
+        with get_client(sync_client=True) as client:
+            deadline = time.time() + 600
+            while not (state := client.read_flow_run(run.id).state).is_final() and time.time() < deadline:
+                time.sleep(1)
+    finally:
+        serving.terminate()
+        serving.wait(60)
+    assert cli.returncode == 0, out[-3000:]
+    assert state.is_completed(), f"the deployment run ended {state.type}: {state.message}"
+    _outcome(trained, ["kiwi", "pear"], 2)
+
+
+def test_ten_registrations_queued_at_once_all_complete_and_none_is_lost(trained, tmp_path):
+    labels = [f"part{i}" for i in range(10)]
+    captures = {label: _captures(trained, tmp_path / label, kind=KNOWN_KINDS[i], seed=20 + i)
+                for i, label in enumerate(labels)}
+    results: dict[str, object] = {}
+    start = threading.Barrier(len(labels))
+
+    def register(label: str) -> None:
+        start.wait()  # all ten ask at the same moment
+        try:
+            results[label] = learn_object(str(trained), label, str(captures[label] / "front"),
+                                          str(captures[label] / "back"))
+        except Exception as err:  # noqa: BLE001 - kept: each failure must say why
+            results[label] = err
+
+    threads = [threading.Thread(target=register, args=(label,)) for label in labels]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(900)
+    assert sorted(results) == labels  # every request answered
+    failed = {k: v for k, v in results.items() if isinstance(v, Exception)}
+    assert not failed, failed
+    waits = sorted(info["stages_s"]["queued"] for info in results.values())
+    assert waits[0] < 5 < waits[-1]  # one went first, the rest waited their turn
+    _outcome(trained, labels, 10)

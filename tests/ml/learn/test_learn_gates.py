@@ -28,6 +28,8 @@ def test_gate_images_bounded_per_class_and_stable():
     from ml.learn import registration_gate_images
 
     assert registration_gate_images(frame, ["apple", "kiwi"], max_images=5) == chosen  # 5 // 2 each
+    one_each = registration_gate_images(frame, ["apple", "kiwi"], max_images=1)  # more classes than images
+    assert set(frame[frame["image"].isin(one_each)]["class_name"]) >= {"apple", "kiwi"}
 
 
 def test_forgetting_table_and_gates():
