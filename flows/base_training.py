@@ -113,6 +113,7 @@ def base_training(
         params = with_overrides(params, {"registry": {"base_min_map50": float(min_map50)}})
     recover_data(ws, params.workspace)
     repo = DataRepo(ws, params.workspace)
+    repo.require_untouched()  # never train on (and register a model of) edited data
     version = repo.current_version() or ""
     classes = [name for name, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
     if not classes:

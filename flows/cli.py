@@ -252,11 +252,13 @@ def learn(
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
     ws, _ = activate(workspace)
-    from flows.learn_object import check_request, completed_registration, learn_object, result_table
+    from flows.learn_request import check_request, completed_registration
 
     front, back = (str(captures) if captures else None), (str(captures_back) if captures_back else None)
     stored = check_request(str(ws.root), label, front, back, time_budget, update, camera, replay,
                            freeze, export)  # a bad request fails here, before any flow run
+    from flows.learn_object import learn_object, result_table
+
     started = time.time()
     try:
         info = learn_object(str(ws.root), label, front, back, time_budget, update, review, camera,

@@ -20,7 +20,6 @@ the previous data version; the champion alias only moves in stage 7.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
@@ -32,9 +31,19 @@ from typing import Any
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-from ml.config import Params, with_overrides
-from ml.dataset.fsutil import atomic_write_text, folder_bytes, free_space_problem
-from ml.dataset.versioning import DataRepo
+from flows.learn_request import (
+    SUMMARY_FILE,
+    LearnError,
+    capture_folders,
+    check_disk,
+    check_label,
+    find_champion,
+    request_params,
+    session_id,
+)
+from ml.config import Params
+from ml.dataset.fsutil import atomic_write_text
+from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
 from ml.learn import registration_gate_images, training_seconds
 from ml.learn.lock import registration_lock
@@ -48,11 +57,6 @@ from tasks.versioning import checkout_data, commit_data, recover_data
 
 LOCK_WAIT_S = 3600.0  # a queued registration waits this long for the one before it
 TIMING_FILE = "learn-timing.json"  # measured judging speed, for the next budget split
-SUMMARY_FILE = "summary.json"  # in .objreg/runs/learn-<session>/: what the registration did
-
-
-class LearnError(ValueError):
-    """The request cannot be carried out (bad label, captures, budget, no champion ...)."""
 
 
 class StageClock:
@@ -75,104 +79,6 @@ class StageClock:
     @property
     def elapsed(self) -> float:
         return time.perf_counter() - self.started
-
-
-def _params(ws: Workspace, time_budget_s: float | None, replay: str | None, freeze: str | None,
-            export: bool | None) -> Params:
-    params = ws.load_params()
-    learn = {k: v for k, v in {"time_budget_s": time_budget_s, "replay": replay,
-                               "freeze": freeze}.items() if v is not None}
-    overrides: dict[str, dict[str, Any]] = {"learn": learn} if learn else {}
-    if export is not None:
-        overrides["export"] = {"enabled": bool(export)}
-    return with_overrides(params, overrides) if overrides else params
-
-
-def find_champion(ws: Workspace, params: Params) -> tuple[Path, dict[str, str]]:
-    """The champion's weights file and ``{"model", "version", "classes"}``; LearnError when none."""
-    from ml.registry import resolve_checkpoint
-    from ml.tracking import TrackingUnavailable, connect
-
-    name = params.registry.detector_model_name
-    client = connect(ws.mlflow_tracking_uri(params))
-    try:
-        path, version = resolve_checkpoint("champion", ws, client, name)
-    except TrackingUnavailable as err:
-        raise LearnError(f"{err} (after {params.workspace.service_retries} retries); nothing was "
-                         "changed") from None
-    except Exception as err:  # noqa: BLE001 - any other registry failure reads the same
-        raise LearnError(f"no champion yet ({_brief(err)})") from None
-    classes = version.tags.get("classes", "")
-    return path, {"model": name, "version": str(version.version),
-                  "classes": classes.split(",") if classes else []}
-
-
-def _brief(err: BaseException) -> str:
-    return " ".join(str(err).split())[:160] or type(err).__name__
-
-
-def session_id(label: str, folders: list[Path]) -> str:
-    """``<label slug>-<8 hex>`` from the label and the captures' names and sizes: the same
-    captures give the same id, so a rerun after a crash continues instead of adding twice."""
-    from ml.ingest import slug
-
-    digest = hashlib.sha256(label.encode())
-    for folder in folders:
-        if folder.is_dir():
-            for path in sorted(p for p in folder.rglob("*") if p.is_file()):
-                digest.update(f"{path.relative_to(folder).as_posix()}:{path.stat().st_size}\n".encode())
-    return f"{slug(label) or 'object'}-{digest.hexdigest()[:8]}"
-
-
-def _check(ws: Workspace, params: Params, label: str, captures: Path, back: Path | None,
-           update: bool, repo: DataRepo) -> tuple[str, bool]:
-    """``(label, resuming)``. Resuming: the label is a class because this very session's views
-    are already stored, but no champion knows it yet (an interrupted registration): train on."""
-    from ml.ingest import IngestError, validate_label
-
-    names = repo.classes().names
-    try:
-        return validate_label(label, names, update=update, max_chars=params.ingest.max_label_chars), False
-    except IngestError:
-        if update or label not in names:
-            raise
-        if not (repo.manifest()["session"] == session_id(label, [p for p in (captures, back) if p])).any():
-            raise
-        try:
-            if label in find_champion(ws, params)[1]["classes"]:
-                raise  # registered already: nothing to resume
-        except LearnError:
-            pass  # no champion: the flow says so next
-        return label, True
-
-
-def check_request(workspace: str, label: str, captures: str | None = None,
-                  captures_back: str | None = None, time_budget_s: float | None = None,
-                  update: bool = False, camera: str | None = None, replay: str | None = None,
-                  freeze: str | None = None, export: bool | None = None) -> str:
-    """Stage 1 without Prefect (the CLI calls it before starting a flow run): raises the
-    request's first problem as a one-line error; returns the label as it will be stored."""
-    ws = Workspace(Path(workspace))
-    params = _params(ws, time_budget_s, replay, freeze, export)
-    repo = DataRepo(ws, params.workspace)
-    if camera is None:
-        front, back = _capture_folders(ws, params, label, captures, captures_back, None)
-    else:
-        front, back = Path("."), None
-    label, _ = _check(ws, params, label, front, back, update, repo)
-    _check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
-    return label
-
-
-def _check_disk(ws: Workspace, params: Params, folders: list[Path], champion_path: Path) -> None:
-    """Refuse to start without room for what a registration writes: the captures twice
-    (staging, data/), the model four times (checkpoints, registry) and ``min_free_mb``."""
-    need = (2 * folder_bytes(folders) + 4 * champion_path.stat().st_size
-            + params.workspace.min_free_mb * 1e6)
-    problem = free_space_problem(ws.root, need, "this registration (workspace.min_free_mb "
-                                 f"{params.workspace.min_free_mb:g} included)")
-    if problem:
-        raise LearnError(f"{problem}; nothing was changed")
 
 
 @flow(name="learn-object", flow_run_name="learn-{label}", log_prints=True)
@@ -209,11 +115,11 @@ def learn_object(
     clock = StageClock()
     ws = Workspace(Path(workspace))
     with clock("check"):
-        params = _params(ws, time_budget_s, replay, freeze, export)
+        params = request_params(ws, time_budget_s, replay, freeze, export)
         repo = DataRepo(ws, params.workspace)
-        front, back = _capture_folders(ws, params, label, captures, captures_back, camera)
-        label, _ = _check(ws, params, label, front, back, update, repo)
-        _check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
+        front, back = capture_folders(ws, params, label, captures, captures_back, camera)
+        label, _ = check_label(ws, params, label, front, back, update, repo)
+        check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
     with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S) as waited:
         clock.started += waited  # the budget counts from when this registration may start
         clock.stages["queued"] = round(waited, 2)
@@ -222,35 +128,16 @@ def learn_object(
     return info
 
 
-def _capture_folders(ws: Workspace, params: Params, label: str, captures: str | None,
-                     captures_back: str | None, camera: str | None) -> tuple[Path, Path | None]:
-    if camera is not None:
-        if captures is not None:
-            raise LearnError("give --captures or --camera, not both")
-        from ml.ingest import slug
-        from tasks.ingest import capture_camera
-
-        folder = ws.state_dir / "captures" / f"{slug(label) or 'object'}-{time.strftime('%Y%m%dT%H%M%S')}"
-        device: int | str = int(camera) if camera.isdigit() else camera
-        capture_camera(device, folder / "front", params.ingest)
-        return folder / "front", None
-    if captures is None:
-        raise LearnError("no captures: give --captures DIR or --camera N")
-    folders = [Path(c).expanduser() for c in (captures, captures_back) if c]
-    for folder in folders:
-        if not folder.is_dir():
-            problem = "not a folder" if folder.exists() else "no such folder"
-            raise LearnError(f"{folder}: {problem}")
-    return folders[0], folders[1] if len(folders) > 1 else None
-
-
 def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, label: str,
               front: Path, back: Path | None, update: bool, review: bool,
               resume: bool) -> dict[str, Any]:
     """Stages 2-8 under the registration lock."""
     recover_data(ws, params.workspace)
-    _require_untouched_data(repo)
-    label, resuming = _check(ws, params, label, front, back, update, repo)  # again: after the queue
+    try:
+        repo.require_untouched()
+    except DataRepoError as err:
+        raise LearnError(f"{err}; nothing was changed") from None
+    label, resuming = check_label(ws, params, label, front, back, update, repo)  # again: after the queue
     champion_path, champion = find_champion(ws, params)
     session = session_id(label, [p for p in (front, back) if p is not None])
     work = ws.runs_dir / f"learn-{session}"
@@ -324,17 +211,6 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
                                 for r in flagged)],
                "staging": str(ingested.staging), "contact_sheet": str(sheet)}
     return results, summary
-
-
-def _require_untouched_data(repo: DataRepo) -> None:
-    """data/ must be exactly its recorded version (``dvc status``, ~1 s): a file edited, added
-    or deleted behind objreg's back would otherwise be trained on and versioned unnoticed."""
-    status = repo.status()
-    if not status.clean:
-        version = status.version or "none"
-        raise LearnError(f"data/ differs from its recorded version {version[:12]} ({status.summary()}): "
-                         f"restore it with `objreg data checkout {version}` (or commit the edit as a "
-                         "data change); nothing was changed")
 
 
 def _resume_from(train_dir: Path) -> Path | None:
@@ -529,24 +405,6 @@ def summary_markdown(info: dict[str, Any]) -> str:
 Quarantined:
 {quarantined}
 """
-
-
-def completed_registration(workspace: str, label: str, captures: str | None,
-                           captures_back: str | None, since: float) -> dict[str, Any] | None:
-    """The summary a registration of these captures wrote after ``since`` (epoch seconds), or
-    None. When the flow call failed, this tells whether the registration itself had completed
-    (the Prefect API went away before the run's final state was recorded). ``label`` as
-    :func:`check_request` returned it."""
-    if captures is None:
-        return None
-    folders = [Path(c).expanduser() for c in (captures, captures_back) if c]
-    path = Workspace(Path(workspace)).runs_dir / f"learn-{session_id(label, folders)}" / SUMMARY_FILE
-    try:
-        if path.stat().st_mtime < since:
-            return None
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
 
 
 def result_table(info: dict[str, Any]):

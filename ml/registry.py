@@ -11,14 +11,16 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mlflow import MlflowClient
 
 from ml.config import RegistryParams
-from ml.detector.checkpoint import load_checkpoint
-from ml.detector.model import Detector
 from ml.tracking import RegisteredModel, download_checkpoint, get_version
 from ml.workspace import Workspace
+
+if TYPE_CHECKING:  # torch is imported only to load a model: resolving a reference stays quick
+    from ml.detector.model import Detector
 
 WEIGHTS_FILE = "model.pt"
 
@@ -60,6 +62,8 @@ def _download_into(client: MlflowClient, version: RegisteredModel, cache: Path) 
 
 def load_model(ref: str, ws: Workspace, client: MlflowClient, model_name: str) -> Detector:
     """Load the detector ``ref`` names (hash-checked, never unpickled), in eval mode."""
+    from ml.detector.checkpoint import load_checkpoint
+
     weights, _ = resolve_checkpoint(ref, ws, client, model_name)
     return load_checkpoint(weights)
 

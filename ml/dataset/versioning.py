@@ -317,6 +317,18 @@ class DataRepo:
         clean = not changes and not remote and not uncommitted and not pending
         return DataStatus(clean, version, changes, remote, uncommitted, pending)
 
+    def require_untouched(self) -> None:
+        """Raise :class:`DataRepoError` unless ``data/`` is exactly its recorded version
+        (``dvc status``, about a second): a file edited, added or deleted behind objreg's back
+        would otherwise be trained on, or versioned by the next change, unnoticed."""
+        status = self.status()
+        if not status.clean:
+            version = status.version or "none"
+            raise DataRepoError(
+                f"data/ differs from its recorded version {version[:12]} ({status.summary()}): "
+                f"restore it with `objreg data checkout {version}` (or commit the edit as a data "
+                "change)")
+
     def history(self) -> list[DataVersion]:
         """Data versions from ``git log -- data.dvc``, newest first."""
         self._require_setup()

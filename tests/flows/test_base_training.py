@@ -75,6 +75,21 @@ def test_base_training_without_classes_fails_clearly(workspace):
         base_training(str(workspace), time_budget_s=2.0)
 
 
+def test_base_training_refuses_data_edited_behind_objregs_back(workspace):
+    from ml.dataset.versioning import DataRepo, DataRepoError
+    from ml.tracking import list_versions
+
+    ws = Workspace(workspace)
+    params = ws.load_params()
+    stray = ws.data_dir / "images" / "stray.jpg"  # a file put into data/ by hand
+    stray.write_bytes(next((ws.data_dir / "images").rglob("*.jpg")).read_bytes())
+    with pytest.raises(DataRepoError, match=r"differs from its recorded version .*objreg data checkout"):
+        base_training(str(workspace), time_budget_s=2.0)
+    client = connect(ws.mlflow_tracking_uri(params))
+    assert list_versions(client, params.registry.detector_model_name) == []  # nothing registered
+    assert not DataRepo(ws, params.workspace).status().clean  # and the edit is left for a person
+
+
 def test_serve_registers_the_base_retrain_deployment_with_its_schedule(workspace):
     ws = Workspace(workspace)
     params = ws.load_params()

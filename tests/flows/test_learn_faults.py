@@ -23,7 +23,10 @@ from tests.flows.test_learn_object import LEARN, _captures, _set
 
 pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
-BEFORE_THE_COMMIT = ("ingest", "label", "data-write", "data-versioned")
+# "data-versioned" (data.dvc written, not committed) is killed in tests/ml/dataset instead:
+# here it would cost another process start for a path the data-write kill already takes.
+KILLED = tuple(p for p in POINTS if p != "data-versioned")
+BEFORE_THE_COMMIT = ("ingest", "label", "data-write")
 
 
 def _digest(folder: Path) -> str:
@@ -48,7 +51,7 @@ def _whole(repo: DataRepo, data_dir: Path) -> None:
 
 def test_killed_at_every_stage_nothing_is_lost_and_the_rerun_completes(
         workspace, tmp_path, prefect_api_url):
-    assert set(BEFORE_THE_COMMIT) < set(POINTS)
+    assert set(BEFORE_THE_COMMIT) < set(KILLED)
     _set(workspace, {**LEARN, "registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}})
     _set(workspace, {"learn": {"checkpoint_every_s": 0.5}})  # "train" dies at the first one
     base_training(str(workspace), time_budget_s=3.0)
@@ -63,7 +66,7 @@ def test_killed_at_every_stage_nothing_is_lost_and_the_rerun_completes(
     env = {**os.environ, "OBJREG_WORKSPACE": str(workspace), "PREFECT_API_URL": prefect_api_url}
     committed, rows = None, None
 
-    for point in POINTS:
+    for point in KILLED:
         run = _learn(cap, {**env, ENV: point}, "--resume")
         assert run.returncode == -signal.SIGKILL, f"{point}: {run.stdout[-3000:]}"
         assert _digest(cap) == captured, f"{point}: the captures changed"

@@ -20,7 +20,8 @@ import pytest
 
 from flows.base_training import base_training
 from flows.data import data_checkout
-from flows.learn_object import LearnError, check_request, learn_object
+from flows.learn_object import LearnError, learn_object
+from flows.learn_request import check_request
 from flows.runtime import environment
 from ml.dataset.versioning import DataChangeError, DataRepo
 from ml.tracking import CHAMPION, connect, get_version
