@@ -11,7 +11,7 @@ $(BIN)/python:
 
 # Reinstall only when the project metadata changed: quick when already installed.
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet --no-compile -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
 install: $(STAMP)

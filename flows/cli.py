@@ -251,18 +251,24 @@ def learn(
     """Learn a new object from its capture session and register the model (about a minute)."""
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
+    from flows.runtime import process_started_at, start_prefect_in_background
+
+    triggered_at = process_started_at()  # the budget covers the whole command
     ws, _ = activate(workspace)
     from flows.learn_request import check_request, completed_registration
 
     front, back = (str(captures) if captures else None), (str(captures_back) if captures_back else None)
     stored = check_request(str(ws.root), label, front, back, time_budget, update, camera, replay,
                            freeze, export)  # a bad request fails here, before any flow run
+    prefect_starting = start_prefect_in_background()
     from flows.learn_object import learn_object, result_table
 
+    if prefect_starting is not None:
+        prefect_starting.join()
     started = time.time()
     try:
         info = learn_object(str(ws.root), label, front, back, time_budget, update, review, camera,
-                            replay, freeze, export, resume=resume)
+                            replay, freeze, export, resume=resume, triggered_at=triggered_at)
     except Exception as error:
         info = completed_registration(str(ws.root), stored, front, back, started)
         if info is None:

@@ -60,11 +60,17 @@ TIMING_FILE = "learn-timing.json"  # measured judging speed, for the next budget
 
 
 class StageClock:
-    """Seconds per stage, from the flow's start."""
+    """Seconds per stage, from the flow's start, or from ``triggered_at`` (epoch seconds) when
+    the caller says when the operator asked: the time before the flow began is stage
+    ``startup`` and counts against the budget."""
 
-    def __init__(self) -> None:
+    def __init__(self, triggered_at: float | None = None) -> None:
         self.started = time.perf_counter()
         self.stages: dict[str, float] = {}
+        lead = max(0.0, time.time() - triggered_at) if triggered_at else 0.0
+        if lead:
+            self.started -= lead
+            self.stages["startup"] = round(lead, 2)
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
@@ -95,6 +101,7 @@ def learn_object(
     freeze: str | None = None,
     export: bool | None = None,
     resume: bool = False,
+    triggered_at: float | None = None,
 ) -> dict[str, Any]:
     """Learn the object ``label`` from its capture session and register the model.
 
@@ -109,10 +116,12 @@ def learn_object(
         replay / freeze / export: override ``learn.replay``, ``learn.freeze``, ``export.enabled``.
         resume: when this session's registration was interrupted while training, continue from
             its last checkpoint (else the training starts again from the champion).
+        triggered_at: epoch seconds when the operator asked (``objreg learn`` passes its process
+            start): the budget then covers trigger to registered model, not just the flow.
     Returns:
         A JSON-able summary: stage times, counts, versions, the forgetting table, the gate.
     """
-    clock = StageClock()
+    clock = StageClock(triggered_at)
     ws = Workspace(Path(workspace))
     with clock("check"):
         params = request_params(ws, time_budget_s, replay, freeze, export)

@@ -38,7 +38,7 @@ def request_params(ws: Workspace, time_budget_s: float | None, replay: str | Non
 def find_champion(ws: Workspace, params: Params) -> tuple[Path, dict[str, str]]:
     """The champion's weights file and ``{"model", "version", "classes"}``; LearnError when none."""
     from ml.registry import resolve_checkpoint
-    from ml.tracking import TrackingUnavailable, connect
+    from ml.tracking import RegistryError, TrackingUnavailable, connect
 
     name = params.registry.detector_model_name
     client = connect(ws.mlflow_tracking_uri(params))
@@ -47,8 +47,10 @@ def find_champion(ws: Workspace, params: Params) -> tuple[Path, dict[str, str]]:
     except TrackingUnavailable as err:
         raise LearnError(f"{err} (after {params.workspace.service_retries} retries); nothing was "
                          "changed") from None
-    except Exception as err:  # noqa: BLE001 - any other registry failure reads the same
+    except RegistryError as err:
         raise LearnError(f"no champion yet ({_brief(err)})") from None
+    except Exception as err:  # noqa: BLE001 - a download or file problem: one line, not a trace
+        raise LearnError(f"the champion could not be fetched ({_brief(err)})") from None
     classes = version.tags.get("classes", "")
     return path, {"model": name, "version": str(version.version),
                   "classes": classes.split(",") if classes else []}

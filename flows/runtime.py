@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 from pathlib import Path
 
 import yaml
@@ -49,6 +50,35 @@ def activate(workspace: str | Path | None) -> tuple[Workspace, Params]:
     params = ws.load_params()
     os.environ.update(environment(ws, params))
     return ws, params
+
+
+def process_started_at() -> float:
+    """Epoch seconds when this process started (interpreter start-up and imports included)."""
+    import psutil
+
+    return psutil.Process().create_time()
+
+
+def start_prefect_in_background() -> threading.Thread | None:
+    """Start the temporary Prefect server now, in a thread, so that its ~5 s start-up overlaps
+    the imports the command still does; join the thread before the first flow call. None when
+    ``PREFECT_API_URL`` names a server. Prefect's own first API call finds the same server
+    (``SubprocessASGIServer()`` is one instance per process) and does not start another."""
+    if os.environ.get("PREFECT_API_URL"):
+        return None
+
+    def start() -> None:
+        from prefect.server.api.server import SubprocessASGIServer
+        from prefect.settings import PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS
+
+        try:
+            SubprocessASGIServer().start(timeout=PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
+        except Exception:  # noqa: BLE001 - the flow call starts it again and reports the failure
+            pass
+
+    thread = threading.Thread(target=start, name="prefect-server-start", daemon=True)
+    thread.start()
+    return thread
 
 
 class _NoTracebackFormatter(logging.Formatter):

@@ -36,7 +36,6 @@ import numpy as np
 import pandas as pd
 import torch
 from torch import nn
-from torchmetrics.detection import MeanAveragePrecision
 from torchvision.ops import box_iou
 
 from ml.config import EvaluateParams
@@ -185,6 +184,8 @@ def _per_class_ap(
     backend: str,
     iou_thresholds: list[float] | None,
 ) -> tuple[dict[int, float], dict[str, float]]:
+    from torchmetrics.detection import MeanAveragePrecision  # 1.5 s to import: only when scoring
+
     metric = MeanAveragePrecision(
         box_format="xyxy",
         iou_type="bbox",

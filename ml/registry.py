@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -49,13 +50,20 @@ def resolve_checkpoint(
 
 
 def _download_into(client: MlflowClient, version: RegisteredModel, cache: Path) -> None:
-    """Download next to ``cache`` first, then rename: a killed download leaves no half folder."""
+    """Download next to ``cache`` first, then rename: a killed download leaves no half folder,
+    and registrations fetching the same version at once (threads too) each use their own."""
     cache.parent.mkdir(parents=True, exist_ok=True)
-    partial = cache.parent / f".{cache.name}.{os.getpid()}.partial"
+    partial = Path(tempfile.mkdtemp(prefix=f".{cache.name}.", suffix=".partial", dir=cache.parent))
     try:
         folder = download_checkpoint(client, version, partial)
+        if (cache / WEIGHTS_FILE).is_file():
+            return  # another download finished first
         shutil.rmtree(cache, ignore_errors=True)
-        os.replace(folder, cache)
+        try:
+            os.replace(folder, cache)
+        except OSError:
+            if not (cache / WEIGHTS_FILE).is_file():
+                raise
     finally:
         shutil.rmtree(partial, ignore_errors=True)
 

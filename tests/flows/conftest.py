@@ -46,3 +46,25 @@ def prefect_api_url(prefect_api) -> str:
     from prefect.settings import PREFECT_API_URL
 
     return str(PREFECT_API_URL.value())
+
+
+@pytest.fixture(scope="session")
+def trained_template(initialised_template, tmp_path_factory) -> Path:
+    """The tiny workspace with a base champion (v1), registration-sized params, gates open and
+    one service retry: base training once for all the learn-flow tests."""
+    from flows.base_training import base_training
+    from tests.flows.learning import LEARN, OPEN_GATES, set_params
+
+    root = tmp_path_factory.mktemp("trained") / "ws"
+    shutil.copytree(initialised_template, root, symlinks=True)
+    set_params(root, {**LEARN, **OPEN_GATES, "workspace": {"service_retries": 1}})
+    base_training(str(root), time_budget_s=3.0)
+    return root
+
+
+@pytest.fixture
+def trained(trained_template, tmp_path) -> Path:
+    """A private copy of the trained template."""
+    root = tmp_path / "trained"
+    shutil.copytree(trained_template, root, symlinks=True)
+    return root

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pytest
 
-from flows.base_training import base_training
 from flows.learn_object import learn_object
 from ml.dataset.versioning import DataRepo
 from ml.detector.checkpoint import load_checkpoint
@@ -23,19 +22,11 @@ from ml.registry import resolve_checkpoint
 from ml.sim import KNOWN_KINDS
 from ml.tracking import connect, list_versions
 from ml.workspace import Workspace
-from tests.flows.test_learn_object import LEARN, _captures, _set
+from tests.flows.learning import make_captures, set_params
 
 pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
-QUICK = {"learn": {"max_train_s": 1.0}, "registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}}
-
-
-@pytest.fixture
-def trained(workspace: Path) -> Path:
-    _set(workspace, LEARN)
-    _set(workspace, QUICK)
-    base_training(str(workspace), time_budget_s=3.0)
-    return workspace
+QUICK = {"learn": {"max_train_s": 0.5}}  # a step or two: these tests are about the queue
 
 
 def _outcome(workspace: Path, labels: list[str], registrations: int) -> None:
@@ -71,13 +62,14 @@ def test_a_cli_run_and_a_deployment_run_at_once_both_register(trained, tmp_path,
     from prefect.client.orchestration import get_client
     from prefect.deployments import run_deployment
 
+    set_params(trained, QUICK)
     env = {**os.environ, "OBJREG_WORKSPACE": str(trained), "PREFECT_API_URL": prefect_api_url}
     serving = subprocess.Popen([OBJREG, "serve", "-w", str(trained)], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     try:
         _wait_for_deployment("learn-object/learn-object")
-        kiwi = _captures(trained, tmp_path / "kiwi", kind="kiwi", seed=1)
-        pear = _captures(trained, tmp_path / "pear", kind="pear", seed=2)
+        kiwi = make_captures(trained, tmp_path / "kiwi", kind="kiwi", seed=1)
+        pear = make_captures(trained, tmp_path / "pear", kind="pear", seed=2)
         cli = subprocess.Popen([OBJREG, "learn", "--label", "kiwi", "--captures", str(kiwi / "front"),
                                 "--captures-back", str(kiwi / "back")], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -97,8 +89,9 @@ def test_a_cli_run_and_a_deployment_run_at_once_both_register(trained, tmp_path,
 
 
 def test_ten_registrations_queued_at_once_all_complete_and_none_is_lost(trained, tmp_path):
+    set_params(trained, QUICK)
     labels = [f"part{i}" for i in range(10)]
-    captures = {label: _captures(trained, tmp_path / label, kind=KNOWN_KINDS[i], seed=20 + i)
+    captures = {label: make_captures(trained, tmp_path / label, kind=KNOWN_KINDS[i], seed=20 + i)
                 for i, label in enumerate(labels)}
     results: dict[str, object] = {}
     start = threading.Barrier(len(labels))

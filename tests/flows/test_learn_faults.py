@@ -13,13 +13,12 @@ from pathlib import Path
 
 import pytest
 
-from flows.base_training import base_training
 from flows.data import data_recover
 from ml.dataset.versioning import DataRepo
 from ml.faults import ENV, POINTS
 from ml.tracking import CHAMPION, connect, get_version, list_versions
 from ml.workspace import Workspace
-from tests.flows.test_learn_object import LEARN, _captures, _set
+from tests.flows.learning import make_captures, set_params
 
 pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
@@ -50,18 +49,17 @@ def _whole(repo: DataRepo, data_dir: Path) -> None:
 
 
 def test_killed_at_every_stage_nothing_is_lost_and_the_rerun_completes(
-        workspace, tmp_path, prefect_api_url):
+        trained, tmp_path, prefect_api_url):
     assert set(BEFORE_THE_COMMIT) < set(KILLED)
-    _set(workspace, {**LEARN, "registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}})
-    _set(workspace, {"learn": {"checkpoint_every_s": 0.5}})  # "train" dies at the first one
-    base_training(str(workspace), time_budget_s=3.0)
+    workspace = trained
+    set_params(workspace, {"learn": {"checkpoint_every_s": 0.5}})  # "train" dies at the first one
     ws = Workspace(workspace)
     params = ws.load_params()
     repo = DataRepo(ws, params.workspace)
     client = connect(ws.mlflow_tracking_uri(params))
     model = params.registry.detector_model_name
     before = repo.current_version()
-    cap = _captures(workspace, tmp_path / "kiwi")
+    cap = make_captures(workspace, tmp_path / "kiwi")
     captured = _digest(cap)
     env = {**os.environ, "OBJREG_WORKSPACE": str(workspace), "PREFECT_API_URL": prefect_api_url}
     committed, rows = None, None

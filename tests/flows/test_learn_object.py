@@ -3,62 +3,25 @@
 from __future__ import annotations
 
 import subprocess
-from pathlib import Path
 
 import pytest
-import yaml
 
-from flows.base_training import base_training
-from flows.learn_object import LearnError, learn_object
+from flows.learn_object import LearnError, StageClock, learn_object
 from ml.dataset.versioning import DataRepo
 from ml.detector.checkpoint import read_sidecar
 from ml.learn import BudgetError
 from ml.registry import resolve_checkpoint
-from ml.sim import capture_session
 from ml.tracking import CHAMPION, connect, get_version
 from ml.workspace import Workspace
+from tests.flows.learning import LEARN, data_state, make_captures, set_params
 
 pytestmark = pytest.mark.slow
 
-# a registration small enough for a test: a few seconds of training, a handful of gate images
-LEARN = {"learn": {"time_budget_s": 600.0, "max_train_s": 4.0, "reserve_s": 1.0,
-                   "old_eval_max_images": 8},
-         "ingest": {"min_images": 8}}
-
-
-def _set(workspace: Path, values: dict) -> None:
-    path = workspace / "params.yaml"
-    raw = yaml.safe_load(path.read_text())
-    for section, keys in values.items():
-        raw.setdefault(section, {}).update(keys)
-    path.write_text(yaml.safe_dump(raw))
-
-
-def _captures(workspace: Path, out: Path, kind: str = "kiwi", views: int = 6, seed: int = 7) -> Path:
-    capture_session(out, kind, Workspace(workspace).load_params().sim, seed, views_per_side=views)
-    return out
-
-
-def _state(workspace: Path) -> tuple[str | None, str]:
-    """(data version, git status) — what a failed request must leave as it was."""
-    ws = Workspace(workspace)
-    version = DataRepo(ws, ws.load_params().workspace).current_version()
-    status = subprocess.run(["git", "status", "--porcelain", "--", "data.dvc"], cwd=workspace,
-                            capture_output=True, text=True, check=True).stdout
-    return version, status
-
-
-@pytest.fixture
-def trained(workspace: Path) -> Path:
-    _set(workspace, LEARN)
-    base_training(str(workspace), time_budget_s=4.0)
-    return workspace
-
 
 def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
-    cap = _captures(trained, tmp_path / "kiwi")
-    before, _ = _state(trained)
-    _set(trained, {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0},
+    cap = make_captures(trained, tmp_path / "kiwi")
+    before, _ = data_state(trained)
+    set_params(trained, {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0},
                    "loss": {"kind": "intraspread_objectosphere"}})  # the paper's loss, from params
     info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
 
@@ -100,33 +63,33 @@ BAD_LABELS = [("", "empty"), ("a/b", "a/b"), ("..", r"\.\."), ("apple", "already
 
 
 def test_bad_labels_change_nothing(workspace, tmp_path):
-    _set(workspace, LEARN)
-    cap = _captures(workspace, tmp_path / "cap", views=4)
-    before = _state(workspace)
+    set_params(workspace, LEARN)
+    cap = make_captures(workspace, tmp_path / "cap", views=4)
+    before = data_state(workspace)
     for label, message in BAD_LABELS:
         with pytest.raises(Exception, match=message):
             learn_object(str(workspace), label, str(cap / "front"))
-    assert _state(workspace) == before
+    assert data_state(workspace) == before
 
 
 def test_missing_captures_and_missing_champion_change_nothing(workspace, tmp_path):
-    _set(workspace, LEARN)
-    before = _state(workspace)
-    cap = _captures(workspace, tmp_path / "cap", views=4)
+    set_params(workspace, LEARN)
+    before = data_state(workspace)
+    cap = make_captures(workspace, tmp_path / "cap", views=4)
     with pytest.raises(LearnError, match="objreg train-base"):
         learn_object(str(workspace), "kiwi", str(cap / "front"))
     with pytest.raises(LearnError, match="absent: no such folder"):
         learn_object(str(workspace), "kiwi", str(tmp_path / "absent"))
     with pytest.raises(LearnError, match="no captures"):
         learn_object(str(workspace), "kiwi")
-    assert _state(workspace) == before
+    assert data_state(workspace) == before
 
 
 def test_a_failure_after_the_data_commit_restores_the_data(trained, tmp_path):
-    cap = _captures(trained, tmp_path / "cap")
-    before, _ = _state(trained)
+    cap = make_captures(trained, tmp_path / "cap")
+    before, _ = data_state(trained)
     # a budget too small to train in: found out after the data was committed
-    _set(trained, {"learn": {"time_budget_s": 2.0, "max_train_s": None}})
+    set_params(trained, {"learn": {"time_budget_s": 2.0, "max_train_s": None}})
     with pytest.raises(BudgetError, match="raise --time-budget"):
         learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
     ws = Workspace(trained)
@@ -135,3 +98,12 @@ def test_a_failure_after_the_data_commit_restores_the_data(trained, tmp_path):
     assert repo.status().clean
     client = connect(ws.mlflow_tracking_uri(ws.load_params()))
     assert get_version(client, "objreg-detector", CHAMPION).version == "1"
+
+
+def test_the_clock_counts_from_the_trigger_when_told():
+    import time
+
+    clock = StageClock(triggered_at=time.time() - 5.0)  # the operator asked 5 s ago
+    assert 5.0 <= clock.elapsed < 6.0 and 5.0 <= clock.stages["startup"] < 6.0
+    plain = StageClock()
+    assert plain.elapsed < 1.0 and "startup" not in plain.stages

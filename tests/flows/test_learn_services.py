@@ -18,7 +18,6 @@ from pathlib import Path
 
 import pytest
 
-from flows.base_training import base_training
 from flows.data import data_checkout
 from flows.learn_object import LearnError, learn_object
 from flows.learn_request import check_request
@@ -26,7 +25,7 @@ from flows.runtime import environment
 from ml.dataset.versioning import DataChangeError, DataRepo
 from ml.tracking import CHAMPION, connect, get_version
 from ml.workspace import Workspace
-from tests.flows.test_learn_object import LEARN, _captures, _set, _state
+from tests.flows.learning import LEARN, data_state, make_captures, set_params
 
 pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
@@ -39,22 +38,6 @@ def _closed_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def trained_template(initialised_template, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("services") / "ws"
-    shutil.copytree(initialised_template, root, symlinks=True)
-    _set(root, {**LEARN, **RETRIES, "registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}})
-    base_training(str(root), time_budget_s=3.0)
-    return root
-
-
-@pytest.fixture
-def trained(trained_template, tmp_path) -> Path:
-    root = tmp_path / "ws"
-    shutil.copytree(trained_template, root, symlinks=True)
-    return root
-
-
 def _champion(workspace: Path) -> str:
     ws = Workspace(workspace)
     params = ws.load_params()
@@ -63,33 +46,33 @@ def _champion(workspace: Path) -> str:
 
 
 def test_mlflow_unreachable_fails_in_seconds_and_changes_nothing(workspace, tmp_path, monkeypatch):
-    _set(workspace, {**LEARN, **RETRIES})
+    set_params(workspace, {**LEARN, **RETRIES})
     ws = Workspace(workspace)
     for key, value in environment(ws, ws.load_params()).items():
         if key.startswith("MLFLOW_HTTP_"):
             monkeypatch.setenv(key, value)  # what `objreg` sets: bounded retries
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"http://127.0.0.1:{_closed_port()}")
-    cap = _captures(workspace, tmp_path / "kiwi")
-    before = _state(workspace)
+    cap = make_captures(workspace, tmp_path / "kiwi")
+    before = data_state(workspace)
     t0 = time.perf_counter()
     with pytest.raises(LearnError, match=r"MLflow at http://127.0.0.1:\d+ did not answer.*after 1 "
                                          r"retries\); nothing was changed"):
         learn_object(str(workspace), "kiwi", str(cap / "front"), str(cap / "back"))
     assert time.perf_counter() - t0 < 30
-    assert _state(workspace) == before
+    assert data_state(workspace) == before
     assert not any(ws.staging_dir.glob("kiwi-*"))
 
 
 def test_prefect_api_unreachable_fails_before_anything_changes(trained, tmp_path):
-    cap = _captures(trained, tmp_path / "kiwi")
-    before = _state(trained)
+    cap = make_captures(trained, tmp_path / "kiwi")
+    before = data_state(trained)
     env = {**os.environ, "OBJREG_WORKSPACE": str(trained),
            "PREFECT_API_URL": f"http://127.0.0.1:{_closed_port()}/api"}
     done = subprocess.run([OBJREG, "learn", "--label", "kiwi", "--captures", str(cap / "front")],
                           env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 1, done.stdout[-2000:] + done.stderr[-2000:]
     assert "error: Failed to reach API at http://127.0.0.1:" in done.stderr
-    assert _state(trained) == before and _champion(trained) == "1"
+    assert data_state(trained) == before and _champion(trained) == "1"
 
 
 def _prefect_server(home: Path) -> tuple[subprocess.Popen, str]:
@@ -114,7 +97,7 @@ def _prefect_server(home: Path) -> tuple[subprocess.Popen, str]:
 
 
 def test_prefect_server_gone_mid_run_the_registration_completes_and_says_so(trained, tmp_path):
-    cap = _captures(trained, tmp_path / "kiwi")
+    cap = make_captures(trained, tmp_path / "kiwi")
     server, url = _prefect_server(tmp_path / "prefect")
     env = {**os.environ, "OBJREG_WORKSPACE": str(trained), "PREFECT_API_URL": url}
     proc = subprocess.Popen([OBJREG, "learn", "--label", "kiwi", "--captures", str(cap / "front"),
@@ -146,25 +129,25 @@ def test_dvc_remote_unwritable_rolls_the_data_back(trained, tmp_path):
     remote = trained / ".dvc-remote"
     shutil.rmtree(remote)
     remote.write_text("a file where the remote folder should be")
-    cap = _captures(trained, tmp_path / "kiwi")
-    before = _state(trained)
+    cap = make_captures(trained, tmp_path / "kiwi")
+    before = data_state(trained)
     with pytest.raises(DataChangeError, match=r"rolled back: `dvc push -q data.dvc` failed.*tried 2 times"):
         learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
-    assert _state(trained) == before and _champion(trained) == "1"
+    assert data_state(trained) == before and _champion(trained) == "1"
     ws = Workspace(trained)
     assert DataRepo(ws, ws.load_params().workspace).status().clean
 
 
 def test_too_little_disk_is_refused_before_anything_changes(trained, tmp_path):
-    _set(trained, {"workspace": {"min_free_mb": 1e12}})  # a petabyte: no test disk has that
-    cap = _captures(trained, tmp_path / "kiwi")
-    before = _state(trained)
+    set_params(trained, {"workspace": {"min_free_mb": 1e12}})  # a petabyte: no test disk has that
+    cap = make_captures(trained, tmp_path / "kiwi")
+    before = data_state(trained)
     with pytest.raises(LearnError, match=r"disk nearly full: [\d,]+ MB free on .* needs about "
                                          r"[\d,]+ MB; nothing was changed"):
         check_request(str(trained), "kiwi", str(cap / "front"))
     with pytest.raises(LearnError, match="disk nearly full"):
         learn_object(str(trained), "kiwi", str(cap / "front"))
-    assert _state(trained) == before
+    assert data_state(trained) == before
 
 
 def test_data_edited_behind_objregs_back_is_refused_and_checkout_restores_it(trained, tmp_path):
@@ -173,7 +156,7 @@ def test_data_edited_behind_objregs_back_is_refused_and_checkout_restores_it(tra
     image = ws.data_dir / repo.manifest()["image"].iloc[0]
     original = image.read_bytes()
     image.write_bytes(original[:-200])  # a tampered (truncated) training image
-    cap = _captures(trained, tmp_path / "kiwi")
+    cap = make_captures(trained, tmp_path / "kiwi")
     version = repo.current_version()
     with pytest.raises(LearnError, match=r"data/ differs from its recorded version .*objreg data "
                                          r"checkout .*nothing was changed"):

@@ -1,0 +1,42 @@
+"""Helpers for the learn-object flow tests: registration-sized params, captures, data state."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import yaml
+
+from ml.dataset.versioning import DataRepo
+from ml.sim import capture_session
+from ml.workspace import Workspace
+
+# a registration small enough for a test: a few seconds of training, a handful of gate images
+LEARN = {"learn": {"time_budget_s": 600.0, "max_train_s": 4.0, "reserve_s": 1.0,
+                   "old_eval_max_images": 8},
+         "ingest": {"min_images": 8}}
+OPEN_GATES = {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}}
+
+
+def set_params(workspace: Path, values: dict) -> None:
+    """Update ``params.yaml`` section by section (keys not named stay)."""
+    path = workspace / "params.yaml"
+    raw = yaml.safe_load(path.read_text())
+    for section, keys in values.items():
+        raw.setdefault(section, {}).update(keys)
+    path.write_text(yaml.safe_dump(raw))
+
+
+def make_captures(workspace: Path, out: Path, kind: str = "kiwi", views: int = 6, seed: int = 7) -> Path:
+    """A simulated capture session of ``kind`` (``views`` a side) in ``out``."""
+    capture_session(out, kind, Workspace(workspace).load_params().sim, seed, views_per_side=views)
+    return out
+
+
+def data_state(workspace: Path) -> tuple[str | None, str]:
+    """(data version, git status of data.dvc) — what a failed request must leave as it was."""
+    ws = Workspace(workspace)
+    version = DataRepo(ws, ws.load_params().workspace).current_version()
+    status = subprocess.run(["git", "status", "--porcelain", "--", "data.dvc"], cwd=workspace,
+                            capture_output=True, text=True, check=True).stdout
+    return version, status
