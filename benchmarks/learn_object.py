@@ -130,7 +130,7 @@ def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
         os.environ["PREFECT_API_URL"] = url
         from prefect.deployments import run_deployment
 
-        _wait_for_deployment(url, "learn-object/learn-object")
+        _wait_for_deployment(url, "learn-object/learn-object", ws)
         started = time.perf_counter()
         run = run_deployment("learn-object/learn-object", timeout=1800, parameters={
             "label": kind, "captures": str(folder / "front"), "captures_back": str(folder / "back")})
@@ -149,17 +149,20 @@ def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
                     proc.kill()
 
 
-def _wait_for_deployment(url: str, name: str, timeout: float = 120.0) -> None:
+def _wait_for_deployment(url: str, name: str, ws: Path, timeout: float = 120.0) -> None:
+    """Until ``objreg serve`` has registered ``name`` for ``ws`` (a copied workspace's Prefect
+    database still holds the deployment bound to the folder it was copied from)."""
     from prefect.client.orchestration import get_client
 
     deadline = time.time() + timeout
     with get_client(sync_client=True) as client:
         while time.time() < deadline:
             try:
-                client.read_deployment_by_name(name)
-                return
+                if client.read_deployment_by_name(name).parameters.get("workspace") == str(ws):
+                    return
             except Exception:  # noqa: BLE001 - not registered yet
-                time.sleep(1)
+                pass
+            time.sleep(1)
     raise RuntimeError(f"deployment {name} did not appear on {url}")
 
 

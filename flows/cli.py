@@ -255,12 +255,12 @@ def learn(
 
     triggered_at = process_started_at()  # the budget covers the whole command
     ws, _ = activate(workspace)
+    prefect_starting = start_prefect_in_background()  # beside the checks and the imports
     from flows.learn_request import check_request, completed_registration
 
     front, back = (str(captures) if captures else None), (str(captures_back) if captures_back else None)
     stored = check_request(str(ws.root), label, front, back, time_budget, update, camera, replay,
                            freeze, export)  # a bad request fails here, before any flow run
-    prefect_starting = start_prefect_in_background()
     from flows.learn_object import learn_object, result_table
 
     if prefect_starting is not None:
