@@ -10,8 +10,13 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
 # Reinstall only when the project metadata changed: quick when already installed.
+# Bytecode is compiled by compileall on every core (pip would do it file by file, ~35 s more),
+# and it must be: with PYTHONDONTWRITEBYTECODE set, nothing else writes it and every command
+# would compile torch from source. A few wheels ship files for newer Pythons, which fail to
+# compile here as they do under pip: hence `|| true`.
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet --no-compile -e '.[dev]'
+	$(BIN)/python -m compileall -qq -j 0 $(VENV)/lib || true
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -31,12 +31,15 @@ def initialised_template(tmp_path_factory, prefect_api) -> Path:
     return root
 
 
+def _copy(template: Path, root: Path) -> Path:
+    shutil.copytree(template, root, symlinks=True)
+    return root
+
+
 @pytest.fixture
 def workspace(initialised_template, tmp_path) -> Path:
     """A private copy of the initialised tiny workspace."""
-    root = tmp_path / "ws"
-    shutil.copytree(initialised_template, root, symlinks=True)
-    return root
+    return _copy(initialised_template, tmp_path / "ws")
 
 
 @pytest.fixture(scope="session")
@@ -55,8 +58,7 @@ def trained_template(initialised_template, tmp_path_factory) -> Path:
     from flows.base_training import base_training
     from tests.flows.learning import LEARN, OPEN_GATES, set_params
 
-    root = tmp_path_factory.mktemp("trained") / "ws"
-    shutil.copytree(initialised_template, root, symlinks=True)
+    root = _copy(initialised_template, tmp_path_factory.mktemp("trained") / "ws")
     set_params(root, {**LEARN, **OPEN_GATES, "workspace": {"service_retries": 1}})
     base_training(str(root), time_budget_s=3.0)
     return root
@@ -65,6 +67,4 @@ def trained_template(initialised_template, tmp_path_factory) -> Path:
 @pytest.fixture
 def trained(trained_template, tmp_path) -> Path:
     """A private copy of the trained template."""
-    root = tmp_path / "trained"
-    shutil.copytree(trained_template, root, symlinks=True)
-    return root
+    return _copy(trained_template, tmp_path / "trained")
