@@ -106,10 +106,11 @@ def check_request(workspace: str, label: str, captures: str | None = None,
     repo = DataRepo(ws, params.workspace)
     if camera is None:
         front, back = capture_folders(ws, params, label, captures, captures_back, None)
-    else:
-        front, back = Path("."), None
+        folders = [p for p in (front, back) if p]
+    else:  # the frames do not exist yet: the flow checks the disk again once they do
+        front, back, folders = Path("."), None, []
     label, _ = check_label(ws, params, label, front, back, update, repo)
-    check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
+    check_disk(ws, params, folders, find_champion(ws, params)[0])
     return label
 
 
