@@ -56,14 +56,16 @@ model:  # The detector. CPU-sized defaults; the paper's settings are noted besid
   head: conv  # conv = the paper's FPGA head (Fig. 2); mlp = torchvision's
   head_channels: 256  # paper (VGG fc6/fc7): 4096
   roi_size: 7  # paper: 7
-  min_size: 320  # short side; paper: 600
-  max_size: 427  # paper: 1000
+  # Short side; paper: 600. 256 px keeps a 0.2-0.3 object 50-80 px and trains 1.4x faster
+  # than 320 (benchmarks.detector_speed).
+  min_size: 256
+  max_size: 341  # paper: 1000
   rpn_pre_nms_top_n_train: 600  # paper/torchvision: 2000
   rpn_post_nms_top_n_train: 300  # paper: 300 (keras-frcnn)
   rpn_pre_nms_top_n_test: 300  # torchvision: 1000
   rpn_post_nms_top_n_test: 150  # torchvision: 1000
   rpn_batch_size_per_image: 128  # torchvision: 256
-  box_batch_size_per_image: 64  # torchvision: 512; keras-frcnn: 32
+  box_batch_size_per_image: 32  # torchvision: 512; keras-frcnn: 32
   box_score_thresh: 0.05
   box_nms_thresh: 0.5
   box_detections_per_img: 50
@@ -254,6 +256,9 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
 serve:  # ``objreg serve``: the Prefect deployments and their schedules.
   base_retrain_cron: 0 3 * * *  # nightly at 03:00
   timezone: UTC
+  # How often the runner asks the API for due runs; Prefect's default is 10 s, which a
+  # learn-object run would spend of its minute waiting to be picked up.
+  poll_s: 1.0
 
 demo:  # ``objreg demo``: the end-to-end run on the simulated cell.
   base_time_budget_s: 300.0  # base training inside the demo

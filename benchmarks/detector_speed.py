@@ -1,19 +1,24 @@
 """Training-step and inference speed of every backbone x head on this machine.
 
     python -m benchmarks.detector_speed [--threads N] [--steps N] [--device cpu|cuda]
+                                        [--backbones a,b]
 
 A batch of 4 synthetic 576x432 images (the cell camera's size) with 1-3 boxes each, resized by
-the detector to ``min_size`` 320 (default ModelParams); SGD steps after 2 warm-up steps;
-inference one image at a time in eval mode. Prints min and median wall time (a shared machine is
-noisy: the min is the machine's speed, the median what a run sees) and the median CPU time of
-the process (with ``--threads 1`` a load-independent measure of the work).
+the detector to the default ``min_size``; SGD steps after 2 warm-up steps; inference one image
+at a time in eval mode. Prints min and median wall time (a shared machine is noisy: the min is
+the machine's speed, the median what a run sees) and the median CPU time of the process (with
+``--threads 1`` a load-independent measure of the work). The first row is the CPU default as it
+was before (320 px, 64 RoIs per image, NCHW weights), measured in the same run for the ratio.
+Writes ``benchmarks/results/detector_speed.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -21,6 +26,8 @@ from ml.config import ModelParams
 from ml.detector import BACKBONES, HEADS, build_detector
 
 CLASSES = ["apple", "tomato", "lime", "lemon", "banana"]
+RESULTS = Path(__file__).parent / "results"
+BEFORE = {"min_size": 320, "max_size": 427, "box_batch_size_per_image": 64}  # until session 4
 
 
 def _batch(n: int, generator: torch.Generator):
@@ -40,10 +47,15 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def measure(backbone: str, head: str, steps: int, device: torch.device) -> dict[str, float]:
+def measure(backbone: str, head: str, steps: int, device: torch.device,
+            before: bool = False) -> dict[str, float]:
+    """Seconds per SGD step and per inference; ``before``: the old defaults (:data:`BEFORE`)."""
     torch.manual_seed(0)
     generator = torch.Generator().manual_seed(0)
-    model = build_detector(CLASSES, ModelParams(backbone=backbone, head=head)).to(device)
+    params = ModelParams(backbone=backbone, head=head, **(BEFORE if before else {}))
+    model = build_detector(CLASSES, params).to(device)
+    if before:
+        model = model.to(memory_format=torch.contiguous_format)
     optimizer = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-3, momentum=0.9)
     images, targets = _batch(4, generator)
     images = [im.to(device) for im in images]
@@ -89,16 +101,27 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    print(f"device {device}, threads {torch.get_num_threads()}, batch 4 x 576x432 -> 320 short side")
-    print(f"{'backbone':24} {'head':5} {'params M':>8} {'step min s':>10} {'step med s':>10} "
+    default = ModelParams()
+    print(f"device {device}, threads {torch.get_num_threads()}, batch 4 x 576x432 -> "
+          f"{default.min_size} short side")
+    print(f"{'backbone':32} {'head':5} {'params M':>8} {'step min s':>10} {'step med s':>10} "
           f"{'img/s':>6} {'cpu s':>6} {'infer min ms':>12} {'infer med ms':>12}")
-    for backbone in args.backbones.split(","):
-        for head in HEADS:
-            r = measure(backbone, head, args.steps, device)
-            print(f"{backbone:24} {head:5} {r['params_m']:8.1f} {r['step_min_s']:10.2f} "
-                  f"{r['step_median_s']:10.2f} {r['img_per_s']:6.2f} {r['step_cpu_s']:6.2f} "
-                  f"{r['infer_min_ms']:12.0f} "
-                  f"{r['infer_median_ms']:12.0f}", flush=True)
+    runs = [(default.backbone, default.head, True)]
+    runs += [(b, h, False) for b in args.backbones.split(",") for h in HEADS]
+    rows = []
+    for backbone, head, before in runs:
+        r = {"backbone": backbone + (" (before)" if before else ""), "head": head,
+             **measure(backbone, head, args.steps, device, before)}
+        rows.append(r)
+        print(f"{r['backbone']:32} {head:5} {r['params_m']:8.1f} {r['step_min_s']:10.2f} "
+              f"{r['step_median_s']:10.2f} {r['img_per_s']:6.2f} {r['step_cpu_s']:6.2f} "
+              f"{r['infer_min_ms']:12.0f} {r['infer_median_ms']:12.0f}", flush=True)
+    RESULTS.mkdir(exist_ok=True)
+    out = RESULTS / "detector_speed.json"
+    out.write_text(json.dumps({"device": str(device), "threads": torch.get_num_threads(),
+                               "min_size": default.min_size, "before": BEFORE, "rows": rows},
+                              indent=2) + "\n")
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -104,14 +104,16 @@ class ModelParams(Section):
     head: Literal["conv", "mlp"] = "conv"  # conv = the paper's FPGA head (Fig. 2); mlp = torchvision's
     head_channels: int = Field(default=256, ge=8)  # paper (VGG fc6/fc7): 4096
     roi_size: int = Field(default=7, ge=1)  # paper: 7
-    min_size: int = Field(default=320, ge=32)  # short side; paper: 600
-    max_size: int = Field(default=427, ge=32)  # paper: 1000
+    # Short side; paper: 600. 256 px keeps a 0.2-0.3 object 50-80 px and trains 1.4x faster
+    # than 320 (benchmarks.detector_speed).
+    min_size: int = Field(default=256, ge=32)
+    max_size: int = Field(default=341, ge=32)  # paper: 1000
     rpn_pre_nms_top_n_train: int = Field(default=600, ge=1)  # paper/torchvision: 2000
     rpn_post_nms_top_n_train: int = Field(default=300, ge=1)  # paper: 300 (keras-frcnn)
     rpn_pre_nms_top_n_test: int = Field(default=300, ge=1)  # torchvision: 1000
     rpn_post_nms_top_n_test: int = Field(default=150, ge=1)  # torchvision: 1000
     rpn_batch_size_per_image: int = Field(default=128, ge=1)  # torchvision: 256
-    box_batch_size_per_image: int = Field(default=64, ge=1)  # torchvision: 512; keras-frcnn: 32
+    box_batch_size_per_image: int = Field(default=32, ge=1)  # torchvision: 512; keras-frcnn: 32
     box_score_thresh: float = Field(default=0.05, ge=0.0, le=1.0)
     box_nms_thresh: float = Field(default=0.5, ge=0.0, le=1.0)
     box_detections_per_img: int = Field(default=50, ge=1)
@@ -351,6 +353,9 @@ class ServeParams(Section):
 
     base_retrain_cron: str = "0 3 * * *"  # nightly at 03:00
     timezone: str = "UTC"
+    # How often the runner asks the API for due runs; Prefect's default is 10 s, which a
+    # learn-object run would spend of its minute waiting to be picked up.
+    poll_s: float = Field(default=1.0, gt=0, le=60)
 
 
 class DemoParams(Section):

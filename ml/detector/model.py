@@ -80,6 +80,9 @@ class Detector(FasterRCNN):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(params.init_seed)
             self._build(classes, params, pretrained_backbone, roi_heads_cls)
+        # oneDNN's CPU convolutions run 10-13 % faster on NHWC weights (training and inference);
+        # ``to(device)`` and ``load_state_dict`` keep the layout.
+        self.to(memory_format=torch.channels_last)
         self.classes: list[str] = classes
         self.params: ModelParams = params
         self.checkpoint_meta: dict | None = None  # the sidecar, when loaded from a checkpoint
@@ -227,6 +230,7 @@ def add_class(model: Detector, name: str, *, seed: int = 0) -> Detector:
     generator = torch.Generator().manual_seed(seed)
     predictor.cls_score = _grow_rows(predictor.cls_score, 1, _NEW_CLASS_LOGIT_STD, generator)
     predictor.bbox_pred = _grow_rows(predictor.bbox_pred, 4, _NEW_CLASS_BOX_STD, generator)
+    grown.to(memory_format=torch.channels_last)
     grown.classes = [*model.classes, name]
     grown.checkpoint_meta = None  # no longer the model its checkpoint describes
     return grown
