@@ -47,4 +47,4 @@ def build_deployments(ws: Workspace, params: Params) -> list[RunnerDeployment]:
 
 def serve_workspace(ws: Workspace, params: Params) -> None:
     """Register the deployments and execute their runs until interrupted."""
-    serve(*build_deployments(ws, params))
+    serve(*build_deployments(ws, params), query_seconds=params.serve.poll_s)

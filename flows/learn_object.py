@@ -41,6 +41,7 @@ from flows.learn_request import (
     request_params,
     session_id,
 )
+from flows.runtime import deployment_triggered_at
 from ml.config import Params
 from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo, DataRepoError
@@ -117,11 +118,12 @@ def learn_object(
         resume: when this session's registration was interrupted while training, continue from
             its last checkpoint (else the training starts again from the champion).
         triggered_at: epoch seconds when the operator asked (``objreg learn`` passes its process
-            start): the budget then covers trigger to registered model, not just the flow.
+            start): the budget then covers trigger to registered model, not just the flow. A
+            deployment run passes nothing and counts from when it was due.
     Returns:
         A JSON-able summary: stage times, counts, versions, the forgetting table, the gate.
     """
-    clock = StageClock(triggered_at)
+    clock = StageClock(triggered_at if triggered_at is not None else deployment_triggered_at())
     ws = Workspace(Path(workspace))
     with clock("check"):
         params = request_params(ws, time_budget_s, replay, freeze, export)

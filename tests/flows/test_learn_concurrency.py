@@ -6,6 +6,7 @@ limit 1): each learns on top of the one before, and none is lost.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -86,6 +87,10 @@ def test_a_cli_run_and_a_deployment_run_at_once_both_register(trained, tmp_path,
     assert cli.returncode == 0, out[-3000:]
     assert state.is_completed(), f"the deployment run ended {state.type}: {state.message}"
     _outcome(trained, ["kiwi", "pear"], 2)
+    # The served run's budget counted from when it was due: polling and process start included.
+    summary = max((trained / ".objreg" / "runs").glob("learn-pear-*/summary.json"),
+                  key=lambda p: p.stat().st_mtime)
+    assert json.loads(summary.read_text())["stages_s"]["startup"] > 0
 
 
 def test_ten_registrations_queued_at_once_all_complete_and_none_is_lost(trained, tmp_path):

@@ -7,7 +7,7 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from flows.runtime import environment
+from flows.runtime import due_at, environment
 from ml.config import Params
 from ml.workspace import Workspace
 
@@ -48,3 +48,12 @@ def test_the_prefect_api_server_listens_on_loopback_only(prefect_api):
     addresses = _listeners(url.port)
     assert addresses, f"nothing listens on port {url.port} ({url.geturl()})"
     assert set(addresses) <= LOOPBACK, f"port {url.port} is bound to {addresses}, not only loopback"
+
+
+def test_a_deployment_run_is_due_at_its_schedule_or_when_it_got_a_concurrency_slot():
+    straight = [(100.0, "Scheduled"), (101.5, "Pending"), (102.0, "Running")]
+    assert due_at(100.0, straight) == 100.0
+    queued = [(100.0, "Scheduled"), (101.0, "AwaitingConcurrencySlot"),
+              (130.0, "AwaitingConcurrencySlot"), (141.0, "Pending"), (142.0, "Running")]
+    assert due_at(100.0, list(reversed(queued))) == 141.0  # order of the API's answer is free
+    assert due_at(200.0, queued) == 200.0  # scheduled for later than the wait ended
