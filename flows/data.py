@@ -6,7 +6,6 @@ flow run (and an ephemeral Prefect server) for a read-only glance would cost sec
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from prefect import flow
@@ -44,14 +43,11 @@ def data_status(root: str) -> str:
 def data_recover(root: str) -> str:
     """Finish or roll back a data change a killed process left half done; say which."""
     _, repo = _open(root)
-    try:
-        old = json.loads(repo.journal_file.read_text(encoding="utf-8")).get("old_version")
-    except (OSError, ValueError):
-        old = None  # no journal (nothing to do), or an unreadable one (recover says so)
-    if not repo.recover():
+    outcome = repo.recover()
+    if outcome is None:
         return f"nothing to recover: {repo.status().summary()}"
-    kept = repo.current_version() != old
-    what = "the interrupted change had completed: kept" if kept else "the interrupted change: rolled back"
+    what = {"kept": "the interrupted change had completed: kept",
+            "rolled back": "the interrupted change: rolled back"}[outcome]
     return f"{what}; {repo.status().summary()}"
 
 

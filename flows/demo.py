@@ -19,9 +19,10 @@ from flows.base_training import base_training
 from flows.init_workspace import init_workspace
 from ml.dataset.ground_truth import read_ground_truth
 from ml.evaluation import draw_detections, evaluate, predict
+from ml.redact import redact
 from ml.registry import load_model
 from ml.sim import capture_session, render_base_scenes
-from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect, redact
+from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect
 from ml.workspace import Workspace
 
 PICTURE_TILES = 6

@@ -17,7 +17,7 @@ from ml.config import WorkspaceParams
 from ml.dataset.change import DataChange, check_data_dir
 from ml.dataset.exporters import export_coco
 from ml.dataset.importers import import_dataset
-from ml.dataset.versioning import DataRepo, DataStatus, DataVersion, Stage
+from ml.dataset.versioning import DataRepo, DataStatus, DataVersion, Recovery, Stage
 from ml.workspace import Workspace
 
 
@@ -28,8 +28,8 @@ def init_data(ws: Workspace, params: WorkspaceParams) -> str:
 
 
 @task(name="data-recover", cache_policy=NO_CACHE)
-def recover_data(ws: Workspace, params: WorkspaceParams) -> bool:
-    """Roll back a change a killed process left half done."""
+def recover_data(ws: Workspace, params: WorkspaceParams) -> Recovery | None:
+    """Settle a change a killed process left half done (see ``DataRepo.recover``)."""
     return DataRepo(ws, params).recover()
 
 

@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from filelock import FileLock, Timeout
@@ -42,10 +42,12 @@ from ml.dataset.fsutil import atomic_copy, atomic_write_text
 from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
 from ml.dataset.schema import CLASSES_FILE, IMAGES_DIR, MANIFEST_FILE
 from ml.faults import failpoint
+from ml.redact import redact
 from ml.workspace import Workspace
 
 JOURNAL_FILE = "journal.json"
 JOURNAL_BACKUPS = "journal.d"
+Recovery = Literal["kept", "rolled back"]  # what recover() did with an interrupted change
 _BACKED_UP = (MANIFEST_FILE, CLASSES_FILE)
 _DVCIGNORE = ("/.objreg/", "/.dvc-remote/", "/mlartifacts/", "/.prefect/", "/.venv/", "/runs/")
 
@@ -185,11 +187,11 @@ class DataRepo:
             done = subprocess.run(args, cwd=self.root, env=env, capture_output=True, text=True,
                                   check=True)
         except FileNotFoundError as err:
-            raise DataRepoError(f"`{what}` failed: {err.filename} not found") from None
+            raise DataRepoError(f"`{redact(what)}` failed: {err.filename} not found") from None
         except subprocess.CalledProcessError as err:
-            raise DataRepoError(
-                f"`{what}` failed (exit {err.returncode}): {_one_line(err.stderr + err.stdout)}"
-            ) from None
+            # the command line and DVC's message may hold the remote URL with its credentials
+            raise DataRepoError(f"`{redact(what)}` failed (exit {err.returncode}): "
+                                f"{redact(_one_line(err.stderr + err.stdout))}") from None
         return done.stdout
 
     def _dvc(self, *args: str) -> str:
@@ -393,8 +395,9 @@ class DataRepo:
             self._finish(f"data: checkout {target}")
         return target
 
-    def recover(self) -> bool:
-        """Roll back a change a killed process left half done. True when there was one."""
+    def recover(self) -> Recovery | None:
+        """Settle a change a killed process left half done: ``"kept"`` when it had already been
+        committed, ``"rolled back"`` otherwise; None when there was none."""
         self._require_setup()
         with self._lock():
             return self._recover_locked()
@@ -490,10 +493,10 @@ class DataRepo:
                     raise DataRepoError(f"{err} (tried {retries + 1} times)") from None
                 time.sleep(2 ** attempt)
 
-    def _recover_locked(self) -> bool:
+    def _recover_locked(self) -> Recovery | None:
         if not self.journal_file.exists():
             shutil.rmtree(self._backup_dir, ignore_errors=True)
-            return False
+            return None
         try:
             journal = json.loads(self.journal_file.read_text(encoding="utf-8"))
         except (OSError, ValueError) as err:
@@ -502,10 +505,10 @@ class DataRepo:
         new, old = journal.get("new_version"), journal.get("old_version")
         if new and new != old and self.params.git_commit_data and self._head_version() == new:
             self._drop_journal()  # killed after the commit: the change is complete
-            return True
+            return "kept"
         self._rollback(journal)
         self._drop_journal()
-        return True
+        return "rolled back"
 
     def _head_version(self) -> str | None:
         try:

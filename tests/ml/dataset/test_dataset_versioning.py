@@ -63,6 +63,13 @@ def test_fresh_init_in_empty_folder(tmp_path, workspace_factory):
     assert repo.status().git_uncommitted
 
 
+def test_a_failing_dvc_command_does_not_echo_the_remote_password(tmp_path, workspace_factory):
+    ws = workspace_factory(tmp_path / "new", dvc_remote="foo://alice:hunter2@dvc.example.org/x")
+    with pytest.raises(DataRepoError, match="remote add") as failed:
+        DataRepo(ws, ws.load_params().workspace).init()  # DVC rejects the scheme, echoing the URL
+    assert "hunter2" not in str(failed.value) and "alice:***@dvc.example.org" in str(failed.value)
+
+
 def test_commit_change_versions_and_checkout_restores_bytes(
         workspace, repo, tmp_path, image_factory, hash_tree):
     v0 = repo.current_version()
@@ -193,11 +200,11 @@ def test_recover_rolls_back_a_killed_change(
     if when == "after-dvc-add":
         assert workspace.data_dvc.read_bytes() != dvc_file
 
-    assert repo.recover() is True
+    assert repo.recover() == "rolled back"
     assert hash_tree(workspace.data_dir) == before
     assert workspace.data_dvc.read_bytes() == dvc_file
     assert not repo.journal_file.exists()
-    assert repo.recover() is False
+    assert repo.recover() is None
     assert repo.status().clean and len(repo.manifest()) == 2
 
 
