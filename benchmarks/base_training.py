@@ -2,13 +2,16 @@
 
     python -m benchmarks.base_training [--budget 900] [--probe-every 60] [--target 0.9]
                                        [--backbone mobilenet_v3_large_fpn] [--head conv]
+                                       [--max-steps N] [--threads N] [--set train.lr=0.04 ...]
 
 The seed dataset of the default params (5 fruit classes x 160 instances, 576x432, shadows) is
 rendered into a temporary folder; a detector with no pretrained weights trains on its train split
 under ``--budget`` seconds while a probe hook evaluates the held-out *test* scenes every
-``--probe-every`` seconds of training. Probe time is measured and subtracted, so the reported
-training time is what training alone took. Prints a table; writes
-``benchmarks/results/base_training.json``.
+``--probe-every`` seconds of training, and once more at the end. Probe time is measured and
+subtracted, so the reported training time is what training alone took. ``--max-steps`` fits the
+schedule to a step count instead (to compare recipes at equal steps, e.g. two single-thread runs
+side by side); ``--set`` overrides any ``model``/``train`` param. Prints a table; writes
+``benchmarks/results/base_training_<backbone>_<head>[_<tag>].json``.
 """
 
 from __future__ import annotations
@@ -19,7 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from ml.config import EvaluateParams, Params, TrainParams
+import yaml
+
+from ml.config import EvaluateParams, Params, with_overrides
 from ml.dataset.classes import ClassRegistry
 from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
 from ml.dataset.schema import CLASSES_FILE, MANIFEST_FILE
@@ -46,8 +51,14 @@ class TestProbe(HookBase):
         return self.trainer.elapsed_s() - self.probe_s
 
     def after_step(self) -> None:
-        if self.train_seconds() < self._next:
-            return
+        if self.train_seconds() >= self._next:
+            self.probe()
+
+    def after_train(self) -> None:
+        if not self.records or self.records[-1]["step"] != self.trainer.step:
+            self.probe()
+
+    def probe(self) -> None:
         started = time.perf_counter()
         report = evaluate(self.trainer.model, self.manifest, self.data_root,
                           EvaluateParams(), split="test")
@@ -85,13 +96,23 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--target", type=float, default=0.90)
     parser.add_argument("--backbone", default=None)
     parser.add_argument("--head", default=None)
+    parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a model/train param (YAML value), repeatable")
+    parser.add_argument("--tag", default="", help="suffix of the JSON file name")
     args = parser.parse_args(argv)
 
-    params = Params()
-    model_params = params.model.model_copy(update={
-        k: v for k, v in (("backbone", args.backbone), ("head", args.head)) if v})
-    train = TrainParams(**{**params.train.model_dump(), "time_budget_s": args.budget,
-                           "early_stop_patience": 1000})
+    overrides: dict[str, dict] = {"model": {}, "train": {
+        "time_budget_s": args.budget, "early_stop_patience": 1000, "max_steps": args.max_steps,
+        "num_threads": args.threads}}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        overrides.setdefault(section, {})[name] = yaml.safe_load(value)
+    overrides["model"].update({k: v for k, v in (("backbone", args.backbone), ("head", args.head)) if v})
+    params = with_overrides(Params(), overrides)
+    model_params, train = params.model, params.train
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
         data, manifest = _render_seed(Path(tmp), params)
@@ -99,7 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
         classes = list(params.seed.classes)
         print(f"seed: {manifest['image'].nunique()} images rendered in {render_s:.0f} s; "
               f"training {model_params.backbone}/{model_params.head} from scratch, "
-              f"budget {args.budget:.0f} s", flush=True)
+              f"budget {args.budget:.0f} s, max steps {args.max_steps}, set {args.set}", flush=True)
         probe = TestProbe(manifest, data, args.probe_every, args.target)
         model = build_detector(classes, model_params)
         result = train_detector(model, manifest, data, train, out_dir=Path(tmp) / "run",
@@ -109,13 +130,15 @@ def main(argv: list[str] | None = None) -> dict:
     summary = {
         "backbone": model_params.backbone, "head": model_params.head,
         "images": int(manifest["image"].nunique()), "classes": classes,
-        "budget_s": args.budget, "target_map50": args.target,
+        "budget_s": args.budget, "max_steps": args.max_steps, "threads": args.threads,
+        "overrides": args.set, "target_map50": args.target,
         "time_to_target_s": reached["train_s"] if reached else None,
         "best": best, "steps": result.steps, "images_per_s": round(result.images_per_s, 2),
         "stop_reason": result.stop_reason, "probes": probe.records,
     }
     RESULTS.mkdir(exist_ok=True)
-    name = f"base_training_{model_params.backbone}_{model_params.head}.json"
+    tag = f"_{args.tag}" if args.tag else ""
+    name = f"base_training_{model_params.backbone}_{model_params.head}{tag}.json"
     (RESULTS / name).write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\n| backbone | head | time to mAP50 >= {args.target} | best mAP50 (at s) | steps | img/s |")
     print("|---|---|---|---|---|---|")
