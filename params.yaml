@@ -83,7 +83,9 @@ train:  # The training engine (base training and learning a new object share it)
   max_steps: null
   batch_size: 4
   optimizer: sgd
-  lr: 0.02
+  # 0.01: from scratch at batch 4, test mAP50 0.83 after 570 steps, 0.72 at lr 0.02 (paired
+  # runs, benchmarks.base_training --max-steps 570 --threads 1); lr 0.04 had 0.04 at step 400.
+  lr: 0.01
   momentum: 0.9
   weight_decay: 0.0001
   warmup_steps: 50

@@ -144,7 +144,9 @@ class TrainParams(Section):
     max_steps: int | None = Field(default=None, ge=1)
     batch_size: int = Field(default=4, ge=1)
     optimizer: Literal["sgd", "adamw"] = "sgd"
-    lr: float = Field(default=0.02, gt=0)
+    # 0.01: from scratch at batch 4, test mAP50 0.83 after 570 steps, 0.72 at lr 0.02 (paired
+    # runs, benchmarks.base_training --max-steps 570 --threads 1); lr 0.04 had 0.04 at step 400.
+    lr: float = Field(default=0.01, gt=0)
     momentum: float = Field(default=0.9, ge=0.0, lt=1.0)
     weight_decay: float = Field(default=1e-4, ge=0.0)
     warmup_steps: int = Field(default=50, ge=0)
