@@ -221,9 +221,11 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   replay_per_class: 20
   replay_selection: herding
   new_share: 0.5  # share of each epoch from the new object
-  # What trains: all (the paper found the whole network best), or freeze the backbone
-  # (backbone: its body; backbone_fpn: body + FPN).
-  freeze: none
+  # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
+  # backbone (backbone: its body; backbone_fpn: body + FPN). backbone: in ~30 s on this CPU it
+  # takes 1.6x the steps and was best in two benchmarks.learn_object runs (new AP50 0.955/0.963,
+  # worst old drop 2.8 points, vs 0.867/0.889 and 5.0/4.0 with nothing frozen).
+  freeze: backbone
   # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
   # close-up views of one object would otherwise pull them away from the old classes' scenes.
   freeze_bn_stats: true

@@ -122,7 +122,7 @@ def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
     server = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host",
                                "127.0.0.1", "--port", str(port)], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    serving = None
+    serving, previous_url = None, os.environ.get("PREFECT_API_URL")
     try:
         _wait_healthy(url)
         serving = subprocess.Popen([OBJREG, "serve", "-w", str(ws)], env=env,
@@ -132,14 +132,21 @@ def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
 
         _wait_for_deployment(url, "learn-object/learn-object", ws)
         started = time.perf_counter()
-        run = run_deployment("learn-object/learn-object", timeout=1800, parameters={
+        run = run_deployment("learn-object/learn-object", timeout=1800, poll_interval=1, parameters={
             "label": kind, "captures": str(folder / "front"), "captures_back": str(folder / "back")})
         wall = time.perf_counter() - started
         if not run.state.is_completed():
             raise RuntimeError(f"the served run ended {run.state.type}: {run.state.message}")
-        return {"mode": "served (learn-object deployment)", "wall_s": round(wall, 1),
-                **_summary(ws, kind)}
+        # The API's own figure: from the run's creation (the trigger) to its Completed state.
+        api_wall = (run.end_time - run.created).total_seconds()
+        return {"mode": "served (learn-object deployment)", "wall_s": round(api_wall, 1),
+                "wall_s_polled": round(wall, 1), **_summary(ws, kind)}
     finally:
+        # the server is going: later commands must not inherit its URL
+        if previous_url is None:
+            os.environ.pop("PREFECT_API_URL", None)
+        else:
+            os.environ["PREFECT_API_URL"] = previous_url
         for proc in (serving, server):
             if proc is not None:
                 proc.terminate()
@@ -166,14 +173,17 @@ def _wait_for_deployment(url: str, name: str, ws: Path, timeout: float = 120.0) 
     raise RuntimeError(f"deployment {name} did not appear on {url}")
 
 
-VARIANTS = [
-    ("naive fine-tuning (no replay)", {"replay": "none"}, None),
-    ("memory, BN statistics updated", {"replay": "memory", "freeze_bn_stats": False}, None),
-    ("replay all old data", {"replay": "all"}, None),
-    ("replay memory, herding", {"replay": "memory", "replay_selection": "herding"}, None),
-    ("replay memory, random", {"replay": "memory", "replay_selection": "random"}, None),
-    ("memory + frozen backbone", {"replay": "memory", "freeze": "backbone"}, None),
-    ("memory, 25 views captured", {"replay": "memory"}, 25),
+VARIANTS = [  # each names what it trains, whatever the workspace's params say
+    ("naive fine-tuning (no replay)", {"replay": "none", "freeze": "none"}, None),
+    ("memory, BN statistics updated", {"replay": "memory", "freeze": "none",
+                                       "freeze_bn_stats": False}, None),
+    ("replay all old data", {"replay": "all", "freeze": "none"}, None),
+    ("replay memory, herding", {"replay": "memory", "replay_selection": "herding", "freeze": "none"},
+     None),
+    ("replay memory, random", {"replay": "memory", "replay_selection": "random", "freeze": "none"},
+     None),
+    ("memory + frozen backbone (default)", {"replay": "memory", "freeze": "backbone"}, None),
+    ("memory, 25 views captured", {"replay": "memory", "freeze": "none"}, 25),
 ]
 
 

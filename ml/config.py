@@ -309,9 +309,11 @@ class LearnParams(Section):
     replay_per_class: int = Field(default=20, ge=1)
     replay_selection: Literal["herding", "random"] = "herding"
     new_share: float = Field(default=0.5, gt=0.0, lt=1.0)  # share of each epoch from the new object
-    # What trains: all (the paper found the whole network best), or freeze the backbone
-    # (backbone: its body; backbone_fpn: body + FPN).
-    freeze: Literal["none", "backbone", "backbone_fpn"] = "none"
+    # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
+    # backbone (backbone: its body; backbone_fpn: body + FPN). backbone: in ~30 s on this CPU it
+    # takes 1.6x the steps and was best in two benchmarks.learn_object runs (new AP50 0.955/0.963,
+    # worst old drop 2.8 points, vs 0.867/0.889 and 5.0/4.0 with nothing frozen).
+    freeze: Literal["none", "backbone", "backbone_fpn"] = "backbone"
     # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
     # close-up views of one object would otherwise pull them away from the old classes' scenes.
     freeze_bn_stats: bool = True
