@@ -104,8 +104,8 @@ class ModelParams(Section):
     head: Literal["conv", "mlp"] = "conv"  # conv = the paper's FPGA head (Fig. 2); mlp = torchvision's
     head_channels: int = Field(default=256, ge=8)  # paper (VGG fc6/fc7): 4096
     roi_size: int = Field(default=7, ge=1)  # paper: 7
-    # Short side; paper: 600. 256 px keeps a 0.2-0.3 object 50-80 px and trains 1.4x faster
-    # than 320 (benchmarks.detector_speed).
+    # Short side; paper: 600. 256 px keeps a 0.2-0.3 object 50-80 px tall and trains 1.3-1.4x
+    # faster than 320 (benchmarks.detector_speed).
     min_size: int = Field(default=256, ge=32)
     max_size: int = Field(default=341, ge=32)  # paper: 1000
     rpn_pre_nms_top_n_train: int = Field(default=600, ge=1)  # paper/torchvision: 2000
@@ -311,8 +311,8 @@ class LearnParams(Section):
     new_share: float = Field(default=0.5, gt=0.0, lt=1.0)  # share of each epoch from the new object
     # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
     # backbone (backbone: its body; backbone_fpn: body + FPN). backbone: in ~30 s on this CPU it
-    # takes 1.6x the steps and was best in two benchmarks.learn_object runs (new AP50 0.955/0.963,
-    # worst old drop 2.8 points, vs 0.867/0.889 and 5.0/4.0 with nothing frozen).
+    # takes 1.6x the steps and was the best replay variant in three benchmarks.learn_object runs
+    # (new AP50 0.955-0.973, worst old drop 2.8-4.1 points; nothing frozen: 0.87-0.89, 4-5).
     freeze: Literal["none", "backbone", "backbone_fpn"] = "backbone"
     # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
     # close-up views of one object would otherwise pull them away from the old classes' scenes.

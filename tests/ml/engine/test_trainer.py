@@ -44,8 +44,8 @@ def test_time_budget_is_respected_within_5_percent(small, tmp_path):
     budget = 6.0
     clock = _StepClock()
     t0 = time.perf_counter()
-    result = train_detector(model, manifest, root, tiny_train_params(time_budget_s=budget, batch_size=2),
-                            out_dir=tmp_path / "out", hooks=[clock])
+    params = tiny_train_params(time_budget_s=budget, batch_size=2)
+    result = train_detector(model, manifest, root, params, out_dir=tmp_path / "out", hooks=[clock])
     took = time.perf_counter() - t0
     assert result.stop_reason == "time_budget"
     step = statistics.median(clock.times)
@@ -53,7 +53,7 @@ def test_time_budget_is_respected_within_5_percent(small, tmp_path):
         pytest.skip(f"steps of {step:.2f} s cannot resolve a 5% bound of a {budget} s budget")
     assert abs(took - budget) <= 0.05 * budget, (took, result.steps)
     # the cosine was fitted to the budget: training ended near the end of the schedule
-    assert result.final_lr < 0.25 * 0.02, result.final_lr
+    assert result.final_lr < 0.25 * params.lr, result.final_lr
     assert result.checkpoint_path is not None and result.checkpoint_path.is_file()
     assert load_checkpoint(result.checkpoint_path).classes == CLASSES
 
@@ -200,7 +200,8 @@ def test_early_stopping_and_mlflow_logging_in_a_run(tmp_path):
     assert result.best_checkpoint_path is not None and result.best_checkpoint_path.is_file()
     assert result.best_metrics["step"] == 1
     # MLflow: params flattened, per-step losses, per-class metrics, curve, samples
-    assert client.params["train.lr"] == "0.02" and client.params["model.backbone"] == "mobilenet_v3_large_fpn"
+    assert client.params["train.lr"] == str(params.lr)
+    assert client.params["model.backbone"] == "mobilenet_v3_large_fpn"
     keys = {(m.key, m.step) for m in client.metrics}
     assert {("train/loss", 1), ("train/loss", 2), ("train/lr", 2)} <= keys
     assert ("val/ap50/disc", 1) in keys or ("val/old_ap50", 1) in keys
