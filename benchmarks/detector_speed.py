@@ -7,8 +7,9 @@ A batch of 4 synthetic 576x432 images (the cell camera's size) with 1-3 boxes ea
 the detector to the default ``min_size``; SGD steps after 2 warm-up steps; inference one image
 at a time in eval mode. Prints min and median wall time (a shared machine is noisy: the min is
 the machine's speed, the median what a run sees) and the median CPU time of the process (with
-``--threads 1`` a load-independent measure of the work). The first row is the CPU default as it
-was before (320 px, 64 RoIs per image, NCHW weights), measured in the same run for the ratio.
+``--threads 1`` a load-independent measure of the work). The first rows go from the CPU default
+as it was before (320 px, 64 RoIs per image, NCHW weights) to today's, one change at a time,
+measured in the same run for the ratios.
 Writes ``benchmarks/results/detector_speed.json``.
 """
 
@@ -28,6 +29,12 @@ from ml.detector import BACKBONES, HEADS, build_detector
 CLASSES = ["apple", "tomato", "lime", "lemon", "banana"]
 RESULTS = Path(__file__).parent / "results"
 BEFORE = {"min_size": 320, "max_size": 427, "box_batch_size_per_image": 64}  # until session 4
+# (row label, ModelParams overrides, NCHW weights): the old default, then one change at a time
+LADDER = [
+    ("old defaults", BEFORE, True),
+    ("old + NHWC", BEFORE, False),
+    ("old + NHWC + 32 RoIs", {"min_size": 320, "max_size": 427}, False),
+]
 
 
 def _batch(n: int, generator: torch.Generator):
@@ -48,13 +55,14 @@ def _sync(device: torch.device) -> None:
 
 
 def measure(backbone: str, head: str, steps: int, device: torch.device,
-            before: bool = False) -> dict[str, float]:
-    """Seconds per SGD step and per inference; ``before``: the old defaults (:data:`BEFORE`)."""
+            overrides: dict | None = None, nchw: bool = False) -> dict[str, float]:
+    """Seconds per SGD step and per inference, with ``overrides`` of the default ModelParams
+    and, with ``nchw``, the weights in the NCHW layout instead of the detector's NHWC."""
     torch.manual_seed(0)
     generator = torch.Generator().manual_seed(0)
-    params = ModelParams(backbone=backbone, head=head, **(BEFORE if before else {}))
+    params = ModelParams(backbone=backbone, head=head, **(overrides or {}))
     model = build_detector(CLASSES, params).to(device)
-    if before:
+    if nchw:
         model = model.to(memory_format=torch.contiguous_format)
     optimizer = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-3, momentum=0.9)
     images, targets = _batch(4, generator)
@@ -104,16 +112,17 @@ def main(argv: list[str] | None = None) -> None:
     default = ModelParams()
     print(f"device {device}, threads {torch.get_num_threads()}, batch 4 x 576x432 -> "
           f"{default.min_size} short side")
-    print(f"{'backbone':32} {'head':5} {'params M':>8} {'step min s':>10} {'step med s':>10} "
+    print(f"{'backbone':45} {'head':5} {'params M':>8} {'step min s':>10} {'step med s':>10} "
           f"{'img/s':>6} {'cpu s':>6} {'infer min ms':>12} {'infer med ms':>12}")
-    runs = [(default.backbone, default.head, True)]
-    runs += [(b, h, False) for b in args.backbones.split(",") for h in HEADS]
+    runs = [(f"{default.backbone} ({label})", default.backbone, default.head, overrides, nchw)
+            for label, overrides, nchw in LADDER]
+    runs += [(b, b, h, None, False) for b in args.backbones.split(",") for h in HEADS]
     rows = []
-    for backbone, head, before in runs:
-        r = {"backbone": backbone + (" (before)" if before else ""), "head": head,
-             **measure(backbone, head, args.steps, device, before)}
+    for name, backbone, head, overrides, nchw in runs:
+        r = {"backbone": name, "head": head,
+             **measure(backbone, head, args.steps, device, overrides, nchw)}
         rows.append(r)
-        print(f"{r['backbone']:32} {head:5} {r['params_m']:8.1f} {r['step_min_s']:10.2f} "
+        print(f"{r['backbone']:45} {head:5} {r['params_m']:8.1f} {r['step_min_s']:10.2f} "
               f"{r['step_median_s']:10.2f} {r['img_per_s']:6.2f} {r['step_cpu_s']:6.2f} "
               f"{r['infer_min_ms']:12.0f} {r['infer_median_ms']:12.0f}", flush=True)
     RESULTS.mkdir(exist_ok=True)
