@@ -230,6 +230,9 @@ def add_class(model: Detector, name: str, *, seed: int = 0) -> Detector:
     generator = torch.Generator().manual_seed(seed)
     predictor.cls_score = _grow_rows(predictor.cls_score, 1, _NEW_CLASS_LOGIT_STD, generator)
     predictor.bbox_pred = _grow_rows(predictor.bbox_pred, 4, _NEW_CLASS_BOX_STD, generator)
+    # The grown 1x1 layers must share the model's NHWC layout: oneDNN picks its kernel by the
+    # layout, and another kernel would change the old logits in the last bits.
+    grown.to(memory_format=torch.channels_last)
     grown.classes = [*model.classes, name]
     grown.checkpoint_meta = None  # no longer the model its checkpoint describes
     return grown
