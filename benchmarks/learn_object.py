@@ -2,6 +2,7 @@
 
     python -m benchmarks.learn_object [--workspace DIR] [--base-budget 600] [--kind pear]
                                       [--second-kind plum] [--variant-train-s 30] [--no-served]
+                                      [--real cup/cup1] [--real-base-budget 480] [--real-only]
 
 1. A workspace with the default params (5 simulated fruit classes) and a base champion: made
    with ``objreg init`` + ``objreg train-base --time-budget B`` when ``--workspace`` has none.
@@ -14,9 +15,16 @@
 4. Side by side, from the same base champion on the same merged data and gate images, each
    training ``--variant-train-s`` seconds: naive fine-tuning (no replay), replay of all old
    data, a replay memory chosen by herding, one chosen at random, a frozen backbone, and the
-   memory variant with 25 instead of 60 captured views.
+   default (memory + frozen backbone) with 25 instead of all captured views.
+5. Real photographs (``--real``, skipped when ``../shared/data/eth80`` is absent): a second
+   workspace made with ``objreg init --no-seed`` and ``objreg data import`` of ETH-80 (apple,
+   car, cow, pear; instances 1-4 train, 5 test), a base trained for ``--real-base-budget`` s,
+   then ``objreg learn`` of one instance of another category from its 41 views. The registered
+   model is run on the category's other instances and on the old classes' test instance, and
+   the variants of step 4 are rerun on this workspace.
 
-Prints the tables; writes ``benchmarks/results/learn_object.json``.
+Prints the tables; writes ``benchmarks/results/learn_object.json`` (steps 1-4) and
+``learn_object_real.json`` (step 5).
 """
 
 from __future__ import annotations
@@ -183,7 +191,7 @@ VARIANTS = [  # each names what it trains, whatever the workspace's params say
     ("replay memory, random", {"replay": "memory", "replay_selection": "random", "freeze": "none"},
      None),
     ("memory + frozen backbone (default)", {"replay": "memory", "freeze": "backbone"}, None),
-    ("memory, 25 views captured", {"replay": "memory", "freeze": "none"}, 25),
+    ("memory + frozen backbone, 25 views captured", {"replay": "memory", "freeze": "backbone"}, 25),
 ]
 
 
@@ -198,8 +206,43 @@ def _fewer_views(manifest, label: str, captured: int, holdout: float):
     return manifest[~manifest["image"].isin(drop)], len(keep)
 
 
-def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[dict[str, Any]]:
-    """Each variant trained from base version ``base_version`` for ``train_s`` seconds."""
+def ap50_by_class(model, truth, root: Path) -> dict[str, float]:
+    """Per-class AP50 of ``model`` on the ``truth`` rows (manifest columns) of images in ``root``."""
+    from ml.config import EvaluateParams
+    from ml.evaluation import evaluate
+
+    report = evaluate(model, truth, root, EvaluateParams(), split="test")
+    return {str(r["class"]): round(float(r["ap50"]), 4) for _, r in report.per_class.iterrows()}
+
+
+def fresh_scenes(ws: Path, classes: list[str], per_class: int, seed: int = 4242):
+    """Simulated cell scenes no model trained on, ``per_class`` boxes of each of ``classes``
+    (rendered once, beside the workspace): the manifest-like truth and the image root."""
+    from ml.dataset.ground_truth import read_ground_truth
+    from ml.sim import render_base_scenes
+    from ml.workspace import Workspace
+
+    root = ws.with_name(f"{ws.name}-fresh-{seed}-{per_class}-{'-'.join(classes)}")
+    if not (root / "ground_truth.csv").is_file():
+        render_base_scenes(root, classes, per_class, Workspace(ws).load_params().sim, seed)
+    return read_ground_truth(root / "ground_truth.csv"), root
+
+
+def _unseen_row(before: dict[str, float], after: dict[str, float], label: str) -> dict[str, Any]:
+    old = [c for c in before if c != label]
+    drops = {c: before[c] - after.get(c, 0.0) for c in old}
+    worst = max(drops, key=drops.get)
+    return {"unseen_new_ap50": after.get(label, 0.0),
+            "unseen_old_map50": round(sum(after.get(c, 0.0) for c in old) / len(old), 4),
+            "unseen_old_map50_before": round(sum(before[c] for c in old) / len(old), 4),
+            "unseen_worst_old_drop": round(drops[worst], 4), "unseen_worst_old_class": worst}
+
+
+def variants(ws: Path, label: str, base_version: str, train_s: float,
+             unseen=None) -> list[dict[str, Any]]:
+    """Each variant trained from base version ``base_version`` for ``train_s`` seconds, judged
+    on the registration's gate images and, when ``unseen`` = (truth, root) is given, on those
+    pictures too (more boxes per class than the gate has)."""
     from ml.config import with_overrides
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
@@ -222,7 +265,7 @@ def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[di
     champion = load_checkpoint(base_path)
     images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images)
     experiment = ensure_experiment(client, "benchmark-learn", w.mlflow_artifacts_dir(params))
-    rows = []
+    rows, before = [], None
     for title, learn, captured in VARIANTS:
         p = with_overrides(params, {"learn": learn})
         frame, n_new = manifest, None
@@ -241,6 +284,9 @@ def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[di
         verdict = judge(load_checkpoint(Path(trained["checkpoint"])), champion, manifest, images,
                         w.data_dir, p.evaluate, p.registry, [label],
                         prediction_cache(w, name, base_version))
+        if unseen is not None:
+            before = before or ap50_by_class(champion, *unseen)
+            after = ap50_by_class(load_checkpoint(Path(trained["checkpoint"])), *unseen)
         t = verdict.table
         old_rows = t[t["status"] == "old"]
         rows.append({
@@ -252,6 +298,7 @@ def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[di
             "worst_old_drop": round(float(old_rows["drop"].max()), 4),
             "worst_old_class": str(old_rows.loc[old_rows["drop"].idxmax(), "class"]),
             "gate": verdict.gate.describe(),
+            **(_unseen_row(before, after, label) if unseen is not None else {}),
         })
         print(f"  {title}: new AP50 {rows[-1]['new_ap50']:.3f}, old mAP50 "
               f"{rows[-1]['old_map50']:.3f}, worst drop {rows[-1]['worst_old_drop']:+.3f}", flush=True)
@@ -261,45 +308,96 @@ def variants(ws: Path, label: str, base_version: str, train_s: float) -> list[di
 ETH80 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "eth80"
 
 
-def learn_real(ws: Path, category: str, instance: str) -> dict[str, Any] | None:
-    """Learn an ETH-80 object from its 41 views (blue cloth, no empty shot) on top of the
-    champion, then find it in the *other* instances' views: ``objreg detect``'s model on
-    pictures it never saw."""
-    if not (ETH80 / "boxes.csv").is_file():
-        print(f"skipped the real object: {ETH80} is absent", flush=True)
-        return None
+REAL_BASE = ("apple", "car", "cow", "pear")  # the real workspace's old classes
+REAL_TEST_INSTANCE = 5  # their test split; instances 1-4 train
+
+
+def _eth80_coco(rows, out: Path) -> Path:
+    """COCO JSON of ``boxes.csv`` rows, file names absolute (the data stays in shared/)."""
+    names = sorted(rows["category"].unique())
+    coco = {"categories": [{"id": i + 1, "name": n} for i, n in enumerate(names)],
+            "images": [], "annotations": []}
+    for k, r in enumerate(rows.itertuples(), start=1):
+        coco["images"].append({"id": k, "file_name": str(ETH80 / r.image), "width": int(r.width),
+                               "height": int(r.height)})
+        coco["annotations"].append({
+            "id": k, "image_id": k, "category_id": names.index(r.category) + 1, "iscrowd": 0,
+            "bbox": [int(r.xmin), int(r.ymin), int(r.xmax - r.xmin), int(r.ymax - r.ymin)]})
+    out.write_text(json.dumps(coco))
+    return out
+
+
+def ensure_real_base(ws: Path, budget: float) -> dict[str, float]:
+    """A workspace of real photographs: ``objreg init --no-seed``, ETH-80 instances 1-4 of
+    ``REAL_BASE`` imported as train and instance 5 as test (``objreg data import``), then
+    ``objreg train-base``. Skipped when ``ws`` already has a champion."""
+    if _has_champion(ws):
+        print(f"using the champion in {ws}", flush=True)
+        return {}
     import pandas as pd
 
-    from ml.config import EvaluateParams
+    boxes = pd.read_csv(ETH80 / "boxes.csv")
+    base = boxes[boxes["category"].isin(REAL_BASE)]
+    test = base["instance"].str.endswith(str(REAL_TEST_INSTANCE))
+    times = {"init_s": _run([OBJREG, "init", "--no-seed", str(ws)])}
+    started = time.perf_counter()
+    for split, rows in (("train", base[~test]), ("test", base[test])):
+        coco = _eth80_coco(rows, ws.parent / f"{ws.name}-eth80-{split}.json")
+        _run([OBJREG, "data", "import", str(coco), "--format", "coco", "--split", split,
+              "--session", f"eth80-{split}", "-w", str(ws)])
+    times["import_s"] = round(time.perf_counter() - started, 1)
+    times["train_base_s"] = _run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
+    return times
+
+
+def eth80_unseen(category: str, instance: str):
+    """Manifest-like truth of the ETH-80 views no model trained on: ``category``'s other
+    instances and the old classes' test instance."""
+    import pandas as pd
+
     from ml.dataset.schema import COLUMNS
-    from ml.evaluation import evaluate
+
+    boxes = pd.read_csv(ETH80 / "boxes.csv")
+    rows = boxes[((boxes["category"] == category) & (boxes["instance"] != instance))
+                 | (boxes["category"].isin(REAL_BASE)
+                    & boxes["instance"].str.endswith(str(REAL_TEST_INSTANCE)))]
+    return pd.DataFrame({
+        "image": rows["image"], "sha256": "", "width": rows["width"], "height": rows["height"],
+        "class_name": rows["category"], "class_id": 0, "role": "known", "x1": rows["xmin"],
+        "y1": rows["ymin"], "x2": rows["xmax"], "y2": rows["ymax"], "box_source": "mask",
+        "flags": "", "split": "test", "session": "eth80", "added_at": ""})[list(COLUMNS)]
+
+
+def learn_real(ws: Path, category: str, instance: str) -> dict[str, Any]:
+    """Learn an ETH-80 object from its 41 views (blue cloth, no empty shot) on top of the real
+    workspace's champion with ``objreg learn``."""
+    wall = _run([OBJREG, "learn", "--label", category, "--captures", str(ETH80 / category / instance),
+                 "-w", str(ws)])
+    return {"mode": "ephemeral (objreg learn), real ETH-80 views", "wall_s": round(wall, 1),
+            **_summary(ws, category)}
+
+
+def judge_unseen(ws: Path, info: dict[str, Any], category: str, instance: str) -> dict[str, Any]:
+    """The champion before and the version ``info``'s registration made (champion or not) on
+    the ETH-80 views no model trained on: AP50 per class."""
     from ml.registry import load_model
     from ml.tracking import connect
     from ml.workspace import Workspace
 
-    wall = _run([OBJREG, "learn", "--label", category, "--captures", str(ETH80 / category / instance),
-                 "-w", str(ws)])
-    info = {"mode": "ephemeral (objreg learn), real ETH-80 views", "wall_s": round(wall, 1),
-            **_summary(ws, category)}
-    boxes = pd.read_csv(ETH80 / "boxes.csv")
-    others = boxes[(boxes["category"] == category) & (boxes["instance"] != instance)]
-    truth = pd.DataFrame({
-        "image": others["image"], "sha256": "", "width": others["width"], "height": others["height"],
-        "class_name": category, "class_id": 0, "role": "known", "x1": others["xmin"],
-        "y1": others["ymin"], "x2": others["xmax"], "y2": others["ymax"], "box_source": "mask",
-        "flags": "", "split": "test", "session": "eth80", "added_at": ""})[list(COLUMNS)]
+    truth = eth80_unseen(category, instance)
     w = Workspace(ws)
     params = w.load_params()
-    # the version this registration made, champion or not (the gates judge old classes too)
-    model = load_model(info["registered"]["version"], w, connect(w.mlflow_tracking_uri(params)),
-                       params.registry.detector_model_name)
-    report = evaluate(model, truth, ETH80, EvaluateParams(), split="test")
-    row = report.per_class[report.per_class["class"] == category].iloc[0]
-    info["other_instances"] = {"images": int(len(others)), "ap50": round(float(row["ap50"]), 4),
-                               "recall": round(float(row["recall"]), 4)}
-    print(f"  {category} on {len(others)} views of its other instances: AP50 {row['ap50']:.3f}, "
-          f"recall {row['recall']:.3f}", flush=True)
-    return info
+    client = connect(w.mlflow_tracking_uri(params))
+    name = params.registry.detector_model_name
+    unseen = {role: ap50_by_class(load_model(version, w, client, name), truth, ETH80)
+              for role, version in (("before", info["champion"]["version"]),
+                                    ("after", info["registered"]["version"]))}
+    n_new = int((truth["class_name"] == category).sum())
+    old_after = [v for k, v in unseen["after"].items() if k != category]
+    print(f"  {category} on {n_new} views of its other instances: AP50 "
+          f"{unseen['after'].get(category, 0.0):.3f}; old classes on instance "
+          f"{REAL_TEST_INSTANCE}: mAP50 {sum(old_after) / len(old_after):.3f}", flush=True)
+    return {"new_images": n_new, "old_images": int(len(truth)) - n_new, **unseen}
 
 
 def _flow_table(runs: list[dict[str, Any]]) -> str:
@@ -315,13 +413,36 @@ def _flow_table(runs: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _variant_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| variant | train s | steps | new train views | new AP50 | old mAP50 (before) | "
-             "worst old drop (class) |", "|---|---|---|---|---|---|---|"]
+def _unseen_table(flow: dict[str, Any]) -> str:
+    """AP50 per class on ETH-80 views no model saw, before and after the registration."""
+    u = flow["unseen"]
+    lines = [f"unseen views ({u['new_images']} of {flow['label']}'s other instances, "
+             f"{u['old_images']} of the old classes' test instance):",
+             "| class | champion AP50 | registered AP50 |", "|---|---|---|"]
+    for cls, after in u["after"].items():
+        before = u["before"].get(cls)
+        lines.append(f"| {cls} | {'-' if before is None else f'{before:.3f}'} | {after:.3f} |")
+    return "\n".join(lines)
+
+
+def _variant_table(rows: list[dict[str, Any]], unseen: str = "") -> str:
+    """One row per variant: the gate's figures and, with ``unseen`` (what those pictures
+    are), the same on them."""
+    more = unseen and all("unseen_new_ap50" in r for r in rows)
+    head = ("| variant | train s | steps | new train views | new AP50 | old mAP50 (before) | "
+            "worst old drop (class) |")
+    if more:
+        head += f" {unseen}: new AP50 | old mAP50 (before) | worst old drop (class) |"
+    lines = [head, "|---" * head.count(" |") + "|"]
     for r in rows:
-        lines.append(f"| {r['variant']} | {r['train_s']:.1f} | {r['steps']} | {r['new_train_views']} | "
-                     f"{r['new_ap50']:.3f} | {r['old_map50']:.3f} ({r['old_map50_before']:.3f}) | "
-                     f"{r['worst_old_drop']:+.3f} ({r['worst_old_class']}) |")
+        line = (f"| {r['variant']} | {r['train_s']:.1f} | {r['steps']} | {r['new_train_views']} | "
+                f"{r['new_ap50']:.3f} | {r['old_map50']:.3f} ({r['old_map50_before']:.3f}) | "
+                f"{r['worst_old_drop']:+.3f} ({r['worst_old_class']}) |")
+        if more:
+            line += (f" {r['unseen_new_ap50']:.3f} | {r['unseen_old_map50']:.3f} "
+                     f"({r['unseen_old_map50_before']:.3f}) | {r['unseen_worst_old_drop']:+.3f} "
+                     f"({r['unseen_worst_old_class']}) |")
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -336,38 +457,83 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--reuse-flows", action="store_true", help="Take the flow runs from the "
                         "workspace's last registrations of --kind / --second-kind (no new runs).")
     parser.add_argument("--real", default="cup/cup1", help="ETH-80 category/instance to learn "
-                        "('' to skip)")
+                        f"on a base of {', '.join(REAL_BASE)} ('' to skip)")
+    parser.add_argument("--real-workspace", type=Path, default=None,
+                        help="The ETH-80 workspace (default: <workspace>-real).")
+    parser.add_argument("--real-base-budget", type=float, default=480.0)
+    parser.add_argument("--no-real-variants", action="store_true")
+    parser.add_argument("--real-only", action="store_true", help="Only the ETH-80 workspace.")
+    parser.add_argument("--fresh-per-class", type=int, default=120, help="Boxes per class in the "
+                        "fresh simulated scenes the variants are also judged on (0: none).")
     args = parser.parse_args(argv)
     ws = args.workspace.resolve()
 
-    base = ensure_base(ws, args.base_budget)
-    if args.reuse_flows:
-        runs = [{"mode": "ephemeral (objreg learn)", "wall_s": float("nan"), **_summary(ws, args.kind)}]
-        if not args.no_served:
-            runs.append({"mode": "served (learn-object deployment)", "wall_s": float("nan"),
-                         **_summary(ws, args.second_kind)})
-    else:
-        runs = [learn_ephemeral(ws, args.kind, capture(ws, args.kind, seed=11))]
-        if not args.no_served:
-            runs.append(learn_served(ws, args.second_kind, capture(ws, args.second_kind, seed=12)))
-    base_version = runs[0]["champion"]["version"]
-    rows = variants(ws, args.kind, base_version, args.variant_train_s)
-    if args.real:
-        real = learn_real(ws, *args.real.split("/"))
-        if real is not None:
-            runs.append(real)
-    result = {"workspace": str(ws), "base": base, "flows": runs, "variants": rows,
-              "variant_train_s": args.variant_train_s}
+    base, runs, rows = {}, [], []
+    if not args.real_only:
+        base = ensure_base(ws, args.base_budget)
+        if args.reuse_flows:
+            runs = [{"mode": "ephemeral (objreg learn)", "wall_s": float("nan"),
+                     **_summary(ws, args.kind)}]
+            if not args.no_served:
+                runs.append({"mode": "served (learn-object deployment)", "wall_s": float("nan"),
+                             **_summary(ws, args.second_kind)})
+        else:
+            runs = [learn_ephemeral(ws, args.kind, capture(ws, args.kind, seed=11))]
+            if not args.no_served:
+                runs.append(learn_served(ws, args.second_kind,
+                                         capture(ws, args.second_kind, seed=12)))
+        unseen = None
+        if args.fresh_per_class:
+            from ml.workspace import Workspace
+
+            old = Workspace(ws).load_params().seed.classes  # the base champion's
+            unseen = fresh_scenes(ws, [*old, args.kind], args.fresh_per_class)
+        rows = variants(ws, args.kind, runs[0]["champion"]["version"], args.variant_train_s,
+                        unseen)
+    real = {}
+    if args.real and not (ETH80 / "boxes.csv").is_file():
+        print(f"skipped the real object: {ETH80} is absent", flush=True)
+    elif args.real:
+        category, instance = args.real.split("/")
+        real_ws = (args.real_workspace or ws.with_name(ws.name + "-real")).resolve()
+        real["base"] = ensure_real_base(real_ws, args.real_base_budget)
+        if args.reuse_flows:
+            real["flow"] = {"mode": "ephemeral (objreg learn), real ETH-80 views",
+                            "wall_s": float("nan"), **_summary(real_ws, category)}
+        else:
+            real["flow"] = learn_real(real_ws, category, instance)
+        real["flow"]["unseen"] = judge_unseen(real_ws, real["flow"], category, instance)
+        if not args.no_real_variants:
+            real["variants"] = variants(real_ws, category, real["flow"]["champion"]["version"],
+                                        args.variant_train_s, (eth80_unseen(category, instance),
+                                                               ETH80))
+    # each part to its own file: a run of one part leaves the other's figures alone
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "learn_object.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
-    print("\n" + _flow_table(runs) + "\n\n" + _variant_table(rows))
-    for r in runs:
-        if "other_instances" in r:
-            o = r["other_instances"]
-            print(f"\n{r['label']} ({args.real}) found in {o['images']} views of its other ETH-80 "
-                  f"instances: AP50 {o['ap50']:.3f}, recall {o['recall']:.3f}")
-    print(f"wrote {RESULTS / 'learn_object.json'}")
-    return result
+    written = []
+    if not args.real_only:
+        written.append(_write(RESULTS / "learn_object.json", {
+            "workspace": str(ws), "base": base, "flows": runs,
+            "variants": rows, "variant_train_s": args.variant_train_s,
+            "fresh_per_class": args.fresh_per_class}))
+    if real:
+        written.append(_write(RESULTS / "learn_object_real.json", {
+            "real": args.real, "base_classes": list(REAL_BASE), "variant_train_s":
+            args.variant_train_s, **real}))
+    print("\n" + _flow_table(runs + ([real["flow"]] if real else [])))
+    if rows:
+        print("\nsimulated cell:\n" + _variant_table(rows, "fresh scenes"))
+    if real.get("variants"):
+        print(f"\nETH-80 ({', '.join(REAL_BASE)} + {args.real}):\n"
+              + _variant_table(real["variants"], "unseen views"))
+    if "unseen" in real.get("flow", {}):
+        print("\n" + _unseen_table(real["flow"]))
+    print("wrote " + ", ".join(map(str, written)))
+    return {"flows": runs, "variants": rows, "real": real}
+
+
+def _write(path: Path, result: dict[str, Any]) -> Path:
+    path.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    return path
 
 
 if __name__ == "__main__":

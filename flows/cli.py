@@ -54,6 +54,9 @@ WorkspaceOpt = Annotated[
 def init(
     path: Annotated[Path | None, typer.Argument(help="Folder to make a workspace (default: the "
                                                 "current workspace, else the current folder).")] = None,
+    no_seed: Annotated[bool, typer.Option("--no-seed", help="Leave data/ empty instead of "
+                                          "rendering the simulated seed dataset (real data "
+                                          "follows with objreg data import).")] = False,
 ) -> None:
     """Create whatever is missing: params.yaml, git + DVC, the remote, MLflow DB, seed dataset."""
     from flows.runtime import prepare_folder
@@ -62,7 +65,7 @@ def init(
     activate(root)  # before Prefect is imported: it reads PREFECT_HOME & co. once
     from flows.init_workspace import init_workspace
 
-    summary = init_workspace(str(root))
+    summary = init_workspace(str(root), seed=not no_seed)
     out.print(summary)
 
 

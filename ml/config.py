@@ -320,8 +320,16 @@ class LearnParams(Section):
     lr: float = Field(default=0.01, gt=0)  # the heads' (RPN, box head, predictor)
     backbone_lr_factor: float = Field(default=0.1, gt=0, le=1.0)  # backbone + FPN: lr * this
     warmup_steps: int = Field(default=5, ge=0)
+    # Share of the new views zoomed out to the old classes' object size in the training data
+    # (ml/learn/scene_scale.py): close-ups alone teach "the new class is the big object". Off:
+    # at 0.75 the new class's AP50 on fresh cell scenes rose 0.40 -> 0.53, but on its held-out
+    # views fell 1.00 -> 0.85 and banana lost 14 points (benchmarks.learn_object variants).
+    scene_zoom_p: float = Field(default=0.0, ge=0.0, le=1.0)
     old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated
-    reserve_s: float = Field(default=12.0, ge=0.0)  # kept from the budget for evaluate + register
+    # Kept from the budget after training, besides the judging time (measured per gate image by
+    # the last registration): loading the candidate, MLflow writes, registering. These took
+    # 1.5-2.5 s; 12 s left ~10 s of the minute unused.
+    reserve_s: float = Field(default=6.0, ge=0.0)
     max_train_s: float | None = Field(default=None, gt=0)  # cap on the training's share (None: all)
     # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
     # after a crash instead of starting the training over.

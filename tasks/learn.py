@@ -12,26 +12,13 @@ import pandas as pd
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from ml.config import EvaluateParams, LearnParams, LossParams, Params, RegistryParams, TrainParams
-from ml.detector.checkpoint import load_checkpoint, read_sidecar
+from ml.config import EvaluateParams, LearnParams, Params, RegistryParams
+from ml.detector.checkpoint import load_checkpoint
 from ml.engine.data import image_records
-from ml.engine.runner import TrainResult, train_detector
-from ml.learn import (
-    KeepFrozenInEval,
-    ReplayMemory,
-    balance_repeats,
-    by_class,
-    freeze,
-    registration_gate_images,
-    training_manifest,
-)
-from ml.learn.candidate import grow_to
-from ml.learn.freeze import batch_norms
+from ml.learn import ReplayMemory, by_class, candidate, registration_gate_images
 from ml.learn.gates import PredictionCache
 from ml.learn.judge import Judgement, judge, predictions_on, records_for
-from ml.openset.heads import open_set_hooks
 from ml.progress import progress_bar
-from ml.tracking import connect
 from ml.workspace import Workspace
 
 
@@ -84,56 +71,10 @@ def train_candidate(
     checkpoint_extra: dict[str, Any],
     resume_from: Path | None = None,
 ) -> dict[str, Any]:
-    """Grow the champion by the classes it lacks and train it on the merged data for
-    ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
-    that was); returns the checkpoint and what the training did."""
-    learn = params.learn
-    champion = load_with_loss(champion_path, params.loss)
-    model, added = grow_to(champion, classes, seed=params.model.init_seed)
-    frozen = freeze(model, learn.freeze)
-    if learn.freeze_bn_stats:
-        frozen += batch_norms(model)  # weights still learn; running statistics stay
-    hooks = [KeepFrozenInEval(frozen)] if frozen else []
-    hooks += open_set_hooks(model)
-    frame = training_manifest(manifest, added, learn.replay, replay_images)
-    n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
-    n_other = frame["image"].nunique() - n_new
-    repeats = {name: balance_repeats(n_new, n_other, learn.new_share) for name in added} if n_other else {}
-    train = learn_train_params(params.train, learn, train_s)
-    result: TrainResult = train_detector(
-        model, frame, data_root, train, out_dir=out_dir, new_classes=added,
-        mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
-        repeat_groups=repeats, hooks=hooks, lr_factors={"backbone.": learn.backbone_lr_factor},
-        log_params={}, resume_from=resume_from,
-    )
-    return {"checkpoint": str(result.checkpoint_path), "added": added, "steps": result.steps,
-            "epochs": round(result.epochs, 2), "seconds": round(result.seconds, 1),
-            "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
-            "train_images": int(frame["image"].nunique()), "new_images": int(n_new),
-            "repeats": repeats, "final_losses": result.final_losses,
-            "resumed_from": str(resume_from) if resume_from else None}
-
-
-def load_with_loss(path: Path, loss: LossParams):
-    """The checkpoint at ``path`` with its classifier loss set to ``loss`` (params decide what a
-    registration trains with, whatever loss the champion was trained with)."""
-    if loss.kind == "standard" and "loss" not in read_sidecar(path):
-        return load_checkpoint(path)
-    from ml.openset.heads import OpenSetRoIHeads
-
-    model = load_checkpoint(path, roi_heads_cls=OpenSetRoIHeads)
-    model.roi_heads.set_loss(loss)
-    return model
-
-
-def learn_train_params(train: TrainParams, learn: LearnParams, seconds: float) -> TrainParams:
-    """The ``train`` section as a registration trains: its budget, its learning rate and
-    warm-up, its checkpoint period and no held-out split (the gate evaluates afterwards)."""
-    return train.model_copy(update={
-        "time_budget_s": float(seconds), "lr": learn.lr, "warmup_steps": learn.warmup_steps,
-        "val_fraction": 0.0, "checkpoint_every_s": learn.checkpoint_every_s,
-        "max_epochs": None, "max_steps": None,
-    })
+    """The timed training of a registration (``ml.learn.candidate.train_candidate``)."""
+    return candidate.train_candidate(champion_path, manifest, data_root, classes, params, train_s,
+                                     replay_images, out_dir, tracking_uri, run_id,
+                                     checkpoint_extra, resume_from)
 
 
 @task(name="judge-candidate", cache_policy=NO_CACHE, log_prints=False)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -169,7 +169,8 @@ class DetectionDataset(Dataset):
 
     Augmentation is deterministic: sample ``i`` of epoch ``e`` is transformed under a torch RNG
     seeded from ``(seed, e, i)``, whatever the worker count, and without touching the global
-    RNG (so a resumed run sees the same augmentations).
+    RNG (so a resumed run sees the same augmentations). ``group_transforms`` (record group ->
+    transform) runs before ``transform`` on that group's records only.
     """
 
     def __init__(
@@ -180,10 +181,12 @@ class DetectionDataset(Dataset):
         *,
         seed: int = 0,
         include_unknown: bool = False,
+        group_transforms: Mapping[str, Callable] | None = None,
     ) -> None:
         self.records = list(records)
         self.data_root = Path(data_root)
         self.transform = transform
+        self.group_transforms = dict(group_transforms or {})
         self.seed = seed
         self.include_unknown = include_unknown
         self.epoch = 0
@@ -202,7 +205,8 @@ class DetectionDataset(Dataset):
         image = read_image(self.image_path(index))
         boxes = torch.from_numpy(record.boxes.copy())
         labels = torch.from_numpy(record.labels.copy())
-        if self.transform is not None:
+        transforms = [t for t in (self.group_transforms.get(record.group), self.transform) if t]
+        if transforms:
             canvas = tuple(image.shape[-2:])
             target = {
                 "boxes": tv_tensors.BoundingBoxes(boxes, format="XYXY", canvas_size=canvas),
@@ -210,7 +214,9 @@ class DetectionDataset(Dataset):
             }
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(_sample_seed(self.seed, self.epoch, index))
-                image, target = self.transform(tv_tensors.Image(image), target)
+                image = tv_tensors.Image(image)
+                for transform in transforms:
+                    image, target = transform(image, target)
             image = image.as_subclass(torch.Tensor).contiguous()
             boxes = target["boxes"].as_subclass(torch.Tensor).float()
             labels = target["labels"]

@@ -13,6 +13,11 @@ Training, in order, each part switched by :class:`~ml.config.TrainParams`:
 * boxes clamped to the image, and boxes left smaller than 2 px removed with their labels.
 
 Evaluation uses no transform.
+
+:func:`scene_zoom_out` is for a registration's new views, applied before the above: a capture
+session films the object closer than the cell's scenes show objects, and a class only ever
+seen bigger than the others is learned as "the big one" (it then fires on every object in a
+scene). Zooming the views out to the scenes' object size removes that shortcut.
 """
 
 from __future__ import annotations
@@ -57,6 +62,15 @@ class RandomRot90(v2.Transform):
         if isinstance(inpt, tv_tensors.Image | tv_tensors.Mask):
             return tv_tensors.wrap(torch.rot90(inpt.as_subclass(torch.Tensor), k, dims=(-2, -1)), like=inpt)
         return inpt  # labels and other plain tensors
+
+
+def scene_zoom_out(side_range: tuple[float, float], fill: tuple[float, float, float],
+                   p: float) -> v2.RandomZoomOut:
+    """With probability ``p``, the picture on a canvas ``side_range`` times its sides, filled
+    with ``fill`` (RGB 0-1: the work area's colour), at a random place: the object shrinks
+    by that factor once the detector resizes the canvas."""
+    return v2.RandomZoomOut(fill={tv_tensors.Image: list(fill), "others": 0},
+                            side_range=side_range, p=p)
 
 
 def train_transforms(params: TrainParams) -> v2.Compose:

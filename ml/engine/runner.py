@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -128,6 +128,7 @@ def train_detector(
     eval_backend: str = "auto",
     repeat_groups: Mapping[str, int] | None = None,
     lr_factors: Mapping[str, float] | None = None,
+    group_transforms: Mapping[str, Callable] | None = None,
 ) -> TrainResult:
     """Train ``model`` in place on the manifest's train split under ``train``'s limits.
 
@@ -150,6 +151,8 @@ def train_detector(
         repeat_groups: image group (the first box's class, "unknown", "background") -> how many
             times its training images appear per epoch (balanced sampling; default once).
         lr_factors: parameter-name prefix -> multiple of ``train.lr`` (see :func:`build_optimizer`).
+        group_transforms: image group -> a transform run before the training augmentation on
+            that group's images (e.g. :func:`~ml.engine.presets.scene_zoom_out` for new views).
     """
     started = time.perf_counter()
     if (mlflow_client is None) != (run_id is None):
@@ -163,7 +166,8 @@ def train_detector(
         raise ValueError(f"no training images for classes {model.classes}")
     if repeat_groups:
         train_records = repeat_records(train_records, repeat_groups)
-    dataset = DetectionDataset(train_records, data_root, train_transforms(train), seed=train.seed)
+    dataset = DetectionDataset(train_records, data_root, train_transforms(train), seed=train.seed,
+                               group_transforms=group_transforms)
     loader = DataLoader(
         dataset,
         batch_size=train.batch_size,

@@ -4,7 +4,8 @@ Pure library (no Prefect); ``flows/learn_object.py`` composes it:
 
 - :mod:`~ml.learn.merge`: held-out views, what one registration trains on, balanced sampling;
 - :mod:`~ml.learn.replay`: the bounded replay memory (iCaRL herding on RoI features);
-- :mod:`~ml.learn.freeze`: what trains (the whole network by default);
+- :mod:`~ml.learn.freeze`: what trains (all but the backbone body by default);
+- :mod:`~ml.learn.candidate`: the champion grown by the new classes, and its timed training;
 - :mod:`~ml.learn.budget`: the training's share of the registration's wall-clock budget;
 - :mod:`~ml.learn.gates`: gate images, the forgetting table and the promotion gates.
 """

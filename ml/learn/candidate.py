@@ -1,10 +1,26 @@
-"""The candidate model of a registration: the champion grown by the classes it lacks."""
+"""The candidate model of a registration: the champion grown by the classes it lacks, trained
+for the seconds the registration's budget leaves."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
+import pandas as pd
+
+from ml.config import LearnParams, LossParams, Params, TrainParams
+from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.detector.model import Detector, add_class
+from ml.engine.presets import scene_zoom_out
+from ml.engine.runner import TrainResult, train_detector
+from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
+from ml.learn.merge import balance_repeats, training_manifest
+from ml.learn.scene_scale import scene_zoom_range, work_area_colour
+from ml.openset.heads import open_set_hooks
+from ml.tracking import connect
+
+COLOUR_VIEWS = 8  # new views whose frame gives the zoom-out's fill colour
 
 
 def grow_to(champion: Detector, classes: Sequence[str], seed: int = 0) -> tuple[Detector, list[str]]:
@@ -26,3 +42,85 @@ def grow_to(champion: Detector, classes: Sequence[str], seed: int = 0) -> tuple[
         model = add_class(model, name, seed=seed + i)
         added.append(name)
     return model, added
+
+
+def train_candidate(
+    champion_path: Path,
+    manifest: pd.DataFrame,
+    data_root: Path,
+    classes: list[str],
+    params: Params,
+    train_s: float,
+    replay_images: list[str],
+    out_dir: Path,
+    tracking_uri: str,
+    run_id: str,
+    checkpoint_extra: dict[str, Any],
+    resume_from: Path | None = None,
+) -> dict[str, Any]:
+    """Grow the champion by the classes it lacks and train it on the merged data for
+    ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
+    that was); returns the checkpoint and what the training did."""
+    learn = params.learn
+    champion = load_with_loss(champion_path, params.loss)
+    model, added = grow_to(champion, classes, seed=params.model.init_seed)
+    frozen = freeze(model, learn.freeze)
+    if learn.freeze_bn_stats:
+        frozen += batch_norms(model)  # weights still learn; running statistics stay
+    hooks = [KeepFrozenInEval(frozen)] if frozen else []
+    hooks += open_set_hooks(model)
+    frame = training_manifest(manifest, added, learn.replay, replay_images)
+    n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
+    n_other = frame["image"].nunique() - n_new
+    repeats = {name: balance_repeats(n_new, n_other, learn.new_share) for name in added} if n_other else {}
+    train = learn_train_params(params.train, learn, train_s)
+    zoom = scene_zoom_range(frame, added, [c for c in classes if c not in added])
+    group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
+    result: TrainResult = train_detector(
+        model, frame, data_root, train, out_dir=out_dir, new_classes=added,
+        mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
+        repeat_groups=repeats, hooks=hooks, lr_factors={"backbone.": learn.backbone_lr_factor},
+        log_params={}, resume_from=resume_from, group_transforms=group_transforms,
+    )
+    return {"checkpoint": str(result.checkpoint_path), "added": added, "steps": result.steps,
+            "epochs": round(result.epochs, 2), "seconds": round(result.seconds, 1),
+            "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
+            "train_images": int(frame["image"].nunique()), "new_images": int(n_new),
+            "repeats": repeats, "final_losses": result.final_losses,
+            "scene_zoom": [round(z, 2) for z in zoom] if group_transforms else None,
+            "resumed_from": str(resume_from) if resume_from else None}
+
+
+def load_with_loss(path: Path, loss: LossParams):
+    """The checkpoint at ``path`` with its classifier loss set to ``loss`` (params decide what a
+    registration trains with, whatever loss the champion was trained with)."""
+    if loss.kind == "standard" and "loss" not in read_sidecar(path):
+        return load_checkpoint(path)
+    from ml.openset.heads import OpenSetRoIHeads
+
+    model = load_checkpoint(path, roi_heads_cls=OpenSetRoIHeads)
+    model.roi_heads.set_loss(loss)
+    return model
+
+
+def learn_train_params(train: TrainParams, learn: LearnParams, seconds: float) -> TrainParams:
+    """The ``train`` section as a registration trains: its budget, its learning rate and
+    warm-up, its checkpoint period and no held-out split (the gate evaluates afterwards)."""
+    return train.model_copy(update={
+        "time_budget_s": float(seconds), "lr": learn.lr, "warmup_steps": learn.warmup_steps,
+        "val_fraction": 0.0, "checkpoint_every_s": learn.checkpoint_every_s,
+        "max_epochs": None, "max_steps": None,
+    })
+
+
+def new_view_zoom(frame: pd.DataFrame, added: Sequence[str], data_root: Path,
+                  side_range: tuple[float, float] | None, p: float) -> dict[str, Any]:
+    """Group transforms zooming the new classes' views out by ``side_range`` with probability
+    ``p`` onto their work area's colour (see :mod:`ml.learn.scene_scale`); none when
+    ``side_range`` is None or ``p`` is 0."""
+    if side_range is None or p <= 0:
+        return {}
+    views = frame.loc[frame["class_name"].isin(added) & (frame["split"] == "train"), "image"]
+    fill = work_area_colour([data_root / v for v in list(dict.fromkeys(views))[:COLOUR_VIEWS]])
+    zoom = scene_zoom_out(side_range, fill, p)
+    return {name: zoom for name in added}

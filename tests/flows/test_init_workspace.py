@@ -9,6 +9,7 @@ from ml.config import Params, load_params
 from ml.dataset.versioning import DataRepo
 from ml.tracking import connect
 from ml.workspace import Workspace
+from tests.flows.tiny import TINY_PARAMS
 
 
 def test_init_creates_git_dvc_mlflow_and_a_seed(initialised_template):
@@ -69,3 +70,20 @@ def test_this_repository_is_a_workspace_whose_seed_matches_its_data_dvc(prefect_
     assert (clone / "data.dvc").read_text() == committed
     ws = Workspace(clone)
     assert DataRepo(ws, ws.load_params().workspace).status().clean
+
+
+def test_init_without_seed_leaves_data_empty_for_an_import(prefect_api, tmp_path):
+    """``objreg init --no-seed``: a cell with real data gets git, DVC and MLflow, no sim scenes."""
+    root = tmp_path / "real"
+    root.mkdir()
+    (root / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS))
+    summary = init_workspace(str(root), seed=False)
+    assert "no seed" in summary
+    ws = Workspace(root)
+    repo = DataRepo(ws, ws.load_params().workspace)
+    assert repo.status().clean
+    assert len(repo.manifest()) == 0
+    assert not list((root / "data").rglob("*.jpg"))
+    log = subprocess.run(["git", "log", "--format=%s"], cwd=root, capture_output=True, text=True,
+                         check=True).stdout
+    assert "seed dataset" not in log
