@@ -237,6 +237,11 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # at 0.75 the new class's AP50 on fresh cell scenes rose 0.40 -> 0.53, but on its held-out
   # views fell 1.00 -> 0.85 and banana lost 14 points (benchmarks.learn_object variants).
   scene_zoom_p: 0.0
+  # Share of the other training pictures (replayed scenes, unknowns) the new object is pasted
+  # into, at the old objects' size (ml.engine.presets.PasteObject): it then must be told from
+  # them by its looks, not by being the one close-up. Off: at 0.5 the new class's AP50 on
+  # fresh scenes rose 0.37 -> 0.48-0.50, but banana's fell 8-12 points there (3 without).
+  scene_paste_p: 0.0
   old_eval_max_images: 60  # old-class test images evaluated
   # Kept from the budget after training, besides the judging time (measured per gate image by
   # the last registration): loading the candidate, MLflow writes, registering. These took
@@ -273,7 +278,9 @@ serve:  # ``objreg serve``: the Prefect deployments and their schedules.
   poll_s: 1.0
 
 demo:  # ``objreg demo``: the end-to-end run on the simulated cell.
-  base_time_budget_s: 300.0  # base training inside the demo
+  # Base training inside the demo. 210 s: `make demo` on a fresh clone (install ~3.5 min,
+  # init, base, learn, scenes) then ends inside 10 minutes; at 300 s it took 11.0.
+  base_time_budget_s: 210.0
   # The demo's gate for that short training (registry.base_min_map50 is for real use): 0, so
   # the demo always goes on to learning; the mAP50 it prints says how good the base is.
   base_min_map50: 0.0

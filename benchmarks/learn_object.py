@@ -15,7 +15,9 @@
 4. Side by side, from the same base champion on the same merged data and gate images, each
    training ``--variant-train-s`` seconds: naive fine-tuning (no replay), replay of all old
    data, a replay memory chosen by herding, one chosen at random, a frozen backbone, and the
-   default (memory + frozen backbone) with 25 instead of all captured views.
+   default (memory + frozen backbone) with 25 instead of all captured views, and with the new
+   object pasted into the replayed scenes or its views zoomed out to the scenes' object size.
+   Each is also judged on fresh simulated scenes (``--fresh-per-class`` boxes a class).
 5. Real photographs (``--real``, skipped when ``../shared/data/eth80`` is absent): a second
    workspace made with ``objreg init --no-seed`` and ``objreg data import`` of ETH-80 (apple,
    car, cow, pear; instances 1-4 train, 5 test), a base trained for ``--real-base-budget`` s,
@@ -190,8 +192,13 @@ VARIANTS = [  # each names what it trains, whatever the workspace's params say
      None),
     ("replay memory, random", {"replay": "memory", "replay_selection": "random", "freeze": "none"},
      None),
-    ("memory + frozen backbone (default)", {"replay": "memory", "freeze": "backbone"}, None),
+    ("memory + frozen backbone (default)", {"replay": "memory", "freeze": "backbone",
+                                            "scene_paste_p": 0.0, "scene_zoom_p": 0.0}, None),
     ("memory + frozen backbone, 25 views captured", {"replay": "memory", "freeze": "backbone"}, 25),
+    ("memory + frozen backbone, new object pasted into scenes",
+     {"replay": "memory", "freeze": "backbone", "scene_paste_p": 0.5}, None),
+    ("memory + frozen backbone, new views zoomed out",
+     {"replay": "memory", "freeze": "backbone", "scene_zoom_p": 0.75}, None),
 ]
 
 

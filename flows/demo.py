@@ -13,7 +13,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from prefect import flow
+from prefect import flow, get_run_logger
 
 from flows.base_training import base_training
 from flows.init_workspace import init_workspace
@@ -22,10 +22,15 @@ from ml.evaluation import draw_detections, evaluate, predict
 from ml.redact import redact
 from ml.registry import load_model
 from ml.sim import capture_session, render_base_scenes
-from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect
+from ml.tracking import CHAMPION, connect
 from ml.workspace import Workspace
 
 PICTURE_TILES = 6
+
+
+def _aliases(client, name: str, version: str) -> str:
+    aliases = client.get_model_version(name, version).aliases
+    return ", ".join(aliases) if aliases else "no alias"
 
 
 def _picture(model, images: list[Path], out: Path, threshold: float) -> Path:
@@ -42,11 +47,12 @@ def _picture(model, images: list[Path], out: Path, threshold: float) -> Path:
     return out
 
 
-def _learn_new_object(ws: Workspace, params, base: dict) -> str:
-    """Capture ``demo.new_object`` in the simulated cell and learn it; a report line (or why not)."""
+def _learn_new_object(ws: Workspace, params, base: dict) -> tuple[str, str | None]:
+    """Capture ``demo.new_object`` in the simulated cell and learn it: a report (or why not)
+    and the version the registration made (None when skipped)."""
     if base["registered"]["alias"] != CHAMPION:
         return (f"learn {params.demo.new_object}: skipped, the base model did not pass its gate "
-                f"({base['gate']}); train longer: objreg train-base --time-budget 900")
+                f"({base['gate']}); train longer: objreg train-base --time-budget 900"), None
     from rich.console import Console
 
     from flows.learn_object import learn_object, result_table
@@ -58,25 +64,24 @@ def _learn_new_object(ws: Workspace, params, base: dict) -> str:
                         str(captures / "back"))
     console = Console(width=110, record=True, file=io.StringIO())
     console.print(result_table(info))
-    return console.export_text()
+    return console.export_text(), str(info["registered"]["version"])
 
 
-@flow(name="demo", log_prints=True)
+@flow(name="demo")  # no log_prints: pycocotools' summary tables would flood the log
 def demo(root: str) -> str:
     """Run the demo in workspace ``root``; returns the report for the CLI to print."""
     ws = Workspace(Path(root))
-    print(init_workspace(root))
+    get_run_logger().info(init_workspace(root))
     params = ws.load_params()
     info = base_training(root, time_budget_s=params.demo.base_time_budget_s,
                          min_map50=params.demo.base_min_map50)
-    learned = _learn_new_object(ws, params, info)
+    learned, version = _learn_new_object(ws, params, info)
     client = connect(ws.mlflow_tracking_uri(params))
     name = params.registry.detector_model_name
-    try:
-        model = load_model(CHAMPION, ws, client, name)
-        which = CHAMPION
-    except RegistryError:  # the gates held the new model back: show it anyway
-        model, which = load_model(CHALLENGER, ws, client, name), CHALLENGER
+    # the model that knows the new object, promoted or not: what the operator wants to see
+    ref = version or CHAMPION
+    model = load_model(ref, ws, client, name)
+    which = f"v{ref} ({_aliases(client, name, ref)})" if version else CHAMPION
     scenes = ws.state_dir / "demo" / f"scenes-{params.demo.seed}-{'-'.join(model.classes)}"
     truth = render_base_scenes(scenes, model.classes, params.demo.scenes_per_class, params.sim,
                                params.demo.seed)

@@ -6,6 +6,7 @@ Pure library (no Prefect); ``flows/learn_object.py`` composes it:
 - :mod:`~ml.learn.replay`: the bounded replay memory (iCaRL herding on RoI features);
 - :mod:`~ml.learn.freeze`: what trains (all but the backbone body by default);
 - :mod:`~ml.learn.candidate`: the champion grown by the new classes, and its timed training;
+- :mod:`~ml.learn.scene_scale`: the new object learned at the scenes' object size (paste, zoom);
 - :mod:`~ml.learn.budget`: the training's share of the registration's wall-clock budget;
 - :mod:`~ml.learn.gates`: gate images, the forgetting table and the promotion gates.
 """

@@ -12,11 +12,16 @@ import pandas as pd
 from ml.config import LearnParams, LossParams, Params, TrainParams
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.detector.model import Detector, add_class
-from ml.engine.presets import scene_zoom_out
+from ml.engine.presets import PasteObject, scene_zoom_out
 from ml.engine.runner import TrainResult, train_detector
 from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
 from ml.learn.merge import balance_repeats, training_manifest
-from ml.learn.scene_scale import scene_zoom_range, work_area_colour
+from ml.learn.scene_scale import (
+    object_crops,
+    scene_size_range,
+    scene_zoom_range,
+    work_area_colour,
+)
 from ml.openset.heads import open_set_hooks
 from ml.tracking import connect
 
@@ -74,8 +79,11 @@ def train_candidate(
     n_other = frame["image"].nunique() - n_new
     repeats = {name: balance_repeats(n_new, n_other, learn.new_share) for name in added} if n_other else {}
     train = learn_train_params(params.train, learn, train_s)
-    zoom = scene_zoom_range(frame, added, [c for c in classes if c not in added])
+    old = [c for c in classes if c not in added]
+    zoom = scene_zoom_range(frame, added, old)
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
+    group_transforms |= new_object_paste(frame, added, old, model.classes, Path(data_root),
+                                         learn.scene_paste_p)
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
@@ -87,7 +95,8 @@ def train_candidate(
             "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
             "train_images": int(frame["image"].nunique()), "new_images": int(n_new),
             "repeats": repeats, "final_losses": result.final_losses,
-            "scene_zoom": [round(z, 2) for z in zoom] if group_transforms else None,
+            "scene_zoom": [round(z, 2) for z in zoom] if zoom and learn.scene_zoom_p else None,
+            "pasted_into": sorted(g for g in group_transforms if g not in added),
             "resumed_from": str(resume_from) if resume_from else None}
 
 
@@ -124,3 +133,15 @@ def new_view_zoom(frame: pd.DataFrame, added: Sequence[str], data_root: Path,
     fill = work_area_colour([data_root / v for v in list(dict.fromkeys(views))[:COLOUR_VIEWS]])
     zoom = scene_zoom_out(side_range, fill, p)
     return {name: zoom for name in added}
+
+
+def new_object_paste(frame: pd.DataFrame, added: Sequence[str], old: Sequence[str],
+                     model_classes: Sequence[str], data_root: Path, p: float) -> dict[str, Any]:
+    """Group transforms pasting crops of the new classes' views, at the old classes' object
+    size, into ``p`` of the other training pictures (replayed scenes, unknown objects, empty
+    work area); none when ``p`` is 0 or there is no old class."""
+    size_range = scene_size_range(frame, old) if p > 0 and added else None
+    if size_range is None:
+        return {}
+    paste = PasteObject(object_crops(frame, added, model_classes, data_root), size_range, p)
+    return {group: paste for group in [*old, "unknown", "background"]}
