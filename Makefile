@@ -24,8 +24,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/objreg demo
 
+# Two workers (pytest-xdist), a test file each at a time: much of the suite waits on objreg
+# subprocesses, servers and git/DVC. 573 s against 769 s in one process (2 cores, session 6),
+# which keeps install + tests inside 15 minutes.
 test: $(STAMP)
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest -n 2 --dist loadfile tests
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks

@@ -6,13 +6,12 @@ None is cached: each reads or changes live workspace state (data, registry, file
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import pandas as pd
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from ml.config import EvaluateParams, LearnParams, Params, RegistryParams
+from ml.config import EvaluateParams, LearnParams, RegistryParams
 from ml.detector.checkpoint import load_checkpoint
 from ml.engine.data import image_records
 from ml.learn import ReplayMemory, by_class, candidate, registration_gate_images
@@ -56,25 +55,9 @@ def update_replay_memory(
     return {name: memory.images(name) for name in classes}
 
 
-@task(name="train-candidate", cache_policy=NO_CACHE, log_prints=False)  # pycocotools prints
-def train_candidate(
-    champion_path: Path,
-    manifest: pd.DataFrame,
-    data_root: Path,
-    classes: list[str],
-    params: Params,
-    train_s: float,
-    replay_images: list[str],
-    out_dir: Path,
-    tracking_uri: str,
-    run_id: str,
-    checkpoint_extra: dict[str, Any],
-    resume_from: Path | None = None,
-) -> dict[str, Any]:
-    """The timed training of a registration (``ml.learn.candidate.train_candidate``)."""
-    return candidate.train_candidate(champion_path, manifest, data_root, classes, params, train_s,
-                                     replay_images, out_dir, tracking_uri, run_id,
-                                     checkpoint_extra, resume_from)
+# The timed training of a registration, as a task (its signature is the library's).
+train_candidate = task(name="train-candidate", cache_policy=NO_CACHE,
+                       log_prints=False)(candidate.train_candidate)  # pycocotools prints
 
 
 @task(name="judge-candidate", cache_policy=NO_CACHE, log_prints=False)

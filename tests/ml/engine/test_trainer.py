@@ -40,8 +40,14 @@ class _StepClock(HookBase):
 
 def test_time_budget_is_respected_within_5_percent(small, tmp_path):
     root, manifest = small
+    # a 5% bound must be wider than one step: size the budget to the steps this machine takes
+    # now (~0.2 s on two idle cores, 3x that beside another test process)
+    probe = _StepClock()
+    train_detector(build_detector(CLASSES, _tiny()), manifest, root,
+                   tiny_train_params(max_steps=3, time_budget_s=60.0, batch_size=2),
+                   out_dir=tmp_path / "probe", hooks=[probe])
+    budget = max(6.0, 25 * statistics.median(probe.times))
     model = build_detector(CLASSES, _tiny())
-    budget = 6.0
     clock = _StepClock()
     t0 = time.perf_counter()
     params = tiny_train_params(time_budget_s=budget, batch_size=2)
@@ -49,7 +55,7 @@ def test_time_budget_is_respected_within_5_percent(small, tmp_path):
     took = time.perf_counter() - t0
     assert result.stop_reason == "time_budget"
     step = statistics.median(clock.times)
-    if step > 0.05 * budget:  # ~0.2 s on two idle cores; far slower when others load the machine
+    if step > 0.05 * budget:  # the load rose sharply between the probe and the run
         pytest.skip(f"steps of {step:.2f} s cannot resolve a 5% bound of a {budget} s budget")
     assert abs(took - budget) <= 0.05 * budget, (took, result.steps)
     # the cosine was fitted to the budget: training ended near the end of the schedule
