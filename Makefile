@@ -25,8 +25,8 @@ demo: $(STAMP)
 	$(BIN)/objreg demo
 
 # Two workers (pytest-xdist), a test file each at a time: much of the suite waits on objreg
-# subprocesses, servers and git/DVC. 573 s against 769 s in one process (2 cores, session 6),
-# which keeps install + tests inside 15 minutes.
+# subprocesses, servers and git/DVC. 573 s against 769 s in one process, back to back on the
+# same 2 cores (session 6); a fresh-clone CI run later that day took 813 s (a slower hour).
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
 
