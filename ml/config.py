@@ -378,8 +378,8 @@ class ServeParams(Section):
 class DemoParams(Section):
     """``objreg demo``: the end-to-end run on the simulated cell."""
 
-    # Base training inside the demo. 210 s: `make demo` on a fresh clone (install ~3.5 min,
-    # init, base, learn, scenes) then ends inside 10 minutes; at 300 s it took 11.0.
+    # Base training inside the demo. At 210 s the demo itself takes ~6.5 min; `make demo` on a
+    # fresh clone took 11.2 min, 4.7 of them the install (11.0 at 300 s, with a 3.6 min install).
     base_time_budget_s: float = Field(default=210.0, gt=0)
     # The demo's gate for that short training (registry.base_min_map50 is for real use): 0, so
     # the demo always goes on to learning; the mAP50 it prints says how good the base is.

@@ -3,9 +3,11 @@
 A capture session films one object from close by (the robot circles it), while the scenes the
 model works on show several objects from the cell's working distance. Learned only from its
 close-ups, the new class is the one "bigger than all the others", and the detector takes that
-shortcut: in a scene it then calls every object by the new name, with a box too big. The new
-views are therefore zoomed out (:func:`ml.engine.presets.scene_zoom_out`) by the ratio of their
-object size to the old classes' in the training data.
+shortcut: in a scene it then calls every object by the new name, with a box too big. Two
+remedies use the sizes measured here: zoom the new views out
+(:func:`ml.engine.presets.scene_zoom_out`) by the ratio of their object size to the old
+classes', or paste crops of the new object into the other training pictures at the old
+classes' size (:class:`ml.engine.presets.PasteObject`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
+import torch
+
+from ml.engine.data import read_image
 
 BORDER_PX = 4  # the frame of a view taken as the work area's colour
 
@@ -75,10 +80,6 @@ def object_crops(manifest: pd.DataFrame, classes: Sequence[str], model_classes: 
     """Crops of ``classes``' train boxes with ``margin`` of their side around them (what
     :class:`ml.engine.presets.PasteObject` pastes): ``(crop [3, h, w] RGB 0-1, box in the
     crop, 1-based label in model_classes)``, at most ``limit`` spread over the views."""
-    import torch
-
-    from ml.engine.data import read_image
-
     rows = manifest[(manifest["split"] == "train") & (manifest["role"] == "known")
                     & manifest["class_name"].isin(classes)]
     if len(rows) > limit:
