@@ -99,7 +99,8 @@ class SimParams(Section):
 class ModelParams(Section):
     """The detector. CPU-sized defaults; the paper's settings are noted beside them."""
 
-    backbone: Literal["mobilenet_v3_large_fpn", "vgg16", "resnet18_fpn"] = "mobilenet_v3_large_fpn"
+    backbone: Literal["efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "vgg16", "resnet18_fpn"] = (
+        "mobilenet_v3_large_fpn")
     backbone_weights: str | None = None  # a local torchvision ImageNet state dict; never downloaded
     head: Literal["conv", "mlp"] = "conv"  # conv = the paper's FPGA head (Fig. 2); mlp = torchvision's
     head_channels: int = Field(default=256, ge=8)  # paper (VGG fc6/fc7): 4096
@@ -121,7 +122,7 @@ class ModelParams(Section):
     aspect_ratios: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0])
     # Backbone stages left trainable (counted from the top). None: torchvision's rule, 3 when
     # backbone_weights is set, all otherwise. Range: mobilenet 0-6, resnet18 0-5, vgg16 0-5 blocks.
-    trainable_backbone_layers: int | None = Field(default=None, ge=0, le=6)
+    trainable_backbone_layers: int | None = Field(default=None, ge=0, le=8)
     # Seed of the initial weights (drawn on a private RNG: the same params give the same model).
     init_seed: int = 0
 

@@ -127,6 +127,8 @@ class Detector(FasterRCNN):
             box_nms_thresh=params.box_nms_thresh,
             box_detections_per_img=params.box_detections_per_img,
             box_batch_size_per_image=params.box_batch_size_per_image,
+            image_mean=list(spec.image_mean),
+            image_std=list(spec.image_std),
         )
         # Same modules, our RoIHeads class (explicit values: torchvision's defaults).
         self.roi_heads = roi_heads_cls(
