@@ -135,7 +135,9 @@ def _load_classifier_weights(model: nn.Module, path: str | Path) -> None:
         )
 
 
-def _efficientnet_lite0_fpn(weights_path: str | Path | None, pretrained: bool, trainable: int) -> BackboneSpec:
+def _efficientnet_lite0_fpn(
+    weights_path: str | Path | None, pretrained: bool, trainable: int
+) -> BackboneSpec:
     """The Lite0 body (symmetric padding, see :mod:`ml.detector.lite0_weights`) under an FPN."""
     import timm  # a second or so to import: only when this backbone is built
     from timm.layers import freeze_batch_norm_2d
