@@ -1,11 +1,11 @@
-"""Time for base training from scratch to reach test mAP50 >= a target on the simulated cell.
+"""Time for base training to reach test mAP50 >= a target on the simulated cell.
 
     python -m benchmarks.base_training [--budget 900] [--probe-every 60] [--target 0.9]
                                        [--backbone mobilenet_v3_large_fpn] [--head conv]
                                        [--max-steps N] [--threads N] [--set train.lr=0.04 ...]
 
 The seed dataset of the default params (5 fruit classes x 160 instances, 576x432, shadows) is
-rendered into a temporary folder; a detector with no pretrained weights trains on its train split
+rendered into a temporary folder; a detector (the params' backbone weights) trains on its train split
 under ``--budget`` seconds while a probe hook evaluates the held-out *test* scenes every
 ``--probe-every`` seconds of training, and once more at the end. Probe time is measured and
 subtracted, so the reported training time is what training alone took. ``--max-steps`` fits the
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import yaml
 
-from ml.config import EvaluateParams, Params, with_overrides
+from ml.config import EvaluateParams, ModelParams, Params, with_overrides
 from ml.dataset.classes import ClassRegistry
 from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
 from ml.dataset.schema import CLASSES_FILE, MANIFEST_FILE
@@ -111,6 +111,8 @@ def main(argv: list[str] | None = None) -> dict:
         section, _, name = key.partition(".")
         overrides.setdefault(section, {})[name] = yaml.safe_load(value)
     overrides["model"].update({k: v for k, v in (("backbone", args.backbone), ("head", args.head)) if v})
+    if args.backbone:
+        overrides["model"].setdefault("backbone_weights", ModelParams.weights_for(args.backbone))
     params = with_overrides(Params(), overrides)
     model_params, train = params.model, params.train
     with tempfile.TemporaryDirectory() as tmp:
@@ -119,7 +121,8 @@ def main(argv: list[str] | None = None) -> dict:
         render_s = time.perf_counter() - started
         classes = list(params.seed.classes)
         print(f"seed: {manifest['image'].nunique()} images rendered in {render_s:.0f} s; "
-              f"training {model_params.backbone}/{model_params.head} from scratch, "
+              f"training {model_params.backbone}/{model_params.head} "
+              f"(weights: {model_params.backbone_weights or 'random'}), "
               f"budget {args.budget:.0f} s, max steps {args.max_steps}, set {args.set}", flush=True)
         probe = TestProbe(manifest, data, args.probe_every, args.target)
         model = build_detector(classes, model_params)

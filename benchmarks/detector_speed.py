@@ -60,7 +60,8 @@ def measure(backbone: str, head: str, steps: int, device: torch.device,
     and, with ``nchw``, the weights in the NCHW layout instead of the detector's NHWC."""
     torch.manual_seed(0)
     generator = torch.Generator().manual_seed(0)
-    params = ModelParams(backbone=backbone, head=head, **(overrides or {}))
+    params = ModelParams(backbone=backbone, backbone_weights=ModelParams.weights_for(backbone), head=head,
+                         **(overrides or {}))
     model = build_detector(CLASSES, params).to(device)
     if nchw:
         model = model.to(memory_format=torch.contiguous_format)

@@ -23,7 +23,9 @@ from pathlib import Path
 
 import torch
 
-IMAGENET = "imagenet"  # ``model.backbone_weights`` value: the installed package's weights
+from ml.config import PACKAGED_WEIGHTS
+
+IMAGENET = PACKAGED_WEIGHTS  # ``model.backbone_weights`` meaning: the installed package's weights
 # Input scaling the TF checkpoint was trained with: (x - 0.5) / 0.5 for x in 0-1.
 IMAGE_MEAN = (0.5, 0.5, 0.5)
 IMAGE_STD = (0.5, 0.5, 0.5)

@@ -12,5 +12,7 @@ def tiny_params(**overrides) -> ModelParams:
         rpn_batch_size_per_image=32, box_batch_size_per_image=16, box_score_thresh=0.0,
         box_detections_per_img=20, anchor_sizes=[16, 32, 64],
     )
+    if "backbone" in overrides:  # another backbone: its own default weights (packaged or none)
+        values["backbone_weights"] = ModelParams.weights_for(overrides["backbone"])
     values.update(overrides)
     return ModelParams(**values)

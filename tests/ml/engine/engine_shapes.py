@@ -95,6 +95,7 @@ def tiny_model_params(**overrides) -> ModelParams:
         box_detections_per_img=10, anchor_sizes=[16, 32, 64],
     )
     values.update(overrides)
+    values.setdefault("backbone_weights", ModelParams.weights_for(values["backbone"]))
     return ModelParams(**values)
 
 
