@@ -3,6 +3,7 @@
     python -m benchmarks.learn_object [--workspace DIR] [--base-budget 600] [--kind pear]
                                       [--second-kind plum] [--variant-train-s 30] [--no-served]
                                       [--real cup/cup1] [--real-base-budget 480] [--real-only]
+                                      [--variants 1,4,6]
 
 1. A workspace with the default params (5 simulated fruit classes) and a base champion: made
    with ``objreg init`` + ``objreg train-base --time-budget B`` when ``--workspace`` has none.
@@ -246,10 +247,11 @@ def _unseen_row(before: dict[str, float], after: dict[str, float], label: str) -
 
 
 def variants(ws: Path, label: str, base_version: str, train_s: float,
-             unseen=None) -> list[dict[str, Any]]:
+             unseen=None, only: str = "") -> list[dict[str, Any]]:
     """Each variant trained from base version ``base_version`` for ``train_s`` seconds, judged
     on the registration's gate images and, when ``unseen`` = (truth, root) is given, on those
-    pictures too (more boxes per class than the gate has)."""
+    pictures too (more boxes per class than the gate has). ``only``: comma-separated numbers
+    (1-based, in :data:`VARIANTS` order) of the variants to run; empty: all."""
     from ml.config import with_overrides
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
@@ -273,7 +275,8 @@ def variants(ws: Path, label: str, base_version: str, train_s: float,
     images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images)
     experiment = ensure_experiment(client, "benchmark-learn", w.mlflow_artifacts_dir(params))
     rows, before = [], None
-    for title, learn, captured in VARIANTS:
+    chosen = {int(n) for n in only.split(",") if n.strip()}
+    for title, learn, captured in [v for i, v in enumerate(VARIANTS, 1) if not chosen or i in chosen]:
         p = with_overrides(params, {"learn": learn})
         frame, n_new = manifest, None
         if captured is not None:
@@ -469,6 +472,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         help="The ETH-80 workspace (default: <workspace>-real).")
     parser.add_argument("--real-base-budget", type=float, default=480.0)
     parser.add_argument("--no-real-variants", action="store_true")
+    parser.add_argument("--variants", default="", help="Comma-separated numbers of the variants "
+                        "to run (1-based, in VARIANTS order; default: all).")
     parser.add_argument("--real-only", action="store_true", help="Only the ETH-80 workspace.")
     parser.add_argument("--fresh-per-class", type=int, default=120, help="Boxes per class in the "
                         "fresh simulated scenes the variants are also judged on (0: none).")
@@ -496,7 +501,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             old = Workspace(ws).load_params().seed.classes  # the base champion's
             unseen = fresh_scenes(ws, [*old, args.kind], args.fresh_per_class)
         rows = variants(ws, args.kind, runs[0]["champion"]["version"], args.variant_train_s,
-                        unseen)
+                        unseen, args.variants)
     real = {}
     if args.real and not (ETH80 / "boxes.csv").is_file():
         print(f"skipped the real object: {ETH80} is absent", flush=True)
@@ -513,7 +518,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if not args.no_real_variants:
             real["variants"] = variants(real_ws, category, real["flow"]["champion"]["version"],
                                         args.variant_train_s, (eth80_unseen(category, instance),
-                                                               ETH80))
+                                                               ETH80), args.variants)
     # each part to its own file: a run of one part leaves the other's figures alone
     RESULTS.mkdir(exist_ok=True)
     written = []

@@ -3,9 +3,9 @@
     python -m benchmarks.real_folds [--budget 180] [--folds 1,2,3,4,5]
                                     [--recipes default,plain,scratch] [--probe-every 60]
 
-Each ETH-80 category has five object instances. Fold ``k`` trains on instances != k of all
-five categories (apple, car, cow, cup, pear: 820 views) and tests on instance k (205 views no
-model saw). One instance alone is a poor judge (car5 and cow5 are odd ones), hence every fold,
+Each ETH-80 category has five object instances. Fold ``k`` trains on the other four instances
+of all five categories (apple, car, cow, cup, pear: 820 views) and tests on each category's
+``k``-th instance (205 views no model saw). One instance alone is a poor judge (car5 and cow5 are odd ones), hence every fold,
 and the mean and spread over them. The recipes run one after the other in the same process, on
 the same folds and for the same training seconds (probe time excluded):
 
@@ -69,11 +69,21 @@ def recipe_params(name: str, overrides: dict[str, dict] | None = None) -> Params
             "scratch": with_overrides(base, SCRATCH)}[name]
 
 
+def fold_instances(boxes: pd.DataFrame, fold: int) -> set[str]:
+    """Each category's ``fold``-th instance in numeric order (car's are 1, 2, 3, 5, 11: fold 4
+    tests car5 and fold 5 car11)."""
+    chosen = set()
+    for _, rows in boxes.groupby("category"):
+        names = sorted(rows["instance"].unique(), key=lambda n: int("".join(filter(str.isdigit, n))))
+        chosen.add(names[fold - 1])
+    return chosen
+
+
 def fold_manifest(fold: int) -> pd.DataFrame:
-    """Manifest rows of all ETH-80 views: instance ``fold`` of each category is ``test``."""
+    """Manifest rows of all ETH-80 views: each category's ``fold``-th instance is ``test``."""
     boxes = pd.read_csv(ETH80 / "boxes.csv")
     boxes = boxes[boxes["category"].isin(CATEGORIES)]
-    test = boxes["instance"].str.endswith(str(fold))
+    test = boxes["instance"].isin(fold_instances(boxes, fold))
     return pd.DataFrame({
         "image": boxes["image"], "sha256": "", "width": boxes["width"], "height": boxes["height"],
         "class_name": boxes["category"], "class_id": 0, "role": "known", "x1": boxes["xmin"],

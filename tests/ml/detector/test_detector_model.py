@@ -47,7 +47,7 @@ def test_conv_head_has_no_linear_and_no_dropout():
     assert model.roi_heads.box_head.fc6.kernel_size == (7, 7)
     assert model.roi_heads.box_head.fc6.padding == (0, 0)
     head = model.roi_heads.box_head
-    x = torch.rand(5, 256, 7, 7)
+    x = torch.rand(5, model.backbone.out_channels, 7, 7)
     feats = head(x)
     assert feats.shape == (5, 16, 1, 1)  # stays 4-D for the DPU
     head.use_gemm = False  # the convolution op itself (what export runs) computes the same

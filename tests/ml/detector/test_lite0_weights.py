@@ -67,7 +67,7 @@ def test_building_the_backbone_opens_no_network_connection(monkeypatch):
     monkeypatch.setattr(socket.socket, "connect_ex", refuse)
     model = build_detector(["a"], tiny_params(backbone="efficientnet_lite0_fpn", backbone_weights="imagenet"))
     assert attempts == []
-    stem = model.backbone.body.body.conv_stem.weight
+    stem = model.backbone.body.conv_stem.weight
     packaged = lite0_weights.timm_state_dict()["conv_stem.weight"]
     assert torch.equal(stem, packaged)
 

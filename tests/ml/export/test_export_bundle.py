@@ -155,7 +155,8 @@ def test_a_part_file_that_differs_from_the_manifest_is_refused(bundle, tmp_path)
 
 def test_the_mlp_head_is_reported_as_violating(tmp_path):
     model = _model("mlp")
-    path = export_onnx(BoxHeadPart(model), torch.zeros(8, 256, 7, 7), tmp_path / "head.onnx", opset=17,
+    pooled = torch.zeros(8, model.backbone.out_channels, 7, 7)
+    path = export_onnx(BoxHeadPart(model), pooled, tmp_path / "head.onnx", opset=17,
                        input_name="pooled", output_names=["class_logits", "box_deltas"])
     report = check_model(path)
     assert not report["passed"]
