@@ -5,9 +5,10 @@
 
 Each ETH-80 category has five object instances. Fold ``k`` trains on the other four instances
 of all five categories (apple, car, cow, cup, pear: 820 views) and tests on each category's
-``k``-th instance (205 views no model saw). One instance alone is a poor judge (car5 and cow5 are odd ones), hence every fold,
-and the mean and spread over them. The recipes run one after the other in the same process, on
-the same folds and for the same training seconds (probe time excluded):
+``k``-th instance (205 views no model saw). One instance alone is a poor judge (car5 and cow5
+are odd ones), hence every fold, and the mean and spread over them. The recipes run one after
+the other in the same process, on the same folds and for the same seconds (budget = training
+plus the test probes, whose time the step figures leave out):
 
 * ``default``: objreg's ``params.yaml`` as it stands;
 * ``plain``: the plain torchvision recipe: ``fasterrcnn_mobilenet_v3_large_320_fpn``'s layout

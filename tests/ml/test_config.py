@@ -63,3 +63,10 @@ def test_overrides_are_validated():
         with_overrides(Params(), {"nope": {}})
     with pytest.raises(ParamsError, match=r"train\.time_budget_s"):
         with_overrides(Params(), {"train": {"time_budget_s": 0}})
+
+
+def test_packaged_weights_for_a_backbone_without_a_package_are_named():
+    with pytest.raises(ParamsError, match=r"model: .*no package ships ImageNet weights for mobilenet"):
+        parse_params({"model": {"backbone": "mobilenet_v3_large_fpn"}})  # backbone_weights: imagenet
+    scratch = parse_params({"model": {"backbone": "mobilenet_v3_large_fpn", "backbone_weights": None}})
+    assert scratch.model.backbone_weights is None
