@@ -148,7 +148,7 @@ def _efficientnet_lite0_fpn(
         try:
             state = lite0_weights.timm_state_dict(None if weights_path == lite0_weights.IMAGENET
                                                   else weights_path)
-        except (FileNotFoundError, KeyError, RuntimeError) as err:
+        except Exception as err:  # noqa: BLE001 - missing file, unpickling, unknown keys ...
             raise BackboneError(f"efficientnet_lite0_fpn weights {weights_path}: {err}") from None
         missing = set(body.state_dict()) - set(state)
         if missing:
