@@ -28,7 +28,7 @@ from ml.detector import BACKBONES, HEADS, build_detector
 
 CLASSES = ["apple", "tomato", "lime", "lemon", "banana"]
 RESULTS = Path(__file__).parent / "results"
-BEFORE = {"min_size": 320, "max_size": 427, "box_batch_size_per_image": 64}  # until session 4
+BEFORE = {"min_size": 320, "max_size": 427, "box_batch_size_per_image": 64}  # until commit e75892e
 # (row label, ModelParams overrides, NCHW weights): the old default, then one change at a time
 LADDER = [
     ("old defaults", BEFORE, True),

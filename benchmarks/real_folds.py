@@ -17,8 +17,9 @@ plus the test probes, whose time the step figures leave out):
   300/150 proposals, 64 RoIs per image;
 * ``scratch``: ``params.yaml`` with the from-scratch MobileNetV3 backbone of earlier releases.
 
-Prints a line per fold and recipe, then a summary table; writes ``benchmarks/results/real_folds.json``. The data
-are read from ``../shared/data/eth80`` (never copied).
+Prints a line per fold and recipe, then a summary table; writes
+``benchmarks/results/real_folds.json``. The data are read from ``../shared/data/eth80`` (never
+copied).
 """
 
 from __future__ import annotations
