@@ -45,6 +45,7 @@ from torchvision.models.vgg import make_layers as vgg_make_layers
 from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 from torchvision.ops.misc import FrozenBatchNorm2d
 
+from ml.config import PACKAGED_WEIGHTS, PACKAGED_WEIGHTS_FOR
 from ml.detector import lite0_weights
 
 BACKBONES: tuple[str, ...] = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet18_fpn", "vgg16")
@@ -146,15 +147,16 @@ def _efficientnet_lite0_fpn(
                              out_indices=_LITE0_TAPS, pad_type="")
     if weights_path is not None:
         try:
-            state = lite0_weights.timm_state_dict(None if weights_path == lite0_weights.IMAGENET
+            state = lite0_weights.timm_state_dict(None if weights_path == PACKAGED_WEIGHTS
                                                   else weights_path)
         except Exception as err:  # noqa: BLE001 - missing file, unpickling, unknown keys ...
             raise BackboneError(f"efficientnet_lite0_fpn weights {weights_path}: {err}") from None
-        missing = set(body.state_dict()) - set(state)
+        wanted = body.state_dict().keys()  # the features model has no head or classifier
+        missing = wanted - state.keys()
         if missing:
             raise BackboneError(f"efficientnet_lite0_fpn weights {weights_path}: "
                                 f"{len(missing)} weights missing ({', '.join(sorted(missing)[:5])} ...)")
-        body.load_state_dict({k: v for k, v in state.items() if k in body.state_dict()})
+        body.load_state_dict({k: state[k] for k in wanted})
     if pretrained:
         body = freeze_batch_norm_2d(body)
     stages = [nn.ModuleList([body.conv_stem, body.bn1]), *body.blocks]
@@ -200,9 +202,9 @@ def build_backbone(
         raise BackboneError(f"unknown backbone '{name}' (known: {', '.join(BACKBONES)})")
     pretrained = weights_path is not None if pretrained is None else pretrained
     trainable = _trainable(name, trainable_layers, pretrained)
-    if weights_path == lite0_weights.IMAGENET and name != "efficientnet_lite0_fpn":
-        raise BackboneError(f"{name}: no packaged ImageNet weights (only efficientnet_lite0_fpn has them); "
-                            "give the path of a local state dict")
+    if weights_path == PACKAGED_WEIGHTS and name not in PACKAGED_WEIGHTS_FOR:
+        raise BackboneError(f"{name}: no packaged ImageNet weights (only {', '.join(PACKAGED_WEIGHTS_FOR)} "
+                            "has them); give the path of a local state dict")
     if name == "efficientnet_lite0_fpn":
         return _efficientnet_lite0_fpn(weights_path, pretrained, trainable)
     norm = _norm(pretrained)

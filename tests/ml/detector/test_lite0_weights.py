@@ -88,3 +88,14 @@ def test_packaged_weights_are_only_for_lite0():
 
     with pytest.raises(BackboneError, match="no packaged ImageNet weights"):
         build_backbone("resnet18_fpn", weights_path="imagenet")
+
+
+def test_a_bad_lite0_weights_file_is_one_backbone_error(tmp_path):
+    from ml.detector import BackboneError
+
+    with pytest.raises(BackboneError, match="efficientnet_lite0_fpn weights .*No such file"):
+        build_backbone("efficientnet_lite0_fpn", weights_path=tmp_path / "missing.pth")
+    partial = tmp_path / "partial.pth"
+    torch.save({"_conv_stem.weight": torch.zeros(32, 3, 3, 3)}, partial)
+    with pytest.raises(BackboneError, match="weights missing"):
+        build_backbone("efficientnet_lite0_fpn", weights_path=partial)
