@@ -378,12 +378,15 @@ def serve(workspace: WorkspaceOpt = None) -> None:
 # ---------------------------------------------------------------------------- demo
 @app.command()
 def demo(
-    path: Annotated[Path | None, typer.Argument(help="Workspace folder (default: the current one).")] = None,
+    path: Annotated[Path | None, typer.Argument(help="The demo's own workspace folder, emptied "
+                                                "first when an earlier demo made it (default: "
+                                                ".objreg/demo/ under the current workspace).")] = None,
 ) -> None:
-    """Run everything that exists, end to end, on the simulated cell."""
-    from flows.runtime import prepare_folder
+    """Run everything that exists, end to end, on the simulated cell, in a workspace of its own."""
+    from flows.runtime import prepare_demo_folder
 
-    root = prepare_folder(path)
+    root = prepare_demo_folder(path)
+    out.print(f"demo workspace: {root}")
     activate(root)  # before Prefect is imported
     from flows.demo import demo as run
 

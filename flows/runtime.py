@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import threading
 from itertools import pairwise
 from pathlib import Path
@@ -142,6 +143,46 @@ def prepare_folder(path: Path | None) -> Path:
         text = yaml.safe_dump(Params().model_dump(), sort_keys=False)
         params_file.write_text(PARAMS_HEADER + text, encoding="utf-8")
     return root
+
+
+DEMO_FOLDER = Path(".objreg") / "demo"  # under the workspace (or folder) objreg demo runs from
+DEMO_MARKER = ".objreg-demo"  # in a folder objreg demo made: the next demo may clear it
+
+
+def prepare_demo_folder(path: Path | None) -> Path:
+    """The demo's own workspace: ``path``, else ``.objreg/demo/`` under the current workspace
+    (else the current folder), so that the demo never commits into the checkout it runs from.
+
+    Each demo starts afresh: a folder an earlier demo made is emptied (its ``params.yaml``
+    kept); any other non-empty folder is refused. A new demo folder takes the enclosing
+    workspace's ``params.yaml`` (the source checkout's are the defaults), else the defaults.
+    """
+    try:
+        here = find_workspace()
+    except WorkspaceError:
+        here = None
+    if path is None:
+        if here is not None and (here.root / DEMO_MARKER).is_file():
+            path = here.root  # run from inside a demo workspace: that one again
+        else:
+            path = (here.root if here else Path.cwd()) / DEMO_FOLDER
+    root = Path(path).expanduser().resolve()
+    if root.exists() and not root.is_dir():
+        raise NotADirectoryError(f"{root}: not a folder")
+    if root.is_dir() and any(root.iterdir()):
+        if not (root / DEMO_MARKER).is_file():
+            raise WorkspaceError(f"{root}: not empty and not made by objreg demo; give the demo "
+                                 "a new or empty folder")
+        for child in root.iterdir():
+            if child.name not in (PARAMS_FILE, DEMO_MARKER):
+                shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
+    root.mkdir(parents=True, exist_ok=True)
+    (root / DEMO_MARKER).write_text("made by `objreg demo`; the next demo here empties this "
+                                    "folder\n", encoding="utf-8")
+    source = here.params_file if here is not None and here.root != root else None
+    if not (root / PARAMS_FILE).exists() and source is not None and source.is_file():
+        shutil.copyfile(source, root / PARAMS_FILE)
+    return prepare_folder(root)
 
 
 def due_at(scheduled_start: float, states: list[tuple[float, str]]) -> float:
