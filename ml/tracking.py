@@ -10,13 +10,16 @@ active run is thread-local, and Prefect tasks run in worker threads.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import warnings
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
 import mlflow
+import pandas as pd
 from mlflow import MlflowClient
 from mlflow.data.dataset import Dataset
 from mlflow.entities import DatasetInput, InputTag
@@ -57,10 +60,35 @@ def connect(tracking_uri: str) -> MlflowClient:
     return MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri)
 
 
+# What mlflow.data.from_pandas warns of on every call, with nothing for objreg to change: its
+# "" and "file" schemes both register a local source for any path, and it advises floats over
+# the manifest's integer columns, which never hold missing values.
+_FROM_PANDAS_NOISE = ("The specified dataset source can be interpreted in multiple ways",
+                      "Hint: Inferred schema contains integer column")
+
+
+def manifest_dataset(manifest: pd.DataFrame, source: Path, data_version: str) -> Dataset:
+    """The manifest as an MLflow dataset: named and digested by the data version, sourced at
+    ``source`` (the workspace's ``data.dvc``)."""
+    with _quiet_from_pandas():
+        return mlflow.data.from_pandas(manifest, source=str(source),
+                                       name=f"data-{data_version[:8]}", digest=data_version[:36])
+
+
+@contextlib.contextmanager
+def _quiet_from_pandas():
+    with warnings.catch_warnings():
+        for message in _FROM_PANDAS_NOISE:
+            warnings.filterwarnings("ignore", message=message, category=UserWarning)
+        yield
+
+
 def log_dataset(client: MlflowClient, run_id: str, dataset: Dataset, context: str) -> None:
     """``mlflow.log_input`` through an explicit client (no fluent active run needed)."""
     tag = InputTag(key=MLFLOW_DATASET_CONTEXT, value=context)
-    client.log_inputs(run_id, datasets=[DatasetInput(dataset._to_mlflow_entity(), tags=[tag])])
+    with _quiet_from_pandas():  # the schema is inferred here, lazily
+        entity = dataset._to_mlflow_entity()
+    client.log_inputs(run_id, datasets=[DatasetInput(entity, tags=[tag])])
 
 
 def ensure_store(tracking_uri: str) -> None:

@@ -5,13 +5,12 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-import mlflow
 import pandas as pd
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 from prefect.runtime import flow_run
 
-from ml.tracking import connect, ensure_experiment, log_dataset
+from ml.tracking import connect, ensure_experiment, log_dataset, manifest_dataset
 from ml.workspace import Workspace
 
 
@@ -45,10 +44,7 @@ def start_run(
     }
     run = client.create_run(experiment_id, run_name=run_name, tags=all_tags)
     if manifest is not None and data_version:
-        dataset = mlflow.data.from_pandas(
-            manifest, source=str(ws.data_dvc), name=f"data-{data_version[:8]}",
-            digest=data_version[:36],
-        )
+        dataset = manifest_dataset(manifest, ws.data_dvc, data_version)
         log_dataset(client, run.info.run_id, dataset, context="training")
     return run.info.run_id
 

@@ -86,3 +86,23 @@ def test_missing_alias_says_what_to_run(mlflow_uri):
         get_version(client, "never-registered", CHAMPION)
     with pytest.raises(RegistryError, match="no version 7"):
         get_version(client, "never-registered", "7")
+
+
+def test_manifest_dataset_is_logged_without_warnings(mlflow_uri, tmp_path):
+    import warnings
+
+    import pandas as pd
+
+    from ml.tracking import log_dataset, manifest_dataset
+
+    manifest = pd.DataFrame({"image": ["a.jpg", "b.jpg"], "class_id": [1, 2], "x1": [0, 5]})
+    (tmp_path / "data.dvc").write_text("outs: []\n")
+    client = connect(mlflow_uri)
+    run = client.create_run(client.create_experiment("e"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        dataset = manifest_dataset(manifest, tmp_path / "data.dvc", "0123456789abcdef.dir")
+        log_dataset(client, run.info.run_id, dataset, context="training")
+    assert [str(w.message) for w in caught] == []
+    logged = client.get_run(run.info.run_id).inputs.dataset_inputs[0].dataset
+    assert (logged.name, logged.digest) == ("data-01234567", "0123456789abcdef.dir")
