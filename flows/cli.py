@@ -258,13 +258,24 @@ def learn(
 
     triggered_at = process_started_at()  # the budget covers the whole command
     ws, _ = activate(workspace)
+    front, back = (str(captures) if captures else None), (str(captures_back) if captures_back else None)
+    request = {"workspace": str(ws.root), "label": label, "captures": front, "captures_back": back,
+               "time_budget_s": time_budget, "update": update, "review": review, "camera": camera,
+               "replay": replay, "freeze": freeze, "export": export, "resume": resume,
+               "triggered_at": triggered_at}
+    from flows.learn_request import read_worker_record
+
+    warm = read_worker_record(ws)
+    if warm is not None:
+        _learn_warm(warm, request)
+        return
     prefect_starting = start_prefect_in_background()  # beside the checks and the imports
     from flows.learn_request import check_request, completed_registration
 
-    front, back = (str(captures) if captures else None), (str(captures_back) if captures_back else None)
     stored = check_request(str(ws.root), label, front, back, time_budget, update, camera, replay,
                            freeze, export)  # a bad request fails here, before any flow run
-    from flows.learn_object import learn_object, result_table
+    from flows.learn_object import learn_object
+    from flows.learn_report import result_table
 
     if prefect_starting is not None:
         prefect_starting.join()
@@ -285,6 +296,41 @@ def learn(
         err.file.flush()
         os._exit(0)
     out.print(result_table(info))
+    out.print("ran cold (no warm worker for this workspace; `objreg worker` keeps one and saves "
+              "the start-up)", style="dim", markup=False, highlight=False)
+
+
+def _learn_warm(record: dict, request: dict) -> None:
+    """``objreg learn`` through the workspace's warm worker: the cheap checks here (a bad
+    request is refused without bothering the worker), the registration there."""
+    from flows.learn_report import result_table
+    from flows.learn_request import check_request, completed_registration
+    from flows.worker import submit_and_wait
+
+    r = request
+    stored = check_request(r["workspace"], r["label"], r["captures"], r["captures_back"],
+                           r["time_budget_s"], r["update"], r["camera"], r["replay"], r["freeze"],
+                           r["export"], champion=False)  # the worker looks it up
+    started = time.time()
+    with err.status(f"registering {stored} on the warm worker (pid {record['pid']})") as status:
+        submit_and_wait(record, request, on_wait=lambda s: status.update(
+            f"registering {stored} on the warm worker (pid {record['pid']}): {s:.0f} s"))
+    info = completed_registration(r["workspace"], stored, r["captures"], r["captures_back"], started)
+    if info is None:
+        raise RuntimeError("the warm worker finished, but the registration left no summary")
+    out.print(result_table(info))
+    out.print(f"ran warm (worker pid {record['pid']})", style="dim", markup=False,
+              highlight=False)
+
+
+@app.command()
+def worker(workspace: WorkspaceOpt = None) -> None:
+    """Keep a warm registration worker for this workspace until Ctrl-C: `objreg learn` then
+    runs in it, without the start-up (imports, temporary Prefect server)."""
+    ws, _ = activate(workspace)
+    from flows.worker import serve_worker
+
+    serve_worker(ws, on_ready=lambda message: out.print(message, markup=False, highlight=False))
 
 
 @app.command()

@@ -55,7 +55,8 @@ def _learn_new_object(ws: Workspace, params, base: dict) -> tuple[str, str | Non
                 f"({base['gate']}); train longer: objreg train-base --time-budget 900"), None
     from rich.console import Console
 
-    from flows.learn_object import learn_object, result_table
+    from flows.learn_object import learn_object
+    from flows.learn_report import result_table
 
     captures = ws.state_dir / "demo" / f"captures-{params.demo.new_object}"
     if not (captures / "front").is_dir():

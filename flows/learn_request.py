@@ -98,9 +98,12 @@ def check_label(ws: Workspace, params: Params, label: str, captures: Path, back:
 def check_request(workspace: str, label: str, captures: str | None = None,
                   captures_back: str | None = None, time_budget_s: float | None = None,
                   update: bool = False, camera: str | None = None, replay: str | None = None,
-                  freeze: str | None = None, export: bool | None = None) -> str:
+                  freeze: str | None = None, export: bool | None = None,
+                  champion: bool = True) -> str:
     """Stage 1 without Prefect (the CLI calls it before starting a flow run): raises the
-    request's first problem as a one-line error; returns the label as it will be stored."""
+    request's first problem as a one-line error; returns the label as it will be stored.
+    ``champion=False`` leaves the champion lookup (and the disk check, which needs its size) to
+    the flow: a warm worker has MLflow imported, this process would need seconds for it."""
     ws = Workspace(Path(workspace))
     params = request_params(ws, time_budget_s, replay, freeze, export)
     repo = DataRepo(ws, params.workspace)
@@ -110,8 +113,18 @@ def check_request(workspace: str, label: str, captures: str | None = None,
     else:  # the frames do not exist yet: the flow checks the disk again once they do
         front, back, folders = Path("."), None, []
     label, _ = check_label(ws, params, label, front, back, update, repo)
-    check_disk(ws, params, folders, find_champion(ws, params)[0])
+    if champion:
+        check_disk(ws, params, folders, find_champion(ws, params)[0])
     return label
+
+
+def read_worker_record(ws: Workspace) -> dict[str, Any] | None:
+    """The workspace's live warm worker (``objreg worker``), or None; without importing Prefect."""
+    if not ws.worker_file.is_file():
+        return None
+    from flows.worker import read_record
+
+    return read_record(ws)
 
 
 def check_disk(ws: Workspace, params: Params, folders: list[Path], champion_path: Path) -> None:

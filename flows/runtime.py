@@ -32,6 +32,12 @@ def environment(ws: Workspace, params: Params) -> dict[str, str]:
         "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": os.environ.get(
             "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120"),
         "PREFECT_LOGGING_EXTRA_LOGGERS": "ml",
+        # A warm worker's task run logs outside any flow run; those lines stay on its console.
+        "PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW": "ignore",
+        # The temporary server logs a traceback when it is stopped with events still queued
+        # (task_run_recorder, "Error flushing"); its clients report whatever really failed.
+        "PREFECT_SERVER_LOGGING_LEVEL": os.environ.get(
+            "PREFECT_SERVER_LOGGING_LEVEL", "WARNING" if os.environ.get("OBJREG_DEBUG") else "CRITICAL"),
         # Servers objreg starts listen on loopback unless configured otherwise.
         "PREFECT_SERVER_API_HOST": os.environ.get("PREFECT_SERVER_API_HOST", "127.0.0.1"),
         # Bounded retries: an unreachable server fails the command in seconds, not minutes.

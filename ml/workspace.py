@@ -67,6 +67,11 @@ class Workspace:
         return self.state_dir / "runs"
 
     @property
+    def worker_file(self) -> Path:
+        """The warm registration worker's record (``objreg worker``), while one runs."""
+        return self.state_dir / "worker.json"
+
+    @property
     def lock_file(self) -> Path:
         return self.state_dir / "data.lock"
 

@@ -1,0 +1,165 @@
+"""``objreg worker``: a warm registration worker, so that ``objreg learn`` skips the start-up.
+
+A cold ``objreg learn`` spends 15-22 s of its minute before the flow starts: importing torch,
+torchvision, timm, MLflow and Prefect, and starting a temporary Prefect server. The worker is
+one long-lived process that has done all of that once. It is a Prefect task worker
+(``prefect.task_worker.serve``) for :func:`learn_request`; ``objreg learn`` submits the request
+with ``.delay()`` and waits for its task run. The registration itself is the same
+``learn-object`` flow (its lock, checks, resume and gates), run inside the worker; the champion
+is resolved from the registry at every request, so a promotion or a rollback made by anyone is
+followed.
+
+The worker records itself in ``.objreg/worker.json`` (pid, host, API URL). Without
+``PREFECT_API_URL`` it starts a Prefect server of its own on loopback for its lifetime.
+
+Importing this module is cheap (Prefect, no torch): the CLI imports it on the warm path.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import time
+from typing import Any
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from ml.dataset.fsutil import atomic_write_text
+from ml.workspace import Workspace
+
+POLL_S = 0.2  # how often ``objreg learn`` asks for the task run's state
+
+
+class WorkerGone(RuntimeError):
+    """The warm worker stopped while it held a request."""
+
+
+@task(name="learn-object-request", cache_policy=NO_CACHE, persist_result=True)
+def learn_request(workspace: str, label: str, captures: str | None, captures_back: str | None,
+                  time_budget_s: float | None, update: bool, review: bool, camera: str | None,
+                  replay: str | None, freeze: str | None, export: bool | None, resume: bool,
+                  triggered_at: float) -> dict[str, Any]:
+    """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process."""
+    from flows.learn_object import learn_object
+
+    return learn_object(workspace, label, captures, captures_back, time_budget_s, update, review,
+                        camera, replay, freeze, export, resume=resume, triggered_at=triggered_at)
+
+
+# -------------------------------------------------------------------------- the record
+def read_record(ws: Workspace) -> dict[str, Any] | None:
+    """The worker recorded for ``ws`` when it is alive on this host, else None (a stale record
+    of a killed worker is ignored)."""
+    try:
+        record = json.loads(ws.worker_file.read_text(encoding="utf-8"))
+        pid, host, url = int(record["pid"]), record["host"], record["api_url"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if host != socket.gethostname() or not _alive(pid) or not url:
+        return None
+    return record
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _write_record(ws: Workspace, api_url: str) -> None:
+    ws.state_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(ws.worker_file, json.dumps({
+        "pid": os.getpid(), "host": socket.gethostname(), "api_url": api_url,
+        "started_at": time.time(), "workspace": str(ws.root)}, indent=1))
+
+
+def _remove_record(ws: Workspace) -> None:
+    try:
+        record = json.loads(ws.worker_file.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    if record.get("pid") == os.getpid():  # never another worker's
+        ws.worker_file.unlink(missing_ok=True)
+
+
+# -------------------------------------------------------------------------- the worker
+def serve_worker(ws: Workspace, on_ready=print) -> None:
+    """Run the warm worker for ``ws`` until interrupted. ``on_ready(message)`` is called once
+    everything is imported and the worker takes requests."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+    from prefect.task_worker import serve
+
+    if read_record(ws) is not None:
+        raise RuntimeError(f"a warm worker already serves {ws.root} (pid "
+                           f"{read_record(ws)['pid']}); stop it first")
+    server = None
+    url = os.environ.get("PREFECT_API_URL") or ""
+    if not url:
+        from prefect.server.api.server import SubprocessASGIServer
+
+        server = SubprocessASGIServer()
+        server.start()
+        url = server.api_url
+    started = time.perf_counter()
+    import flows.learn_object  # noqa: F401 - the point of a warm worker: torch & co. imported now
+
+    try:
+        with temporary_settings({PREFECT_API_URL: url}):
+            _write_record(ws, url)
+            on_ready(f"warm worker for {ws.root}: pid {os.getpid()}, Prefect API {url} "
+                     f"(imports {time.perf_counter() - started:.1f} s); Ctrl-C stops it")
+            serve(learn_request, limit=1)
+    finally:
+        _remove_record(ws)
+        if server is not None:
+            server.stop()
+
+
+# -------------------------------------------------------------------------- the client
+def submit_and_wait(record: dict[str, Any], request: dict[str, Any], on_wait=None) -> None:
+    """Submit ``request`` (:func:`learn_request`'s keyword arguments) to the worker in
+    ``record`` and wait for its task run to end; raises the registration's error when it
+    failed, :class:`WorkerGone` when the worker died meanwhile. ``on_wait(seconds)`` is called
+    at every poll. The registration's summary is then on disk (``summary.json``)."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    # Prefect is already imported (the CLI configures its logging): its settings must be
+    # pointed at the worker's API explicitly, the environment alone comes too late
+    tasks_logger = logging.getLogger("prefect.tasks")  # "Created task run ...": not for operators
+    level = tasks_logger.level
+    with temporary_settings({PREFECT_API_URL: record["api_url"]}):
+        tasks_logger.setLevel(logging.WARNING)
+        try:
+            future = learn_request.delay(**request)
+        finally:
+            tasks_logger.setLevel(level)
+        _wait(record, future.task_run_id, on_wait)
+
+
+def _wait(record: dict[str, Any], task_run_id, on_wait) -> None:
+    from prefect.client.orchestration import get_client
+
+    started = time.perf_counter()
+    with get_client(sync_client=True) as client:
+        while True:
+            state = client.read_task_run(task_run_id).state
+            if state is not None and state.is_final():
+                break
+            if not _alive(int(record["pid"])):
+                raise WorkerGone(f"the warm worker (pid {record['pid']}) stopped during the "
+                                 "registration; rerun objreg learn with --resume")
+            if on_wait is not None:
+                on_wait(time.perf_counter() - started)
+            time.sleep(POLL_S)
+    if not state.is_completed():
+        error = state.result(raise_on_failure=False)
+        if isinstance(error, BaseException):
+            raise error
+        raise RuntimeError(f"the registration ended {state.name}: {state.message}")

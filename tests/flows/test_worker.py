@@ -1,0 +1,84 @@
+"""``objreg worker``: registrations run warm in one long-lived process, and follow the registry."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from flows.worker import read_record
+from ml.workspace import Workspace
+from tests.flows.learning import data_state, make_captures
+from tests.flows.test_cli import OBJREG, REPO, _error_line, objreg
+
+pytestmark = pytest.mark.slow
+
+
+def _start_worker(ws: Path, api_url: str, log: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "PREFECT_API_URL": api_url,
+           "OBJREG_NO_PROGRESS": "1"}
+    env.pop("OBJREG_WORKSPACE", None)
+    worker = subprocess.Popen([*OBJREG, "worker", "-w", str(ws)], stdout=log.open("w"),
+                              stderr=subprocess.STDOUT, env=env)
+    deadline = time.monotonic() + 180
+    while read_record(Workspace(ws)) is None:
+        assert worker.poll() is None, log.read_text()
+        assert time.monotonic() < deadline, log.read_text()
+        time.sleep(0.5)
+    return worker
+
+
+def _summary_champion(ws: Path, label: str) -> str:
+    [path] = (ws / ".objreg" / "runs").glob(f"learn-{label}-*/summary.json")
+    summary = json.loads(path.read_text())
+    return str(summary["champion"]["version"])
+
+
+def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path, prefect_api_url):
+    log = tmp_path / "worker.log"
+    worker = _start_worker(trained, prefect_api_url, log)
+    try:
+        assert read_record(Workspace(trained))["pid"] == worker.pid
+        kiwi = make_captures(trained, tmp_path / "kiwi", "kiwi")
+        done = objreg("learn", "-l", "kiwi", "--captures", str(kiwi / "front"), "--captures-back",
+                      str(kiwi / "back"), cwd=trained)
+        assert done.returncode == 0, done.stderr
+        assert f"ran warm (worker pid {worker.pid})" in done.stdout
+        assert "objreg-detector v2 is champion" in done.stdout
+        assert "learn-kiwi" in log.read_text()  # the flow ran in the worker's process
+        assert _summary_champion(trained, "kiwi") == "1"
+
+        # a rollback made elsewhere is followed: the next request grows v1 again, not v2
+        assert objreg("rollback", "--to", "1", cwd=trained).returncode == 0
+        plum = make_captures(trained, tmp_path / "plum", "plum", seed=8)
+        again = objreg("learn", "-l", "plum", "--captures", str(plum / "front"), "--captures-back",
+                       str(plum / "back"), cwd=trained)
+        assert again.returncode == 0, again.stderr
+        assert _summary_champion(trained, "plum") == "1"
+
+        # a bad request is still refused here, in one line, before the worker sees it
+        before = data_state(trained)
+        bad = objreg("learn", "-l", "fig", "--captures", str(tmp_path / "nowhere"), cwd=trained)
+        assert bad.returncode == 1 and "no such folder" in _error_line(bad)
+        assert data_state(trained) == before
+    finally:
+        worker.send_signal(signal.SIGINT)
+        worker.wait(timeout=60)
+    assert not (trained / ".objreg" / "worker.json").exists()
+
+
+def test_learn_runs_cold_when_the_recorded_worker_is_gone(trained, tmp_path, prefect_api_url):
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (trained / ".objreg" / "worker.json").write_text(json.dumps(
+        {"pid": dead.pid, "host": os.uname().nodename, "api_url": prefect_api_url}))
+    kiwi = make_captures(trained, tmp_path / "kiwi", "kiwi")
+    done = objreg("learn", "-l", "kiwi", "--captures", str(kiwi / "front"), "--captures-back",
+                  str(kiwi / "back"), cwd=trained, env={"PREFECT_API_URL": prefect_api_url})
+    assert done.returncode == 0, done.stderr
+    assert "ran cold (no warm worker" in done.stdout
