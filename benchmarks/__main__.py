@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import importlib
 
-MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed", "learn_object"]
+MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed", "learn_object",
+           "warm_learn"]
 
 
 def main() -> None:

@@ -113,6 +113,10 @@ def check_request(workspace: str, label: str, captures: str | None = None,
     else:  # the frames do not exist yet: the flow checks the disk again once they do
         front, back, folders = Path("."), None, []
     label, _ = check_label(ws, params, label, front, back, update, repo)
+    if camera is None:
+        from ml.ingest import precheck_captures
+
+        precheck_captures(front, back, params.ingest)  # an empty or undecodable folder: refused now
     if champion:
         check_disk(ws, params, folders, find_champion(ws, params)[0])
     return label

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import socket
 import time
 from typing import Any
@@ -107,6 +108,10 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
         server = SubprocessASGIServer()
         server.start()
         url = server.api_url
+    # Ctrl-C and a plain kill both stop it cleanly (the record removed, the server stopped),
+    # also when it was started in the background, where SIGINT comes ignored
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _interrupt)
     started = time.perf_counter()
     import flows.learn_object  # noqa: F401 - the point of a warm worker: torch & co. imported now
 
@@ -120,6 +125,10 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
         _remove_record(ws)
         if server is not None:
             server.stop()
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 # -------------------------------------------------------------------------- the client

@@ -7,6 +7,7 @@ Public API:
 - :func:`ingest_captures` (front, back, staging, quarantine, params, session_id, progress)
   -> :class:`IngestResult`; :func:`ingest_into_workspace` does the same with a workspace's
   ``.objreg/staging`` and ``.objreg/quarantine``.
+- :func:`precheck_captures` (front, back, params): the cheap whole-folder checks, before a run.
 - :func:`capture_from_camera` (device, frames, interval_s, out_dir, progress) -> frame paths.
 - :func:`collect_captures`, :func:`decode` and :func:`measure` / :func:`judge` for the parts.
 
@@ -30,6 +31,7 @@ from ml.ingest.pipeline import (
     IngestResult,
     ProgressFn,
     ingest_captures,
+    precheck_captures,
 )
 from ml.workspace import Workspace
 
@@ -58,6 +60,7 @@ __all__ = [
     "IngestResult",
     "Quality",
     "capture_from_camera",
+    "precheck_captures",
     "check_session_id",
     "collect_captures",
     "decode",

@@ -121,6 +121,23 @@ def _read(capture: Capture, params: IngestParams) -> bytes:
         raise BadImage("file", f"cannot be read ({err.strerror})") from None
 
 
+def precheck_captures(front: str | Path, back: str | Path | None, params: IngestParams) -> int:
+    """The checks that refuse a whole folder, cheap enough to run before a registration
+    starts: the folders hold image files, and at least one of them decodes (the files are
+    tried in order until one does: all of them only when none is good). Returns the number of
+    candidate views; raises :class:`IngestError` naming the problem."""
+    found = collect_captures(front, back, params.max_files)
+    problems: list[str] = []
+    for capture in found.captures:
+        try:
+            decode(_read(capture, params), params)
+            return len(found.captures)
+        except BadImage as err:
+            problems.append(f"{capture.name}: {err}")
+    raise IngestError(f"none of the {len(found.captures)} image files in {found.root} can be "
+                      f"used (first: {problems[0]})")
+
+
 def _quarantine(run: _Run, capture: Capture, err: BadImage, data: bytes | None) -> None:
     index = len(run.refused)
     copy = ""

@@ -103,8 +103,14 @@ def test_sim_capture_writes_a_session(tmp_path):
 def test_learn_refuses_bad_requests_with_one_line_and_no_change(workspace, tmp_path):
     before = (workspace / "data.dvc").read_text()
     (tmp_path / "front").mkdir()
+    (tmp_path / "garbage").mkdir()
+    for i in range(3):
+        (tmp_path / "garbage" / f"view{i}.jpg").write_bytes(b"not a picture " * 50)
     cases = [
         (["--label", "../x", "--captures", str(tmp_path / "front")], 1, "label '../x'"),
+        (["--label", "kiwi", "--captures", str(tmp_path / "front")], 1, "holds no images"),
+        (["--label", "kiwi", "--captures", str(tmp_path / "garbage")], 1,
+         "none of the 3 image files"),
         (["--label", "kiwi", "--captures", str(tmp_path / "nowhere")], 1, "nowhere: no such folder"),
         (["--label", "kiwi"], 1, "no captures"),
     ]
@@ -112,6 +118,7 @@ def test_learn_refuses_bad_requests_with_one_line_and_no_change(workspace, tmp_p
         result = objreg("learn", *args, cwd=workspace)
         assert result.returncode == code, result.stderr
         assert message in _error_line(result)
+        assert result.stderr.count("\n") == 1  # the one line, nothing else
         assert "Flow run" not in result.stderr  # refused before any flow run
     zero = objreg("learn", "--label", "kiwi", "--captures", str(tmp_path), "--time-budget", "0",
                   cwd=workspace)

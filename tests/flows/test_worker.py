@@ -67,7 +67,7 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
         assert bad.returncode == 1 and "no such folder" in _error_line(bad)
         assert data_state(trained) == before
     finally:
-        worker.send_signal(signal.SIGINT)
+        worker.send_signal(signal.SIGTERM)
         worker.wait(timeout=60)
     assert not (trained / ".objreg" / "worker.json").exists()
 
