@@ -18,7 +18,7 @@ from prefect.artifacts import create_markdown_artifact
 
 from ml.config import with_overrides
 from ml.dataset.versioning import DataRepo
-from ml.registry import base_gate
+from ml.registry import base_description, base_gate
 from ml.workspace import Workspace
 from tasks.evaluation import evaluate_checkpoint
 from tasks.labeling import register_labeler, train_labeler
@@ -135,7 +135,8 @@ def base_training(
         registered = register_model(
             uri, run_id, params.registry.detector_model_name, Path(training["checkpoint"]),
             {"data_version": version, "kind": "base", "classes": ",".join(classes),
-             "gate": gate.describe()}, promote=gate.passed)
+             "gate": gate.describe()}, promote=gate.passed,
+            description=base_description(evaluation["summary"], gate, version))
         status = "FINISHED"
     finally:
         end_run(uri, run_id, status)

@@ -48,6 +48,7 @@ from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
 from ml.learn import registration_gate_images, training_seconds
+from ml.learn.gates import learn_description
 from ml.learn.lock import registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.workspace import Workspace
@@ -294,7 +295,8 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
                 {"data_version": version, "kind": "learn", "label": label, "session": session,
                  "classes": ",".join(classes), "gate": verdict.gate.describe(),
                  "seconds_to_register": f"{clock.elapsed:.1f}"},
-                promote=verdict.gate.passed)
+                promote=verdict.gate.passed,
+                description=learn_description(verdict.table, verdict.gate, version))
         status = "FINISHED"
     finally:
         end_run(uri, run_id, status)

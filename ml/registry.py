@@ -87,6 +87,13 @@ class GateResult:
         return "all gates passed" if self.passed else "; ".join(self.reasons)
 
 
+def base_description(summary: dict[str, float], gate: GateResult, data_version: str) -> str:
+    """The one line a base version (and its run) carries in MLflow."""
+    verdict = "promoted" if gate.passed else f"held back: {gate.describe()}"
+    return (f"base training: test mAP50 {float(summary.get('map50', 0.0)):.3f}; {verdict}; "
+            f"data {data_version[:8]}")
+
+
 def base_gate(summary: dict[str, float], gates: RegistryParams) -> GateResult:
     """A base model must reach ``base_min_map50`` mAP50 on the base test split."""
     map50 = float(summary.get("map50", 0.0))

@@ -34,6 +34,7 @@ CHAMPION = "champion"
 CHALLENGER = "challenger"
 PROMOTED_AT = "objreg.promoted_at"
 MODEL_ARTIFACT_DIR = "model"
+RUN_DESCRIPTION = "mlflow.note.content"  # the tag the MLflow UI shows as a run's description
 
 # Offline cell: never phone home.
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
@@ -155,8 +156,10 @@ def register_checkpoint(
     model_name: str,
     checkpoint_dir: Path,
     tags: dict[str, str],
+    description: str = "",
 ) -> RegisteredModel:
-    """Log ``checkpoint_dir`` as the run's ``model/`` artifacts and register a new version."""
+    """Log ``checkpoint_dir`` as the run's ``model/`` artifacts and register a new version
+    (``description``: the version's one line, also set as the run's description)."""
     client.log_artifacts(run_id, str(checkpoint_dir), artifact_path=MODEL_ARTIFACT_DIR)
     try:
         client.get_registered_model(model_name)
@@ -168,7 +171,10 @@ def register_checkpoint(
         source=f"{artifact_uri}/{MODEL_ARTIFACT_DIR}",
         run_id=run_id,
         tags={k: str(v) for k, v in tags.items()},
+        description=description or None,
     )
+    if description:
+        client.set_tag(run_id, RUN_DESCRIPTION, description)
     failpoint("register")
     return _as_registered(client.get_model_version(model_name, mv.version))
 

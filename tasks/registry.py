@@ -29,14 +29,16 @@ def register_model(
     checkpoint: Path,
     tags: dict[str, str],
     promote: bool,
+    description: str = "",
 ) -> dict[str, Any]:
-    """Register ``checkpoint`` as a new version; alias ``champion`` if ``promote``, else
-    ``challenger``. The champion alias only ever moves here, after the version exists."""
+    """Register ``checkpoint`` as a new version with its one-line ``description``; alias
+    ``champion`` if ``promote``, else ``challenger``. The champion alias only ever moves here,
+    after the version exists."""
     client = connect(tracking_uri)
     model = load_checkpoint(checkpoint)  # hash-checked before it is published
     with tempfile.TemporaryDirectory() as folder:
         save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
-        version = register_checkpoint(client, run_id, model_name, Path(folder), tags)
+        version = register_checkpoint(client, run_id, model_name, Path(folder), tags, description)
     alias = CHAMPION if promote else CHALLENGER
     set_alias(client, model_name, alias, version.version)
     if promote:

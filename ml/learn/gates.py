@@ -64,6 +64,21 @@ def forgetting_table(
     return pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
 
 
+def learn_description(table: pd.DataFrame, gate: GateResult, data_version: str) -> str:
+    """The one line a registration's version (and its run) carries in MLflow: the classes
+    added, the verdict, their AP50, the worst old drop and the data version, e.g. ``added
+    tomato: held back (old class cow ...); tomato AP50 0.97; worst old drop cow -12.5 points;
+    data 3f2a9c01``."""
+    new = table[table["status"] == "new"]
+    old = table[(table["status"] == "old") & table["drop"].notna()]
+    verdict = "promoted" if gate.passed else f"held back ({gate.describe()})"
+    aps = ", ".join(f"{r['class']} AP50 {r['candidate_ap50']:.2f}" for _, r in new.iterrows())
+    worst = (f"worst old drop {old.loc[old['drop'].idxmax(), 'class']} "
+             f"{-100 * old['drop'].max():+.1f} points" if len(old) else "no old class")
+    added = ", ".join(new["class"]) or "no class"
+    return f"added {added}: {verdict}; {aps or 'no new class'}; {worst}; data {data_version[:8]}"
+
+
 def learn_gate(table: pd.DataFrame, gates: RegistryParams) -> GateResult:
     """Every new class reaches ``new_class_min_ap50``; no old class drops more than
     ``max_old_class_drop`` AP50. One reason per failed class."""

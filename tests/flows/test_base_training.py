@@ -30,6 +30,9 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     assert champion.tags["data_version"] == info["data_version"]
     run = client.get_run(info["run_id"])
     assert run.info.status == "FINISHED"
+    description = client.get_model_version("objreg-detector", champion.version).description
+    assert description.startswith("base training: test mAP50 0.") and "; promoted; data " in description
+    assert run.data.tags["mlflow.note.content"] == description
     assert run.data.tags["data.version"] == info["data_version"]
     (dataset,) = run.inputs.dataset_inputs
     assert dataset.dataset.digest == info["data_version"][:36]

@@ -40,6 +40,10 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     champion = get_version(client, params.registry.detector_model_name, CHAMPION)
     assert champion.version == info["registered"]["version"] == "2"
     assert champion.tags["label"] == "kiwi" and champion.tags["data_version"] == info["data_version"]
+    description = client.get_model_version(params.registry.detector_model_name, "2").description
+    assert description.startswith("added kiwi: promoted; kiwi AP50 ")
+    assert description.endswith(f"data {info['data_version'][:8]}")
+    assert client.get_run(info["run_id"]).data.tags["mlflow.note.content"] == description
     weights, _ = resolve_checkpoint(CHAMPION, ws, client, params.registry.detector_model_name)
     assert read_sidecar(weights)["loss"]["kind"] == "intraspread_objectosphere"
     assert {"a_ose", "wi_r80", "unknown_fp_s80"} <= set(info["open_set"])  # open-set metrics

@@ -61,3 +61,15 @@ def test_prediction_cache_round_trip(tmp_path):
     got = again.lookup(["x.jpg", "y.jpg"], ["apple"])
     assert list(got) == ["x.jpg"] and got["x.jpg"]["boxes"].shape == (1, 4)
     assert again.lookup(["x.jpg"], ["apple", "kiwi"]) == {}  # other classes: not comparable
+
+
+def test_learn_description_names_the_class_verdict_and_worst_drop():
+    from ml.learn.gates import learn_description
+
+    table = forgetting_table({"apple": 0.80, "cow": 0.70, "tomato": 0.97},
+                             {"apple": 0.81, "cow": 0.825}, ["tomato"])
+    line = learn_description(table, learn_gate(table, GATES), "3f2a9c01deadbeef.dir")
+    assert line.startswith("added tomato: held back (old class cow: AP50 fell 0.125")
+    assert "tomato AP50 0.97; worst old drop cow -12.5 points; data 3f2a9c01" in line
+    kept = forgetting_table({"apple": 0.80, "tomato": 0.97}, {"apple": 0.81}, ["tomato"])
+    assert learn_description(kept, learn_gate(kept, GATES), "ab").startswith("added tomato: promoted;")
