@@ -26,7 +26,7 @@ demo: $(STAMP)
 
 # Two workers (pytest-xdist), a test file each at a time: much of the suite waits on objreg
 # subprocesses, servers and git/DVC. 573 s against 769 s in one process, back to back on the
-# same 2 cores (at commit 9edd5cb). On the pretrained backbone (2026-12-18): 518 s, and 571 s
+# same 2 cores (at commit 9edd5cb). On the pretrained backbone (2026-12-18): 518-531 s, and 571 s
 # in a fresh-clone .ci/run after a 5 min install.
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
