@@ -301,23 +301,13 @@ def learn(
 
 
 def _learn_warm(record: dict, request: dict) -> None:
-    """``objreg learn`` through the workspace's warm worker: the cheap checks here (a bad
-    request is refused without bothering the worker), the registration there."""
+    """``objreg learn`` through the workspace's warm worker, with a spinner while it works."""
     from flows.learn_report import result_table
-    from flows.learn_request import check_request, completed_registration
-    from flows.worker import submit_and_wait
+    from flows.worker import learn_warm
 
-    r = request
-    stored = check_request(r["workspace"], r["label"], r["captures"], r["captures_back"],
-                           r["time_budget_s"], r["update"], r["camera"], r["replay"], r["freeze"],
-                           r["export"], champion=False)  # the worker looks it up
-    started = time.time()
-    with err.status(f"registering {stored} on the warm worker (pid {record['pid']})") as status:
-        submit_and_wait(record, request, on_wait=lambda s: status.update(
-            f"registering {stored} on the warm worker (pid {record['pid']}): {s:.0f} s"))
-    info = completed_registration(r["workspace"], stored, r["captures"], r["captures_back"], started)
-    if info is None:
-        raise RuntimeError("the warm worker finished, but the registration left no summary")
+    what = f"registering {request['label']} on the warm worker (pid {record['pid']})"
+    with err.status(what) as status:
+        info = learn_warm(record, request, on_wait=lambda s: status.update(f"{what}: {s:.0f} s"))
     out.print(result_table(info))
     out.print(f"ran warm (worker pid {record['pid']})", style="dim", markup=False,
               highlight=False)

@@ -132,6 +132,25 @@ def _interrupt(signum, frame) -> None:
 
 
 # -------------------------------------------------------------------------- the client
+def learn_warm(record: dict[str, Any], request: dict[str, Any], on_wait=None) -> dict[str, Any]:
+    """One registration through the worker in ``record``: the request's cheap checks here (a
+    bad one is refused without bothering the worker; the champion lookup is left to it), the
+    flow there; returns the registration's summary. ``request``: :func:`learn_request`'s
+    keyword arguments."""
+    from flows.learn_request import check_request, completed_registration
+
+    r = request
+    stored = check_request(r["workspace"], r["label"], r["captures"], r["captures_back"],
+                           r["time_budget_s"], r["update"], r["camera"], r["replay"], r["freeze"],
+                           r["export"], champion=False)
+    started = time.time()
+    submit_and_wait(record, request, on_wait)
+    info = completed_registration(r["workspace"], stored, r["captures"], r["captures_back"], started)
+    if info is None:
+        raise RuntimeError("the warm worker finished, but the registration left no summary")
+    return info
+
+
 def submit_and_wait(record: dict[str, Any], request: dict[str, Any], on_wait=None) -> None:
     """Submit ``request`` (:func:`learn_request`'s keyword arguments) to the worker in
     ``record`` and wait for its task run to end; raises the registration's error when it
