@@ -20,7 +20,7 @@ from ml.config import with_overrides
 from ml.dataset.versioning import DataRepo
 from ml.registry import base_description, base_gate
 from ml.workspace import Workspace
-from tasks.evaluation import evaluate_checkpoint
+from tasks.evaluation import evaluate_checkpoint, publish_test_detections
 from tasks.labeling import register_labeler, train_labeler
 from tasks.learn import prime_learning
 from tasks.registry import register_model
@@ -131,6 +131,8 @@ def base_training(
         evaluation = evaluate_checkpoint(Path(training["checkpoint"]), manifest, ws.data_dir,
                                          params.evaluate, uri, run_id, split="test",
                                          artifact_key="base-training-evaluation")
+        publish_test_detections(Path(training["checkpoint"]), manifest, ws.data_dir, params.evaluate,
+                                out_dir / "detections.jpg", uri, run_id)
         gate = base_gate(evaluation["summary"], params.registry)
         registered = register_model(
             uri, run_id, params.registry.detector_model_name, Path(training["checkpoint"]),

@@ -11,14 +11,12 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-import cv2
-import numpy as np
 from prefect import flow, get_run_logger
 
 from flows.base_training import base_training
 from flows.init_workspace import init_workspace
 from ml.dataset.ground_truth import read_ground_truth
-from ml.evaluation import draw_detections, evaluate, predict
+from ml.evaluation import detections_sheet, evaluate, predict
 from ml.redact import redact
 from ml.registry import load_model
 from ml.sim import capture_session, render_base_scenes
@@ -31,20 +29,6 @@ PICTURE_TILES = 6
 def _aliases(client, name: str, version: str) -> str:
     aliases = client.get_model_version(name, version).aliases
     return ", ".join(aliases) if aliases else "no alias"
-
-
-def _picture(model, images: list[Path], out: Path, threshold: float) -> Path:
-    """A 3-column grid of detections drawn on the first scenes."""
-    predictions = predict(model, images, threshold)
-    tiles = [draw_detections(img, pred, model.classes) for img, pred in zip(images, predictions,
-                                                                           strict=True)]
-    h, w = tiles[0].shape[:2]
-    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % 3)
-    rows = [np.hstack(tiles[i : i + 3]) for i in range(0, len(tiles), 3)]
-    grid = np.vstack(rows)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
-    return out
 
 
 def _learn_new_object(ws: Workspace, params, base: dict) -> tuple[str, str | None]:
@@ -89,8 +73,10 @@ def demo(root: str) -> str:
     report = evaluate(model, read_ground_truth(scenes / "ground_truth.csv"), scenes,
                       params.evaluate, split="test")
     files = [scenes / f for f in list(dict.fromkeys(truth["file"]))[:PICTURE_TILES]]
-    picture = _picture(model, files, ws.state_dir / "demo" / "detections.jpg",
-                       params.evaluate.score_threshold)
+    threshold = params.evaluate.score_threshold
+    picture = detections_sheet(files, predict(model, files, threshold), model.classes,
+                               ws.state_dir / "demo" / "detections.jpg", threshold, columns=3,
+                               tile_width=480)
     s = report.summary
     text = "\n".join([
         f"base training: {info['training']['steps']} steps in {info['training']['seconds']} s, "

@@ -47,11 +47,12 @@ from ml.config import Params
 from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
-from ml.learn import registration_gate_images, training_seconds
+from ml.learn import registration_gate_images, sheet_images, training_seconds
 from ml.learn.gates import learn_description
 from ml.learn.lock import registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.workspace import Workspace
+from tasks.evaluation import publish_detections
 from tasks.labeling import label_images, publish_contact_sheet
 from tasks.learn import judge_candidate, remember_predictions, train_candidate, update_replay_memory
 from tasks.registry import register_model
@@ -304,6 +305,12 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
     with clock("after"):
         remember_predictions(ws, registered["model"], registered["version"], classes,
                              verdict.candidate_predictions)
+        shown = sheet_images(manifest, images, training["added"])
+        publish_detections([ws.data_dir / i for i in shown],
+                           [verdict.candidate_predictions[i] for i in shown], classes,
+                           work / "detections.jpg", f"learn {label}: the candidate on its held-out "
+                           "views and on gate images", params.evaluate.score_threshold, uri, run_id,
+                           artifact_key="learn-detections")
     table = verdict.table
     new_rows = table[table["status"] == "new"]
     old_rows = table[table["status"] == "old"]

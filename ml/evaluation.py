@@ -467,3 +467,29 @@ def draw_detections(
         cv2.putText(canvas, f"{name} {score:.2f}", (x1 + 2, max(12, y1 - 4)),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
     return canvas
+
+
+def detections_sheet(
+    images: Sequence[Path],
+    predictions: Sequence[Mapping[str, Any]],
+    classes: Sequence[str],
+    out_path: Path,
+    score_threshold: float = 0.5,
+    columns: int = 4,
+    tile_width: int = 320,
+) -> Path:
+    """A grid of ``images`` with their ``predictions`` (``boxes``/``labels``/``scores``, labels
+    1-based into ``classes``) drawn at ``score >= score_threshold``, ``columns`` tiles of
+    ``tile_width`` px wide, written to ``out_path`` (.jpg or .png); returns the path."""
+    tiles = []
+    for image, prediction in zip(images, predictions, strict=True):
+        tile = draw_detections(image, prediction, classes, score_threshold)
+        height = round(tile.shape[0] * tile_width / tile.shape[1])
+        tiles.append(cv2.resize(tile, (tile_width, height), interpolation=cv2.INTER_AREA))
+    height = max(t.shape[0] for t in tiles)
+    tiles = [np.pad(t, ((0, height - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % columns)
+    grid = np.vstack([np.hstack(tiles[i : i + columns]) for i in range(0, len(tiles), columns)])
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out_path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    return out_path

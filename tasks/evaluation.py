@@ -7,13 +7,14 @@ from typing import Any
 
 import pandas as pd
 from prefect import task
-from prefect.artifacts import create_table_artifact
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import EvaluateParams
 from ml.detector.checkpoint import load_checkpoint
-from ml.evaluation import evaluate
+from ml.evaluation import detections_sheet, evaluate, predict
 from ml.tracking import connect
+from tasks.artifacts import image_markdown
 
 
 def _metric_name(text: str) -> str:
@@ -49,3 +50,51 @@ def evaluate_checkpoint(
                           description=f"Per-class results on the {split} split")
     return {"summary": report.summary, "per_class": table,
             "confusion": report.confusion.to_string()}
+
+
+@task(name="detections-sheet", cache_policy=NO_CACHE)
+def publish_detections(
+    images: list[Path],
+    predictions: list[dict[str, Any]],
+    classes: list[str],
+    out_path: Path,
+    title: str,
+    score_threshold: float,
+    tracking_uri: str | None = None,
+    run_id: str | None = None,
+    artifact_key: str = "detections",
+) -> Path:
+    """Draw the detections sheet (:func:`ml.evaluation.detections_sheet`), show it as a Prefect
+    markdown artifact and log it to the MLflow run under ``eval/``."""
+    sheet = detections_sheet(images, predictions, classes, out_path, score_threshold)
+    create_markdown_artifact("\n".join([
+        f"# {title}", "", f"{len(images)} pictures, detections at score >= {score_threshold:g}. "
+        f"Sheet: `{sheet}`", "", image_markdown(sheet, "detections")]), key=artifact_key,
+        description=title)
+    if tracking_uri is not None and run_id is not None:
+        connect(tracking_uri).log_artifact(run_id, str(sheet), artifact_path="eval")
+    return sheet
+
+
+@task(name="test-detections-sheet", cache_policy=NO_CACHE)
+def publish_test_detections(
+    checkpoint: Path,
+    manifest: pd.DataFrame,
+    data_root: Path,
+    params: EvaluateParams,
+    out_path: Path,
+    tracking_uri: str,
+    run_id: str,
+    n_images: int = 8,
+) -> Path | None:
+    """The detections sheet of ``checkpoint`` on the first ``n_images`` known-object test
+    images (by sha256, so the same ones every time); None when the test split has none."""
+    test = manifest[(manifest["split"] == "test") & (manifest["role"] == "known")]
+    chosen = list(dict.fromkeys(test.sort_values("sha256")["image"]))[:n_images]
+    if not chosen:
+        return None
+    model = load_checkpoint(checkpoint)
+    paths = [data_root / i for i in chosen]
+    return publish_detections.fn(paths, predict(model, paths, params.score_threshold), model.classes,
+                                 out_path, "base model on test images", params.score_threshold,
+                                 tracking_uri, run_id, artifact_key="base-detections")

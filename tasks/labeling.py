@@ -4,11 +4,9 @@ is cached (``NO_CACHE``)."""
 
 from __future__ import annotations
 
-import base64
 from pathlib import Path
 from typing import Any
 
-import cv2
 import pandas as pd
 from prefect import task
 from prefect.artifacts import create_markdown_artifact
@@ -16,8 +14,7 @@ from prefect.cache_policies import NO_CACHE
 
 from ml.config import LabelParams, TrainParams
 from ml.labeling import LabelResult, contact_sheet, make_labeler, split_flagged, write_boxes_csv
-
-_ARTIFACT_WIDTH = 1200  # px: the sheet embedded in the Prefect artifact is shrunk to this
+from tasks.artifacts import image_markdown
 
 
 @task(name="label-images", cache_policy=NO_CACHE)
@@ -38,17 +35,6 @@ def write_labels(results: list[LabelResult], out_csv: Path, root: Path | None = 
     return write_boxes_csv(results, out_csv, root)
 
 
-def _embedded(sheet: Path) -> str:
-    image = cv2.imread(str(sheet))
-    if image is None:
-        return ""
-    if image.shape[1] > _ARTIFACT_WIDTH:
-        scale = _ARTIFACT_WIDTH / image.shape[1]
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 75])
-    return base64.b64encode(buf.tobytes()).decode("ascii") if ok else ""
-
-
 def sheet_markdown(results: list[LabelResult], sheet: Path, title: str) -> str:
     """Markdown for the artifact: counts, the flagged images as a table, the sheet inline."""
     accepted, flagged = split_flagged(results)
@@ -58,9 +44,9 @@ def sheet_markdown(results: list[LabelResult], sheet: Path, title: str) -> str:
         lines += ["| image | flags | confidence |", "| --- | --- | --- |"]
         lines += [f"| {r.image.name} | {r.flags_text} | {r.confidence:.2f} |" for r in flagged]
         lines.append("")
-    data = _embedded(sheet)
-    if data:
-        lines.append(f"![contact sheet](data:image/jpeg;base64,{data})")
+    picture = image_markdown(sheet, "contact sheet")
+    if picture:
+        lines.append(picture)
     return "\n".join(lines)
 
 

@@ -13,7 +13,13 @@ Pure library (no Prefect); ``flows/learn_object.py`` composes it:
 
 from ml.learn.budget import BudgetError, training_seconds
 from ml.learn.freeze import FREEZE_CHOICES, KeepFrozenInEval, freeze
-from ml.learn.gates import forgetting_table, gate_images, learn_gate, registration_gate_images
+from ml.learn.gates import (
+    forgetting_table,
+    gate_images,
+    learn_gate,
+    registration_gate_images,
+    sheet_images,
+)
 from ml.learn.merge import balance_repeats, holdout_views, training_manifest
 from ml.learn.replay import ReplayMemory, box_features, by_class, herding
 
@@ -32,6 +38,7 @@ __all__ = [
     "holdout_views",
     "learn_gate",
     "registration_gate_images",
+    "sheet_images",
     "training_manifest",
     "training_seconds",
 ]

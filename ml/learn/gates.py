@@ -43,6 +43,14 @@ def registration_gate_images(manifest: pd.DataFrame, classes: Sequence[str], max
     return gate_images(manifest, classes, max(1, max_images // max(len(classes), 1)))
 
 
+def sheet_images(manifest: pd.DataFrame, images: Sequence[str], new_classes: Sequence[str],
+                 new_n: int = 8, old_n: int = 4) -> list[str]:
+    """The gate images a registration's detections sheet shows: up to ``new_n`` of the new
+    classes' held-out views, then up to ``old_n`` of the others, in gate order."""
+    new = set(manifest.loc[manifest["class_name"].isin(new_classes), "image"])
+    return ([i for i in images if i in new][:new_n] + [i for i in images if i not in new][:old_n])
+
+
 def forgetting_table(
     candidate: Mapping[str, float],
     champion: Mapping[str, float],

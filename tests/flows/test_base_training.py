@@ -33,6 +33,7 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     description = client.get_model_version("objreg-detector", champion.version).description
     assert description.startswith("base training: test mAP50 0.") and "; promoted; data " in description
     assert run.data.tags["mlflow.note.content"] == description
+    assert "eval/detections.jpg" in [a.path for a in client.list_artifacts(run.info.run_id, "eval")]
     assert run.data.tags["data.version"] == info["data_version"]
     (dataset,) = run.inputs.dataset_inputs
     assert dataset.dataset.digest == info["data_version"][:36]

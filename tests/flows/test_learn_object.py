@@ -44,6 +44,14 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert description.startswith("added kiwi: promoted; kiwi AP50 ")
     assert description.endswith(f"data {info['data_version'][:8]}")
     assert client.get_run(info["run_id"]).data.tags["mlflow.note.content"] == description
+    assert "eval/detections.jpg" in [a.path for a in client.list_artifacts(info["run_id"], "eval")]
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    with get_client(sync_client=True) as prefect:
+        (sheet,) = prefect.read_artifacts(
+            artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["learn-detections"])), limit=1)
+    assert "data:image/jpeg;base64," in sheet.data  # the picture itself, on the run page
     weights, _ = resolve_checkpoint(CHAMPION, ws, client, params.registry.detector_model_name)
     assert read_sidecar(weights)["loss"]["kind"] == "intraspread_objectosphere"
     assert {"a_ose", "wi_r80", "unknown_fp_s80"} <= set(info["open_set"])  # open-set metrics

@@ -137,3 +137,25 @@ def test_predict_thresholds_names_and_restores_mode():
     assert drawn.shape == (10, 12, 3) and drawn.dtype == np.uint8 and drawn.any()
     with pytest.raises(ValueError):
         predict(model, [np.zeros((10, 10), np.uint8)])
+
+
+def test_detections_sheet_draws_each_picture_in_a_grid(tmp_path):
+    import cv2
+
+    from ml.evaluation import detections_sheet
+
+    paths = []
+    for i in range(5):
+        path = tmp_path / f"v{i}.png"
+        cv2.imwrite(str(path), np.full((60, 80, 3), 255, np.uint8))
+        paths.append(path)
+    found = {"boxes": torch.tensor([[10.0, 10.0, 50.0, 40.0]]), "labels": torch.tensor([1]),
+             "scores": torch.tensor([0.9])}
+    faint = {**found, "scores": torch.tensor([0.2])}  # under the threshold: not drawn
+    sheet = detections_sheet(paths, [found, faint, found, found, found], ["kiwi"],
+                             tmp_path / "out" / "sheet.jpg", 0.5, columns=2, tile_width=100)
+    grid = cv2.imread(str(sheet))
+    assert grid.shape[:2] == (3 * 75, 2 * 100)  # 5 tiles of 100 x 75 on 3 rows of 2
+    first, second = grid[:75, :100], grid[:75, 100:]
+    assert (first < 200).any(axis=2).sum() > 50  # the box and its label
+    assert (second < 200).any(axis=2).sum() < 5  # plain white

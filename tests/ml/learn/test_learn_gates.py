@@ -73,3 +73,12 @@ def test_learn_description_names_the_class_verdict_and_worst_drop():
     assert "tomato AP50 0.97; worst old drop cow -12.5 points; data 3f2a9c01" in line
     kept = forgetting_table({"apple": 0.80, "tomato": 0.97}, {"apple": 0.81}, ["tomato"])
     assert learn_description(kept, learn_gate(kept, GATES), "ab").startswith("added tomato: promoted;")
+
+
+def test_sheet_images_show_the_new_views_first_then_a_few_old():
+    from ml.learn import sheet_images
+
+    frame = pd.DataFrame({"image": ["a0", "a1", "k0", "k1", "k2"],
+                          "class_name": ["apple", "apple", "kiwi", "kiwi", "kiwi"]})
+    gate = ["a0", "k0", "a1", "k1", "k2"]
+    assert sheet_images(frame, gate, ["kiwi"], new_n=2, old_n=1) == ["k0", "k1", "a0"]
