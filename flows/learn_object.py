@@ -52,7 +52,7 @@ from ml.learn.gates import learn_description
 from ml.learn.lock import registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.workspace import Workspace
-from tasks.evaluation import publish_detections
+from tasks.evaluation import detections_markdown, save_detections
 from tasks.labeling import label_images, publish_contact_sheet
 from tasks.learn import judge_candidate, remember_predictions, train_candidate, update_replay_memory
 from tasks.registry import register_model
@@ -306,11 +306,9 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
         remember_predictions(ws, registered["model"], registered["version"], classes,
                              verdict.candidate_predictions)
         shown = sheet_images(manifest, images, training["added"])
-        publish_detections([ws.data_dir / i for i in shown],
-                           [verdict.candidate_predictions[i] for i in shown], classes,
-                           work / "detections.jpg", f"learn {label}: the candidate on its held-out "
-                           "views and on gate images", params.evaluate.score_threshold, uri, run_id,
-                           artifact_key="learn-detections")
+        sheet = save_detections([ws.data_dir / i for i in shown],
+                                [verdict.candidate_predictions[i] for i in shown], classes,
+                                work / "detections.jpg", params.evaluate.score_threshold, uri, run_id)
     table = verdict.table
     new_rows = table[table["status"] == "new"]
     old_rows = table[table["status"] == "old"]
@@ -323,6 +321,8 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
         "worst_old_drop": float(old_rows["drop"].max()) if len(old_rows) else None,
         "gate": verdict.gate.describe(), "promoted": verdict.gate.passed,
         "registered": registered, "registered_at_s": registered_at,
+        "detections_sheet": {"path": str(sheet), "images": len(shown)},
+        "score_threshold": params.evaluate.score_threshold,
         "open_set": {k: v for k, v in verdict.candidate.summary.items() if k not in ("map50",)},
     }
 
@@ -377,6 +377,11 @@ def _publish(info: dict[str, Any]) -> None:
                           description=f"learn {info['label']}: new and old classes, champion vs candidate")
     create_markdown_artifact(key="learn-object", markdown=summary_markdown(info),
                              description=f"learn {info['label']}")
+    title = f"learn {info['label']}: the candidate on its held-out views and on gate images"
+    sheet = info["detections_sheet"]
+    create_markdown_artifact(detections_markdown(Path(sheet["path"]), title, sheet["images"],
+                                                 info["score_threshold"]),
+                             key="learn-detections", description=title)
     reg = info["registered"]
     print(f"{reg['model']} v{reg['version']} -> {reg['alias']} in {info['registered_at_s']} s "
           f"(new AP50 {number(info['new_ap50'], '.3f')}, old mAP50 {number(info['old_map50'], '.3f')}; "

@@ -53,27 +53,27 @@ def evaluate_checkpoint(
 
 
 @task(name="detections-sheet", cache_policy=NO_CACHE)
-def publish_detections(
+def save_detections(
     images: list[Path],
     predictions: list[dict[str, Any]],
     classes: list[str],
     out_path: Path,
-    title: str,
     score_threshold: float,
     tracking_uri: str | None = None,
     run_id: str | None = None,
-    artifact_key: str = "detections",
 ) -> Path:
-    """Draw the detections sheet (:func:`ml.evaluation.detections_sheet`), show it as a Prefect
-    markdown artifact and log it to the MLflow run under ``eval/``."""
+    """Draw the detections sheet (:func:`ml.evaluation.detections_sheet`) and log it to the
+    MLflow run under ``eval/``; the Prefect artifact is :func:`detections_markdown`'s."""
     sheet = detections_sheet(images, predictions, classes, out_path, score_threshold)
-    create_markdown_artifact("\n".join([
-        f"# {title}", "", f"{len(images)} pictures, detections at score >= {score_threshold:g}. "
-        f"Sheet: `{sheet}`", "", image_markdown(sheet, "detections")]), key=artifact_key,
-        description=title)
     if tracking_uri is not None and run_id is not None:
         connect(tracking_uri).log_artifact(run_id, str(sheet), artifact_path="eval")
     return sheet
+
+
+def detections_markdown(sheet: Path, title: str, n_images: int, score_threshold: float) -> str:
+    """The markdown of a detections-sheet artifact: what it shows, then the picture inline."""
+    return "\n".join([f"# {title}", "", f"{n_images} pictures, detections at score >= "
+                      f"{score_threshold:g}. Sheet: `{sheet}`", "", image_markdown(sheet, "detections")])
 
 
 @task(name="test-detections-sheet", cache_policy=NO_CACHE)
@@ -95,6 +95,9 @@ def publish_test_detections(
         return None
     model = load_checkpoint(checkpoint)
     paths = [data_root / i for i in chosen]
-    return publish_detections.fn(paths, predict(model, paths, params.score_threshold), model.classes,
-                                 out_path, "base model on test images", params.score_threshold,
-                                 tracking_uri, run_id, artifact_key="base-detections")
+    sheet = save_detections.fn(paths, predict(model, paths, params.score_threshold), model.classes,
+                               out_path, params.score_threshold, tracking_uri, run_id)
+    title = "base model on test images"
+    create_markdown_artifact(detections_markdown(sheet, title, len(paths), params.score_threshold),
+                             key="base-detections", description=title)
+    return sheet

@@ -2,21 +2,28 @@
 
 from __future__ import annotations
 
+import pytest
 from prefect.client.orchestration import get_client
 
 from flows.deployments import FORM_HIDDEN, LEARN_OBJECT, build_deployments
 from ml.workspace import Workspace
 
 
-def _learn_deployment(workspace):
+@pytest.fixture
+def learn_deployment(workspace):
+    """The learn-object deployment of ``workspace``, applied to the test server, then deleted:
+    a served test run elsewhere must find its own workspace's deployment, not this one."""
     ws = Workspace(workspace)
     params = ws.load_params()
-    return ws, params, next(d for d in build_deployments(ws, params) if d.name == LEARN_OBJECT)
-
-
-def test_the_form_asks_only_what_an_operator_knows_with_real_defaults(workspace):
-    ws, params, deployment = _learn_deployment(workspace)
+    deployment = next(d for d in build_deployments(ws, params) if d.name == LEARN_OBJECT)
     deployment_id = deployment.apply()
+    yield ws, params, deployment_id
+    with get_client(sync_client=True) as client:
+        client.delete_deployment(deployment_id)
+
+
+def test_the_form_asks_only_what_an_operator_knows_with_real_defaults(learn_deployment):
+    ws, params, deployment_id = learn_deployment
     with get_client(sync_client=True) as client:
         stored = client.read_deployment(deployment_id)
     form = stored.parameter_openapi_schema
@@ -31,9 +38,8 @@ def test_the_form_asks_only_what_an_operator_knows_with_real_defaults(workspace)
     assert stored.parameters == {"workspace": str(ws.root)}  # the workspace comes from here
 
 
-def test_a_run_from_the_form_gets_the_deployments_workspace(workspace):
-    ws, _, deployment = _learn_deployment(workspace)
-    deployment_id = deployment.apply()
+def test_a_run_from_the_form_gets_the_deployments_workspace(learn_deployment):
+    ws, _, deployment_id = learn_deployment
     with get_client(sync_client=True) as client:
         run = client.create_flow_run_from_deployment(
             deployment_id, parameters={"label": "kiwi", "captures": "/cell/captures/kiwi"})
