@@ -203,6 +203,19 @@ VARIANTS = [  # each names what it trains, whatever the workspace's params say
 ]
 
 
+_B = {"replay": "memory", "freeze": "backbone"}
+FORGETTING_VARIANTS = [  # --variant-set forgetting: the knobs against the new class taking old detections
+    ("new_share 0.5, 20 a class (default)", _B, None),
+    ("new_share 0.3", {**_B, "new_share": 0.3}, None),
+    ("new_share 0.35", {**_B, "new_share": 0.35}, None),
+    ("new_share 0.4", {**_B, "new_share": 0.4}, None),
+    ("replay 40 a class", {**_B, "replay_per_class": 40}, None),
+    ("new_share 0.3 + replay 40", {**_B, "new_share": 0.3, "replay_per_class": 40}, None),
+    ("new_share 0.4 + replay 30", {**_B, "new_share": 0.4, "replay_per_class": 30}, None),
+    ("lr 0.005", {**_B, "lr": 0.005}, None),
+]
+
+
 def _fewer_views(manifest, label: str, captured: int, holdout: float):
     """Keep ``captured * (1 - holdout)`` of the new class's train views, evenly spaced."""
     train = manifest[(manifest["class_name"] == label) & (manifest["split"] == "train")]
@@ -247,11 +260,12 @@ def _unseen_row(before: dict[str, float], after: dict[str, float], label: str) -
 
 
 def variants(ws: Path, label: str, base_version: str, train_s: float,
-             unseen=None, only: str = "") -> list[dict[str, Any]]:
+             unseen=None, only: str = "", table=None) -> list[dict[str, Any]]:
     """Each variant trained from base version ``base_version`` for ``train_s`` seconds, judged
     on the registration's gate images and, when ``unseen`` = (truth, root) is given, on those
     pictures too (more boxes per class than the gate has). ``only``: comma-separated numbers
-    (1-based, in :data:`VARIANTS` order) of the variants to run; empty: all."""
+    (1-based, in :data:`VARIANTS` order) of the variants to run; empty: all. ``table``: another
+    list of variants (:data:`FORGETTING_VARIANTS`)."""
     from ml.config import with_overrides
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
@@ -276,7 +290,8 @@ def variants(ws: Path, label: str, base_version: str, train_s: float,
     experiment = ensure_experiment(client, "benchmark-learn", w.mlflow_artifacts_dir(params))
     rows, before = [], None
     chosen = {int(n) for n in only.split(",") if n.strip()}
-    for title, learn, captured in [v for i, v in enumerate(VARIANTS, 1) if not chosen or i in chosen]:
+    for title, learn, captured in [v for i, v in enumerate(table or VARIANTS, 1)
+                                   if not chosen or i in chosen]:
         p = with_overrides(params, {"learn": learn})
         frame, n_new = manifest, None
         if captured is not None:
@@ -474,6 +489,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-real-variants", action="store_true")
     parser.add_argument("--variants", default="", help="Comma-separated numbers of the variants "
                         "to run (1-based, in VARIANTS order; default: all).")
+    parser.add_argument("--variant-set", choices=["default", "forgetting"], default="default",
+                        help="forgetting: FORGETTING_VARIANTS (new_share, replay size, lr) "
+                        "instead of VARIANTS.")
     parser.add_argument("--real-only", action="store_true", help="Only the ETH-80 workspace.")
     parser.add_argument("--fresh-per-class", type=int, default=120, help="Boxes per class in the "
                         "fresh simulated scenes the variants are also judged on (0: none).")
@@ -500,8 +518,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
             old = Workspace(ws).load_params().seed.classes  # the base champion's
             unseen = fresh_scenes(ws, [*old, args.kind], args.fresh_per_class)
+        table = FORGETTING_VARIANTS if args.variant_set == "forgetting" else None
         rows = variants(ws, args.kind, runs[0]["champion"]["version"], args.variant_train_s,
-                        unseen, args.variants)
+                        unseen, args.variants, table)
     real = {}
     if args.real and not (ETH80 / "boxes.csv").is_file():
         print(f"skipped the real object: {ETH80} is absent", flush=True)

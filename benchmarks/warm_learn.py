@@ -2,7 +2,7 @@
 same base champion and the same captures.
 
     python -m benchmarks.warm_learn [--workspace DIR] [--base-budget 150] [--kind pear]
-                                    [--fresh-per-class 40]
+                                    [--fresh-per-class 40] [--set learn.lr=0.005 ...]
 
 1. A base workspace (``objreg init`` + ``objreg train-base --time-budget B``) unless
    ``--workspace`` has a champion; two copies of it, one per mode, so that each registration
@@ -47,6 +47,34 @@ def _copy(base: Path, mode: str) -> Path:
         shutil.rmtree(out)
     shutil.copytree(base, out, symlinks=True, ignore=shutil.ignore_patterns("worker.json"))
     return out
+
+
+def _apply(ws: Path, overrides: list[str]) -> None:
+    """``--set learn.lr=0.005`` ...: written into the copy's params.yaml; then the replay memory
+    is chosen for those params now, as base training does for its champion, so that the timed
+    registration does not pay for it."""
+    if not overrides:
+        return
+    import yaml
+
+    from ml.dataset.versioning import DataRepo
+    from ml.registry import resolve_checkpoint
+    from ml.tracking import connect
+    from ml.workspace import Workspace
+    from tasks.learn import update_replay_memory
+
+    raw = yaml.safe_load((ws / "params.yaml").read_text())
+    for item in overrides:
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        raw.setdefault(section, {})[name] = yaml.safe_load(value)
+    (ws / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    w = Workspace(ws)
+    params = w.load_params()
+    path, version = resolve_checkpoint("champion", w, connect(w.mlflow_tracking_uri(params)),
+                                       params.registry.detector_model_name)
+    update_replay_memory.fn(w, DataRepo(w, params.workspace).manifest(), list(params.seed.classes),
+                            params.learn, path, str(version.version))
 
 
 def _learn(ws: Path, kind: str, folder: Path) -> float:
@@ -112,6 +140,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--base-budget", type=float, default=150.0)
     parser.add_argument("--kind", default="pear")
     parser.add_argument("--fresh-per-class", type=int, default=40)
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="A params override for both registrations (repeatable).")
     args = parser.parse_args(argv)
     base_ws = args.workspace.resolve()
     base = ensure_base(base_ws, args.base_budget)
@@ -123,6 +153,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = []
     for mode in ("cold", "warm"):
         ws = _copy(base_ws, mode)
+        _apply(ws, args.set)
         worker = _start_worker(ws, ws.with_name(f"{ws.name}.log")) if mode == "warm" else None
         try:
             wall = _learn(ws, args.kind, folder)
@@ -135,7 +166,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                      **_fresh(ws, str(summary["registered"]["version"]), args.kind, scenes)})
     RESULTS.mkdir(exist_ok=True)
     path = _write(RESULTS / "warm_learn.json", {"workspace": str(base_ws), "base": base,
-                                                "kind": args.kind, "runs": rows})
+                                                "kind": args.kind, "set": args.set, "runs": rows})
     print("\n" + _table(rows))
     print(f"wrote {path}")
     return {"runs": rows}

@@ -97,9 +97,10 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
     from prefect.settings import PREFECT_API_URL, temporary_settings
     from prefect.task_worker import serve
 
-    if read_record(ws) is not None:
-        raise RuntimeError(f"a warm worker already serves {ws.root} (pid "
-                           f"{read_record(ws)['pid']}); stop it first")
+    running = read_record(ws)
+    if running is not None:
+        raise RuntimeError(f"a warm worker already serves {ws.root} (pid {running['pid']}); "
+                           "stop it first")
     server = None
     url = os.environ.get("PREFECT_API_URL") or ""
     if not url:
