@@ -252,6 +252,9 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # fresh scenes rose 0.37 -> 0.48-0.50, but banana's fell 8-12 points there (3 without).
   scene_paste_p: 0.0
   old_eval_max_images: 60  # old-class test images evaluated
+  # Images showing only unknown objects (role unknown) the judge runs both models on, to count
+  # the candidate's unknown false positives (registry.max_unknown_fp_increase); 0: not judged.
+  unknown_eval_max_images: 20
   # Kept from the budget after training, besides the judging time (measured per gate image by
   # the last registration): loading the candidate, MLflow writes, registering. These took
   # 1.5-2.5 s; 12 s left ~10 s of the minute unused.
@@ -278,6 +281,10 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   base_min_map50: 0.5
   new_class_min_ap50: 0.8
   max_old_class_drop: 0.05
+  # How many more unknown false positives (a known class at score >= 0.8 on an unknown object)
+  # than the champion a candidate may make on the judge's unknown-object images: a count (2)
+  # or a share of those objects ('10%').
+  max_unknown_fp_increase: 10%
 
 serve:  # ``objreg serve``: the Prefect deployments and their schedules.
   base_retrain_cron: 0 3 * * *  # nightly at 03:00

@@ -286,7 +286,8 @@ def variants(ws: Path, label: str, base_version: str, train_s: float,
     name = params.registry.detector_model_name
     base_path, _ = resolve_checkpoint(base_version, w, client, name)
     champion = load_checkpoint(base_path)
-    images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images)
+    images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images,
+                                      params.learn.unknown_eval_max_images)
     experiment = ensure_experiment(client, "benchmark-learn", w.mlflow_artifacts_dir(params))
     rows, before = [], None
     chosen = {int(n) for n in only.split(",") if n.strip()}

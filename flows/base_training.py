@@ -20,7 +20,7 @@ from ml.config import with_overrides
 from ml.dataset.versioning import DataRepo
 from ml.registry import base_description, base_gate
 from ml.workspace import Workspace
-from tasks.evaluation import evaluate_checkpoint, publish_test_detections
+from tasks.evaluation import evaluate_checkpoint, fit_unknown_rule, publish_test_detections
 from tasks.labeling import register_labeler, train_labeler
 from tasks.learn import prime_learning
 from tasks.registry import register_model
@@ -128,6 +128,8 @@ def base_training(
         training = train_base_detector(
             classes, manifest, ws.data_dir, params.model, params.train, out_dir, uri, run_id,
             {"data_version": version, "run_id": run_id}, resume=resume, loss=params.loss)
+        rejection = fit_unknown_rule(Path(training["checkpoint"]), manifest, ws.data_dir,
+                                     params.evaluate)
         evaluation = evaluate_checkpoint(Path(training["checkpoint"]), manifest, ws.data_dir,
                                          params.evaluate, uri, run_id, split="test",
                                          artifact_key="base-training-evaluation")
@@ -152,6 +154,7 @@ def base_training(
         "evaluation": evaluation, "gate": gate.describe(), "registered": registered,
         "seconds": round(time.perf_counter() - started, 1),
         "labeler": labeler if gate.passed else None,
+        "unknown_rejection": rejection,
     }
     create_markdown_artifact(key="base-training", markdown=_summary_markdown(info),
                              description="Base training summary")

@@ -332,17 +332,22 @@ def detect(
     bundle: Annotated[Path | None, typer.Option(help="Run this FPGA export bundle (onnxruntime + "
                                                 "numpy, no torch) instead of --model.")] = None,
     precision: Annotated[str, typer.Option(help="With --bundle: int8 (what the DPU runs) or fp32.")] = "int8",
+    unknown: Annotated[str, typer.Option(
+        help="A detection whose feature norm is below the model's fitted threshold: report (written "
+             "as category 'unknown', with its score and norm), drop, or off (named as its class).")] = "report",
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Detect objects in images; writes COCO-format detections (file, class, bbox xywh, score)."""
+    if unknown not in ("report", "drop", "off"):
+        raise typer.BadParameter("must be report, drop or off", param_hint="--unknown")
     ws, params = _activate_env(workspace)
     from flows.inference import detect as run
     from flows.inference import detect_bundle
 
     if bundle is not None:
-        out.print(detect_bundle(params, bundle, precision, images, out_file, score_threshold))
+        out.print(detect_bundle(params, bundle, precision, images, out_file, score_threshold, unknown))
         return
-    out.print(run(ws, params, model, images, out_file, score_threshold))
+    out.print(run(ws, params, model, images, out_file, score_threshold, unknown))
 
 
 # ---------------------------------------------------------------------------- FPGA export
@@ -446,6 +451,9 @@ def experiment_open_set_cmd(
     eth80: Annotated[Path | None, typer.Option(help="ETH-80 folder (default: ../shared/data/eth80 "
                                                "beside the workspace).")] = None,
     figures: Annotated[Path | None, typer.Option(help="Write t-SNE PNGs and the table here.")] = None,
+    real_unknowns: Annotated[Path | None, typer.Option(
+        "--real-unknowns", help="fruit-detection folder whose banana/orange photos join the test as "
+        "unknowns (default: ../shared/data/fruit-detection beside the workspace, when present).")] = None,
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Standard vs objectosphere vs intraspread-objectosphere loss: one MLflow parent run, 3 children."""
@@ -459,6 +467,9 @@ def experiment_open_set_cmd(
     from flows.experiment_open_set import experiment_open_set
 
     eth80_root = eth80 or ws.root.parent / "shared" / "data" / "eth80"
+    fruit = real_unknowns or ws.root.parent / "shared" / "data" / "fruit-detection"
+    if real_unknowns is not None and not (real_unknowns / "test").is_dir():
+        raise FileNotFoundError(f"{real_unknowns}: no test/ folder of labelme photos")
     for name in ("sim", "eth80") if data == "both" else (data,):
         if name == "eth80" and not eth80_root.is_dir():
             raise FileNotFoundError(f"{eth80_root}: ETH-80 folder not found (give --eth80)")
@@ -467,7 +478,8 @@ def experiment_open_set_cmd(
                                      # sim photos are 4:3, ETH-80's square
                                      max_size=min_size and (min_size * 4 // 3 if name == "sim" else min_size),
                                      eth80_root=str(eth80_root) if name == "eth80" else None,
-                                     figures_dir=str(figures.resolve()) if figures else None)
+                                     figures_dir=str(figures.resolve()) if figures else None,
+                                     real_unknowns=str(fruit) if (fruit / "test").is_dir() else None)
         out.print(result["markdown"])
 
 

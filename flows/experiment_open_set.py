@@ -49,6 +49,7 @@ def experiment_open_set(
     losses: tuple[str, ...] = LOSSES,
     train_instances: int = 60,
     test_instances: int = 30,
+    real_unknowns: str | None = None,
 ) -> dict[str, Any]:
     """Train and compare ``losses`` on ``data`` (``sim`` or ``eth80``).
 
@@ -68,6 +69,8 @@ def experiment_open_set(
         figures_dir: also write ``tsne_<data>_<loss>.png`` and ``comparison_<data>.md`` here.
         losses: the loss kinds to compare.
         train_instances / test_instances: sim only, boxes per known class.
+        real_unknowns: the fruit-detection folder: its test photos that show no known kind
+            (banana, orange) join the test as a third unknown set, real photos from elsewhere.
     Returns:
         ``{"parent_run_id", "rows", "markdown"}``.
     """
@@ -87,7 +90,7 @@ def experiment_open_set(
     root = ws.runs_dir / "open-set" / data
     manifest, data_root = prepare_open_set_data(
         data, root / "data", params.sim, seed, Path(eth80_root) if eth80_root else None,
-        train_instances, test_instances)
+        train_instances, test_instances, Path(real_unknowns) if real_unknowns else None)
     classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
     uri = ws.mlflow_tracking_uri(params)
     artifacts = ws.mlflow_artifacts_dir(params)

@@ -275,7 +275,8 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
             memory = update_replay_memory(ws, manifest, old, params.learn, champion_path,
                                           champion["version"], params.train.seed)
         replay_images = sorted({img for imgs in memory.values() for img in imgs})
-        images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images)
+        images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images,
+                                          params.learn.unknown_eval_max_images)
         train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                    _seconds_per_image(ws), params.learn.reserve_s)
         train_s = min(train_s, params.learn.max_train_s or train_s)
@@ -297,7 +298,8 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
                  "classes": ",".join(classes), "gate": verdict.gate.describe(),
                  "seconds_to_register": f"{clock.elapsed:.1f}"},
                 promote=verdict.gate.passed,
-                description=learn_description(verdict.table, verdict.gate, version))
+                description=learn_description(verdict.table, verdict.gate, version),
+                unknown_rejection=verdict.unknown_rejection)
         status = "FINISHED"
     finally:
         end_run(uri, run_id, status)
@@ -324,6 +326,9 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
         "detections_sheet": {"path": str(sheet), "images": len(shown)},
         "score_threshold": params.evaluate.score_threshold,
         "open_set": {k: v for k, v in verdict.candidate.summary.items() if k not in ("map50",)},
+        "unknown_fp_s80": (dict(zip(("champion", "candidate", "objects"), verdict.unknown_fp, strict=True))
+                           if verdict.unknown_fp else None),
+        "unknown_rejection": verdict.unknown_rejection,
     }
 
 
@@ -346,6 +351,11 @@ def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Pa
     client = connect(uri)
     metrics = {f"gate/{k}": float(v) for k, v in verdict.candidate.summary.items()
                if isinstance(v, (int, float))}
+    if verdict.unknown_fp is not None:
+        metrics.update(dict(zip(("gate/unknown_fp_s80_champion", "gate/unknown_fp_s80_candidate",
+                                 "gate/unknown_objects"), map(float, verdict.unknown_fp), strict=True)))
+    if verdict.unknown_rejection is not None:
+        metrics["unknown_rejection/threshold"] = verdict.unknown_rejection["threshold"]
     for row in verdict.table.to_dict("records"):
         metrics[f"gate/ap50/{row['class']}"] = float(row["candidate_ap50"])
         if row["drop"] is not None and row["drop"] == row["drop"]:

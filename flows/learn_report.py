@@ -14,6 +14,15 @@ def _open_set_text(summary: dict[str, Any]) -> str:
     return ", ".join(f"{name} {summary[k]:.3g}" for k, name in keys if k in summary) or "-"
 
 
+def _unknown_text(info: dict[str, Any]) -> str:
+    """The unknown-object gate's counts and the fitted rule, in one line."""
+    fp, rule = info.get("unknown_fp_s80"), info.get("unknown_rejection")
+    parts = [f"false positives at score >= 0.8 on {fp['objects']} unknown objects: champion "
+             f"{fp['champion']}, candidate {fp['candidate']}" if fp else "no unknown-object images"]
+    parts.append(f"||F|| rule {rule['threshold']:.3g} ({rule['fitted_on']})" if rule else "no ||F|| rule")
+    return "; ".join(parts)
+
+
 def number(value: float | None, spec: str) -> str:
     """``value`` formatted by ``spec``; "" for None or NaN (a class the champion did not know)."""
     return "" if value is None or value != value else format(value, spec)
@@ -43,6 +52,7 @@ def summary_markdown(info: dict[str, Any]) -> str:
 ({t['new_images']} new, repeats {t['repeats']}) |
 | stages | {stages} |
 | open set (gate images) | {_open_set_text(info.get('open_set', {}))} |
+| unknown objects | {_unknown_text(info)} |
 
 | class | status | champion AP50 | candidate AP50 | drop | boxes |
 |---|---|---|---|---|---|
@@ -72,5 +82,6 @@ def result_table(info: dict[str, Any]):
     reg = info["registered"]
     verdict = (f"{reg['model']} v{reg['version']} is [bold]{reg['alias']}[/bold], registered "
                f"{info['registered_at_s']} s after the start ({info['gate']})\n"
-               f"open set on the gate images: {_open_set_text(info.get('open_set', {}))}")
+               f"open set on the gate images: {_open_set_text(info.get('open_set', {}))}\n"
+               f"unknown objects: {_unknown_text(info)}")
     return Group(table, stages, verdict)

@@ -355,6 +355,7 @@ class LearnParams(Section):
     # fresh scenes rose 0.37 -> 0.48-0.50, but banana's fell 8-12 points there (3 without).
     scene_paste_p: float = Field(default=0.0, ge=0.0, le=1.0)
     old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated
+    unknown_eval_max_images: int = Field(default=20, ge=0)  # unknown-object images judged
     # Kept from the budget after training, besides the judging time (measured per gate image by
     # the last registration): loading the candidate, MLflow writes, registering. These took
     # 1.5-2.5 s; 12 s left ~10 s of the minute unused.
@@ -387,6 +388,31 @@ class RegistryParams(Section):
     base_min_map50: float = Field(default=0.5, ge=0.0, le=1.0)
     new_class_min_ap50: float = Field(default=0.8, ge=0.0, le=1.0)
     max_old_class_drop: float = Field(default=0.05, ge=0.0, le=1.0)
+    # More unknown false positives (score >= 0.8) than the champion on the same unknown-object
+    # images that a candidate may make: a count (2) or a share of those objects ("10%").
+    max_unknown_fp_increase: int | str = "10%"
+
+    @model_validator(mode="after")
+    def _check_unknown_limit(self) -> RegistryParams:
+        unknown_fp_allowance(self.max_unknown_fp_increase, 1)  # raises on a bad value
+        return self
+
+
+def unknown_fp_allowance(limit: int | str, n_objects: int) -> float:
+    """How many more unknown false positives ``registry.max_unknown_fp_increase`` allows on
+    ``n_objects`` unknown objects: the count, or the share (``"10%"``) of them."""
+    if isinstance(limit, int) and not isinstance(limit, bool) and limit >= 0:
+        return float(limit)
+    text = str(limit).strip()
+    if text.endswith("%"):
+        try:
+            share = float(text[:-1])
+        except ValueError:
+            share = -1.0
+        if 0.0 <= share <= 100.0:
+            return share / 100.0 * n_objects
+    raise ValueError(f"registry.max_unknown_fp_increase: {limit!r} is neither a count >= 0 nor a "
+                     "share such as '10%'")
 
 
 class ServeParams(Section):

@@ -42,7 +42,9 @@ from ml.config import EvaluateParams
 from ml.engine.data import DetectionDataset, image_records, read_image
 from ml.openset.metrics import open_set_summary
 
-Prediction = dict[str, Any]  # boxes [n, 4], labels [n], scores [n] (CPU tensors), class_names
+# boxes [n, 4], labels [n], scores [n] (CPU tensors), class_names; with an objreg detector also
+# feature_norm [n] (||F(x)|| of each detection's RoI) and proposal_index [n]
+Prediction = dict[str, Any]
 ImageInput = torch.Tensor | np.ndarray | str | Path
 
 PER_CLASS_COLUMNS = ("class", "ap50", "ap50_95", "precision", "recall", "n_gt")
@@ -83,6 +85,24 @@ def _class_names(model: nn.Module) -> list[str]:
     return list(getattr(model, "classes", []))
 
 
+@contextlib.contextmanager
+def _predicting(model: nn.Module):
+    """Eval mode, and F(x) per detection in the outputs (objreg's RoI heads), while inside; the
+    model's mode and ``return_features`` are restored after."""
+    heads = getattr(model, "roi_heads", None)
+    has_features = hasattr(heads, "return_features")
+    was_training, had_features = model.training, has_features and heads.return_features
+    model.eval()
+    if has_features:
+        heads.return_features = True
+    try:
+        yield
+    finally:
+        if has_features:
+            heads.return_features = had_features
+        model.train(was_training)
+
+
 @torch.inference_mode()
 def _forward_timed(
     model: nn.Module, images: Sequence[torch.Tensor], device: torch.device
@@ -100,12 +120,16 @@ def _forward_timed(
 def _to_prediction(output: Mapping[str, torch.Tensor], classes: Sequence[str], thr: float) -> Prediction:
     keep = output["scores"] >= thr
     labels = output["labels"][keep].cpu()
-    return {
+    prediction = {
         "boxes": output["boxes"][keep].float().cpu(),
         "labels": labels,
         "scores": output["scores"][keep].float().cpu(),
         "class_names": [classes[i - 1] if 0 < i <= len(classes) else str(i) for i in labels.tolist()],
     }
+    if "features" in output:
+        prediction["feature_norm"] = output["features"][keep].float().norm(dim=1).cpu()
+        prediction["proposal_index"] = output["proposal_index"][keep].cpu()
+    return prediction
 
 
 def predict(
@@ -125,17 +149,13 @@ def predict(
     """
     device = torch.device(device) if device is not None else _device_of(model)
     classes = _class_names(model)
-    was_training = model.training
-    model.eval()
-    try:
-        results: list[Prediction] = []
+    results: list[Prediction] = []
+    with _predicting(model):
         for start in range(0, len(images), batch_size):
             chunk = [_as_tensor(im) for im in images[start : start + batch_size]]
             outputs, _ = _forward_timed(model, chunk, device)
             results.extend(_to_prediction(o, classes, score_threshold) for o in outputs)
-        return results
-    finally:
-        model.train(was_training)
+    return results
 
 
 def predict_dataset(
@@ -150,20 +170,16 @@ def predict_dataset(
     device = torch.device(device) if device is not None else _device_of(model)
     classes = _class_names(model)
     n = len(dataset) if max_images is None else min(len(dataset), max_images)
-    was_training = model.training
-    model.eval()
     predictions: list[Prediction] = []
     targets: list[dict[str, torch.Tensor]] = []
     seconds: list[float] = []
-    try:
+    with _predicting(model):
         for start in range(0, n, batch_size):
             items = [dataset[i] for i in range(start, min(n, start + batch_size))]
             outputs, took = _forward_timed(model, [im for im, _ in items], device)
             predictions.extend(_to_prediction(o, classes, 0.0) for o in outputs)
             targets.extend(t for _, t in items)
             seconds.extend([took / len(items)] * len(items))
-    finally:
-        model.train(was_training)
     return predictions, targets, seconds
 
 
@@ -403,26 +419,36 @@ def coco_detections(
 ) -> list[dict[str, Any]]:
     """COCO results entries: ``image_id`` (index), ``file_name``, ``category_id`` (the model label,
     or ``category_ids[name]``, e.g. the class registry's ids), ``category_name``, ``bbox``
-    ``[x, y, w, h]`` and ``score``."""
+    ``[x, y, w, h]`` and ``score``; ``feature_norm`` when the prediction has it. A detection
+    marked in the prediction's ``unknown`` (:func:`ml.openset.rejection.label_unknowns`) is
+    written as ``category_name`` ``"unknown"``, ``category_id`` 0, with ``known_as`` the class
+    it scored for."""
     if len(predictions) != len(image_names):
         raise ValueError(f"{len(predictions)} predictions for {len(image_names)} image names")
     entries = []
     for image_id, (pred, name) in enumerate(zip(predictions, image_names, strict=True)):
-        for box, label, score in zip(
-            pred["boxes"].tolist(), pred["labels"].tolist(), pred["scores"].tolist(), strict=True
+        n = len(pred["labels"])
+        norms = pred["feature_norm"].tolist() if "feature_norm" in pred else [None] * n
+        unknown = pred["unknown"].tolist() if "unknown" in pred else [False] * n
+        for box, label, score, norm, is_unknown in zip(
+            pred["boxes"].tolist(), pred["labels"].tolist(), pred["scores"].tolist(), norms, unknown,
+            strict=True,
         ):
             cls = classes[label - 1]
             x1, y1, x2, y2 = box
-            entries.append(
-                {
-                    "image_id": image_id,
-                    "file_name": name,
-                    "category_id": int(category_ids[cls]) if category_ids else int(label),
-                    "category_name": cls,
-                    "bbox": [round(x1, 2), round(y1, 2), round(x2 - x1, 2), round(y2 - y1, 2)],
-                    "score": round(float(score), 5),
-                }
-            )
+            entry = {
+                "image_id": image_id,
+                "file_name": name,
+                "category_id": int(category_ids[cls]) if category_ids else int(label),
+                "category_name": cls,
+                "bbox": [round(x1, 2), round(y1, 2), round(x2 - x1, 2), round(y2 - y1, 2)],
+                "score": round(float(score), 5),
+            }
+            if is_unknown:
+                entry.update(category_id=0, category_name=UNKNOWN, known_as=cls)
+            if norm is not None:
+                entry["feature_norm"] = round(float(norm), 4)
+            entries.append(entry)
     return entries
 
 

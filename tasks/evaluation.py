@@ -11,8 +11,9 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import EvaluateParams
-from ml.detector.checkpoint import load_checkpoint
+from ml.detector.checkpoint import load_checkpoint, save_checkpoint
 from ml.evaluation import detections_sheet, evaluate, predict
+from ml.openset.rejection import fit_unknown_rejection
 from ml.tracking import connect
 from tasks.artifacts import image_markdown
 
@@ -50,6 +51,18 @@ def evaluate_checkpoint(
                           description=f"Per-class results on the {split} split")
     return {"summary": report.summary, "per_class": table,
             "confusion": report.confusion.to_string()}
+
+
+@task(name="fit-unknown-rejection", cache_policy=NO_CACHE)
+def fit_unknown_rule(checkpoint: Path, manifest: pd.DataFrame, data_root: Path,
+                     params: EvaluateParams) -> dict[str, Any] | None:
+    """Fit the unknown-object rule on training images and keep it in ``checkpoint``'s sidecar."""
+    model = load_checkpoint(checkpoint)
+    rule = fit_unknown_rejection(model, manifest, data_root, params)
+    if rule is not None:
+        model.unknown_rejection = rule
+        save_checkpoint(model, checkpoint, model.checkpoint_meta.get("extra") if model.checkpoint_meta else None)
+    return rule
 
 
 @task(name="detections-sheet", cache_policy=NO_CACHE)

@@ -100,7 +100,8 @@ def prime_learning(
     detections on the gate images, so the first registration spends its minute on learning."""
     update_replay_memory.fn(ws, manifest, classes, learn, checkpoint, registered["version"], seed)
     model = load_checkpoint(checkpoint)
-    images = registration_gate_images(manifest, classes, learn.old_eval_max_images)
+    images = registration_gate_images(manifest, classes, learn.old_eval_max_images,
+                                      learn.unknown_eval_max_images)
     cache = prediction_cache(ws, registered["model"], registered["version"])
     predictions, ran = predictions_on(model, records_for(manifest, images, model.classes), ws.data_dir,
                                       evaluate.batch_size, cache)

@@ -11,7 +11,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import EvaluateParams, LossParams, ModelParams, SimParams, TrainParams
-from ml.openset.data import build_eth80_open_set, build_sim_open_set
+from ml.openset.data import ETH80_KNOWN, SIM_KNOWN, add_real_unknowns, build_eth80_open_set, build_sim_open_set
 from ml.openset.experiment import comparison_row, evaluate_open_set, load_model, train_with_loss
 from ml.tracking import connect, log_params
 
@@ -19,16 +19,22 @@ from ml.tracking import connect, log_params
 @task(name="open-set-data", cache_policy=NO_CACHE)
 def prepare_open_set_data(data: str, out_dir: Path, sim: SimParams, seed: int,
                           eth80_root: Path | None, train_instances: int = 60,
-                          test_instances: int = 30) -> tuple[pd.DataFrame, Path]:
-    """``(manifest, data_root)`` of the ``sim`` or ``eth80`` experiment."""
+                          test_instances: int = 30,
+                          real_unknowns: Path | None = None) -> tuple[pd.DataFrame, Path]:
+    """``(manifest, data_root)`` of the ``sim`` or ``eth80`` experiment; ``real_unknowns``: the
+    fruit-detection folder, whose photos without a known kind join the test as unknowns."""
     if data == "sim":
-        return build_sim_open_set(out_dir, sim, seed, train_instances=train_instances,
-                                  test_instances=test_instances)
-    if data == "eth80":
+        manifest, root = build_sim_open_set(out_dir, sim, seed, train_instances=train_instances,
+                                            test_instances=test_instances)
+    elif data == "eth80":
         if eth80_root is None:
             raise ValueError("the eth80 experiment needs the ETH-80 folder (--eth80)")
-        return build_eth80_open_set(eth80_root, seed)
-    raise ValueError(f"unknown experiment data '{data}' (known: sim, eth80)")
+        manifest, root = build_eth80_open_set(eth80_root, seed)
+    else:
+        raise ValueError(f"unknown experiment data '{data}' (known: sim, eth80)")
+    if real_unknowns is not None:
+        manifest = add_real_unknowns(manifest, real_unknowns, SIM_KNOWN if data == "sim" else ETH80_KNOWN)
+    return manifest, root
 
 
 @task(name="open-set-train", cache_policy=NO_CACHE)
@@ -67,7 +73,8 @@ def evaluate_open_set_model(loss: str, training: dict[str, Any], manifest: pd.Da
         figure_path.parent.mkdir(parents=True, exist_ok=True)
         ev.figure.savefig(figure_path, dpi=110)
     plt.close(ev.figure)
-    return comparison_row(loss, training, ev.report.summary, ev.rejected.summary, ev.threshold)
+    return comparison_row(loss, training, ev.report.summary, ev.rejected.summary, ev.threshold,
+                          ev.by_set)
 
 
 @task(name="open-set-log-comparison", cache_policy=NO_CACHE)
@@ -75,5 +82,10 @@ def log_comparison(tracking_uri: str, run_id: str, rows: list[dict[str, Any]], m
                    params: dict[str, Any]) -> None:
     client = connect(tracking_uri)
     log_params(client, run_id, params)
-    client.log_table(run_id, data=pd.DataFrame(rows), artifact_file="comparison.json")
+    client.log_table(run_id, data=pd.DataFrame([{k: v for k, v in r.items() if k != "by_set"}
+                                                for r in rows]), artifact_file="comparison.json")
+    by_set = [{"loss": r["loss"], "unknown_set": name, **counts}
+              for r in rows for name, counts in r.get("by_set", {}).items()]
+    if by_set:
+        client.log_table(run_id, data=pd.DataFrame(by_set), artifact_file="comparison_by_unknown_set.json")
     client.log_text(run_id, markdown, "comparison.md")

@@ -30,12 +30,19 @@ def register_model(
     tags: dict[str, str],
     promote: bool,
     description: str = "",
+    unknown_rejection: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Register ``checkpoint`` as a new version with its one-line ``description``; alias
     ``champion`` if ``promote``, else ``challenger``. The champion alias only ever moves here,
-    after the version exists."""
+    after the version exists. ``unknown_rejection`` (a fitted
+    :func:`ml.openset.rejection.rejection_rule`) goes into the published sidecar, and its
+    threshold into the tag ``unknown_threshold``."""
     client = connect(tracking_uri)
     model = load_checkpoint(checkpoint)  # hash-checked before it is published
+    if unknown_rejection is not None:
+        model.unknown_rejection = dict(unknown_rejection)
+    if model.unknown_rejection:
+        tags = {**tags, "unknown_threshold": f"{model.unknown_rejection['threshold']:.4g}"}
     with tempfile.TemporaryDirectory() as folder:
         save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
         version = register_checkpoint(client, run_id, model_name, Path(folder), tags, description)

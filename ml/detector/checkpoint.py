@@ -10,7 +10,8 @@
      "classes": ["apple", ...], "class_groups": [6, 1],
      "model": {<ModelParams>}, "versions": {"torch": ..., "torchvision": ..., "objreg": ...},
      "created_at": "<ISO-8601 UTC>", "extra": {<caller's JSON>},
-     "loss": {<LossParams>}}   # only for open-set heads (ml.openset); absent = standard loss
+     "loss": {<LossParams>},   # only for open-set heads (ml.openset); absent = standard loss
+     "unknown_rejection": {"threshold": ..., ...}}  # only once fitted (ml.openset.rejection)
 
 :func:`load_checkpoint` reads the sidecar, refuses weights whose sha256 differs from the
 sidecar's, rebuilds the architecture from ``model`` + ``classes`` + ``class_groups`` and loads
@@ -109,6 +110,8 @@ def save_checkpoint(model: Detector, path: str | Path, extra: dict[str, Any] | N
     loss = getattr(model.roi_heads, "loss_params", None)  # open-set heads (ml.openset.heads)
     if loss is not None:
         sidecar["loss"] = loss.model_dump(mode="json")
+    if getattr(model, "unknown_rejection", None):
+        sidecar["unknown_rejection"] = dict(model.unknown_rejection)
     side = sidecar_path(path)
     _atomic_write(side, lambda tmp: tmp.write_text(json.dumps(sidecar, indent=2) + "\n"))
     return side
@@ -208,4 +211,17 @@ def load_checkpoint(
     except RuntimeError as err:
         raise CheckpointError(f"{path}: weights do not fit the sidecar's model: {err}") from None
     model.checkpoint_meta = meta
+    model.unknown_rejection = _sidecar_rejection(meta, path)
     return model.eval()
+
+
+def _sidecar_rejection(meta: dict[str, Any], path: Path) -> dict[str, Any] | None:
+    """The sidecar's unknown-object rule (None: never fitted)."""
+    rule = meta.get("unknown_rejection")
+    if rule is None:
+        return None
+    try:
+        threshold = float(rule["threshold"])
+    except (TypeError, KeyError, ValueError):
+        raise CheckpointError(f"{sidecar_path(path)}: unknown_rejection lacks a numeric threshold") from None
+    return {**rule, "threshold": threshold}

@@ -86,6 +86,9 @@ class Detector(FasterRCNN):
         self.classes: list[str] = classes
         self.params: ModelParams = params
         self.checkpoint_meta: dict | None = None  # the sidecar, when loaded from a checkpoint
+        # Feature-magnitude rule for unknown objects (ml.openset.rejection.rejection_rule): kept
+        # in the checkpoint; None until a flow fits one.
+        self.unknown_rejection: dict | None = None
 
     def _build(
         self,
@@ -237,4 +240,5 @@ def add_class(model: Detector, name: str, *, seed: int = 0) -> Detector:
     grown.to(memory_format=torch.channels_last)
     grown.classes = [*model.classes, name]
     grown.checkpoint_meta = None  # no longer the model its checkpoint describes
+    grown.unknown_rejection = None  # fitted on the old classes' features: refit after training
     return grown

@@ -14,7 +14,8 @@ Per image: RGB ``uint8 [H, W, 3]`` -> normalise, resize (torchvision's rule: sho
 ``min_size``, long side at most ``max_size``), zero-pad to the fixed input -> **DPU part 1**
 (backbone + FPN + RPN head) -> anchors, decoding, top-n, NMS (RPN proposals) -> RoIAlign per
 FPN level -> **DPU part 2** (the box head, ``num_rois`` RoIs a call) -> softmax, decoding,
-per-class NMS -> boxes in the input image's pixels.
+per-class NMS -> boxes in the input image's pixels, each with ||F(x)|| of its RoI (the box
+head's ``box_features`` output) for the manifest's unknown-object rule.
 """
 
 from __future__ import annotations
@@ -43,11 +44,15 @@ class BundleError(ValueError):
 class Detections:
     """One image's detections: ``boxes`` float32 ``[n, 4]`` (x1, y1, x2, y2 input pixels),
     ``labels`` int64 ``[n]`` (1-based into the manifest's classes), ``scores`` float32 ``[n]``,
-    and seconds spent in the DPU parts and on the CPU part."""
+    ``feature_norms`` float32 ``[n]`` (||F(x)|| of the detection's RoI; NaN for a bundle exported
+    before the box head gave F), ``roi_index`` int64 ``[n]`` (its RoI), and seconds spent in the
+    DPU parts and on the CPU part."""
 
     boxes: np.ndarray
     labels: np.ndarray
     scores: np.ndarray
+    feature_norms: np.ndarray
+    roi_index: np.ndarray
     dpu_s: float = 0.0
     cpu_s: float = 0.0
     class_names: list[str] = field(default_factory=list)
@@ -118,6 +123,7 @@ class EdgeDetector:
         self.manifest = read_manifest(self.root)
         self.precision = precision
         self.classes: list[str] = list(self.manifest["classes"])
+        self.unknown_rejection: dict | None = self.manifest.get("unknown_rejection")
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -219,22 +225,27 @@ class EdgeDetector:
                                                              providers=["CPUExecutionProvider"])
         return self._roi_sessions[scale]
 
-    def run_box_head(self, pooled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """DPU part 2 in fixed batches of ``num_rois`` (the last one zero-padded)."""
+    def run_box_head(self, pooled: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """DPU part 2 in fixed batches of ``num_rois`` (the last one zero-padded): class logits,
+        box deltas and ||F(x)|| per RoI (NaN when the part has no ``box_features`` output)."""
         n, r = pooled.shape[0], self.manifest["box_head"]["num_rois"]
-        logits, deltas = [], []
+        logits, deltas, norms = [], [], []
         for start in range(0, max(n, 1), r):
             chunk = pooled[start:start + r]
             batch = np.zeros((r, *pooled.shape[1:]), dtype=np.float32)
             batch[: chunk.shape[0]] = chunk
-            cls, box = self.box_head.run(None, {self.manifest["box_head"]["input"]: batch})
+            cls, box, *features = self.box_head.run(None, {self.manifest["box_head"]["input"]: batch})
             logits.append(cls.reshape(r, -1)[: chunk.shape[0]])
             deltas.append(box.reshape(r, -1)[: chunk.shape[0]])
-        return np.concatenate(logits), np.concatenate(deltas)
+            norm = (np.linalg.norm(features[0].reshape(r, -1), axis=1) if features
+                    else np.full(r, np.nan, dtype=np.float32))
+            norms.append(norm[: chunk.shape[0]].astype(np.float32))
+        return np.concatenate(logits), np.concatenate(deltas), np.concatenate(norms)
 
     def postprocess(self, logits: np.ndarray, deltas: np.ndarray, rois: np.ndarray,
-                    image_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``RoIHeads.postprocess_detections`` for one image, in resized-image pixels."""
+                    image_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``RoIHeads.postprocess_detections`` for one image, in resized-image pixels: boxes,
+        scores, labels and each detection's RoI index."""
         spec = self.manifest["detections"]
         k = logits.shape[1]
         boxes = ops.clip_boxes(ops.decode_boxes(deltas, rois, tuple(spec["box_coder_weights"])), image_hw)
@@ -246,7 +257,8 @@ class EdgeDetector:
         keep = keep[ops.remove_small(boxes[keep], spec["min_size"])]
         boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
         kept = ops.batched_nms(boxes, scores, labels, spec["nms_thresh"])[: spec["detections_per_img"]]
-        return boxes[kept], scores[kept].astype(np.float32), labels[kept].astype(np.int64)
+        roi = (keep[kept] // (k - 1)).astype(np.int64)  # rows were [RoI, class 1..K-1] flattened
+        return boxes[kept], scores[kept].astype(np.float32), labels[kept].astype(np.int64), roi
 
     # -- the whole pipeline ---------------------------------------------------------------
     def run_backbone(self, padded: np.ndarray) -> tuple[dict[str, np.ndarray], list, list]:
@@ -273,12 +285,12 @@ class EdgeDetector:
         rois = self.proposals(objectness, deltas, hw)
         pooled = self.pool(features, rois, hw)
         t3 = time.perf_counter()
-        logits, box_deltas = self.run_box_head(pooled)
+        logits, box_deltas, norms = self.run_box_head(pooled)
         t4 = time.perf_counter()
-        boxes, scores, labels = self.postprocess(logits, box_deltas, rois, hw)
+        boxes, scores, labels, roi = self.postprocess(logits, box_deltas, rois, hw)
         ratio = np.asarray([rgb.shape[1] / hw[1], rgb.shape[0] / hw[0]] * 2, dtype=np.float32)
         boxes = (boxes * ratio).astype(np.float32)
         t5 = time.perf_counter()
-        return Detections(boxes, labels, scores, dpu_s=(t2 - t1) + (t4 - t3),
+        return Detections(boxes, labels, scores, norms[roi], roi, dpu_s=(t2 - t1) + (t4 - t3),
                           cpu_s=(t1 - t0) + (t3 - t2) + (t5 - t4),
                           class_names=[self.classes[i - 1] for i in labels.tolist()])

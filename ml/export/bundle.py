@@ -30,7 +30,14 @@ from ml.config import ExportParams
 from ml.detector.model import Detector
 from ml.edge.runtime import FORMAT, MANIFEST, PRECISIONS, EdgeDetector, file_sha256
 from ml.export import dpu_check
-from ml.export.parts import BackboneRPNPart, BoxHeadPart, backbone_output_names, export_onnx, feature_names
+from ml.export.parts import (
+    BOX_HEAD_OUTPUTS,
+    BackboneRPNPart,
+    BoxHeadPart,
+    backbone_output_names,
+    export_onnx,
+    feature_names,
+)
 from ml.export.quantize import check_pow2, quantize_pow2, scales_of
 
 FORMAT_VERSION = 1
@@ -74,10 +81,13 @@ def _manifest(model: Detector, hw: tuple[int, int], names: list[str], objectness
                       "output_size": int(heads.box_roi_pool.output_size[0]),
                       "sampling_ratio": int(heads.box_roi_pool.sampling_ratio)},
         "box_head": {"files": {p: FILES["box_head"].format(p) for p in ("fp32", "int8")},
-                     "input": "pooled", "outputs": ["class_logits", "box_deltas"], "num_rois": num_rois},
+                     "input": "pooled", "outputs": BOX_HEAD_OUTPUTS, "num_rois": num_rois},
         "detections": {"score_thresh": float(heads.score_thresh), "nms_thresh": float(heads.nms_thresh),
                        "detections_per_img": int(heads.detections_per_img), "min_size": 1e-2,
                        "box_coder_weights": list(heads.box_coder.weights)},
+        # A detection whose ||box_features|| is below its threshold is an unknown object
+        # (ml.openset.rejection); null: the model has no fitted rule.
+        "unknown_rejection": dict(model.unknown_rejection) if model.unknown_rejection else None,
     }
 
 
@@ -95,7 +105,7 @@ def _export_fp32(model: Detector, out: Path, hw: tuple[int, int], params: Export
     channels = outputs[0].shape[1]
     pooled = torch.zeros(params.num_rois, channels, *pool.output_size)
     export_onnx(BoxHeadPart(model).eval(), pooled, out / FILES["box_head"].format("fp32"),
-                opset=params.opset, input_name="pooled", output_names=["class_logits", "box_deltas"])
+                opset=params.opset, input_name="pooled", output_names=BOX_HEAD_OUTPUTS)
     return _manifest(model, hw, names, objectness_shapes, params.num_rois, image_hw)
 
 

@@ -4,8 +4,9 @@
   ``feat_<name>`` ``[1, C, h, w]``, then the RPN head's ``objectness_<i>`` ``[1, A, h, w]`` and
   ``rpn_deltas_<i>`` ``[1, 4A, h, w]`` per map.
 * :class:`BoxHeadPart`: pooled RoI features ``[R, C, k, k]`` (fixed R) -> ``class_logits``
-  ``[R, K, 1, 1]`` and ``box_deltas`` ``[R, 4K, 1, 1]`` (the ``mlp`` head gives ``[R, K]`` and
-  ``[R, 4K]`` after a Flatten + Gemm, which the DPU checker reports).
+  ``[R, K, 1, 1]``, ``box_deltas`` ``[R, 4K, 1, 1]`` and ``box_features`` ``[R, D, 1, 1]`` (F(x),
+  the predictor's input, whose norm the unknown-object rule reads) (the ``mlp`` head gives
+  ``[R, K]``, ``[R, 4K]``, ``[R, D]`` after a Flatten + Gemm, which the DPU checker reports).
 
 Everything between them (anchors, decoding, NMS, RoIAlign, softmax) is the CPU part in
 :mod:`ml.edge`. The export runs torch's TorchScript-based ONNX exporter (``dynamo=False``: the
@@ -60,14 +61,18 @@ class BoxHeadPart(nn.Module):
         self.cls_score, self.bbox_pred = predictor.cls_score, predictor.bbox_pred
         self.conv = isinstance(self.box_head, ConvBoxHead)
 
-    def forward(self, pooled: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, pooled: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         x = self.box_head(pooled)
         if self.conv:
             return (F.conv2d(x, self.cls_score.weight, self.cls_score.bias),
-                    F.conv2d(x, self.bbox_pred.weight, self.bbox_pred.bias))
+                    F.conv2d(x, self.bbox_pred.weight, self.bbox_pred.bias), x)
         x = x.flatten(1)
         return (F.linear(x, self.cls_score.weight, self.cls_score.bias),
-                F.linear(x, self.bbox_pred.weight, self.bbox_pred.bias))
+                F.linear(x, self.bbox_pred.weight, self.bbox_pred.bias), x)
+
+
+#: the box head part's outputs, in order
+BOX_HEAD_OUTPUTS = ["class_logits", "box_deltas", "box_features"]
 
 
 def feature_names(detector: Detector, image: Tensor) -> list[str]:

@@ -16,7 +16,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from ml.config import RegistryParams
+from ml.config import RegistryParams, unknown_fp_allowance
 from ml.dataset.fsutil import atomic_write_text
 from ml.registry import GateResult
 
@@ -36,11 +36,25 @@ def gate_images(manifest: pd.DataFrame, classes: Sequence[str], per_class: int) 
     return sorted(chosen)
 
 
-def registration_gate_images(manifest: pd.DataFrame, classes: Sequence[str], max_images: int) -> list[str]:
+def unknown_gate_images(manifest: pd.DataFrame, max_images: int) -> list[str]:
+    """Up to ``max_images`` images showing only unknown objects (role ``unknown``, any split:
+    the seed's are trained on as background), lowest sha256 first; sorted."""
+    if max_images <= 0:
+        return []
+    has_known = set(manifest.loc[manifest["role"] == "known", "image"])
+    rows = manifest[(manifest["role"] == "unknown") & ~manifest["image"].isin(has_known)]
+    return sorted(rows.sort_values("sha256").drop_duplicates("image")["image"].head(max_images))
+
+
+def registration_gate_images(manifest: pd.DataFrame, classes: Sequence[str], max_images: int,
+                             unknown_images: int = 0) -> list[str]:
     """:func:`gate_images` with ``max_images`` (``learn.old_eval_max_images``) shared out over
     the classes, but at least one each: with more classes than ``max_images`` every class is
-    still judged. The one rule that base training (priming the cache) and registrations use."""
-    return gate_images(manifest, classes, max(1, max_images // max(len(classes), 1)))
+    still judged; plus ``unknown_images`` (``learn.unknown_eval_max_images``) of
+    :func:`unknown_gate_images`. The one rule that base training (priming the cache) and
+    registrations use."""
+    chosen = set(gate_images(manifest, classes, max(1, max_images // max(len(classes), 1))))
+    return sorted(chosen | set(unknown_gate_images(manifest, unknown_images)))
 
 
 def sheet_images(manifest: pd.DataFrame, images: Sequence[str], new_classes: Sequence[str],
@@ -87,10 +101,19 @@ def learn_description(table: pd.DataFrame, gate: GateResult, data_version: str) 
     return f"added {added}: {verdict}; {aps or 'no new class'}; {worst}; data {data_version[:8]}"
 
 
-def learn_gate(table: pd.DataFrame, gates: RegistryParams) -> GateResult:
+def learn_gate(table: pd.DataFrame, gates: RegistryParams,
+               unknown_fp: tuple[int, int, int] | None = None) -> GateResult:
     """Every new class reaches ``new_class_min_ap50``; no old class drops more than
-    ``max_old_class_drop`` AP50. One reason per failed class."""
+    ``max_old_class_drop`` AP50; with ``unknown_fp`` = (champion's, candidate's unknown false
+    positives at score >= 0.8, unknown objects judged), the candidate makes at most
+    ``max_unknown_fp_increase`` more. One reason per failed gate."""
     reasons = []
+    if unknown_fp is not None:
+        before, after, n_objects = unknown_fp
+        allowed = unknown_fp_allowance(gates.max_unknown_fp_increase, n_objects)
+        if after - before > allowed:
+            reasons.append(f"unknown objects: {after} false positives at score >= 0.8 on "
+                           f"{n_objects} (champion {before}; allowed +{allowed:g})")
     for row in table.to_dict("records"):
         name, ap, drop = row["class"], row["candidate_ap50"], row["drop"]
         if row["status"] == "new" and ap < gates.new_class_min_ap50:

@@ -15,6 +15,8 @@ from ml.detector.model import Detector
 from ml.engine.data import DetectionDataset, ImageRecord, image_records
 from ml.evaluation import EvaluationReport, evaluate_predictions, predict_dataset
 from ml.learn.gates import PredictionCache, forgetting_table, learn_gate
+from ml.openset.metrics import open_set_summary
+from ml.openset.rejection import fit_rejection_rule
 from ml.registry import GateResult
 
 
@@ -29,6 +31,11 @@ class Judgement:
     candidate_predictions: dict[str, dict[str, torch.Tensor]]  # image -> detections
     seconds: float
     champion_images_run: int  # gate images the champion had to be run on (cache misses)
+    # The candidate's unknown-object rule, fitted on its true positives here (None: it found none)
+    unknown_rejection: dict | None = None
+    # (champion, candidate) unknown false positives at score >= 0.8 and the unknown objects, on
+    # the gate images that show only unknown objects (None: there were none)
+    unknown_fp: tuple[int, int, int] | None = None
 
 
 def records_for(manifest: pd.DataFrame, images: Sequence[str], classes: Sequence[str]) -> list[ImageRecord]:
@@ -94,5 +101,25 @@ def judge(
     champ_report = _report(champion, champ_records, champ_pred, evaluate, per_image)
     table = forgetting_table(_column(cand_report, "ap50"), _column(champ_report, "ap50"), new_classes,
                              _column(cand_report, "n_gt"))
-    return Judgement(cand_report, champ_report, table, learn_gate(table, gates), cand_pred,
-                     time.perf_counter() - started, ran)
+    unknown_fp = unknown_fp_counts(cand_records, cand_pred, champ_pred, len(candidate.classes),
+                                   evaluate.iou_threshold)
+    rule = fit_rejection_rule([cand_pred[r.image] for r in cand_records], _targets(cand_records),
+                              f"{len(cand_records)} gate images",
+                              score_threshold=evaluate.score_threshold,
+                              iou_threshold=evaluate.iou_threshold)
+    return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp), cand_pred,
+                     time.perf_counter() - started, ran, rule, unknown_fp)
+
+
+def unknown_fp_counts(records: Sequence[ImageRecord], candidate: dict, champion: dict,
+                      num_classes: int, iou_threshold: float) -> tuple[int, int, int] | None:
+    """(champion, candidate, objects) on the images without a known object of the candidate's
+    classes (the champion's own records would count the new object as unknown)."""
+    only_unknown = [r for r in records if not len(r.labels) and len(r.unknown_boxes)]
+    if not only_unknown:
+        return None
+    targets = _targets(only_unknown)
+    counts = [open_set_summary([preds[r.image] for r in only_unknown], targets, num_classes,
+                               iou_threshold=iou_threshold) for preds in (champion, candidate)]
+    return (int(counts[0]["unknown_fp_s80"]), int(counts[1]["unknown_fp_s80"]),
+            int(counts[1]["n_unknown_gt"]))

@@ -7,7 +7,9 @@ the ``image`` paths are relative to:
 * training: the known classes (role ``known``) + unknown objects trained as background (role
   ``unknown``, no target box: every RoI on them is X_b), as the paper did (20 objects x 2);
 * test: the known classes + unknown kinds never seen in training (role ``unknown``, split
-  ``test``; their boxes are the unknown ground truth of the open-set metrics).
+  ``test``; their boxes are the unknown ground truth of the open-set metrics). Each test
+  unknown row names its set in ``unknown_set`` (its kind, or :data:`REAL_UNKNOWN_SET` for the
+  real web photos :func:`add_real_unknowns` appends), so the metrics can be split by set.
 
 Nothing here writes into the workspace's versioned dataset.
 """
@@ -21,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from ml.config import SimParams
+from ml.dataset.importers import import_labelme
 from ml.sim import UNKNOWN_KINDS, render_base_scenes, render_unknown_images
 
 MANIFEST_COLUMNS = ("image", "class_name", "role", "x1", "y1", "x2", "y2", "split")
@@ -29,6 +32,7 @@ SIM_UNSEEN = {"kiwi": 13, "ficus": 18}  # the paper's test set: ficus 18x, kiwi 
 ETH80_KNOWN = ("apple", "cup", "car")
 ETH80_BACKGROUND = "cow"
 ETH80_UNSEEN = "pear"  # looks like an apple, as the kiwi does in the paper
+REAL_UNKNOWN_SET = "fruit-photos"  # web photos of fruit (fruit-detection), neither sim nor ETH-80
 
 
 def _rows(gt: pd.DataFrame, role: str, split: str, root: Path | None = None) -> pd.DataFrame:
@@ -66,7 +70,7 @@ def build_sim_open_set(
         raise ValueError(f"known, background and unseen kinds must be disjoint: {sorted(overlap)}")
     done = out_dir / "manifest.csv"
     if done.is_file():
-        return pd.read_csv(done, keep_default_na=False, na_values=[""]), out_dir
+        return _tag_unknown_sets(pd.read_csv(done, keep_default_na=False, na_values=[""])), out_dir
     parts = [
         _rows(render_base_scenes(out_dir, known, train_instances, sim, seed, subdir="images/train",
                                  csv_name="train_gt.csv"), "known", "train"),
@@ -82,7 +86,39 @@ def build_sim_open_set(
         parts.append(_rows(gt, "unknown", "test"))
     manifest = pd.concat(parts, ignore_index=True)
     manifest.to_csv(done, index=False)
-    return manifest, out_dir
+    return _tag_unknown_sets(manifest), out_dir
+
+
+def _tag_unknown_sets(manifest: pd.DataFrame) -> pd.DataFrame:
+    """``unknown_set`` = the kind for test unknown rows, empty for the others."""
+    test_unknown = (manifest["split"] == "test") & (manifest["role"] == "unknown")
+    return manifest.assign(unknown_set=manifest["class_name"].where(test_unknown, ""))
+
+
+def add_real_unknowns(manifest: pd.DataFrame, fruit_root: str | Path, known: Sequence[str],
+                      *, max_images: int | None = None) -> pd.DataFrame:
+    """``manifest`` + the fruit-detection test photos that show none of ``known`` (banana and
+    orange for either experiment's classes), as test unknowns of set :data:`REAL_UNKNOWN_SET`.
+
+    ``fruit_root`` holds ``test/*.json`` (labelme). Their ``image`` paths are absolute, so they
+    load whatever the manifest's data root is; nothing is copied. ``max_images``: the first n.
+    """
+    result = import_labelme(Path(fruit_root) / "test", "fruit", split="test", role="unknown")
+    rows = result.rows.assign(class_name=result.rows["class_name"].str.lower())
+    shows_known = rows.groupby("image")["class_name"].transform(lambda n: n.isin(known).any())
+    rows = rows[~shows_known]
+    images = list(dict.fromkeys(rows["image"]))[:max_images]
+    rows = rows[rows["image"].isin(images)]
+    if rows.empty:
+        raise ValueError(f"{fruit_root}: no test photo without {', '.join(known)}")
+    real = pd.DataFrame({
+        "image": [str(result.files[i].resolve()) for i in rows["image"]],
+        "class_name": rows["class_name"].to_numpy(), "role": "unknown",
+        **{c: rows[c].astype(float).to_numpy() for c in ("x1", "y1", "x2", "y2")},
+        "split": "test", "unknown_set": REAL_UNKNOWN_SET,
+    })
+    base = manifest if "unknown_set" in manifest else _tag_unknown_sets(manifest)
+    return pd.concat([base, real], ignore_index=True)
 
 
 def _spread(frame: pd.DataFrame, n: int, rng: np.random.Generator) -> pd.DataFrame:
@@ -136,4 +172,4 @@ def build_eth80_open_set(
     parts.append(_rows(_spread(gt[gt["class_name"] == background], background_images, rng),
                        "unknown", "train"))
     parts.append(_rows(_spread(gt[gt["class_name"] == unseen], unseen_images, rng), "unknown", "test"))
-    return pd.concat(parts, ignore_index=True), root
+    return _tag_unknown_sets(pd.concat(parts, ignore_index=True)), root

@@ -24,6 +24,7 @@ from ml.engine.data import DetectionDataset, image_records, read_image
 from ml.engine.runner import TrainResult, train_detector
 from ml.evaluation import EvaluationReport, evaluate_predictions
 from ml.openset.heads import build_open_set_detector, open_set_hooks
+from ml.openset.metrics import open_set_summary
 from ml.openset.rejection import fit_magnitude_threshold, predict_with_features, reject_by_magnitude
 from ml.openset.tsne import object_embeddings, tsne_figure
 
@@ -62,6 +63,7 @@ class OpenSetEvaluation:
     true_names: list[str]
     pred_names: list[str]
     figure: Any  # matplotlib Figure of the t-SNE
+    by_set: dict[str, dict[str, float]]  # unknown set -> its open-set counts (see by_unknown_set)
 
 
 def _object_items(manifest: pd.DataFrame, data_root: Path):
@@ -70,6 +72,31 @@ def _object_items(manifest: pd.DataFrame, data_root: Path):
     for image, group in rows.groupby("image", sort=False):
         boxes = torch.tensor(group[["x1", "y1", "x2", "y2"]].to_numpy(np.float32))
         yield read_image(data_root / str(image)), boxes, [str(n) for n in group["class_name"]]
+
+
+def by_unknown_set(manifest: pd.DataFrame, image_names: Sequence[str], predictions, rejected,
+                   targets, num_classes: int, iou_threshold: float = 0.5) -> dict[str, dict[str, float]]:
+    """Per ``unknown_set`` of the test manifest, the open-set counts on the images showing that
+    set: ``unknown_fp_s50/s80``, ``unknown_obj_s80``, ``n_unknown_gt``, and ``rej_unknown_fp_s80``
+    (after magnitude rejection). Empty when the manifest has no ``unknown_set`` column."""
+    if "unknown_set" not in manifest:
+        return {}
+    rows = manifest[(manifest["split"] == "test") & (manifest["unknown_set"].fillna("") != "")]
+    out: dict[str, dict[str, float]] = {}
+    for name, group in rows.groupby("unknown_set", sort=False):
+        images = set(group["image"].astype(str))
+        idx = [i for i, n in enumerate(image_names) if n in images]
+        pick = [targets[i] for i in idx]
+        plain = open_set_summary([predictions[i] for i in idx], pick, num_classes,
+                                 iou_threshold=iou_threshold)
+        after = open_set_summary([rejected[i] for i in idx], pick, num_classes,
+                                 iou_threshold=iou_threshold)
+        out[str(name)] = {"n_images": len(idx), "n_unknown_gt": plain["n_unknown_gt"],
+                          "unknown_fp_s50": plain["unknown_fp_s50"],
+                          "unknown_fp_s80": plain["unknown_fp_s80"],
+                          "unknown_obj_s80": plain["unknown_obj_s80"],
+                          "rej_unknown_fp_s80": after["unknown_fp_s80"]}
+    return out
 
 
 def evaluate_open_set(
@@ -104,11 +131,14 @@ def evaluate_open_set(
                                     iou_threshold=params.iou_threshold, backend=params.backend,
                                     image_names=names)
 
+    rejected = reject_by_magnitude(preds, threshold)
+    by_set = by_unknown_set(manifest, names, preds, rejected, targets, len(classes),
+                            params.iou_threshold)
     features, true_names, pred_names, _ = object_embeddings(
         model, list(_object_items(manifest, data_root)), score_threshold=params.score_threshold)
     figure = tsne_figure(features, true_names, pred_names, title, seed=seed)
-    return OpenSetEvaluation(report(preds), report(reject_by_magnitude(preds, threshold)), threshold,
-                             features, true_names, pred_names, figure)
+    return OpenSetEvaluation(report(preds), report(rejected), threshold, features, true_names,
+                             pred_names, figure, by_set)
 
 
 def load_model(checkpoint: str | Path) -> Detector:
@@ -117,14 +147,17 @@ def load_model(checkpoint: str | Path) -> Detector:
 
 
 def comparison_row(loss: str, training: Mapping[str, Any], summary: Mapping[str, float],
-                   rejected: Mapping[str, float], threshold: float) -> dict[str, Any]:
-    """One row of the comparison table (JSON-able)."""
+                   rejected: Mapping[str, float], threshold: float,
+                   by_set: Mapping[str, Mapping[str, float]] | None = None) -> dict[str, Any]:
+    """One row of the comparison table (JSON-able); ``by_set`` (unknown set -> counts) is kept
+    under ``"by_set"``."""
     row: dict[str, Any] = {"loss": loss, "steps": int(training["steps"]),
                            "epochs": float(training["epochs"])}
     row.update({k: float(summary[k]) for k in TABLE_KEYS})
     row.update({"rej_threshold": float(threshold), "rej_known_map50": float(rejected["known_map50"]),
                 "rej_unknown_fp_s80": float(rejected["unknown_fp_s80"]),
                 "rej_a_ose": float(rejected["a_ose"])})
+    row["by_set"] = {k: dict(v) for k, v in (by_set or {}).items()}
     return row
 
 
@@ -158,4 +191,19 @@ def comparison_markdown(title: str, rows: Sequence[Mapping[str, Any]]) -> str:
             f"{r['wi_r80']:.3f} | {r['unknown_fp_s50']:.0f} | {r['unknown_fp_s80']:.0f} | "
             f"{r['unknown_fp_s90']:.0f} | {r['unknown_obj_s80']:.0f}/{r['n_unknown_gt']:.0f} | "
             f"{r['rej_threshold']:.1f} | {r['rej_known_map50']:.3f} | {r['rej_unknown_fp_s80']:.0f} |")
-    return "\n".join([*lines, "", goal_check(rows), ""])
+    return "\n".join([*lines, "", goal_check(rows), "", *_by_set_lines(rows)])
+
+
+def _by_set_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The unknown false positives per unknown set, one line per loss and set (none: no lines)."""
+    if not any(r.get("by_set") for r in rows):
+        return []
+    lines = ["Unknown false positives by unknown set:", "",
+             "| loss | unknown set | images | objects | unk. FP >=0.5 | >=0.8 | objects hit >=0.8 | "
+             "+‖F‖ rejection: unk. FP >=0.8 |", "|" + "---|" * 8]
+    for r in rows:
+        for name, c in r.get("by_set", {}).items():
+            lines.append(f"| {r['loss']} | {name} | {c['n_images']:.0f} | {c['n_unknown_gt']:.0f} | "
+                         f"{c['unknown_fp_s50']:.0f} | {c['unknown_fp_s80']:.0f} | "
+                         f"{c['unknown_obj_s80']:.0f} | {c['rej_unknown_fp_s80']:.0f} |")
+    return [*lines, ""]

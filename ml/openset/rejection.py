@@ -5,20 +5,29 @@ xi, so a small magnitude says "not a known object" even when the softmax is conf
 threshold is fitted on *training* images only: the ``quantile`` (default 5 %) of ||F|| over the
 true-positive detections there (score >= ``score_threshold``, IoU >= 0.5 with a box of the
 same class), i.e. the rule keeps about 95 % of the known objects it detected in training.
+
+In service the fitted rule (:func:`rejection_rule`) is kept with the model: the base-training
+flow fits it on training images (:func:`fit_unknown_rejection`), the learn flow on the gate
+images its judge has already run the candidate on (no extra forward pass in the minute).
+``objreg detect`` then reports a detection below the threshold as ``unknown``
+(:func:`label_unknowns`).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import torch
 from torch import nn
 from torchvision.ops import box_iou
 
-from ml.engine.data import DetectionDataset
+from ml.config import EvaluateParams
+from ml.engine.data import DetectionDataset, image_records
 
 log = logging.getLogger(__name__)
 
@@ -28,27 +37,12 @@ def predict_with_features(
 ) -> tuple[list[dict[str, torch.Tensor]], list[dict[str, torch.Tensor]]]:
     """``(predictions, targets)`` over ``dataset``; each prediction holds ``boxes`` ``[n, 4]``,
     ``labels`` ``[n]``, ``scores`` ``[n]`` and ``feature_norm`` ``[n]`` (||F(x)|| of the
-    detection's RoI), all CPU tensors. The model's mode and ``return_features`` are restored."""
-    heads = model.roi_heads
-    was_training, had_features = model.training, heads.return_features
-    device = next(model.parameters()).device
-    n = len(dataset) if max_images is None else min(len(dataset), max_images)
-    preds, targets = [], []
-    model.eval()
-    heads.return_features = True
-    try:
-        with torch.inference_mode():
-            for start in range(0, n, batch_size):
-                items = [dataset[i] for i in range(start, min(n, start + batch_size))]
-                for out, (_, t) in zip(model([im.to(device) for im, _ in items]), items, strict=True):
-                    preds.append({"boxes": out["boxes"].cpu(), "labels": out["labels"].cpu(),
-                                  "scores": out["scores"].cpu(),
-                                  "feature_norm": out["features"].norm(dim=1).cpu()})
-                    targets.append(t)
-    finally:
-        heads.return_features = had_features
-        model.train(was_training)
-    return preds, targets
+    detection's RoI), all CPU tensors (:func:`ml.evaluation.predict_dataset`)."""
+    from ml.evaluation import predict_dataset  # ml.evaluation imports ml.openset.metrics
+
+    predictions, targets, _ = predict_dataset(model, dataset, batch_size=batch_size,
+                                              max_images=max_images)
+    return predictions, targets
 
 
 def fit_magnitude_threshold(
@@ -63,6 +57,23 @@ def fit_magnitude_threshold(
     nothing) when there are none."""
     if not 0.0 <= quantile < 1.0:
         raise ValueError(f"quantile must be in [0, 1), got {quantile}")
+    norms = true_positive_norms(predictions, targets, score_threshold=score_threshold,
+                                iou_threshold=iou_threshold)
+    if not norms:
+        log.warning("no true-positive detections on the training images: magnitude threshold 0")
+        return 0.0
+    return float(np.quantile(np.asarray(norms), quantile))
+
+
+def true_positive_norms(
+    predictions: Sequence[Mapping[str, torch.Tensor]],
+    targets: Sequence[Mapping[str, torch.Tensor]],
+    *,
+    score_threshold: float = 0.5,
+    iou_threshold: float = 0.5,
+) -> list[float]:
+    """||F|| of the detections with score >= ``score_threshold`` that overlap a box of their own
+    class with IoU >= ``iou_threshold``."""
     norms: list[float] = []
     for p, t in zip(predictions, targets, strict=True):
         keep = p["scores"] >= score_threshold
@@ -74,18 +85,103 @@ def fit_magnitude_threshold(
         same = labels.view(-1, 1) == gt_labels.view(1, -1)
         tp = ((iou >= iou_threshold) & same).any(dim=1)
         norms.extend(fnorm[tp].tolist())
-    if not norms:
-        log.warning("no true-positive detections on the training images: magnitude threshold 0")
-        return 0.0
-    return float(np.quantile(np.asarray(norms), quantile))
+    return norms
+
+
+def _select(prediction: Mapping[str, Any], keep: torch.Tensor) -> dict[str, Any]:
+    """``prediction`` with only the detections where ``keep`` (tensors and per-detection lists)."""
+    n = len(keep)
+    out: dict[str, Any] = {}
+    for key, value in prediction.items():
+        if isinstance(value, torch.Tensor) and value.shape[:1] == (n,):
+            out[key] = value[keep]
+        elif isinstance(value, list) and len(value) == n:
+            out[key] = [v for v, k in zip(value, keep.tolist(), strict=True) if k]
+        else:
+            out[key] = value
+    return out
 
 
 def reject_by_magnitude(
     predictions: Sequence[Mapping[str, Any]], threshold: float
 ) -> list[dict[str, Any]]:
     """Copies of ``predictions`` without the detections whose ``feature_norm`` < ``threshold``."""
-    out = []
-    for p in predictions:
-        keep = p["feature_norm"] >= threshold
-        out.append({k: (v[keep] if isinstance(v, torch.Tensor) else v) for k, v in p.items()})
-    return out
+    return [_select(p, p["feature_norm"] >= threshold) for p in predictions]
+
+
+# -- in service: a fitted rule kept with the model, applied by ``objreg detect`` ----------------
+UNKNOWN_MODES = ("report", "drop", "off")
+
+
+def rejection_rule(threshold: float, quantile: float, true_positives: int, fitted_on: str) -> dict[str, Any]:
+    """The JSON a model keeps (checkpoint sidecar ``unknown_rejection``, export manifest): a
+    detection with ||F(x)|| below ``threshold`` is not one of the known classes."""
+    return {"threshold": float(threshold), "quantile": float(quantile),
+            "true_positives": int(true_positives), "fitted_on": fitted_on}
+
+
+def fit_rejection_rule(
+    predictions: Sequence[Mapping[str, torch.Tensor]],
+    targets: Sequence[Mapping[str, torch.Tensor]],
+    fitted_on: str,
+    *,
+    quantile: float = 0.05,
+    score_threshold: float = 0.5,
+    iou_threshold: float = 0.5,
+) -> dict[str, Any] | None:
+    """:func:`rejection_rule` from the true positives among ``predictions`` (which carry
+    ``feature_norm``); None when there are none (no rule rather than a threshold of 0)."""
+    norms = true_positive_norms(predictions, targets, score_threshold=score_threshold,
+                                iou_threshold=iou_threshold)
+    if not norms:
+        return None
+    return rejection_rule(float(np.quantile(np.asarray(norms), quantile)), quantile, len(norms),
+                          fitted_on)
+
+
+def fit_unknown_rejection(
+    model: nn.Module,
+    manifest: pd.DataFrame,
+    data_root: str | Path,
+    params: EvaluateParams,
+    *,
+    split: str = "train",
+    max_images: int = 40,
+    quantile: float = 0.05,
+) -> dict[str, Any] | None:
+    """Fit the rule on up to ``max_images`` images of ``split`` holding known objects (spread
+    evenly over the manifest, so every class is seen); None when the model finds none of them."""
+    classes = list(model.classes)
+    rows = manifest[(manifest["split"] == split) & (manifest["role"] == "known")]
+    records = image_records(rows, classes)
+    if not records:
+        return None
+    step = max(1, len(records) // max_images)
+    dataset = DetectionDataset(records[::step][:max_images], data_root)
+    predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
+    return fit_rejection_rule(predictions, targets, f"{len(dataset)} {split} images", quantile=quantile,
+                              score_threshold=params.score_threshold, iou_threshold=params.iou_threshold)
+
+
+def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode: str) -> dict[str, Any]:
+    """One image's detections under the rule: ``off`` (or no threshold) leaves them; ``drop``
+    removes those with ``feature_norm < threshold``; ``report`` keeps them, marked in
+    ``unknown`` ``[n]`` bool, one per RoI (the class detections an unknown RoI gave are folded
+    into its highest-scoring one, so one unknown object is reported once)."""
+    if mode not in UNKNOWN_MODES:
+        raise ValueError(f"unknown mode {mode!r}: one of {', '.join(UNKNOWN_MODES)}")
+    n = len(prediction["scores"])
+    if mode == "off" or threshold is None or "feature_norm" not in prediction:
+        return {**prediction, "unknown": torch.zeros(n, dtype=torch.bool)}
+    below = prediction["feature_norm"] < threshold
+    if mode == "drop":
+        return {**_select(prediction, ~below), "unknown": torch.zeros(int((~below).sum()), dtype=torch.bool)}
+    keep = torch.ones(n, dtype=torch.bool)
+    rois = prediction.get("proposal_index", torch.arange(n))
+    seen: set[int] = set()
+    for i in torch.argsort(prediction["scores"], descending=True).tolist():  # best first
+        if below[i]:
+            roi = int(rois[i])
+            keep[i] = roi not in seen
+            seen.add(roi)
+    return {**_select(prediction, keep), "unknown": below[keep]}

@@ -19,13 +19,19 @@ from tests.flows.test_cli import objreg
 pytestmark = pytest.mark.slow
 
 
+# Above every detection's feature norm: the untrained model's detections are all "unknown"
+RULE = {"threshold": 1e9, "quantile": 0.05, "true_positives": 1, "fitted_on": "test"}
+
+
 def _register_untrained(ws: Workspace) -> str:
-    """Register an untrained tiny detector as champion (export needs weights, not accuracy)."""
+    """Register an untrained tiny detector as champion (export needs weights, not accuracy),
+    with an unknown-object rule that calls everything unknown."""
     params = ws.load_params()
     client = connect(ws.mlflow_tracking_uri(params))
     experiment = client.create_experiment("export-test", artifact_location=str(ws.root / "mlartifacts" / "x"))
     run_id = client.create_run(experiment).info.run_id
     model = build_detector(["apple", "lime"], params.model)
+    model.unknown_rejection = RULE
     with tempfile.TemporaryDirectory() as folder:
         save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id})
         version = register_checkpoint(client, run_id, params.registry.detector_model_name, Path(folder), {})
@@ -61,5 +67,18 @@ def test_export_attaches_the_bundle_and_detect_runs_it(workspace, tmp_path):
                   "--score-threshold", "0", cwd=workspace)
     assert done.returncode == 0, done.stderr
     assert "bundle int8" in done.stdout and isinstance(json.loads(out.read_text()), list)
+    assert manifest["unknown_rejection"] == RULE
+    # the rule calls every detection unknown, in torch and on the edge alike; drop leaves none
+    for source in (("--bundle", str(bundle), "--precision", "fp32"), ()):
+        for mode, category in (("report", {"unknown"}), ("drop", set())):
+            done = objreg("detect", str(ws.data_dir / "images"), *source, "--out", str(out),
+                          "--score-threshold", "0", "--unknown", mode, cwd=workspace)
+            assert done.returncode == 0, done.stderr
+            found = json.loads(out.read_text())
+            assert {d["category_name"] for d in found} == category, (source, mode)
+            assert mode != "report" or (found and all(d["known_as"] in ("apple", "lime") for d in found))
+    refused = objreg("detect", str(ws.data_dir / "images"), "--out", str(out), "--unknown", "hide",
+                     cwd=workspace)
+    assert refused.returncode != 0 and "report, drop or off" in refused.stderr
     with pytest.raises(Exception, match="has no version 99"):
         export_fpga(str(workspace), "99", str(tmp_path / "none"))

@@ -110,6 +110,15 @@ def test_coco_detections_format(tmp_path):
     assert json.loads(path.read_text())[0]["category_id"] == 9
 
 
+def test_coco_detections_write_unknown_objects_with_their_norm():
+    pred = {**_p([[10, 20, 50, 60], [0, 0, 5, 5]], [2, 1], [0.9, 0.6]),
+            "feature_norm": torch.tensor([3.25, 20.0]), "unknown": torch.tensor([True, False])}
+    unknown, known = coco_detections([pred], ["a.jpg"], CLASSES)
+    assert unknown["category_name"] == "unknown" and unknown["category_id"] == 0
+    assert unknown["known_as"] == "lime" and unknown["score"] == 0.9 and unknown["feature_norm"] == 3.25
+    assert known["category_name"] == "apple" and "known_as" not in known and known["feature_norm"] == 20.0
+
+
 class _FixedModel(torch.nn.Module):
     """Stands in for a detector: returns fixed detections, records the mode it ran in."""
 

@@ -108,3 +108,21 @@ def test_weights_without_sidecar_or_wrong_shape_are_refused(tmp_path):
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match="JSON"):
         save_checkpoint(model, tmp_path / "m2.pt", extra={"bad": object()})
+
+
+def test_the_unknown_object_rule_travels_with_the_weights(tmp_path):
+    model = build_detector(["apple", "lime"], tiny_params())
+    path = tmp_path / "model.pt"
+    save_checkpoint(model, path)
+    assert "unknown_rejection" not in read_sidecar(path) and load_checkpoint(path).unknown_rejection is None
+    rule = {"threshold": 12.5, "quantile": 0.05, "true_positives": 40, "fitted_on": "40 train images"}
+    model.unknown_rejection = rule
+    save_checkpoint(model, path)
+    loaded = load_checkpoint(path)
+    assert loaded.unknown_rejection == rule
+    assert add_class(loaded, "kiwi").unknown_rejection is None  # fitted on the old classes: refit
+    meta = read_sidecar(path)
+    meta["unknown_rejection"] = {"threshold": "high"}
+    sidecar_path(path).write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="unknown_rejection lacks a numeric threshold"):
+        load_checkpoint(path)

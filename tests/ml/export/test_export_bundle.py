@@ -19,6 +19,8 @@ from ml.export import check_model, describe, export_bundle
 from ml.export.parts import BoxHeadPart, export_onnx
 from ml.export.quantize import check_pow2
 from ml.export.verify import match_report
+from ml.evaluation import predict
+from ml.openset.rejection import label_unknowns, rejection_rule
 from tests.ml.detector.detector_params import tiny_params
 
 CLASSES = ["red", "green"]
@@ -71,9 +73,18 @@ def _edge_dets(bundle, precision, images):
     return [(d.boxes, d.labels, d.scores) for d in map(edge.detect, images)]
 
 
+def _norm_median(model, images) -> float:
+    """Halfway between the two middle detection norms: no norm sits on the threshold."""
+    norms = torch.cat([p["feature_norm"] for p in predict(model, images)]).sort().values
+    middle = len(norms) // 2
+    return float(norms[middle - 1 : middle + 1].mean())
+
+
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory):
     model = _model()
+    # a rule whose threshold splits the test scenes' detections in two: both marks get checked
+    model.unknown_rejection = rejection_rule(_norm_median(model, _scenes(6, seed=2)[0]), 0.05, 9, "test")
     calibration, _ = _scenes(4, seed=1)
     out = tmp_path_factory.mktemp("bundle")
     manifest = export_bundle(model, out, ExportParams(num_rois=8), calibration, data_version="abc",
@@ -94,6 +105,30 @@ def test_the_bundle_holds_both_parts_a_manifest_and_a_clean_dpu_report(bundle):
     report = json.loads((out / "dpu_report.json").read_text())
     assert report["passed"], [describe(p) for p in report["parts"]]
     assert saved["dpu_report"] == {"file": "dpu_report.json", "passed": True, "violations": 0}
+
+
+def test_the_edge_runtime_reports_the_unknown_objects_torch_reports(bundle):
+    out, manifest, model = bundle
+    assert json.loads((out / "manifest.json").read_text())["unknown_rejection"] == model.unknown_rejection
+    edge = EdgeDetector(out, "fp32")
+    assert edge.unknown_rejection == model.unknown_rejection
+    threshold = model.unknown_rejection["threshold"]
+    images, _ = _scenes(6, seed=2)
+    marked = 0
+    for torch_pred, image in zip(predict(model, images), images, strict=True):
+        d = edge.detect(image)
+        assert len(d.scores) == len(torch_pred["scores"])
+        order = np.argsort(-d.scores, kind="stable")
+        np.testing.assert_allclose(d.feature_norms[order], torch_pred["feature_norm"].numpy(), rtol=1e-4)
+        edge_pred = {"boxes": torch.from_numpy(d.boxes), "labels": torch.from_numpy(d.labels),
+                     "scores": torch.from_numpy(d.scores), "feature_norm": torch.from_numpy(d.feature_norms),
+                     "proposal_index": torch.from_numpy(d.roi_index)}
+        want = label_unknowns(torch_pred, threshold, "report")
+        got = label_unknowns(edge_pred, threshold, "report")
+        assert sorted(got["scores"][got["unknown"]].tolist()) == pytest.approx(
+            sorted(want["scores"][want["unknown"]].tolist()), abs=1e-4)
+        marked += int(want["unknown"].sum())
+    assert marked > 0
 
 
 def test_int8_scales_are_symmetric_powers_of_two(bundle):
@@ -121,8 +156,8 @@ def test_fp32_edge_detections_match_torch_and_int8_runs(bundle):
     # conv stack) reproduces the FP32 logits on real pooled RoIs.
     assert sum(len(d[2]) for d in _edge_dets(out, "int8", images)) > 0
     pooled = EdgeDetector(out, "fp32").pooled_rois(images[0])
-    want, _ = EdgeDetector(out, "fp32").run_box_head(pooled)
-    got, _ = EdgeDetector(out, "int8").run_box_head(pooled)
+    want, _, _ = EdgeDetector(out, "fp32").run_box_head(pooled)
+    got, _, _ = EdgeDetector(out, "int8").run_box_head(pooled)
     # measured: relative error 0.21 (its cls weights are scaled 10x, 16 channels, per-tensor pow2
     # scales from 4 calibration images); the winning class agrees for most RoIs
     assert np.linalg.norm(got - want) / np.linalg.norm(want) < 0.3

@@ -82,3 +82,62 @@ def test_sheet_images_show_the_new_views_first_then_a_few_old():
                           "class_name": ["apple", "apple", "kiwi", "kiwi", "kiwi"]})
     gate = ["a0", "k0", "a1", "k1", "k2"]
     assert sheet_images(frame, gate, ["kiwi"], new_n=2, old_n=1) == ["k0", "k1", "a0"]
+
+
+def test_unknown_gate_images_are_the_unknown_only_pictures_of_any_split():
+    from ml.learn import registration_gate_images
+    from ml.learn.gates import unknown_gate_images
+
+    rows = [{"image": "a0", "sha256": "01", "role": "known", "class_name": "apple", "split": "test"},
+            {"image": "m0", "sha256": "02", "role": "known", "class_name": "apple", "split": "test"},
+            {"image": "m0", "sha256": "02", "role": "unknown", "class_name": "saw", "split": "test"},
+            *({"image": f"u{i}", "sha256": f"9{i}", "role": "unknown", "class_name": "saw",
+               "split": "train"} for i in range(3))]
+    frame = pd.DataFrame(rows)
+    assert unknown_gate_images(frame, 2) == ["u0", "u1"]  # m0 shows an apple too
+    assert unknown_gate_images(frame, 0) == []
+    assert registration_gate_images(frame, ["apple"], 2, unknown_images=1) == ["a0", "m0", "u0"]
+
+
+def test_a_candidate_that_names_more_unknown_objects_is_held_back():
+    ok = forgetting_table({"apple": 0.92, "kiwi": 0.95}, {"apple": 0.92}, ["kiwi"])
+    assert learn_gate(ok, GATES, unknown_fp=(3, 5, 20)).passed  # +2 of 20 objects: 10 % allowed
+    verdict = learn_gate(ok, GATES, unknown_fp=(3, 6, 20))
+    assert not verdict.passed
+    assert verdict.describe() == ("unknown objects: 6 false positives at score >= 0.8 on 20 "
+                                  "(champion 3; allowed +2)")
+    strict = RegistryParams(max_unknown_fp_increase=0)
+    assert not learn_gate(ok, strict, unknown_fp=(0, 1, 20)).passed
+    assert learn_gate(ok, strict, unknown_fp=(4, 1, 20)).passed  # fewer is always fine
+
+
+@pytest.mark.parametrize(("limit", "objects", "allowed"), [(2, 50, 2.0), ("10%", 20, 2.0), ("0%", 9, 0.0)])
+def test_unknown_fp_allowance_is_a_count_or_a_share(limit, objects, allowed):
+    from ml.config import unknown_fp_allowance
+
+    assert unknown_fp_allowance(limit, objects) == pytest.approx(allowed)
+
+
+@pytest.mark.parametrize("bad", ["ten", "150%", -1])
+def test_a_bad_unknown_fp_limit_is_refused(bad):
+    with pytest.raises(ValueError, match="max_unknown_fp_increase"):
+        RegistryParams(max_unknown_fp_increase=bad)
+
+
+def test_unknown_false_positives_are_counted_on_unknown_only_images():
+    import numpy as np
+
+    from ml.engine.data import ImageRecord
+    from ml.learn.judge import unknown_fp_counts
+
+    saw = np.array([[10, 10, 50, 50]], np.float32)
+    records = [ImageRecord("u.jpg", np.zeros((0, 4), np.float32), np.zeros(0, np.int64), saw, "unknown"),
+               ImageRecord("k.jpg", saw.copy(), np.array([1]), group="apple")]
+
+    def preds(score):  # one "apple" on the saw (and on the apple picture)
+        one = {"boxes": torch.tensor([[10.0, 10.0, 50.0, 50.0]]), "labels": torch.tensor([1]),
+               "scores": torch.tensor([score])}
+        return {"u.jpg": one, "k.jpg": one}
+
+    assert unknown_fp_counts(records, preds(0.9), preds(0.5), 1, 0.5) == (0, 1, 1)
+    assert unknown_fp_counts(records[1:], preds(0.9), preds(0.9), 1, 0.5) is None

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from ml.config import SimParams
 from ml.engine.data import image_records
-from ml.openset.data import build_eth80_open_set, build_sim_open_set
+from ml.openset.data import REAL_UNKNOWN_SET, add_real_unknowns, build_eth80_open_set, build_sim_open_set
 from tests.conftest import shared_data
 
 
@@ -46,3 +48,18 @@ def test_eth80_open_set_splits_by_instance():
     assert (manifest[manifest["class_name"] == "pear"]["split"] == "test").all()
     with pytest.raises(ValueError, match="missing"):
         build_eth80_open_set(root, 0, unseen="zebra")
+
+
+def test_real_photo_unknowns_join_the_test_without_known_kinds():
+    manifest, _ = build_eth80_open_set(shared_data("eth80"), 0)
+    fruit = shared_data("fruit-detection")
+    joined = add_real_unknowns(manifest, fruit, ["apple", "cup", "car"])
+    real = joined[joined["unknown_set"] == REAL_UNKNOWN_SET]
+    assert len(joined) == len(manifest) + len(real) and len(real) > 0
+    assert set(real["class_name"]) == {"banana", "orange"}  # photos showing an apple are left out
+    assert (real["role"] == "unknown").all() and (real["split"] == "test").all()
+    assert all(Path(p).is_absolute() and Path(p).is_file() for p in real["image"])
+    assert set(joined.loc[joined["class_name"] == "pear", "unknown_set"]) == {"pear"}
+    assert set(joined.loc[joined["split"] == "train", "unknown_set"]) == {""}
+    with pytest.raises(ValueError, match="no test photo"):
+        add_real_unknowns(manifest, fruit, ["apple", "banana", "orange"])

@@ -9,7 +9,12 @@ import torch
 
 from ml.config import LossParams
 from ml.openset.heads import build_open_set_detector
-from ml.openset.rejection import fit_magnitude_threshold, reject_by_magnitude
+from ml.openset.rejection import (
+    fit_magnitude_threshold,
+    fit_rejection_rule,
+    label_unknowns,
+    reject_by_magnitude,
+)
 from ml.openset.tsne import NONE, object_embeddings, tsne_figure
 
 BOX = [10.0, 10.0, 50.0, 50.0]
@@ -32,6 +37,30 @@ def test_threshold_is_the_quantile_over_training_true_positives():
     assert fit_magnitude_threshold(low, [target]) == 0.0  # no TP at score >= 0.5
     with pytest.raises(ValueError, match="quantile"):
         fit_magnitude_threshold(preds, [target], quantile=1.0)
+
+
+def test_the_rule_kept_with_a_model_names_its_fit():
+    target = {"boxes": torch.tensor([BOX]), "labels": torch.tensor([1])}
+    preds = [_pred([BOX] * 4, [1] * 4, [0.9] * 4, [10.0, 20.0, 30.0, 40.0])]
+    rule = fit_rejection_rule(preds, [target], "1 test image", quantile=0.5)
+    assert rule == {"threshold": pytest.approx(25.0), "quantile": 0.5, "true_positives": 4,
+                    "fitted_on": "1 test image"}
+    assert fit_rejection_rule([_pred([OTHER], [1], [0.9], [5.0])], [target], "x") is None  # no TP
+
+
+def test_unknowns_are_reported_once_per_roi_dropped_or_left_alone():
+    # RoI 0 is weak (norm 2) and scored for two classes; RoI 1 is a known object (norm 9)
+    pred = {**_pred([BOX, BOX, OTHER], [1, 2, 1], [0.6, 0.9, 0.8], [2.0, 2.0, 9.0]),
+            "proposal_index": torch.tensor([0, 0, 1]), "class_names": ["a", "b", "a"]}
+    report = label_unknowns(pred, 5.0, "report")
+    assert report["scores"].tolist() == pytest.approx([0.9, 0.8])  # RoI 0 once, its best score
+    assert report["unknown"].tolist() == [True, False] and report["class_names"] == ["b", "a"]
+    drop = label_unknowns(pred, 5.0, "drop")
+    assert drop["scores"].tolist() == pytest.approx([0.8]) and drop["unknown"].tolist() == [False]
+    for off in (label_unknowns(pred, 5.0, "off"), label_unknowns(pred, None, "report")):
+        assert len(off["scores"]) == 3 and not off["unknown"].any()
+    with pytest.raises(ValueError, match="unknown mode"):
+        label_unknowns(pred, 5.0, "hide")
 
 
 def test_rejection_drops_small_magnitudes_only():
