@@ -333,8 +333,9 @@ def detect(
                                                 "numpy, no torch) instead of --model.")] = None,
     precision: Annotated[str, typer.Option(help="With --bundle: int8 (what the DPU runs) or fp32.")] = "int8",
     unknown: Annotated[str, typer.Option(
-        help="A detection whose feature norm is below the model's fitted threshold: report (written "
-             "as category 'unknown', with its score and norm), drop, or off (named as its class).")] = "report",
+        help="A detection whose feature norm is below the model's fitted threshold: report "
+             "(written as category 'unknown', with its score and norm), drop, or off (named as "
+             "its class).")] = "report",
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Detect objects in images; writes COCO-format detections (file, class, bbox xywh, score)."""

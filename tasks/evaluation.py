@@ -13,7 +13,7 @@ from prefect.cache_policies import NO_CACHE
 from ml.config import EvaluateParams
 from ml.detector.checkpoint import load_checkpoint, save_checkpoint
 from ml.evaluation import detections_sheet, evaluate, predict
-from ml.openset.rejection import fit_unknown_rejection
+from ml.openset.rejection import fit_unknown_rejection, label_unknowns
 from ml.tracking import connect
 from tasks.artifacts import image_markdown
 
@@ -61,7 +61,7 @@ def fit_unknown_rule(checkpoint: Path, manifest: pd.DataFrame, data_root: Path,
     rule = fit_unknown_rejection(model, manifest, data_root, params)
     if rule is not None:
         model.unknown_rejection = rule
-        save_checkpoint(model, checkpoint, model.checkpoint_meta.get("extra") if model.checkpoint_meta else None)
+        save_checkpoint(model, checkpoint, (model.checkpoint_meta or {}).get("extra"))
     return rule
 
 
@@ -108,8 +108,11 @@ def publish_test_detections(
         return None
     model = load_checkpoint(checkpoint)
     paths = [data_root / i for i in chosen]
-    sheet = save_detections.fn(paths, predict(model, paths, params.score_threshold), model.classes,
-                               out_path, params.score_threshold, tracking_uri, run_id)
+    rule = model.unknown_rejection
+    predictions = [label_unknowns(p, rule["threshold"] if rule else None, "report")
+                   for p in predict(model, paths, params.score_threshold)]
+    sheet = save_detections.fn(paths, predictions, model.classes, out_path, params.score_threshold,
+                               tracking_uri, run_id)
     title = "base model on test images"
     create_markdown_artifact(detections_markdown(sheet, title, len(paths), params.score_threshold),
                              key="base-detections", description=title)

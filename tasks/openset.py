@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +13,14 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import EvaluateParams, LossParams, ModelParams, SimParams, TrainParams
-from ml.openset.data import ETH80_KNOWN, SIM_KNOWN, add_real_unknowns, build_eth80_open_set, build_sim_open_set
+from ml.evaluation import detections_sheet
+from ml.openset.data import (
+    ETH80_KNOWN,
+    SIM_KNOWN,
+    add_real_unknowns,
+    build_eth80_open_set,
+    build_sim_open_set,
+)
 from ml.openset.experiment import comparison_row, evaluate_open_set, load_model, train_with_loss
 from ml.tracking import connect, log_params
 
@@ -69,9 +78,15 @@ def evaluate_open_set_model(loss: str, training: dict[str, Any], manifest: pd.Da
     client.log_table(run_id, data=ev.report.per_class, artifact_file="eval/test_per_class.json")
     client.log_table(run_id, data=ev.report.confusion.reset_index(), artifact_file="eval/test_confusion.json")
     client.log_figure(run_id, ev.figure, "tsne.png")
-    if figure_path is not None:
-        figure_path.parent.mkdir(parents=True, exist_ok=True)
-        ev.figure.savefig(figure_path, dpi=110)
+    with tempfile.TemporaryDirectory() as tmp:
+        sheet = detections_sheet(ev.sheet_images, ev.sheet_predictions, list(model.classes),
+                                 Path(tmp) / "detections.jpg", params.score_threshold)
+        client.log_artifact(run_id, str(sheet), artifact_path="eval")
+        if figure_path is not None:
+            figure_path.parent.mkdir(parents=True, exist_ok=True)
+            ev.figure.savefig(figure_path, dpi=110)
+            shutil.copyfile(sheet, figure_path.with_name(figure_path.stem.replace("tsne_", "detections_")
+                                                         + ".jpg"))
     plt.close(ev.figure)
     return comparison_row(loss, training, ev.report.summary, ev.rejected.summary, ev.threshold,
                           ev.by_set)

@@ -25,7 +25,12 @@ from ml.engine.runner import TrainResult, train_detector
 from ml.evaluation import EvaluationReport, evaluate_predictions
 from ml.openset.heads import build_open_set_detector, open_set_hooks
 from ml.openset.metrics import open_set_summary
-from ml.openset.rejection import fit_magnitude_threshold, predict_with_features, reject_by_magnitude
+from ml.openset.rejection import (
+    fit_magnitude_threshold,
+    label_unknowns,
+    predict_with_features,
+    reject_by_magnitude,
+)
 from ml.openset.tsne import object_embeddings, tsne_figure
 
 LOSSES: tuple[str, ...] = ("standard", "objectosphere", "intraspread_objectosphere")
@@ -64,6 +69,10 @@ class OpenSetEvaluation:
     pred_names: list[str]
     figure: Any  # matplotlib Figure of the t-SNE
     by_set: dict[str, dict[str, float]]  # unknown set -> its open-set counts (see by_unknown_set)
+    # a few test images (known, then each unknown set's) and their detections under the rule
+    # (label_unknowns "report"), for a detections sheet
+    sheet_images: list[Path]
+    sheet_predictions: list[dict[str, Any]]
 
 
 def _object_items(manifest: pd.DataFrame, data_root: Path):
@@ -132,13 +141,25 @@ def evaluate_open_set(
                                     image_names=names)
 
     rejected = reject_by_magnitude(preds, threshold)
+    shown = _sheet_indices(manifest, names)
     by_set = by_unknown_set(manifest, names, preds, rejected, targets, len(classes),
                             params.iou_threshold)
     features, true_names, pred_names, _ = object_embeddings(
         model, list(_object_items(manifest, data_root)), score_threshold=params.score_threshold)
     figure = tsne_figure(features, true_names, pred_names, title, seed=seed)
     return OpenSetEvaluation(report(preds), report(rejected), threshold, features, true_names,
-                             pred_names, figure, by_set)
+                             pred_names, figure, by_set, [data_root / names[i] for i in shown],
+                             [label_unknowns(preds[i], threshold, "report") for i in shown])
+
+
+def _sheet_indices(manifest: pd.DataFrame, image_names: Sequence[str], per_group: int = 4) -> list[int]:
+    """Indices into ``image_names`` of the sheet's pictures: the first ``per_group`` known-object
+    test images, then as many of each unknown set."""
+    test = manifest[manifest["split"] == "test"]
+    sets = test["unknown_set"].fillna("") if "unknown_set" in test else pd.Series("", index=test.index)
+    groups = [set(test.loc[(test["role"] == "known"), "image"].astype(str))]
+    groups += [set(test.loc[sets == name, "image"].astype(str)) for name in dict.fromkeys(sets) if name]
+    return [i for group in groups for i in [j for j, n in enumerate(image_names) if n in group][:per_group]]
 
 
 def load_model(checkpoint: str | Path) -> Detector:

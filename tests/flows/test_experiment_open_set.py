@@ -24,6 +24,8 @@ def test_the_flow_compares_the_losses_in_one_parent_run(workspace, tmp_path):
         image_height=96, figures_dir=str(figures), train_instances=2, test_instances=1)
     assert [r["loss"] for r in result["rows"]] == ["standard", "objectosphere", "intraspread_objectosphere"]
     assert all(r["n_unknown_gt"] == 31 for r in result["rows"])  # kiwi 13 + ficus 18, never trained
+    assert all({k: v["n_unknown_gt"] for k, v in r["by_set"].items()} == {"kiwi": 13, "ficus": 18}
+               for r in result["rows"])
     client = connect(f"sqlite:///{workspace / 'mlflow.db'}")
     experiment = client.get_experiment_by_name("open-set")
     runs = client.search_runs([experiment.experiment_id])
@@ -32,10 +34,13 @@ def test_the_flow_compares_the_losses_in_one_parent_run(workspace, tmp_path):
     for child in children:
         assert "test/wi_r80" in child.data.metrics and "test_rejected/unknown_fp_s80" in child.data.metrics
         assert "tsne.png" in [a.path for a in client.list_artifacts(child.info.run_id)]
-    assert sorted(p.name for p in figures.iterdir()) == [
-        "comparison_sim.md", "tsne_sim_intraspread_objectosphere.png", "tsne_sim_objectosphere.png",
-        "tsne_sim_standard.png"]
-    assert "goal" in (figures / "comparison_sim.md").read_text()
+        assert "eval/detections.jpg" in [a.path for a in client.list_artifacts(child.info.run_id, "eval")]
+    losses = ("intraspread_objectosphere", "objectosphere", "standard")
+    assert sorted(p.name for p in figures.iterdir()) == sorted(
+        ["comparison_sim.md", *(f"tsne_sim_{k}.png" for k in losses),
+         *(f"detections_sim_{k}.jpg" for k in losses)])
+    table = (figures / "comparison_sim.md").read_text()
+    assert "goal" in table and "| standard | kiwi | 13 |" in table
 
 
 def test_the_command_refuses_an_unknown_dataset(tmp_path):

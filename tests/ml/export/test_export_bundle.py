@@ -15,11 +15,11 @@ import torch
 from ml.config import ExportParams
 from ml.detector import build_detector
 from ml.edge import BundleError, EdgeDetector
+from ml.evaluation import predict
 from ml.export import check_model, describe, export_bundle
 from ml.export.parts import BoxHeadPart, export_onnx
 from ml.export.quantize import check_pow2
 from ml.export.verify import match_report
-from ml.evaluation import predict
 from ml.openset.rejection import label_unknowns, rejection_rule
 from tests.ml.detector.detector_params import tiny_params
 
