@@ -131,6 +131,10 @@ evaluate:  # Evaluation and the operating point.
   batch_size: 4
   # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
   backend: auto
+  # The unknown-object rule that `objreg detect --unknown report|drop` applies: a detection
+  # whose feature norm ||F(x)|| is below this quantile of the known objects' (fitted by base
+  # training and by each registration) is not a known object (docs/openset.md).
+  unknown_quantile: 0.05
 
 label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   # classical: grey/colour threshold + morphology (the paper's first try); background:

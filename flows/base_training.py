@@ -24,7 +24,7 @@ from tasks.evaluation import evaluate_checkpoint, fit_unknown_rule, publish_test
 from tasks.labeling import register_labeler, train_labeler
 from tasks.learn import prime_learning
 from tasks.registry import register_model
-from tasks.tracking import end_run, start_run
+from tasks.tracking import tracked_run
 from tasks.training import train_base_detector
 from tasks.versioning import recover_data
 
@@ -71,20 +71,15 @@ def _rebuild_labeler(ws: Workspace, params, uri: str, manifest, version: str, ch
             return None  # already built on this data
     except Exception:  # noqa: BLE001 - none registered yet: build the first
         pass
-    run_id = start_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
-                       f"labeler-{version[:8]}", {"objreg.flow": "base-training", "kind": "labeler"},
-                       manifest, version)
-    status = "FAILED"
-    try:
+    with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
+                     f"labeler-{version[:8]}", {"objreg.flow": "base-training", "kind": "labeler"},
+                     manifest, version) as run_id:
         budget = with_overrides(params, {"train": {"time_budget_s": params.label.labeler_time_budget_s}})
         trained = train_labeler(checkpoint, manifest, ws.data_dir, budget.train,
                                 ws.runs_dir / "labeler", params.label, uri, run_id,
                                 {"data_version": version, "base_version": registered["version"]})
         reg = register_labeler(uri, run_id, Path(trained["checkpoint"]), name,
                                {"data_version": version, "base_version": registered["version"]})
-        status = "FINISHED"
-    finally:
-        end_run(uri, run_id, status)
     return {**trained, **reg}
 
 
@@ -120,10 +115,8 @@ def base_training(
         raise ValueError("the dataset has no classes yet (run `objreg init` or `objreg data import`)")
     manifest = repo.manifest()
     uri = ws.mlflow_tracking_uri(params)
-    run_id = start_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
-                       f"base-{version[:8]}", {"objreg.flow": "base-training"}, manifest, version)
-    status = "FAILED"
-    try:
+    with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
+                     f"base-{version[:8]}", {"objreg.flow": "base-training"}, manifest, version) as run_id:
         out_dir = ws.runs_dir / "base-training"  # --resume continues what was left here
         training = train_base_detector(
             classes, manifest, ws.data_dir, params.model, params.train, out_dir, uri, run_id,
@@ -141,9 +134,6 @@ def base_training(
             {"data_version": version, "kind": "base", "classes": ",".join(classes),
              "gate": gate.describe()}, promote=gate.passed,
             description=base_description(evaluation["summary"], gate, version))
-        status = "FINISHED"
-    finally:
-        end_run(uri, run_id, status)
     if gate.passed:  # the new champion: prepare what each registration on top of it reuses
         prime_learning(ws, manifest, classes, params.learn, params.evaluate,
                        Path(training["checkpoint"]), registered, params.train.seed)

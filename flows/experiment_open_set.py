@@ -27,7 +27,7 @@ from tasks.openset import (
     prepare_open_set_data,
     train_open_set_model,
 )
-from tasks.tracking import end_run, start_run
+from tasks.tracking import tracked_run
 
 EXPERIMENT = "open-set"
 
@@ -89,31 +89,26 @@ def experiment_open_set(
         raise ValueError(f"unknown loss kind(s): {', '.join(unknown)}")
     root = ws.runs_dir / "open-set" / data
     manifest, data_root = prepare_open_set_data(
-        data, root / "data", params.sim, seed, Path(eth80_root) if eth80_root else None,
+        data, root / f"data-seed{seed}", params.sim, seed, Path(eth80_root) if eth80_root else None,
         train_instances, test_instances, Path(real_unknowns) if real_unknowns else None)
     classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
     uri = ws.mlflow_tracking_uri(params)
     artifacts = ws.mlflow_artifacts_dir(params)
-    parent = start_run(ws, uri, artifacts, EXPERIMENT, f"open-set-{data}", {"objreg.flow": EXPERIMENT})
     figures = Path(figures_dir) if figures_dir else None
+    models_dir = root / f"seed{seed}-{f'{max_steps}steps' if max_steps else f'{time_budget_s:g}s'}"
     rows: list[dict[str, Any]] = []
-    status = "FAILED"
-    try:
+    tags = {"objreg.flow": EXPERIMENT}
+    with tracked_run(ws, uri, artifacts, EXPERIMENT, f"open-set-{data}", tags) as parent:
         for kind in losses:
             loss = params.loss.model_copy(update={"kind": kind})
-            child = start_run(ws, uri, artifacts, EXPERIMENT, f"{data}-{kind}",
-                              {"objreg.flow": EXPERIMENT, "mlflow.parentRunId": parent, "loss": kind})
-            child_status = "FAILED"
-            try:
+            with tracked_run(ws, uri, artifacts, EXPERIMENT, f"{data}-{kind}",
+                             {**tags, "mlflow.parentRunId": parent, "loss": kind}) as child:
                 training = train_open_set_model(classes, manifest, data_root, params.model, params.train,
-                                                loss, root / kind, uri, child)
+                                                loss, models_dir / kind, uri, child)
                 rows.append(evaluate_open_set_model(
                     kind, training, manifest, data_root, params.evaluate, uri, child,
                     f"{data}: {kind} ({training['steps']} steps)",
                     figures / f"tsne_{data}_{kind}.png" if figures else None, seed))
-                child_status = "FINISHED"
-            finally:
-                end_run(uri, child, child_status)
             print(f"{kind}: {rows[-1]}")
         budget = f"{max_steps} steps (cap {time_budget_s:.0f} s)" if max_steps else f"{time_budget_s:.0f} s"
         title = (f"{data}: {', '.join(classes)}; {budget} per loss, seed {seed}, "
@@ -122,9 +117,6 @@ def experiment_open_set(
         log_comparison(uri, parent, rows, markdown, {
             "data": data, "time_budget_s": time_budget_s, "seed": seed, "losses": ",".join(losses),
             "model": params.model.model_dump(), "loss": params.loss.model_dump()})
-        status = "FINISHED"
-    finally:
-        end_run(uri, parent, status)
     if figures is not None:
         figures.mkdir(parents=True, exist_ok=True)
         (figures / f"comparison_{data}.md").write_text(markdown, encoding="utf-8")

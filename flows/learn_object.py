@@ -57,7 +57,7 @@ from tasks.evaluation import detections_markdown, save_detections
 from tasks.labeling import label_images, publish_contact_sheet
 from tasks.learn import judge_candidate, remember_predictions, train_candidate, update_replay_memory
 from tasks.registry import register_model
-from tasks.tracking import end_run, start_run
+from tasks.tracking import tracked_run
 from tasks.versioning import checkout_data, commit_data, recover_data
 
 LOCK_WAIT_S = 3600.0  # a queued registration waits this long for the one before it
@@ -266,11 +266,9 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
     manifest = repo.manifest()
     classes = [n for n, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
     uri = ws.mlflow_tracking_uri(params)
-    run_id = start_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_learn,
-                       f"learn-{label}", {"objreg.flow": "learn-object", "objreg.label": label,
-                                          "objreg.session": session}, manifest, version)
-    status = "FAILED"
-    try:
+    with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_learn,
+                     f"learn-{label}", {"objreg.flow": "learn-object", "objreg.label": label,
+                                        "objreg.session": session}, manifest, version) as run_id:
         with clock("replay"):
             old = [c for c in classes if c != label]
             memory = update_replay_memory(ws, manifest, old, params.learn, champion_path,
@@ -301,9 +299,6 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
                 promote=verdict.gate.passed,
                 description=learn_description(verdict.table, verdict.gate, version),
                 unknown_rejection=verdict.unknown_rejection)
-        status = "FINISHED"
-    finally:
-        end_run(uri, run_id, status)
     registered_at = round(clock.elapsed, 1)
     with clock("after"):
         remember_predictions(ws, registered["model"], registered["version"], classes,

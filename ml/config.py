@@ -216,6 +216,9 @@ class EvaluateParams(Section):
     batch_size: int = Field(default=4, ge=1)
     # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
     backend: Literal["auto", "pycocotools", "faster_coco_eval"] = "auto"
+    # The unknown-object rule's threshold: this quantile of ||F(x)|| over the known objects the
+    # model finds when it is fitted (ml.openset.rejection).
+    unknown_quantile: float = Field(default=0.05, ge=0.0, lt=1.0)
 
 
 class LabelParams(Section):
@@ -298,7 +301,7 @@ class IngestParams(Section):
     """Checks on a new object's captures before anything is labelled or stored (ml.ingest).
 
     The image checks run on a "work size" copy (long side at most ``work_side_px``); the
-    defaults were calibrated on simulated sessions and all ETH-80 views (README, Ingest checks).
+    defaults were calibrated on simulated sessions and all ETH-80 views (docs/ingest.md).
     """
 
     min_images: int = Field(default=20, ge=1)  # good images needed (paper: ~25 were enough)

@@ -89,7 +89,7 @@ def evaluate_open_set_model(loss: str, training: dict[str, Any], manifest: pd.Da
                                                          + ".jpg"))
     plt.close(ev.figure)
     return comparison_row(loss, training, ev.report.summary, ev.rejected.summary, ev.threshold,
-                          ev.by_set)
+                          ev.by_set, ev.sweep)
 
 
 @task(name="open-set-log-comparison", cache_policy=NO_CACHE)
@@ -97,7 +97,7 @@ def log_comparison(tracking_uri: str, run_id: str, rows: list[dict[str, Any]], m
                    params: dict[str, Any]) -> None:
     client = connect(tracking_uri)
     log_params(client, run_id, params)
-    client.log_table(run_id, data=pd.DataFrame([{k: v for k, v in r.items() if k != "by_set"}
+    client.log_table(run_id, data=pd.DataFrame([{k: v for k, v in r.items() if k not in ("by_set", "sweep")}
                                                 for r in rows]), artifact_file="comparison.json")
     by_set = [{"loss": r["loss"], "unknown_set": name, **counts}
               for r in rows for name, counts in r.get("by_set", {}).items()]

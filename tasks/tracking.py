@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pandas as pd
@@ -50,5 +52,26 @@ def start_run(
 
 
 @task(name="mlflow-end-run", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
+@contextmanager
+def tracked_run(
+    ws: Workspace,
+    tracking_uri: str,
+    artifacts_dir: Path,
+    experiment: str,
+    run_name: str,
+    tags: dict[str, str],
+    manifest: pd.DataFrame | None = None,
+    data_version: str = "",
+) -> Iterator[str]:
+    """:func:`start_run`, yield its id, and end it FINISHED, or FAILED when the block raises."""
+    run_id = start_run(ws, tracking_uri, artifacts_dir, experiment, run_name, tags, manifest, data_version)
+    status = "FAILED"
+    try:
+        yield run_id
+        status = "FINISHED"
+    finally:
+        end_run(tracking_uri, run_id, status)
+
+
 def end_run(tracking_uri: str, run_id: str, status: str = "FINISHED") -> None:
     connect(tracking_uri).set_terminated(run_id, status=status)

@@ -104,7 +104,7 @@ def judge(
     unknown_fp = unknown_fp_counts(cand_records, cand_pred, champ_pred, len(candidate.classes),
                                    evaluate.iou_threshold)
     rule = fit_rejection_rule([cand_pred[r.image] for r in cand_records], _targets(cand_records),
-                              f"{len(cand_records)} gate images",
+                              f"{len(cand_records)} gate images", quantile=evaluate.unknown_quantile,
                               score_threshold=evaluate.score_threshold,
                               iou_threshold=evaluate.iou_threshold)
     return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp), cand_pred,

@@ -34,6 +34,8 @@ from ml.openset.rejection import (
 from ml.openset.tsne import object_embeddings, tsne_figure
 
 LOSSES: tuple[str, ...] = ("standard", "objectosphere", "intraspread_objectosphere")
+# Quantiles of the training true positives' ||F|| the rejection threshold is tried at
+REJECTION_QUANTILES: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1)
 TABLE_KEYS: tuple[str, ...] = ("known_map50", "a_ose", "wi_r80", "unknown_fp_s50", "unknown_fp_s80",
                                "unknown_fp_s90", "unknown_obj_s80", "n_unknown_gt")
 
@@ -73,6 +75,8 @@ class OpenSetEvaluation:
     # (label_unknowns "report"), for a detections sheet
     sheet_images: list[Path]
     sheet_predictions: list[dict[str, Any]]
+    # per quantile of REJECTION_QUANTILES: threshold, known_map50, unknown_fp_s80 after rejection
+    sweep: list[dict[str, float]]
 
 
 def _object_items(manifest: pd.DataFrame, data_root: Path):
@@ -120,16 +124,23 @@ def evaluate_open_set(
     seed: int = 0,
 ) -> OpenSetEvaluation:
     """Evaluate ``model`` on the test split (open-set metrics in both reports' summaries); fit the
-    magnitude threshold on up to ``fit_max_images`` training images of known classes."""
+    magnitude threshold on up to ``fit_max_images`` training images of known classes (spread
+    evenly over the manifest, so every class is seen), at ``quantile`` and at each of
+    :data:`REJECTION_QUANTILES` (the sweep)."""
     data_root = Path(data_root)
     classes = list(model.classes)
     train_rows = manifest[(manifest["split"] == "train") & (manifest["role"] == "known")]
-    fit_set = DetectionDataset(image_records(train_rows, classes), data_root)
-    fit_preds, fit_targets = predict_with_features(model, fit_set, batch_size=params.batch_size,
-                                                   max_images=fit_max_images)
-    threshold = fit_magnitude_threshold(fit_preds, fit_targets, quantile=quantile,
-                                        score_threshold=params.score_threshold,
-                                        iou_threshold=params.iou_threshold)
+    records = image_records(train_rows, classes)
+    fit_set = DetectionDataset(records[:: max(1, len(records) // fit_max_images)][:fit_max_images],
+                               data_root)
+    fit_preds, fit_targets = predict_with_features(model, fit_set, batch_size=params.batch_size)
+
+    def fitted(q: float) -> float:
+        return fit_magnitude_threshold(fit_preds, fit_targets, quantile=q,
+                                       score_threshold=params.score_threshold,
+                                       iou_threshold=params.iou_threshold)
+
+    threshold = fitted(quantile)
     test_records = image_records(manifest[manifest["split"] == "test"], classes, other_known="unknown")
     test_set = DetectionDataset(test_records, data_root, include_unknown=True)
     preds, targets = predict_with_features(model, test_set, batch_size=params.batch_size)
@@ -142,6 +153,11 @@ def evaluate_open_set(
 
     rejected = reject_by_magnitude(preds, threshold)
     shown = _sheet_indices(manifest, names)
+    sweep = []
+    for q in REJECTION_QUANTILES:
+        summary = report(reject_by_magnitude(preds, fitted(q))).summary
+        sweep.append({"quantile": q, "threshold": fitted(q), "known_map50": float(summary["known_map50"]),
+                      "unknown_fp_s80": float(summary["unknown_fp_s80"])})
     by_set = by_unknown_set(manifest, names, preds, rejected, targets, len(classes),
                             params.iou_threshold)
     features, true_names, pred_names, _ = object_embeddings(
@@ -149,7 +165,7 @@ def evaluate_open_set(
     figure = tsne_figure(features, true_names, pred_names, title, seed=seed)
     return OpenSetEvaluation(report(preds), report(rejected), threshold, features, true_names,
                              pred_names, figure, by_set, [data_root / names[i] for i in shown],
-                             [label_unknowns(preds[i], threshold, "report") for i in shown])
+                             [label_unknowns(preds[i], threshold, "report") for i in shown], sweep)
 
 
 def _sheet_indices(manifest: pd.DataFrame, image_names: Sequence[str], per_group: int = 4) -> list[int]:
@@ -169,9 +185,10 @@ def load_model(checkpoint: str | Path) -> Detector:
 
 def comparison_row(loss: str, training: Mapping[str, Any], summary: Mapping[str, float],
                    rejected: Mapping[str, float], threshold: float,
-                   by_set: Mapping[str, Mapping[str, float]] | None = None) -> dict[str, Any]:
+                   by_set: Mapping[str, Mapping[str, float]] | None = None,
+                   sweep: Sequence[Mapping[str, float]] = ()) -> dict[str, Any]:
     """One row of the comparison table (JSON-able); ``by_set`` (unknown set -> counts) is kept
-    under ``"by_set"``."""
+    under ``"by_set"``, the rejection ``sweep`` under ``"sweep"``."""
     row: dict[str, Any] = {"loss": loss, "steps": int(training["steps"]),
                            "epochs": float(training["epochs"])}
     row.update({k: float(summary[k]) for k in TABLE_KEYS})
@@ -179,6 +196,7 @@ def comparison_row(loss: str, training: Mapping[str, Any], summary: Mapping[str,
                 "rej_unknown_fp_s80": float(rejected["unknown_fp_s80"]),
                 "rej_a_ose": float(rejected["a_ose"])})
     row["by_set"] = {k: dict(v) for k, v in (by_set or {}).items()}
+    row["sweep"] = [dict(q) for q in sweep]
     return row
 
 
@@ -212,7 +230,22 @@ def comparison_markdown(title: str, rows: Sequence[Mapping[str, Any]]) -> str:
             f"{r['wi_r80']:.3f} | {r['unknown_fp_s50']:.0f} | {r['unknown_fp_s80']:.0f} | "
             f"{r['unknown_fp_s90']:.0f} | {r['unknown_obj_s80']:.0f}/{r['n_unknown_gt']:.0f} | "
             f"{r['rej_threshold']:.1f} | {r['rej_known_map50']:.3f} | {r['rej_unknown_fp_s80']:.0f} |")
-    return "\n".join([*lines, "", goal_check(rows), "", *_by_set_lines(rows)])
+    return "\n".join([*lines, "", goal_check(rows), "", *_by_set_lines(rows), *_sweep_lines(rows)])
+
+
+def _sweep_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Known mAP50 / unknown FPs at score >= 0.8 after rejection, per threshold quantile."""
+    quantiles = [q["quantile"] for q in next((r["sweep"] for r in rows if r.get("sweep")), [])]
+    if not quantiles:
+        return []
+    lines = ["‖F‖ rejection by the threshold's quantile of the training true positives "
+             "(known mAP50 / unknown FPs at score >= 0.8):", "",
+             "| loss | " + " | ".join(f"q = {q:g}" for q in quantiles) + " |",
+             "|" + "---|" * (len(quantiles) + 1)]
+    for r in rows:
+        cells = [f"{q['known_map50']:.3f} / {q['unknown_fp_s80']:.0f}" for q in r.get("sweep", [])]
+        lines.append(f"| {r['loss']} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def _by_set_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:

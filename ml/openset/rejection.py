@@ -147,10 +147,10 @@ def fit_unknown_rejection(
     *,
     split: str = "train",
     max_images: int = 40,
-    quantile: float = 0.05,
 ) -> dict[str, Any] | None:
-    """Fit the rule on up to ``max_images`` images of ``split`` holding known objects (spread
-    evenly over the manifest, so every class is seen); None when the model finds none of them."""
+    """Fit the rule (at ``params.unknown_quantile``) on up to ``max_images`` images of ``split``
+    holding known objects (spread evenly over the manifest, so every class is seen); None when
+    the model finds none of them."""
     classes = list(model.classes)
     rows = manifest[(manifest["split"] == split) & (manifest["role"] == "known")]
     records = image_records(rows, classes)
@@ -159,8 +159,9 @@ def fit_unknown_rejection(
     step = max(1, len(records) // max_images)
     dataset = DetectionDataset(records[::step][:max_images], data_root)
     predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
-    return fit_rejection_rule(predictions, targets, f"{len(dataset)} {split} images", quantile=quantile,
-                              score_threshold=params.score_threshold, iou_threshold=params.iou_threshold)
+    return fit_rejection_rule(predictions, targets, f"{len(dataset)} {split} images",
+                              quantile=params.unknown_quantile, score_threshold=params.score_threshold,
+                              iou_threshold=params.iou_threshold)
 
 
 def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode: str) -> dict[str, Any]:
