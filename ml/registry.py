@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from mlflow import MlflowClient
 
 from ml.config import RegistryParams
-from ml.tracking import RegisteredModel, download_checkpoint, get_version
+from ml.tracking import RegisteredModel, download_checkpoint, get_version, register_checkpoint
 from ml.workspace import Workspace
 
 if TYPE_CHECKING:  # torch is imported only to load a model: resolving a reference stays quick
@@ -74,6 +74,17 @@ def load_model(ref: str, ws: Workspace, client: MlflowClient, model_name: str) -
 
     weights, _ = resolve_checkpoint(ref, ws, client, model_name)
     return load_checkpoint(weights)
+
+
+def publish_model(client: MlflowClient, run_id: str, model: Detector, model_name: str,
+                  tags: dict[str, str], description: str = "") -> RegisteredModel:
+    """Save ``model`` as ``model.pt`` + sidecar (its extra: the run id and ``tags``) and register
+    it as a new version of ``model_name`` under ``run_id``: the layout every version has."""
+    from ml.detector.checkpoint import save_checkpoint
+
+    with tempfile.TemporaryDirectory() as folder:
+        save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
+        return register_checkpoint(client, run_id, model_name, Path(folder), tags, description)
 
 
 @dataclass(frozen=True)

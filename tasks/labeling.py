@@ -13,7 +13,7 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import LabelParams, TrainParams
-from ml.labeling import LabelResult, contact_sheet, make_labeler, split_flagged, write_boxes_csv
+from ml.labeling import LabelResult, contact_sheet, make_labeler, split_flagged
 from tasks.artifacts import image_markdown
 
 
@@ -27,12 +27,6 @@ def label_images(
 ) -> list[LabelResult]:
     """Label ``images`` (one object each) with ``labeler`` (default ``params.labeler``)."""
     return make_labeler(params, labeler, checkpoint).label(images, reference)
-
-
-@task(name="write-labels", cache_policy=NO_CACHE)
-def write_labels(results: list[LabelResult], out_csv: Path, root: Path | None = None) -> Path:
-    """Write ``boxes.csv`` (file, x1, y1, x2, y2, confidence, flags)."""
-    return write_boxes_csv(results, out_csv, root)
 
 
 def sheet_markdown(results: list[LabelResult], sheet: Path, title: str) -> str:

@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from ml.detector.checkpoint import load_checkpoint, save_checkpoint
-from ml.registry import WEIGHTS_FILE
+from ml.detector.checkpoint import load_checkpoint
+from ml.registry import publish_model
 from ml.tracking import (
     CHALLENGER,
     CHAMPION,
     connect,
     mark_promoted,
-    register_checkpoint,
     set_alias,
 )
 
@@ -43,16 +41,9 @@ def register_model(
         model.unknown_rejection = dict(unknown_rejection)
     if model.unknown_rejection:
         tags = {**tags, "unknown_threshold": f"{model.unknown_rejection['threshold']:.4g}"}
-    with tempfile.TemporaryDirectory() as folder:
-        save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
-        version = register_checkpoint(client, run_id, model_name, Path(folder), tags, description)
+    version = publish_model(client, run_id, model, model_name, tags, description)
     alias = CHAMPION if promote else CHALLENGER
     set_alias(client, model_name, alias, version.version)
     if promote:
         mark_promoted(client, model_name, version.version)
     return {"model": model_name, "version": version.version, "alias": alias}
-
-
-@task(name="move-alias", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
-def move_alias(tracking_uri: str, model_name: str, alias: str, version: str) -> None:
-    set_alias(connect(tracking_uri), model_name, alias, version)

@@ -21,10 +21,9 @@ arbitrary object (a crafted file raises :class:`CheckpointError`, and its payloa
 
 from __future__ import annotations
 
+import io
 import json
-import os
 import platform
-import tempfile
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -35,7 +34,7 @@ import torchvision
 from pydantic import ValidationError
 
 from ml.config import LossParams, ModelParams
-from ml.dataset.fsutil import sha256_file
+from ml.dataset.fsutil import atomic_write_bytes, atomic_write_text, sha256_file
 from ml.detector.heads import ObjregRoIHeads
 from ml.detector.model import Detector, build_detector
 
@@ -65,18 +64,6 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(model: Detector, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Write ``model``'s weights to ``path`` and its sidecar beside it; returns the sidecar path.
 
@@ -94,7 +81,9 @@ def save_checkpoint(model: Detector, path: str | Path, extra: dict[str, Any] | N
     except TypeError as err:
         raise CheckpointError(f"checkpoint extra is not JSON-serialisable: {err}") from None
     state = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
-    _atomic_write(path, lambda tmp: torch.save(state, tmp))
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getvalue())  # fsynced: a crash leaves the old file or the new
     sidecar = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -113,7 +102,7 @@ def save_checkpoint(model: Detector, path: str | Path, extra: dict[str, Any] | N
     if getattr(model, "unknown_rejection", None):
         sidecar["unknown_rejection"] = dict(model.unknown_rejection)
     side = sidecar_path(path)
-    _atomic_write(side, lambda tmp: tmp.write_text(json.dumps(sidecar, indent=2) + "\n"))
+    atomic_write_text(side, json.dumps(sidecar, indent=2) + "\n")
     return side
 
 

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 from mlflow import MlflowClient
 
-from ml.detector.checkpoint import load_checkpoint, save_checkpoint
-from ml.tracking import CHAMPION, RegisteredModel, register_checkpoint, set_alias
+from ml.detector.checkpoint import load_checkpoint
+from ml.registry import publish_model
+from ml.tracking import CHAMPION, RegisteredModel, set_alias
 
 LABELER_MODEL_NAME = "objreg-labeler"
-WEIGHTS_FILE = "model.pt"
 
 
 def register_labeler(
@@ -34,9 +33,7 @@ def register_labeler(
             f"{checkpoint}: a labeler has one class ('object'), this one has {model.classes}"
         )
     tags = {"role": "labeler", **{k: str(v) for k, v in (tags or {}).items()}}
-    with tempfile.TemporaryDirectory() as folder:
-        save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
-        version = register_checkpoint(client, run_id, model_name, Path(folder), tags)
+    version = publish_model(client, run_id, model, model_name, tags)
     if alias is not None:
         set_alias(client, model_name, alias, version.version)
     return version

@@ -52,12 +52,11 @@ def test_find_images_skips_masks_reference_and_sheets(tmp_path):
 
 def test_task_wrappers_run_as_plain_functions(sim_sessions, tmp_path):
     from ml.config import LabelParams
-    from tasks.labeling import label_images, sheet_markdown, write_labels
+    from tasks.labeling import label_images, sheet_markdown
 
     session = sim_sessions["gear"]
     results = label_images.fn(session.images(), session.empty_image, LabelParams())
-    csv = write_labels.fn(results, tmp_path / "b.csv", session.root)
-    assert len(pd.read_csv(csv)) == 6
+    assert len(results) == 6
     from ml.labeling import contact_sheet
 
     text = sheet_markdown(results, contact_sheet(results, tmp_path / "s.jpg"), "gear")
