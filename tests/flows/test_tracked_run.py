@@ -1,0 +1,24 @@
+"""tasks.tracking.tracked_run: the MLflow run a flow opens ends FINISHED, or FAILED on error."""
+
+from __future__ import annotations
+
+import pytest
+
+from ml.tracking import connect
+from ml.workspace import Workspace
+from tasks.tracking import tracked_run
+
+
+def test_a_run_ends_finished_or_failed_with_its_block(workspace, prefect_api):
+    ws = Workspace(workspace)
+    params = ws.load_params()
+    uri = ws.mlflow_tracking_uri(params)
+    args = (ws, uri, ws.mlflow_artifacts_dir(params), "tracked-run-test")
+    with tracked_run(*args, "ok", {"objreg.flow": "test"}) as good:
+        pass
+    with pytest.raises(RuntimeError, match="boom"), tracked_run(*args, "bad", {}) as bad:
+        raise RuntimeError("boom")
+    client = connect(uri)
+    assert client.get_run(good).info.status == "FINISHED"
+    assert client.get_run(bad).info.status == "FAILED"
+    assert client.get_run(good).data.tags["objreg.flow"] == "test"
