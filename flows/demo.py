@@ -17,6 +17,7 @@ from flows.base_training import base_training
 from flows.init_workspace import init_workspace
 from ml.dataset.ground_truth import read_ground_truth
 from ml.evaluation import detections_sheet, evaluate, predict
+from ml.progress import progress_bar
 from ml.redact import redact
 from ml.registry import load_model
 from ml.sim import capture_session, render_base_scenes
@@ -68,10 +69,12 @@ def demo(root: str) -> str:
     model = load_model(ref, ws, client, name)
     which = f"v{ref} ({_aliases(client, name, ref)})" if version else CHAMPION
     scenes = ws.state_dir / "demo" / f"scenes-{params.demo.seed}-{'-'.join(model.classes)}"
-    truth = render_base_scenes(scenes, model.classes, params.demo.scenes_per_class, params.sim,
-                               params.demo.seed)
-    report = evaluate(model, read_ground_truth(scenes / "ground_truth.csv"), scenes,
-                      params.evaluate, split="test")
+    with progress_bar("render new scenes") as progress:
+        truth = render_base_scenes(scenes, model.classes, params.demo.scenes_per_class, params.sim,
+                                   params.demo.seed, progress=progress)
+    with progress_bar("detect on new scenes") as progress:
+        report = evaluate(model, read_ground_truth(scenes / "ground_truth.csv"), scenes,
+                          params.evaluate, split="test", progress=progress)
     files = [scenes / f for f in list(dict.fromkeys(truth["file"]))[:PICTURE_TILES]]
     threshold = params.evaluate.score_threshold
     picture = detections_sheet(files, predict(model, files, threshold), model.classes,

@@ -41,6 +41,7 @@ from torchvision.ops import box_iou
 from ml.config import EvaluateParams
 from ml.engine.data import DetectionDataset, image_records, read_image
 from ml.openset.metrics import open_set_summary
+from ml.progress import ProgressFn
 
 # boxes [n, 4], labels [n], scores [n] (CPU tensors), class_names; with an objreg detector also
 # feature_norm [n] (||F(x)|| of each detection's RoI) and proposal_index [n]
@@ -139,13 +140,15 @@ def predict(
     *,
     batch_size: int = 4,
     device: torch.device | str | None = None,
+    progress: ProgressFn | None = None,
 ) -> list[Prediction]:
     """Detections per image: dicts of ``boxes`` ``[n, 4]`` (x1, y1, x2, y2 pixels of the input),
     ``labels`` (1-based), ``scores`` (CPU tensors) and ``class_names``, with ``score >=
     score_threshold``.
 
     ``images`` are ``[3, H, W]`` tensors (float 0-1 or uint8), ``HxWx3`` RGB arrays, or paths.
-    The model's train/eval mode is restored afterwards.
+    The model's train/eval mode is restored afterwards. ``progress(done, total)`` is called
+    after each batch.
     """
     device = torch.device(device) if device is not None else _device_of(model)
     classes = _class_names(model)
@@ -155,6 +158,8 @@ def predict(
             chunk = [_as_tensor(im) for im in images[start : start + batch_size]]
             outputs, _ = _forward_timed(model, chunk, device)
             results.extend(_to_prediction(o, classes, score_threshold) for o in outputs)
+            if progress is not None:
+                progress(len(results), len(images))
     return results
 
 
@@ -165,8 +170,10 @@ def predict_dataset(
     batch_size: int = 4,
     device: torch.device | str | None = None,
     max_images: int | None = None,
+    progress: ProgressFn | None = None,
 ) -> tuple[list[Prediction], list[dict[str, torch.Tensor]], list[float]]:
-    """``(predictions, targets, seconds_per_image)`` over ``dataset`` (no score threshold)."""
+    """``(predictions, targets, seconds_per_image)`` over ``dataset`` (no score threshold);
+    ``progress(done, total)`` after each batch."""
     device = torch.device(device) if device is not None else _device_of(model)
     classes = _class_names(model)
     n = len(dataset) if max_images is None else min(len(dataset), max_images)
@@ -180,6 +187,8 @@ def predict_dataset(
             predictions.extend(_to_prediction(o, classes, 0.0) for o in outputs)
             targets.extend(t for _, t in items)
             seconds.extend([took / len(items)] * len(items))
+            if progress is not None:
+                progress(len(predictions), n)
     return predictions, targets, seconds
 
 
@@ -384,8 +393,10 @@ def evaluate(
     split: str | None = "test",
     device: torch.device | str | None = None,
     max_images: int | None = None,
+    progress: ProgressFn | None = None,
 ) -> EvaluationReport:
-    """Evaluate ``model`` on the manifest's ``split`` images (all rows when ``split`` is None).
+    """Evaluate ``model`` on the manifest's ``split`` images (all rows when ``split`` is None);
+    ``progress(done, total)`` as the images are run.
 
     Ground truth is every known row of one of ``model.classes``; any other object (role unknown,
     or a known class the model does not have) counts as an unknown object.
@@ -395,7 +406,8 @@ def evaluate(
     records = image_records(frame, classes, other_known="unknown")
     dataset = DetectionDataset(records, data_root, include_unknown=True)
     predictions, targets, seconds = predict_dataset(
-        model, dataset, batch_size=params.batch_size, device=device, max_images=max_images
+        model, dataset, batch_size=params.batch_size, device=device, max_images=max_images,
+        progress=progress,
     )
     return evaluate_predictions(
         predictions,

@@ -14,6 +14,7 @@ from ml.config import EvaluateParams
 from ml.detector.checkpoint import load_checkpoint, save_checkpoint
 from ml.evaluation import detections_sheet, evaluate, predict
 from ml.openset.rejection import fit_unknown_rejection, label_unknowns
+from ml.progress import progress_bar
 from ml.tracking import connect
 from tasks.artifacts import image_markdown
 
@@ -35,7 +36,8 @@ def evaluate_checkpoint(
 ) -> dict[str, Any]:
     """Per-class AP50/AP50:95/precision/recall + summary, logged as ``<split>/...`` metrics."""
     model = load_checkpoint(checkpoint)
-    report = evaluate(model, manifest, data_root, params, split=split)
+    with progress_bar(f"evaluate ({split})") as progress:
+        report = evaluate(model, manifest, data_root, params, split=split, progress=progress)
     client = connect(tracking_uri)
     metrics = {f"{split}/{k}": float(v) for k, v in report.summary.items()}
     for row in report.per_class.to_dict("records"):

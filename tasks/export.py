@@ -16,6 +16,7 @@ from ml.config import ExportParams
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.export import describe, export_bundle
 from ml.export.calibration import calibration_images, edge_matches_torch
+from ml.progress import progress_bar
 from ml.registry import WEIGHTS_FILE
 from ml.tracking import connect, download_checkpoint, get_version
 
@@ -59,8 +60,9 @@ def export_fpga_bundle(
     info = {"name": model_name, "version": registered.version if registered else None,
             "run_id": registered.run_id if registered else None, "checkpoint_sha256": sha}
     out_dir = Path(out_dir)
-    bundle = export_bundle(model, out_dir, export_params, images, data_version=data_version,
-                           model_info=info)
+    with progress_bar("export (FP32, INT8, DPU check)") as progress:
+        bundle = export_bundle(model, out_dir, export_params, images, data_version=data_version,
+                               model_info=info, progress=progress)
     report = json.loads((out_dir / bundle["dpu_report"]["file"]).read_text(encoding="utf-8"))
     match = edge_matches_torch(model, out_dir, images[:4])
     artifact_uri = None

@@ -74,8 +74,9 @@ def judge_candidate(
 ) -> Judgement:
     """Candidate and champion on the gate images (the champion's detections cached)."""
     cache = prediction_cache(ws, champion["model"], champion["version"])
-    return judge(load_checkpoint(candidate_path), load_checkpoint(champion_path), manifest, images,
-                 ws.data_dir, evaluate, gates, new_classes, cache)
+    with progress_bar("judge") as progress:
+        return judge(load_checkpoint(candidate_path), load_checkpoint(champion_path), manifest,
+                     images, ws.data_dir, evaluate, gates, new_classes, cache, progress)
 
 
 @task(name="remember-predictions", cache_policy=NO_CACHE)

@@ -39,6 +39,7 @@ from ml.export.parts import (
     feature_names,
 )
 from ml.export.quantize import check_pow2, quantize_pow2, scales_of
+from ml.progress import ProgressFn
 
 FORMAT_VERSION = 1
 FILES = {"backbone": "backbone_rpn.{}.onnx", "box_head": "box_head.{}.onnx"}
@@ -148,8 +149,9 @@ def _quantize(out: Path, manifest: dict, images: Sequence[np.ndarray], params: E
 
 def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
                   calibration_images: Sequence[np.ndarray], *, data_version: str | None,
-                  model_info: dict | None) -> dict:
-    """Write the bundle for ``model`` into ``out_dir``; returns the manifest.
+                  model_info: dict | None, progress: ProgressFn | None = None) -> dict:
+    """Write the bundle for ``model`` into ``out_dir``; returns the manifest. ``progress(done,
+    3)`` after each stage: FP32 parts, INT8 calibration, DPU check.
 
     Args:
         model: the detector (eval mode is set).
@@ -170,12 +172,16 @@ def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
                     int(model.transform.size_divisible))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    step = progress or (lambda done, total: None)
+    step(0, 3)
     manifest = _export_fp32(model, out, hw, params, image_hw)
+    step(1, 3)
     # the FP32 parts are hashed now: calibration runs them through the (checking) edge runtime
     manifest.update(data_version=data_version, model=model_info or {},
                     sha256=_part_hashes(out, manifest, ["fp32"]))
     _write_manifest(out, manifest)
     manifest["quantization"] = _quantize(out, manifest, calibration_images, params)
+    step(2, 3)
     reports = [dpu_check.check_model(out / f) for part in ("backbone", "box_head")
                for f in manifest[part]["files"].values()]
     report = {"target": dpu_check.TARGET, "passed": all(r["passed"] for r in reports), "parts": reports}
@@ -184,4 +190,5 @@ def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
                               "violations": sum(len(r["violations"]) for r in reports)}
     manifest["sha256"] = _part_hashes(out, manifest, PRECISIONS)
     _write_manifest(out, manifest)
+    step(3, 3)
     return manifest

@@ -17,6 +17,7 @@ from ml.evaluation import EvaluationReport, evaluate_predictions, predict_datase
 from ml.learn.gates import PredictionCache, forgetting_table, learn_gate
 from ml.openset.metrics import open_set_summary
 from ml.openset.rejection import fit_rejection_rule
+from ml.progress import ProgressFn
 from ml.registry import GateResult
 
 
@@ -50,14 +51,14 @@ def _targets(records: Sequence[ImageRecord]) -> list[dict[str, torch.Tensor]]:
 
 def predictions_on(
     model: Detector, records: Sequence[ImageRecord], data_root: Path, batch_size: int,
-    cache: PredictionCache | None = None,
+    cache: PredictionCache | None = None, progress: ProgressFn | None = None,
 ) -> tuple[dict[str, dict[str, torch.Tensor]], int]:
     """``(image -> detections, images run)``: cached ones reused, the rest predicted."""
     known = cache.lookup([r.image for r in records], model.classes) if cache is not None else {}
     todo = [r for r in records if r.image not in known]
     if todo:
         dataset = DetectionDataset(todo, data_root, include_unknown=True)
-        predictions, _, _ = predict_dataset(model, dataset, batch_size=batch_size)
+        predictions, _, _ = predict_dataset(model, dataset, batch_size=batch_size, progress=progress)
         known.update({r.image: p for r, p in zip(todo, predictions, strict=True)})
     return known, len(todo)
 
@@ -86,15 +87,18 @@ def judge(
     gates: RegistryParams,
     new_classes: Sequence[str],
     champion_cache: PredictionCache | None = None,
+    progress: ProgressFn | None = None,
 ) -> Judgement:
-    """Evaluate both models on ``images`` (the gate images) and apply the learn gates."""
+    """Evaluate both models on ``images`` (the gate images) and apply the learn gates;
+    ``progress(done, total)`` as the candidate (then the champion's cache misses) are run."""
     started = time.perf_counter()
     cand_records = records_for(manifest, images, candidate.classes)
-    cand_pred, _ = predictions_on(candidate, cand_records, data_root, evaluate.batch_size)
+    cand_pred, _ = predictions_on(candidate, cand_records, data_root, evaluate.batch_size,
+                                  progress=progress)
     per_image = (time.perf_counter() - started) / max(len(cand_records), 1)
     champ_records = records_for(manifest, images, champion.classes)
     champ_pred, ran = predictions_on(champion, champ_records, data_root, evaluate.batch_size,
-                                     champion_cache)
+                                     champion_cache, progress)
     if champion_cache is not None and ran:
         champion_cache.store(champion.classes, champ_pred)
     cand_report = _report(candidate, cand_records, cand_pred, evaluate, per_image)
