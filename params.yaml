@@ -133,8 +133,10 @@ evaluate:  # Evaluation and the operating point.
   backend: auto
   # The unknown-object rule that `objreg detect --unknown report|drop` applies: a detection
   # whose feature norm ||F(x)|| is below this quantile of the known objects' (fitted by base
-  # training and by each registration) is not a known object (docs/openset.md).
-  unknown_quantile: 0.05
+  # training and by each registration) is not a known object. 0.01: on the standard loss it
+  # cost known mAP50 3.3 (sim) and 5.6-6.8 (ETH-80) points, 0.05 cost 7.3 and 10.9-21.9
+  # (2026-12-18, `objreg experiment open-set`, seed 0; docs/openset.md).
+  unknown_quantile: 0.01
 
 label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   # classical: grey/colour threshold + morphology (the paper's first try); background:

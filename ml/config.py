@@ -218,7 +218,7 @@ class EvaluateParams(Section):
     backend: Literal["auto", "pycocotools", "faster_coco_eval"] = "auto"
     # The unknown-object rule's threshold: this quantile of ||F(x)|| over the known objects the
     # model finds when it is fitted (ml.openset.rejection).
-    unknown_quantile: float = Field(default=0.05, ge=0.0, lt=1.0)
+    unknown_quantile: float = Field(default=0.01, ge=0.0, lt=1.0)
 
 
 class LabelParams(Section):

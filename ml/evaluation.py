@@ -541,5 +541,6 @@ def detections_sheet(
     tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % columns)
     grid = np.vstack([np.hstack(tiles[i : i + columns]) for i in range(0, len(tiles), columns)])
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    # JPEG quality 85: a 16-picture sheet is ~150 KB instead of ~500 KB, boxes and labels intact
+    cv2.imwrite(str(out_path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
     return out_path

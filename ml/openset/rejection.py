@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 import torch
 from torch import nn
-from torchvision.ops import box_iou
+from torchvision.ops import box_iou, nms
 
 from ml.config import EvaluateParams
 from ml.engine.data import DetectionDataset, image_records
@@ -164,11 +164,13 @@ def fit_unknown_rejection(
                               iou_threshold=params.iou_threshold)
 
 
-def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode: str) -> dict[str, Any]:
+def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode: str,
+                   *, iou_threshold: float = 0.5) -> dict[str, Any]:
     """One image's detections under the rule: ``off`` (or no threshold) leaves them; ``drop``
     removes those with ``feature_norm < threshold``; ``report`` keeps them, marked in
-    ``unknown`` ``[n]`` bool, one per RoI (the class detections an unknown RoI gave are folded
-    into its highest-scoring one, so one unknown object is reported once)."""
+    ``unknown`` ``[n]`` bool, after a class-agnostic NMS among them (``torchvision.ops.nms`` at
+    ``iou_threshold``): the class detections one unknown object gave are reported once, as
+    their highest-scoring one."""
     if mode not in UNKNOWN_MODES:
         raise ValueError(f"unknown mode {mode!r}: one of {', '.join(UNKNOWN_MODES)}")
     n = len(prediction["scores"])
@@ -177,12 +179,8 @@ def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode:
     below = prediction["feature_norm"] < threshold
     if mode == "drop":
         return {**_select(prediction, ~below), "unknown": torch.zeros(int((~below).sum()), dtype=torch.bool)}
-    keep = torch.ones(n, dtype=torch.bool)
-    rois = prediction.get("proposal_index", torch.arange(n))
-    seen: set[int] = set()
-    for i in torch.argsort(prediction["scores"], descending=True).tolist():  # best first
-        if below[i]:
-            roi = int(rois[i])
-            keep[i] = roi not in seen
-            seen.add(roi)
+    weak = torch.nonzero(below).flatten()
+    kept = weak[nms(prediction["boxes"][weak].float(), prediction["scores"][weak].float(), iou_threshold)]
+    keep = ~below
+    keep[kept] = True
     return {**_select(prediction, keep), "unknown": below[keep]}

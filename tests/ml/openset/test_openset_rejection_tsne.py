@@ -48,12 +48,13 @@ def test_the_rule_kept_with_a_model_names_its_fit():
     assert fit_rejection_rule([_pred([OTHER], [1], [0.9], [5.0])], [target], "x") is None  # no TP
 
 
-def test_unknowns_are_reported_once_per_roi_dropped_or_left_alone():
-    # RoI 0 is weak (norm 2) and scored for two classes; RoI 1 is a known object (norm 9)
-    pred = {**_pred([BOX, BOX, OTHER], [1, 2, 1], [0.6, 0.9, 0.8], [2.0, 2.0, 9.0]),
-            "proposal_index": torch.tensor([0, 0, 1]), "class_names": ["a", "b", "a"]}
+def test_unknowns_are_reported_once_per_object_dropped_or_left_alone():
+    # BOX is weak (norm 2) and scored for two classes; OTHER is a known object (norm 9)
+    near = [12.0, 11.0, 50.0, 52.0]  # the second class's box on the same object (IoU > 0.5)
+    pred = {**_pred([BOX, near, OTHER], [1, 2, 1], [0.6, 0.9, 0.8], [2.0, 2.0, 9.0]),
+            "class_names": ["a", "b", "a"]}
     report = label_unknowns(pred, 5.0, "report")
-    assert report["scores"].tolist() == pytest.approx([0.9, 0.8])  # RoI 0 once, its best score
+    assert report["scores"].tolist() == pytest.approx([0.9, 0.8])  # the object once, its best score
     assert report["unknown"].tolist() == [True, False] and report["class_names"] == ["b", "a"]
     drop = label_unknowns(pred, 5.0, "drop")
     assert drop["scores"].tolist() == pytest.approx([0.8]) and drop["unknown"].tolist() == [False]
