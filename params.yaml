@@ -134,8 +134,8 @@ evaluate:  # Evaluation and the operating point.
   # The unknown-object rule that `objreg detect --unknown report|drop` applies: a detection
   # whose feature norm ||F(x)|| is below this quantile of the known objects' (fitted by base
   # training and by each registration) is not a known object. 0.01: on the standard loss it
-  # cost known mAP50 3.3 (sim) and 5.6-6.8 (ETH-80) points, 0.05 cost 7.3 and 10.9-21.9
-  # (2026-12-18, `objreg experiment open-set`, seed 0; docs/openset.md).
+  # cost known mAP50 0-3.3 (sim) and 5.6-6.8 (ETH-80) points, 0.05 cost 1.6-7.3 and 10.9-21.9
+  # (2026-12-18, `objreg experiment open-set`, seeds 0 and 1; docs/openset.md).
   unknown_quantile: 0.01
 
 label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
