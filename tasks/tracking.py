@@ -6,6 +6,7 @@ import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from prefect import task
@@ -52,26 +53,18 @@ def start_run(
 
 
 @task(name="mlflow-end-run", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
+def end_run(tracking_uri: str, run_id: str, status: str = "FINISHED") -> None:
+    connect(tracking_uri).set_terminated(run_id, status=status)
+
+
 @contextmanager
-def tracked_run(
-    ws: Workspace,
-    tracking_uri: str,
-    artifacts_dir: Path,
-    experiment: str,
-    run_name: str,
-    tags: dict[str, str],
-    manifest: pd.DataFrame | None = None,
-    data_version: str = "",
-) -> Iterator[str]:
-    """:func:`start_run`, yield its id, and end it FINISHED, or FAILED when the block raises."""
-    run_id = start_run(ws, tracking_uri, artifacts_dir, experiment, run_name, tags, manifest, data_version)
+def tracked_run(ws: Workspace, tracking_uri: str, *args: Any, **kwargs: Any) -> Iterator[str]:
+    """:func:`start_run` with the same arguments; yield the run id, and end the run FINISHED, or
+    FAILED when the block raises."""
+    run_id = start_run(ws, tracking_uri, *args, **kwargs)
     status = "FAILED"
     try:
         yield run_id
         status = "FINISHED"
     finally:
         end_run(tracking_uri, run_id, status)
-
-
-def end_run(tracking_uri: str, run_id: str, status: str = "FINISHED") -> None:
-    connect(tracking_uri).set_terminated(run_id, status=status)

@@ -22,3 +22,12 @@ def test_a_run_ends_finished_or_failed_with_its_block(workspace, prefect_api):
     assert client.get_run(good).info.status == "FINISHED"
     assert client.get_run(bad).info.status == "FAILED"
     assert client.get_run(good).data.tags["objreg.flow"] == "test"
+
+
+def test_opening_and_closing_are_retried_tasks_the_context_is_not():
+    from prefect import Task
+
+    from tasks.tracking import end_run, start_run
+
+    assert isinstance(start_run, Task) and isinstance(end_run, Task) and end_run.retries == 2
+    assert not isinstance(tracked_run, Task)
