@@ -51,7 +51,7 @@ from ml.learn import registration_gate_images, sheet_images, training_seconds
 from ml.learn.gates import learn_description
 from ml.learn.lock import registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
-from ml.openset.rejection import label_unknowns
+from ml.openset.rejection import report_unknowns
 from ml.workspace import Workspace
 from tasks.evaluation import detections_markdown, save_detections
 from tasks.labeling import label_images, publish_contact_sheet
@@ -304,12 +304,11 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
         remember_predictions(ws, registered["model"], registered["version"], classes,
                              verdict.candidate_predictions)
         shown = sheet_images(manifest, images, training["added"])
-        rule = verdict.unknown_rejection
         sheet = save_detections([ws.data_dir / i for i in shown],
-                                [label_unknowns(verdict.candidate_predictions[i],
-                                                rule["threshold"] if rule else None, "report")
-                                 for i in shown], classes,
-                                work / "detections.jpg", params.evaluate.score_threshold, uri, run_id)
+                                [report_unknowns(verdict.candidate_predictions[i],
+                                                 verdict.unknown_rejection) for i in shown],
+                                classes, work / "detections.jpg", params.evaluate.score_threshold,
+                                uri, run_id)
     table = verdict.table
     new_rows = table[table["status"] == "new"]
     old_rows = table[table["status"] == "old"]

@@ -13,7 +13,7 @@ from prefect.cache_policies import NO_CACHE
 from ml.config import EvaluateParams
 from ml.detector.checkpoint import load_checkpoint, save_checkpoint
 from ml.evaluation import detections_sheet, evaluate, predict
-from ml.openset.rejection import fit_unknown_rejection, label_unknowns
+from ml.openset.rejection import fit_unknown_rejection, report_unknowns
 from ml.progress import progress_bar
 from ml.tracking import connect
 from tasks.artifacts import image_markdown
@@ -110,8 +110,7 @@ def publish_test_detections(
         return None
     model = load_checkpoint(checkpoint)
     paths = [data_root / i for i in chosen]
-    rule = model.unknown_rejection
-    predictions = [label_unknowns(p, rule["threshold"] if rule else None, "report")
+    predictions = [report_unknowns(p, model.unknown_rejection)
                    for p in predict(model, paths, params.score_threshold)]
     sheet = save_detections.fn(paths, predictions, model.classes, out_path, params.score_threshold,
                                tracking_uri, run_id)

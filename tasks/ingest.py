@@ -3,7 +3,6 @@ in ``ml/``. They read folders that change and write files, so none is cached (``
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from pathlib import Path
 
 from prefect import task
@@ -11,17 +10,11 @@ from prefect.artifacts import create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import IngestParams
-from ml.ingest import IngestResult, capture_from_camera, ingest_into_workspace, validate_label
+from ml.ingest import IngestResult, capture_from_camera, ingest_into_workspace
 from ml.progress import progress_bar
 from ml.workspace import Workspace
 
 QUARANTINE_ARTIFACT = "ingest-quarantine"
-
-
-@task(name="check-label", cache_policy=NO_CACHE)
-def check_label(label: str, existing: Iterable[str], params: IngestParams, update: bool = False) -> str:
-    """The validated label (:func:`ml.ingest.validate_label`); IngestError otherwise."""
-    return validate_label(label, list(existing), update=update, max_chars=params.max_label_chars)
 
 
 def quarantine_table(result: IngestResult) -> list[dict[str, str]]:

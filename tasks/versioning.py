@@ -17,7 +17,7 @@ from ml.config import WorkspaceParams
 from ml.dataset.change import DataChange, check_data_dir
 from ml.dataset.exporters import export_coco
 from ml.dataset.importers import import_dataset
-from ml.dataset.versioning import DataRepo, DataStatus, DataVersion, Recovery, Stage
+from ml.dataset.versioning import DataRepo, Recovery, Stage
 from ml.workspace import Workspace
 
 
@@ -54,21 +54,6 @@ def import_data(ws: Workspace, params: WorkspaceParams, fmt: str, source: Path, 
 def checkout_data(ws: Workspace, params: WorkspaceParams, version: str) -> str:
     """Restore an older data version (committed as "data: checkout <version>")."""
     return DataRepo(ws, params).checkout(version)
-
-
-@task(name="data-version", cache_policy=NO_CACHE)
-def data_version(ws: Workspace, params: WorkspaceParams) -> str | None:
-    return DataRepo(ws, params).current_version()
-
-
-@task(name="data-status", cache_policy=NO_CACHE)
-def data_status(ws: Workspace, params: WorkspaceParams, cloud: bool = False) -> DataStatus:
-    return DataRepo(ws, params).status(cloud=cloud)
-
-
-@task(name="data-history", cache_policy=NO_CACHE)
-def data_history(ws: Workspace, params: WorkspaceParams) -> list[DataVersion]:
-    return DataRepo(ws, params).history()
 
 
 @task(name="data-export-coco", cache_policy=NO_CACHE)

@@ -184,3 +184,9 @@ def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode:
     keep = ~below
     keep[kept] = True
     return {**_select(prediction, keep), "unknown": below[keep]}
+
+
+def report_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None) -> dict[str, Any]:
+    """:func:`label_unknowns` in ``report`` mode with a model's fitted ``rule`` (its
+    ``unknown_rejection``; None: nothing is marked), as the detections sheets draw them."""
+    return label_unknowns(prediction, rule["threshold"] if rule else None, "report")

@@ -12,7 +12,6 @@ from prefect.cache_policies import NO_CACHE
 
 import tasks.ingest as ti
 from ml.config import IngestParams, SimParams
-from ml.ingest import IngestError
 from ml.sim import capture_session
 from ml.workspace import Workspace
 
@@ -30,14 +29,8 @@ def session(tmp_path_factory) -> Path:
 
 def test_every_task_is_uncached():
     found = {t.name: t for t in vars(ti).values() if isinstance(t, Task)}
-    assert set(found) == {"check-label", "ingest-captures", "capture-camera"}
+    assert set(found) == {"ingest-captures", "capture-camera"}
     assert all(t.cache_policy is NO_CACHE for t in found.values())
-
-
-def test_check_label_uses_the_params_limit():
-    assert ti.check_label.fn("kiwi", ["apple"], IngestParams()) == "kiwi"
-    with pytest.raises(IngestError, match="at most 3"):
-        ti.check_label.fn("kiwi", [], IngestParams(max_label_chars=3))
 
 
 def test_ingest_task_without_artifact_and_the_table_rows(tmp_path, session):

@@ -15,20 +15,13 @@ TASKS = [obj for obj in vars(tv).values() if isinstance(obj, Task)]
 
 def test_every_task_is_uncached():
     assert {t.name for t in TASKS} >= {"data-init", "data-commit", "data-import", "data-checkout",
-                                       "data-status", "data-history", "data-recover"}
+                                       "data-recover", "data-export-coco"}
     for t in TASKS:
         assert t.cache_policy is NO_CACHE, t.name
-
-
-def test_data_version_reads_data_dvc(tmp_path):
-    (tmp_path / "data.dvc").write_text(
-        "outs:\n- md5: 0123456789abcdef0123456789abcdef.dir\n  hash: md5\n  path: data\n")
-    ws = Workspace(tmp_path)
-    assert tv.data_version.fn(ws, WorkspaceParams()) == "0123456789abcdef0123456789abcdef.dir"
 
 
 def test_commands_refuse_a_folder_that_is_no_data_repo(tmp_path):
     from ml.dataset.versioning import DataRepoError
 
     with pytest.raises(DataRepoError, match="not a data repo yet"):
-        tv.data_history.fn(Workspace(tmp_path), WorkspaceParams())
+        tv.checkout_data.fn(Workspace(tmp_path), WorkspaceParams(), "0" * 32 + ".dir")

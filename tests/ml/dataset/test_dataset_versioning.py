@@ -12,10 +12,12 @@ import time
 import pytest
 from filelock import FileLock
 
+from ml.config import WorkspaceParams
 from ml.dataset.change import DataChange
 from ml.dataset.importers import import_labelme
 from ml.dataset.manifest import make_rows, rows_frame, write_manifest
 from ml.dataset.versioning import DataChangeError, DataRepo, DataRepoError, normalize_version
+from ml.workspace import Workspace
 
 
 def git(ws, *args):
@@ -289,3 +291,10 @@ def test_rollback_restores_edited_and_deleted_files_from_dvc(
         repo.commit_change("relabel", stage)
     assert hash_tree(workspace.data_dir) == before
     assert repo.status().clean
+
+
+def test_data_version_reads_data_dvc(tmp_path):
+    (tmp_path / "data.dvc").write_text(
+        "outs:\n- md5: 0123456789abcdef0123456789abcdef.dir\n  hash: md5\n  path: data\n")
+    ws = Workspace(tmp_path)
+    assert DataRepo(ws, WorkspaceParams()).current_version() == "0123456789abcdef0123456789abcdef.dir"
