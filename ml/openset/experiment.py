@@ -155,8 +155,9 @@ def evaluate_open_set(
     shown = _sheet_indices(manifest, names)
     sweep = []
     for q in REJECTION_QUANTILES:
-        summary = report(reject_by_magnitude(preds, fitted(q))).summary
-        sweep.append({"quantile": q, "threshold": fitted(q), "known_map50": float(summary["known_map50"]),
+        limit = fitted(q)
+        summary = report(reject_by_magnitude(preds, limit)).summary
+        sweep.append({"quantile": q, "threshold": limit, "known_map50": float(summary["known_map50"]),
                       "unknown_fp_s80": float(summary["unknown_fp_s80"])})
     by_set = by_unknown_set(manifest, names, preds, rejected, targets, len(classes),
                             params.iou_threshold)
