@@ -455,6 +455,9 @@ def experiment_open_set_cmd(
     real_unknowns: Annotated[Path | None, typer.Option(
         "--real-unknowns", help="fruit-detection folder whose banana/orange photos join the test as "
         "unknowns (default: ../shared/data/fruit-detection beside the workspace, when present).")] = None,
+    background_photos: Annotated[int, typer.Option(
+        "--background-photos", help="Also train on this many fruit-detection train photos "
+        "without a known kind as background (more unknown kinds).")] = 0,
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Standard vs objectosphere vs intraspread-objectosphere loss: one MLflow parent run, 3 children."""
@@ -464,6 +467,8 @@ def experiment_open_set_cmd(
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
     if max_steps is not None and max_steps < 1:
         raise typer.BadParameter("must be >= 1", param_hint="--max-steps")
+    if background_photos < 0:
+        raise typer.BadParameter("must be >= 0", param_hint="--background-photos")
     ws, _ = activate(workspace)
     from flows.experiment_open_set import experiment_open_set
 
@@ -480,7 +485,8 @@ def experiment_open_set_cmd(
                                      max_size=min_size and (min_size * 4 // 3 if name == "sim" else min_size),
                                      eth80_root=str(eth80_root) if name == "eth80" else None,
                                      figures_dir=str(figures.resolve()) if figures else None,
-                                     real_unknowns=str(fruit) if (fruit / "test").is_dir() else None)
+                                     real_unknowns=str(fruit) if (fruit / "test").is_dir() else None,
+                                     background_photos=background_photos)
         out.print(result["markdown"])
 
 

@@ -50,6 +50,7 @@ def experiment_open_set(
     train_instances: int = 60,
     test_instances: int = 30,
     real_unknowns: str | None = None,
+    background_photos: int = 0,
 ) -> dict[str, Any]:
     """Train and compare ``losses`` on ``data`` (``sim`` or ``eth80``).
 
@@ -71,6 +72,9 @@ def experiment_open_set(
         train_instances / test_instances: sim only, boxes per known class.
         real_unknowns: the fruit-detection folder: its test photos that show no known kind
             (banana, orange) join the test as a third unknown set, real photos from elsewhere.
+        background_photos: with ``real_unknowns``, also train on this many of its train photos
+            without a known kind as background (more unknown kinds; 0: none). The fruit-photos
+            set is then of kinds seen as background; the other unknown sets stay unseen.
     Returns:
         ``{"parent_run_id", "rows", "markdown"}``.
     """
@@ -90,12 +94,14 @@ def experiment_open_set(
     root = ws.runs_dir / "open-set" / data
     manifest, data_root = prepare_open_set_data(
         data, root / f"data-seed{seed}", params.sim, seed, Path(eth80_root) if eth80_root else None,
-        train_instances, test_instances, Path(real_unknowns) if real_unknowns else None)
+        train_instances, test_instances, Path(real_unknowns) if real_unknowns else None,
+        background_photos)
     classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
     uri = ws.mlflow_tracking_uri(params)
     artifacts = ws.mlflow_artifacts_dir(params)
     figures = Path(figures_dir) if figures_dir else None
-    models_dir = root / f"seed{seed}-{f'{max_steps}steps' if max_steps else f'{time_budget_s:g}s'}"
+    models_dir = root / (f"seed{seed}-{f'{max_steps}steps' if max_steps else f'{time_budget_s:g}s'}"
+                         + (f"-bg{background_photos}" if background_photos else ""))
     rows: list[dict[str, Any]] = []
     tags = {"objreg.flow": EXPERIMENT}
     with tracked_run(ws, uri, artifacts, EXPERIMENT, f"open-set-{data}", tags) as parent:
@@ -111,8 +117,9 @@ def experiment_open_set(
                     figures / f"tsne_{data}_{kind}.png" if figures else None, seed))
             print(f"{kind}: {rows[-1]}")
         budget = f"{max_steps} steps (cap {time_budget_s:.0f} s)" if max_steps else f"{time_budget_s:.0f} s"
+        extra = f", + {background_photos} fruit photos as background" if background_photos else ""
         title = (f"{data}: {', '.join(classes)}; {budget} per loss, seed {seed}, "
-                 f"input {min_size}-{max_size} px")
+                 f"input {min_size}-{max_size} px{extra}")
         markdown = comparison_markdown(title, rows)
         log_comparison(uri, parent, rows, markdown, {
             "data": data, "time_budget_s": time_budget_s, "seed": seed, "losses": ",".join(losses),

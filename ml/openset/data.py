@@ -96,26 +96,31 @@ def _tag_unknown_sets(manifest: pd.DataFrame) -> pd.DataFrame:
 
 
 def add_real_unknowns(manifest: pd.DataFrame, fruit_root: str | Path, known: Sequence[str],
-                      *, max_images: int | None = None) -> pd.DataFrame:
-    """``manifest`` + the fruit-detection test photos that show none of ``known`` (banana and
-    orange for either experiment's classes), as test unknowns of set :data:`REAL_UNKNOWN_SET`.
+                      *, max_images: int | None = None, split: str = "test") -> pd.DataFrame:
+    """``manifest`` + the fruit-detection photos of ``split`` that show none of ``known`` (banana
+    and orange for either experiment's classes): ``test`` joins the test as unknowns of set
+    :data:`REAL_UNKNOWN_SET`; ``train`` joins the training as background (role ``unknown``, no
+    target box), i.e. more unknown kinds to learn "none of the known" from.
 
-    ``fruit_root`` holds ``test/*.json`` (labelme). Their ``image`` paths are absolute, so they
-    load whatever the manifest's data root is; nothing is copied. ``max_images``: the first n.
+    ``fruit_root`` holds ``<split>/*.json`` (labelme). Their ``image`` paths are absolute, so they
+    load whatever the manifest's data root is; nothing is copied. ``max_images``: at most this
+    many, spread evenly over the files.
     """
-    result = import_labelme(Path(fruit_root) / "test", "fruit", split="test", role="unknown")
+    result = import_labelme(Path(fruit_root) / split, "fruit", split=split, role="unknown")
     rows = result.rows.assign(class_name=result.rows["class_name"].str.lower())
     shows_known = rows.groupby("image")["class_name"].transform(lambda n: n.isin(known).any())
     rows = rows[~shows_known]
-    images = list(dict.fromkeys(rows["image"]))[:max_images]
+    images = list(dict.fromkeys(rows["image"]))
+    if max_images is not None:  # spread over the files (they are sorted by kind)
+        images = images[:: max(1, len(images) // max_images)][:max_images]
     rows = rows[rows["image"].isin(images)]
     if rows.empty:
-        raise ValueError(f"{fruit_root}: no test photo without {', '.join(known)}")
+        raise ValueError(f"{fruit_root}: no {split} photo without {', '.join(known)}")
     real = pd.DataFrame({
         "image": [str(result.files[i].resolve()) for i in rows["image"]],
         "class_name": rows["class_name"].to_numpy(), "role": "unknown",
         **{c: rows[c].astype(float).to_numpy() for c in ("x1", "y1", "x2", "y2")},
-        "split": "test", "unknown_set": REAL_UNKNOWN_SET,
+        "split": split, "unknown_set": REAL_UNKNOWN_SET if split == "test" else "",
     })
     base = manifest if "unknown_set" in manifest else _tag_unknown_sets(manifest)
     return pd.concat([base, real], ignore_index=True)

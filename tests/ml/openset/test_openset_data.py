@@ -63,3 +63,13 @@ def test_real_photo_unknowns_join_the_test_without_known_kinds():
     assert set(joined.loc[joined["split"] == "train", "unknown_set"]) == {""}
     with pytest.raises(ValueError, match="no test photo"):
         add_real_unknowns(manifest, fruit, ["apple", "banana", "orange"])
+
+
+def test_real_photos_can_join_the_training_as_background():
+    manifest, _ = build_eth80_open_set(shared_data("eth80"), 0)
+    joined = add_real_unknowns(manifest, shared_data("fruit-detection"), ["apple", "cup", "car"],
+                               split="train", max_images=20)
+    added = joined.iloc[len(manifest):]
+    assert added["image"].nunique() == 20 and set(added["class_name"]) == {"banana", "orange"}
+    assert (added["split"] == "train").all() and (added["role"] == "unknown").all()
+    assert set(added["unknown_set"]) == {""}  # background, not a test set
