@@ -476,6 +476,9 @@ def experiment_open_set_cmd(
     fruit = real_unknowns or ws.root.parent / "shared" / "data" / "fruit-detection"
     if real_unknowns is not None and not (real_unknowns / "test").is_dir():
         raise FileNotFoundError(f"{real_unknowns}: no test/ folder of labelme photos")
+    if background_photos and not (fruit / "train").is_dir():
+        raise FileNotFoundError(f"{fruit}: no train/ folder of labelme photos for --background-photos "
+                                "(give --real-unknowns)")
     for name in ("sim", "eth80") if data == "both" else (data,):
         if name == "eth80" and not eth80_root.is_dir():
             raise FileNotFoundError(f"{eth80_root}: ETH-80 folder not found (give --eth80)")

@@ -139,6 +139,11 @@ def fit_rejection_rule(
                           fitted_on)
 
 
+def spread(items: Sequence[Any], n: int) -> list[Any]:
+    """At most ``n`` of ``items``, evenly spaced (the manifest lists images class by class)."""
+    return list(items[:: max(1, len(items) // n)][:n])
+
+
 def fit_unknown_rejection(
     model: nn.Module,
     manifest: pd.DataFrame,
@@ -156,8 +161,7 @@ def fit_unknown_rejection(
     records = image_records(rows, classes)
     if not records:
         return None
-    step = max(1, len(records) // max_images)
-    dataset = DetectionDataset(records[::step][:max_images], data_root)
+    dataset = DetectionDataset(spread(records, max_images), data_root)
     predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
     return fit_rejection_rule(predictions, targets, f"{len(dataset)} {split} images",
                               quantile=params.unknown_quantile, score_threshold=params.score_threshold,

@@ -50,3 +50,19 @@ def test_the_command_refuses_an_unknown_dataset(tmp_path):
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
     assert done.returncode != 0
     assert "sim, eth80 or both" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_background_photos_without_the_photos_is_one_clear_error(tmp_path):
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS))
+    done = subprocess.run([sys.executable, "-m", "flows.cli", "experiment", "open-set", "--data", "eth80",
+                           "--background-photos", "5", "--real-unknowns", str(tmp_path / "none")],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+    assert done.returncode != 0 and "Traceback" not in done.stderr
+    assert "no test/ folder" in done.stderr
+    (tmp_path / "fruit" / "test").mkdir(parents=True)
+    done = subprocess.run([sys.executable, "-m", "flows.cli", "experiment", "open-set", "--data", "eth80",
+                           "--background-photos", "5", "--real-unknowns", str(tmp_path / "fruit")],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+    assert done.returncode != 0 and "no train/ folder" in done.stderr
