@@ -257,7 +257,11 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # them by its looks, not by being the one close-up. Off: at 0.5 the new class's AP50 on
   # fresh scenes rose 0.37 -> 0.48-0.50, but banana's fell 8-12 points there (3 without).
   scene_paste_p: 0.0
-  old_eval_max_images: 60  # old-class test images evaluated
+  # Old-class test images the judge runs (shared out over the classes). 200: 40 a class, where
+  # one box moves AP50 by ~2.5 points (at 60, ~8). With the cached body maps the ETH-80 gate of
+  # 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The simulated
+  # seed has 61 test images: all of them (benchmarks.learn_object --variant-set cache).
+  old_eval_max_images: 200
   # Images showing only unknown objects (role unknown) the judge runs both models on, to count
   # the candidate's unknown false positives (registry.max_unknown_fp_increase); 0: not judged.
   unknown_eval_max_images: 20
@@ -269,6 +273,13 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
   # after a crash instead of starting the training over.
   checkpoint_every_s: 15.0
+  # While the body is frozen, its maps of an image never change: they are cached
+  # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a step
+  # or a judgement runs only the FPN and the heads on them. old: the replayed old-class, unknown
+  # and background pictures and the gate images (flipped exactly: the mirrored image's own maps;
+  # no scale or colour jitter for them); all: the new views too; off.
+  feature_cache: old
+  feature_cache_mb: 1024.0  # the folder's bound (least recently used go first)
 
 export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8.
   enabled: false  # the learn flow exports after promotion

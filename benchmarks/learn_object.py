@@ -214,6 +214,12 @@ FORGETTING_VARIANTS = [  # --variant-set forgetting: the knobs against the new c
     ("new_share 0.4 + replay 30", {**_B, "new_share": 0.4, "replay_per_class": 30}, None),
     ("lr 0.005", {**_B, "lr": 0.005}, None),
 ]
+CACHE_VARIANTS = [  # --variant-set cache: the frozen body's maps computed every step or cached
+    ("body maps not cached", {**_B, "feature_cache": "off"}, None),
+    ("old pictures' maps cached (default)", {**_B, "feature_cache": "old"}, None),
+    ("all pictures' maps cached, new views too", {**_B, "feature_cache": "all"}, None),
+]
+VARIANT_SETS = {"default": VARIANTS, "forgetting": FORGETTING_VARIANTS, "cache": CACHE_VARIANTS}
 
 
 def _fewer_views(manifest, label: str, captured: int, holdout: float):
@@ -259,22 +265,59 @@ def _unseen_row(before: dict[str, float], after: dict[str, float], label: str) -
             "unseen_worst_old_drop": round(drops[worst], 4), "unseen_worst_old_class": worst}
 
 
-def variants(ws: Path, label: str, base_version: str, train_s: float,
-             unseen=None, only: str = "", table=None) -> list[dict[str, Any]]:
+def _gate_row(verdict, size: int | None = None) -> dict[str, Any]:
+    """The gate's figures of one judgement (keys suffixed ``_g<size>`` for a second gate)."""
+    t = verdict.table
+    old_rows = t[t["status"] == "old"]
+    row = {"new_ap50": round(float(t.loc[t["status"] == "new", "candidate_ap50"].min()), 4),
+           "old_map50": round(float(old_rows["candidate_ap50"].mean()), 4),
+           "old_map50_before": round(float(old_rows["champion_ap50"].mean()), 4),
+           "worst_old_drop": round(float(old_rows["drop"].max()), 4),
+           "worst_old_class": str(old_rows.loc[old_rows["drop"].idxmax(), "class"]),
+           "gate": verdict.gate.describe(), "judge_s": round(verdict.seconds, 2)}
+    return row if size is None else {f"{k}_g{size}": v for k, v in row.items()}
+
+
+def _warm_features(w, params, frame, label: str, images: list[str]) -> dict[str, Any]:
+    """The body's maps of the old training pictures (both orientations) and the gate images,
+    as base training and earlier registrations leave them, before any variant is timed."""
+    from ml.detector.checkpoint import load_checkpoint
+    from ml.learn.cached_features import feature_store, sha_of
+    from ml.registry import resolve_checkpoint
+    from ml.tracking import connect
+    from tasks.learn import feature_cache_dir
+
+    client = connect(w.mlflow_tracking_uri(params))
+    path, _ = resolve_checkpoint("champion", w, client, params.registry.detector_model_name)
+    store = feature_store(load_checkpoint(path), params.learn.model_copy(update={"feature_cache": "old"}),
+                          feature_cache_dir(w))
+    train = frame[(frame["split"] == "train") & (frame["class_name"] != label)]
+    started = time.perf_counter()
+    old = {sha: w.data_dir / image for image, sha in sha_of(train).items()}
+    store.warm(old, (False, True))
+    store.warm({sha: w.data_dir / image for image, sha in sha_of(frame, images).items()})
+    return {"computed": store.stats["computed"], "hits": store.stats["hits"],
+            "seconds": round(time.perf_counter() - started, 1)}
+
+
+def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=None, only: str = "",
+             table=None, gate_sizes: tuple[int, ...] = ()) -> list[dict[str, Any]]:
     """Each variant trained from base version ``base_version`` for ``train_s`` seconds, judged
     on the registration's gate images and, when ``unseen`` = (truth, root) is given, on those
     pictures too (more boxes per class than the gate has). ``only``: comma-separated numbers
     (1-based, in :data:`VARIANTS` order) of the variants to run; empty: all. ``table``: another
-    list of variants (:data:`FORGETTING_VARIANTS`)."""
+    list of variants (:data:`FORGETTING_VARIANTS`, :data:`CACHE_VARIANTS`). ``gate_sizes``:
+    more gates (``learn.old_eval_max_images`` values) each candidate is also judged on."""
     from ml.config import with_overrides
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
     from ml.learn import registration_gate_images
+    from ml.learn.cached_features import feature_store
     from ml.learn.judge import judge
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect, ensure_experiment
     from ml.workspace import Workspace
-    from tasks.learn import prediction_cache, train_candidate, update_replay_memory
+    from tasks.learn import feature_cache_dir, prediction_cache, train_candidate, update_replay_memory
 
     w = Workspace(ws)
     params = w.load_params()
@@ -289,6 +332,11 @@ def variants(ws: Path, label: str, base_version: str, train_s: float,
     images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
     experiment = ensure_experiment(client, "benchmark-learn", w.mlflow_artifacts_dir(params))
+    more_gates = {n: registration_gate_images(manifest, classes, n, params.learn.unknown_eval_max_images)
+                  for n in gate_sizes}
+    warmed = _warm_features(w, params, manifest, label, sorted({*images, *(i for g in more_gates.values()
+                                                                            for i in g)}))
+    print(f"  feature cache warmed: {warmed}", flush=True)
     rows, before = [], None
     chosen = {int(n) for n in only.split(",") if n.strip()}
     for title, learn, captured in [v for i, v in enumerate(table or VARIANTS, 1)
@@ -304,26 +352,27 @@ def variants(ws: Path, label: str, base_version: str, train_s: float,
         started = time.perf_counter()
         trained = train_candidate.fn(base_path, frame, w.data_dir, classes, p, train_s, replay,
                                      w.runs_dir / "benchmark-variant", w.mlflow_tracking_uri(params),
-                                     run.info.run_id, {"variant": title})
+                                     run.info.run_id, {"variant": title},
+                                     feature_cache_dir=feature_cache_dir(w))
         train_wall = time.perf_counter() - started
         client.set_terminated(run.info.run_id)
-        verdict = judge(load_checkpoint(Path(trained["checkpoint"])), champion, manifest, images,
-                        w.data_dir, p.evaluate, p.registry, [label],
-                        prediction_cache(w, name, base_version))
+        candidate = load_checkpoint(Path(trained["checkpoint"]))
+        store = feature_store(candidate, p.learn, feature_cache_dir(w))
+        judged = {None: judge(candidate, champion, manifest, images, w.data_dir, p.evaluate, p.registry,
+                              [label], prediction_cache(w, name, base_version), features=store)}
+        for size, gate in more_gates.items():
+            judged[size] = judge(candidate, champion, manifest, gate, w.data_dir, p.evaluate,
+                                 p.registry, [label], prediction_cache(w, name, base_version),
+                                 features=store)
         if unseen is not None:
             before = before or ap50_by_class(champion, *unseen)
-            after = ap50_by_class(load_checkpoint(Path(trained["checkpoint"])), *unseen)
-        t = verdict.table
-        old_rows = t[t["status"] == "old"]
+            after = ap50_by_class(candidate, *unseen)
         rows.append({
             "variant": title, "train_s": round(train_wall, 1), "steps": trained["steps"],
+            "steps_per_s": round(trained["steps"] / trained["seconds"], 3),
+            "feature_cache": trained["feature_cache"], "gate_images": len(images),
             "new_train_views": n_new or trained["new_images"],
-            "new_ap50": round(float(t.loc[t["status"] == "new", "candidate_ap50"].min()), 4),
-            "old_map50": round(float(old_rows["candidate_ap50"].mean()), 4),
-            "old_map50_before": round(float(old_rows["champion_ap50"].mean()), 4),
-            "worst_old_drop": round(float(old_rows["drop"].max()), 4),
-            "worst_old_class": str(old_rows.loc[old_rows["drop"].idxmax(), "class"]),
-            "gate": verdict.gate.describe(),
+            **{k: v for size, verdict in judged.items() for k, v in _gate_row(verdict, size).items()},
             **(_unseen_row(before, after, label) if unseen is not None else {}),
         })
         print(f"  {title}: new AP50 {rows[-1]['new_ap50']:.3f}, old mAP50 "
@@ -452,18 +501,25 @@ def _unseen_table(flow: dict[str, Any]) -> str:
 
 
 def _variant_table(rows: list[dict[str, Any]], unseen: str = "") -> str:
-    """One row per variant: the gate's figures and, with ``unseen`` (what those pictures
-    are), the same on them."""
+    """One row per variant: the gate's figures, any larger gate's (``_g<N>`` keys) and, with
+    ``unseen`` (what those pictures are), the same on them."""
     more = unseen and all("unseen_new_ap50" in r for r in rows)
-    head = ("| variant | train s | steps | new train views | new AP50 | old mAP50 (before) | "
-            "worst old drop (class) |")
+    sizes = sorted({int(k.rsplit("_g", 1)[1]) for r in rows for k in r if k.startswith("judge_s_g")})
+    head = ("| variant | train s | steps (per s) | new train views | new AP50 | old mAP50 (before) | "
+            "worst old drop (class) | judge s |")
+    for n in sizes:
+        head += f" gate {n}: new AP50 | worst old drop (class) | judge s |"
     if more:
         head += f" {unseen}: new AP50 | old mAP50 (before) | worst old drop (class) |"
     lines = [head, "|---" * head.count(" |") + "|"]
     for r in rows:
-        line = (f"| {r['variant']} | {r['train_s']:.1f} | {r['steps']} | {r['new_train_views']} | "
-                f"{r['new_ap50']:.3f} | {r['old_map50']:.3f} ({r['old_map50_before']:.3f}) | "
-                f"{r['worst_old_drop']:+.3f} ({r['worst_old_class']}) |")
+        line = (f"| {r['variant']} | {r['train_s']:.1f} | {r['steps']} ({r.get('steps_per_s', 0):.2f}) | "
+                f"{r['new_train_views']} | {r['new_ap50']:.3f} | {r['old_map50']:.3f} "
+                f"({r['old_map50_before']:.3f}) | {r['worst_old_drop']:+.3f} ({r['worst_old_class']}) | "
+                f"{r.get('judge_s', float('nan')):.1f} |")
+        for n in sizes:
+            line += (f" {r[f'new_ap50_g{n}']:.3f} | {r[f'worst_old_drop_g{n}']:+.3f} "
+                     f"({r[f'worst_old_class_g{n}']}) | {r[f'judge_s_g{n}']:.1f} |")
         if more:
             line += (f" {r['unseen_new_ap50']:.3f} | {r['unseen_old_map50']:.3f} "
                      f"({r['unseen_old_map50_before']:.3f}) | {r['unseen_worst_old_drop']:+.3f} "
@@ -490,14 +546,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-real-variants", action="store_true")
     parser.add_argument("--variants", default="", help="Comma-separated numbers of the variants "
                         "to run (1-based, in VARIANTS order; default: all).")
-    parser.add_argument("--variant-set", choices=["default", "forgetting"], default="default",
-                        help="forgetting: FORGETTING_VARIANTS (new_share, replay size, lr) "
-                        "instead of VARIANTS.")
+    parser.add_argument("--variant-set", choices=sorted(VARIANT_SETS), default="default",
+                        help="forgetting: FORGETTING_VARIANTS (new_share, replay size, lr); "
+                        "cache: CACHE_VARIANTS (body maps cached or not); default: VARIANTS.")
+    parser.add_argument("--gate-sizes", default="", help="Comma-separated learn.old_eval_max_images "
+                        "values each variant is also judged with (the gate's agreement with the "
+                        "unseen pictures, by its size).")
     parser.add_argument("--real-only", action="store_true", help="Only the ETH-80 workspace.")
     parser.add_argument("--fresh-per-class", type=int, default=120, help="Boxes per class in the "
                         "fresh simulated scenes the variants are also judged on (0: none).")
     args = parser.parse_args(argv)
     ws = args.workspace.resolve()
+    gate_sizes = tuple(int(n) for n in args.gate_sizes.split(",") if n.strip())
 
     base, runs, rows = {}, [], []
     if not args.real_only:
@@ -519,9 +579,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
             old = Workspace(ws).load_params().seed.classes  # the base champion's
             unseen = fresh_scenes(ws, [*old, args.kind], args.fresh_per_class)
-        table = FORGETTING_VARIANTS if args.variant_set == "forgetting" else None
         rows = variants(ws, args.kind, runs[0]["champion"]["version"], args.variant_train_s,
-                        unseen, args.variants, table)
+                        unseen, args.variants, VARIANT_SETS[args.variant_set], gate_sizes)
     real = {}
     if args.real and not (ETH80 / "boxes.csv").is_file():
         print(f"skipped the real object: {ETH80} is absent", flush=True)
@@ -538,7 +597,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if not args.no_real_variants:
             real["variants"] = variants(real_ws, category, real["flow"]["champion"]["version"],
                                         args.variant_train_s, (eth80_unseen(category, instance),
-                                                               ETH80), args.variants)
+                                                               ETH80), args.variants,
+                                        VARIANT_SETS[args.variant_set], gate_sizes)
     # each part to its own file: a run of one part leaves the other's figures alone
     RESULTS.mkdir(exist_ok=True)
     written = []

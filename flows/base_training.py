@@ -136,7 +136,8 @@ def base_training(
             description=base_description(evaluation["summary"], gate, version))
     if gate.passed:  # the new champion: prepare what each registration on top of it reuses
         prime_learning(ws, manifest, classes, params.learn, params.evaluate,
-                       Path(training["checkpoint"]), registered, params.train.seed)
+                       Path(training["checkpoint"]), registered, params.train.seed,
+                       params.train.hflip)
         labeler = _rebuild_labeler(ws, params, uri, manifest, version, Path(training["checkpoint"]),
                                    registered)
     info = {

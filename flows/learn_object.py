@@ -48,6 +48,7 @@ from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
 from ml.learn import registration_gate_images, sheet_images, training_seconds
+from ml.learn.budget import judge_seconds_per_image, save_judge_seconds_per_image
 from ml.learn.gates import learn_description
 from ml.learn.lock import registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
@@ -55,13 +56,18 @@ from ml.openset.rejection import report_unknowns
 from ml.workspace import Workspace
 from tasks.evaluation import detections_markdown, save_detections
 from tasks.labeling import label_images, publish_contact_sheet
-from tasks.learn import judge_candidate, remember_predictions, train_candidate, update_replay_memory
+from tasks.learn import (
+    feature_cache_dir,
+    judge_candidate,
+    remember_predictions,
+    train_candidate,
+    update_replay_memory,
+)
 from tasks.registry import register_model
 from tasks.tracking import tracked_run
 from tasks.versioning import checkout_data, commit_data, recover_data
 
 LOCK_WAIT_S = 3600.0  # a queued registration waits this long for the one before it
-TIMING_FILE = "learn-timing.json"  # measured judging speed, for the next budget split
 
 
 class StageClock:
@@ -277,19 +283,19 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
         images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images,
                                           params.learn.unknown_eval_max_images)
         train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
-                                   _seconds_per_image(ws), params.learn.reserve_s)
+                                   judge_seconds_per_image(ws.state_dir), params.learn.reserve_s)
         train_s = min(train_s, params.learn.max_train_s or train_s)
         with clock("train"):
             training = train_candidate(champion_path, manifest, ws.data_dir, classes, params, train_s,
                                        replay_images, work / "train", uri, run_id,
                                        {"data_version": version, "run_id": run_id, "label": label},
-                                       resume_from)
+                                       resume_from, feature_cache_dir(ws))
         with clock("judge"):
             verdict = judge_candidate(ws, Path(training["checkpoint"]), champion_path, champion,
                                       manifest, images, params.evaluate, params.registry,
-                                      training["added"])
+                                      training["added"], params.learn)
         _log_judgement(uri, run_id, verdict, clock, params)
-        _save_seconds_per_image(ws, verdict.seconds / max(len(images), 1))
+        save_judge_seconds_per_image(ws.state_dir, verdict.seconds / max(len(images), 1))
         with clock("register"):
             registered = register_model(
                 uri, run_id, params.registry.detector_model_name, Path(training["checkpoint"]),
@@ -315,6 +321,7 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
     return {
         "run_id": run_id, "classes": classes, "training": training, "train_budget_s": round(train_s, 1),
         "gate_images": len(images), "table": table.round(4).to_dict("records"),
+        "judge_feature_cache": verdict.feature_cache,
         "new_ap50": float(new_rows["candidate_ap50"].min()) if len(new_rows) else None,
         "old_map50": float(old_rows["candidate_ap50"].mean()) if len(old_rows) else None,
         "old_map50_before": float(old_rows["champion_ap50"].mean()) if len(old_rows) else None,
@@ -328,18 +335,6 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
                            if verdict.unknown_fp else None),
         "unknown_rejection": verdict.unknown_rejection,
     }
-
-
-def _seconds_per_image(ws: Workspace) -> float:
-    """Judging seconds per gate image, as the last registration measured (else a CPU guess)."""
-    try:
-        return float(json.loads((ws.state_dir / TIMING_FILE).read_text())["judge_s_per_image"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return 0.2
-
-
-def _save_seconds_per_image(ws: Workspace, seconds: float) -> None:
-    atomic_write_text(ws.state_dir / TIMING_FILE, json.dumps({"judge_s_per_image": round(seconds, 4)}))
 
 
 def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Params) -> None:

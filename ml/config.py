@@ -357,7 +357,11 @@ class LearnParams(Section):
     # them by its looks, not by being the one close-up. Off: at 0.5 the new class's AP50 on
     # fresh scenes rose 0.37 -> 0.48-0.50, but banana's fell 8-12 points there (3 without).
     scene_paste_p: float = Field(default=0.0, ge=0.0, le=1.0)
-    old_eval_max_images: int = Field(default=60, ge=1)  # old-class test images evaluated
+    # Old-class test images the judge runs (shared out over the classes). 200: 40 a class, where
+    # one box moves AP50 by ~2.5 points (at 60, ~8). With the cached body maps the ETH-80 gate
+    # of 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The
+    # simulated seed has 61 test images: all of them.
+    old_eval_max_images: int = Field(default=200, ge=1)
     unknown_eval_max_images: int = Field(default=20, ge=0)  # unknown-object images judged
     # Kept from the budget after training, besides the judging time (measured per gate image by
     # the last registration): loading the candidate, MLflow writes, registering. These took
@@ -367,6 +371,13 @@ class LearnParams(Section):
     # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
     # after a crash instead of starting the training over.
     checkpoint_every_s: float = Field(default=15.0, gt=0)
+    # While the body is frozen, its maps of an image never change: they are cached
+    # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a
+    # step or a judgement runs only the FPN and the heads on them. old: the replayed old-class,
+    # unknown and background pictures and the gate images (flipped exactly: the mirrored
+    # image's own maps; no scale or colour jitter for them); all: the new views too; off.
+    feature_cache: Literal["off", "old", "all"] = "old"
+    feature_cache_mb: float = Field(default=1024.0, gt=0)  # the folder's bound (least recently used go first)
 
 
 class ExportParams(Section):

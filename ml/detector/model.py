@@ -23,6 +23,7 @@ from torchvision.ops import MultiScaleRoIAlign
 
 from ml.config import ModelParams
 from ml.detector.backbones import build_backbone
+from ml.detector.features import BodyFeatures, forward_with_features
 from ml.detector.heads import ObjregRoIHeads, build_box_head, grouped_like
 
 # torchvision's Faster R-CNN defaults for what ModelParams does not expose.
@@ -147,6 +148,13 @@ class Detector(FasterRCNN):
             params.box_nms_thresh,
             params.box_detections_per_img,
         )
+
+    def forward(self, images, targets=None):
+        """torchvision's forward; items that are :class:`~ml.detector.features.BodyFeatures`
+        (a frozen body's cached maps) skip the transform and the body."""
+        if any(isinstance(item, BodyFeatures) for item in images):
+            return forward_with_features(self, images, targets)
+        return super().forward(images, targets)
 
     @property
     def num_classes(self) -> int:

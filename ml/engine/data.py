@@ -30,6 +30,8 @@ from torch.utils.data import Dataset, Sampler
 from torchvision import tv_tensors
 
 from ml.dataset.schema import BOX_COLUMNS
+from ml.detector.feature_cache import FeatureSource
+from ml.detector.features import BodyFeatures
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +172,9 @@ class DetectionDataset(Dataset):
     Augmentation is deterministic: sample ``i`` of epoch ``e`` is transformed under a torch RNG
     seeded from ``(seed, e, i)``, whatever the worker count, and without touching the global
     RNG (so a resumed run sees the same augmentations). ``group_transforms`` (record group ->
-    transform) runs before ``transform`` on that group's records only.
+    transform) runs before ``transform`` on that group's records only. The images ``features``
+    covers come as their frozen body's cached maps (:class:`BodyFeatures`, mirrored by its
+    ``hflip``) instead of pixels, with neither transform.
     """
 
     def __init__(
@@ -182,8 +186,10 @@ class DetectionDataset(Dataset):
         seed: int = 0,
         include_unknown: bool = False,
         group_transforms: Mapping[str, Callable] | None = None,
+        features: FeatureSource | None = None,
     ) -> None:
         self.records = list(records)
+        self.features = features
         self.data_root = Path(data_root)
         self.transform = transform
         self.group_transforms = dict(group_transforms or {})
@@ -200,8 +206,11 @@ class DetectionDataset(Dataset):
     def image_path(self, index: int) -> Path:
         return self.data_root / self.records[index].image
 
-    def __getitem__(self, index: int) -> tuple[torch.Tensor, Target]:
+    def __getitem__(self, index: int) -> tuple[torch.Tensor | BodyFeatures, Target]:
         record = self.records[index]
+        if (self.features is not None and self.features.covers(record.image)
+                and record.group not in self.group_transforms):  # those need the pixels
+            return self._cached_item(index)
         image = read_image(self.image_path(index))
         boxes = torch.from_numpy(record.boxes.copy())
         labels = torch.from_numpy(record.labels.copy())
@@ -220,14 +229,30 @@ class DetectionDataset(Dataset):
             image = image.as_subclass(torch.Tensor).contiguous()
             boxes = target["boxes"].as_subclass(torch.Tensor).float()
             labels = target["labels"]
+        return image, self._target(index, boxes, labels)
+
+    def _target(self, index: int, boxes: torch.Tensor, labels: torch.Tensor) -> Target:
         out: Target = {
             "boxes": boxes.reshape(-1, 4).float(),
             "labels": labels.to(torch.int64),
             "image_id": torch.tensor(index, dtype=torch.int64),
         }
         if self.include_unknown:
-            out["unknown_boxes"] = torch.from_numpy(record.unknown_boxes.copy())
-        return image, out
+            out["unknown_boxes"] = torch.from_numpy(self.records[index].unknown_boxes.copy())
+        return out
+
+    def _cached_item(self, index: int) -> tuple[BodyFeatures, Target]:
+        """The record's body maps from ``features`` (mirrored with probability ``hflip``, under
+        the sample's seed), with its boxes mirrored alike; no other augmentation."""
+        record, source = self.records[index], self.features
+        generator = torch.Generator().manual_seed(_sample_seed(self.seed, self.epoch, index))
+        mirrored = source.hflip > 0 and float(torch.rand((), generator=generator)) < source.hflip
+        entry = source.store.get(source.sha_of[record.image], self.image_path(index), mirrored)
+        boxes = torch.from_numpy(record.boxes.copy())
+        if mirrored:
+            width = entry.original_size[1]
+            boxes = torch.stack([width - boxes[:, 2], boxes[:, 1], width - boxes[:, 0], boxes[:, 3]], dim=1)
+        return entry, self._target(index, boxes, torch.from_numpy(record.labels.copy()))
 
 
 def collate(batch: Sequence[tuple[torch.Tensor, Target]]) -> tuple[list[torch.Tensor], list[Target]]:

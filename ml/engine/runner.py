@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader
 
 from ml.config import TrainParams
 from ml.detector.checkpoint import load_checkpoint
+from ml.detector.feature_cache import FeatureSource
 from ml.detector.model import Detector
 from ml.engine.data import (
     DetectionDataset,
@@ -129,6 +130,7 @@ def train_detector(
     repeat_groups: Mapping[str, int] | None = None,
     lr_factors: Mapping[str, float] | None = None,
     group_transforms: Mapping[str, Callable] | None = None,
+    features: FeatureSource | None = None,
 ) -> TrainResult:
     """Train ``model`` in place on the manifest's train split under ``train``'s limits.
 
@@ -153,6 +155,8 @@ def train_detector(
         lr_factors: parameter-name prefix -> multiple of ``train.lr`` (see :func:`build_optimizer`).
         group_transforms: image group -> a transform run before the training augmentation on
             that group's images (e.g. :func:`~ml.engine.presets.scene_zoom_out` for new views).
+        features: training images served as a frozen body's cached maps (the caller keeps the
+            body frozen, see :mod:`ml.detector.feature_cache`).
     """
     started = time.perf_counter()
     if (mlflow_client is None) != (run_id is None):
@@ -167,7 +171,7 @@ def train_detector(
     if repeat_groups:
         train_records = repeat_records(train_records, repeat_groups)
     dataset = DetectionDataset(train_records, data_root, train_transforms(train), seed=train.seed,
-                               group_transforms=group_transforms)
+                               group_transforms=group_transforms, features=features)
     loader = DataLoader(
         dataset,
         batch_size=train.batch_size,

@@ -7,6 +7,14 @@ minus what evaluation and registration will take (estimated from the measured in
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+from ml.dataset.fsutil import atomic_write_text
+
+JUDGE_SPEED_FILE = "learn-timing.json"  # in the workspace's state folder
+GUESSED_JUDGE_S_PER_IMAGE = 0.2  # before any measurement: a full forward pass on this CPU
+
 
 class BudgetError(ValueError):
     """The budget is spent before training could start."""
@@ -40,3 +48,18 @@ def training_seconds(
             f"{eval_images * seconds_per_image + reserve_s:.1f} s needed after it): raise "
             f"--time-budget")
     return left
+
+
+def judge_seconds_per_image(state_dir: Path) -> float:
+    """Judging seconds per gate image, as the last judgement measured it (base training's
+    priming or the last registration); a CPU guess before any."""
+    try:
+        saved = json.loads((Path(state_dir) / JUDGE_SPEED_FILE).read_text(encoding="utf-8"))
+        return float(saved["judge_s_per_image"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return GUESSED_JUDGE_S_PER_IMAGE
+
+
+def save_judge_seconds_per_image(state_dir: Path, seconds: float) -> None:
+    atomic_write_text(Path(state_dir) / JUDGE_SPEED_FILE,
+                      json.dumps({"judge_s_per_image": round(seconds, 4)}))

@@ -14,6 +14,7 @@ from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.detector.model import Detector, add_class
 from ml.engine.presets import PasteObject, scene_zoom_out
 from ml.engine.runner import TrainResult, train_detector
+from ml.learn.cached_features import feature_store, training_source
 from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
 from ml.learn.merge import balance_repeats, training_manifest
 from ml.learn.scene_scale import (
@@ -62,10 +63,12 @@ def train_candidate(
     run_id: str,
     checkpoint_extra: dict[str, Any],
     resume_from: Path | None = None,
+    feature_cache_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Grow the champion by the classes it lacks and train it on the merged data for
     ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
-    that was); returns the checkpoint and what the training did."""
+    that was; ``feature_cache_dir``: where the frozen body's maps are cached, see
+    ``learn.feature_cache``); returns the checkpoint and what the training did."""
     learn = params.learn
     champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
@@ -84,12 +87,16 @@ def train_candidate(
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
     group_transforms |= new_object_paste(frame, added, old, model.classes, Path(data_root),
                                          learn.scene_paste_p)
+    store = feature_store(model, learn, feature_cache_dir)
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
         repeat_groups=repeats, hooks=hooks, lr_factors={"backbone.": learn.backbone_lr_factor},
         log_params={}, resume_from=resume_from, group_transforms=group_transforms,
+        features=training_source(store, frame, added, learn, params.train.hflip),
     )
+    if store is not None:
+        store.trim()
     return {"checkpoint": str(result.checkpoint_path), "added": added, "steps": result.steps,
             "epochs": round(result.epochs, 2), "seconds": round(result.seconds, 1),
             "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
@@ -97,7 +104,8 @@ def train_candidate(
             "repeats": repeats, "final_losses": result.final_losses,
             "scene_zoom": [round(z, 2) for z in zoom] if zoom and learn.scene_zoom_p else None,
             "pasted_into": sorted(g for g in group_transforms if g not in added),
-            "resumed_from": str(resume_from) if resume_from else None}
+            "resumed_from": str(resume_from) if resume_from else None,
+            "feature_cache": dict(store.stats) if store is not None else None}
 
 
 def load_with_loss(path: Path, loss: LossParams):

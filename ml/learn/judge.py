@@ -11,9 +11,12 @@ import pandas as pd
 import torch
 
 from ml.config import EvaluateParams, RegistryParams
+from ml.detector.feature_cache import FeatureSource, FeatureStore
+from ml.detector.features import body_fingerprint
 from ml.detector.model import Detector
 from ml.engine.data import DetectionDataset, ImageRecord, image_records
 from ml.evaluation import EvaluationReport, evaluate_predictions, predict_dataset
+from ml.learn.cached_features import sha_of
 from ml.learn.gates import PredictionCache, forgetting_table, learn_gate
 from ml.openset.metrics import open_set_summary
 from ml.openset.rejection import fit_rejection_rule
@@ -37,6 +40,8 @@ class Judgement:
     # (champion, candidate) unknown false positives at score >= 0.8 and the unknown objects, on
     # the gate images that show only unknown objects (None: there were none)
     unknown_fp: tuple[int, int, int] | None = None
+    # The body-map store's hits / computed / rebuilt while judging (None: no feature cache)
+    feature_cache: dict[str, int] | None = None
 
 
 def records_for(manifest: pd.DataFrame, images: Sequence[str], classes: Sequence[str]) -> list[ImageRecord]:
@@ -52,12 +57,14 @@ def _targets(records: Sequence[ImageRecord]) -> list[dict[str, torch.Tensor]]:
 def predictions_on(
     model: Detector, records: Sequence[ImageRecord], data_root: Path, batch_size: int,
     cache: PredictionCache | None = None, progress: ProgressFn | None = None,
+    features: FeatureSource | None = None,
 ) -> tuple[dict[str, dict[str, torch.Tensor]], int]:
-    """``(image -> detections, images run)``: cached ones reused, the rest predicted."""
+    """``(image -> detections, images run)``: cached ones reused, the rest predicted (from
+    the body maps of ``features`` where it covers them: the same detections, without the body)."""
     known = cache.lookup([r.image for r in records], model.classes) if cache is not None else {}
     todo = [r for r in records if r.image not in known]
     if todo:
-        dataset = DetectionDataset(todo, data_root, include_unknown=True)
+        dataset = DetectionDataset(todo, data_root, include_unknown=True, features=features)
         predictions, _, _ = predict_dataset(model, dataset, batch_size=batch_size, progress=progress)
         known.update({r.image: p for r, p in zip(todo, predictions, strict=True)})
     return known, len(todo)
@@ -88,17 +95,23 @@ def judge(
     new_classes: Sequence[str],
     champion_cache: PredictionCache | None = None,
     progress: ProgressFn | None = None,
+    features: FeatureStore | None = None,
 ) -> Judgement:
     """Evaluate both models on ``images`` (the gate images) and apply the learn gates;
-    ``progress(done, total)`` as the candidate (then the champion's cache misses) are run."""
+    ``progress(done, total)`` as the candidate (then the champion's cache misses) are run.
+    ``features``: the candidate's body maps (a model with another body runs its own)."""
     started = time.perf_counter()
+    source = FeatureSource(features, sha_of(manifest, images)) if features is not None else None
     cand_records = records_for(manifest, images, candidate.classes)
     cand_pred, _ = predictions_on(candidate, cand_records, data_root, evaluate.batch_size,
-                                  progress=progress)
+                                  progress=progress, features=source)
     per_image = (time.perf_counter() - started) / max(len(cand_records), 1)
     champ_records = records_for(manifest, images, champion.classes)
+    same_body = source is not None and body_fingerprint(champion) == features.fingerprint
     champ_pred, ran = predictions_on(champion, champ_records, data_root, evaluate.batch_size,
-                                     champion_cache, progress)
+                                     champion_cache, progress, source if same_body else None)
+    if features is not None:
+        features.trim()
     if champion_cache is not None and ran:
         champion_cache.store(champion.classes, champ_pred)
     cand_report = _report(candidate, cand_records, cand_pred, evaluate, per_image)
@@ -112,7 +125,8 @@ def judge(
                               score_threshold=evaluate.score_threshold,
                               iou_threshold=evaluate.iou_threshold)
     return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp), cand_pred,
-                     time.perf_counter() - started, ran, rule, unknown_fp)
+                     time.perf_counter() - started, ran, rule, unknown_fp,
+                     dict(features.stats) if features is not None else None)
 
 
 def unknown_fp_counts(records: Sequence[ImageRecord], candidate: dict, champion: dict,

@@ -60,6 +60,11 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     run = client.get_run(info["run_id"])
     assert "gate/ap50/kiwi" in run.data.metrics and "time/train_s" in run.data.metrics
     assert info["training"]["added"] == ["kiwi"] and info["training"]["new_images"] > 0
+    # base training cached the body's maps of the replay memory and the gate images: the
+    # registration's training and judge found them, and computed only the pictures new to it
+    assert info["training"]["feature_cache"]["hits"] > 0
+    assert info["judge_feature_cache"]["hits"] > 0 and not info["judge_feature_cache"].get("rebuilt")
+    assert any((trained / ".objreg" / "cache" / "features").rglob("*.pt"))
     assert set(info["stages_s"]) >= {"check", "ingest", "label", "merge", "train", "judge", "register"}
     log = subprocess.run(["git", "log", "--format=%s", "-3"], cwd=trained, capture_output=True,
                          text=True, check=True).stdout

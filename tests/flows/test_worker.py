@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from flows.worker import read_record
+from ml.dataset.versioning import DataRepo
 from ml.workspace import Workspace
 from tests.flows.learning import data_state, make_captures
 from tests.flows.test_cli import OBJREG, REPO, _error_line, objreg
@@ -82,3 +83,47 @@ def test_learn_runs_cold_when_the_recorded_worker_is_gone(trained, tmp_path, pre
                   str(kiwi / "back"), cwd=trained, env={"PREFECT_API_URL": prefect_api_url})
     assert done.returncode == 0, done.stderr
     assert "ran cold (no warm worker" in done.stdout
+
+
+def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained, tmp_path,
+                                                                          prefect_api_url):
+    """SIGKILL while the registration trains: the client says so in one line, the data is at
+    the old or the new version, the champion stays, and the same request then completes."""
+    from ml.tracking import CHAMPION, connect, get_version
+
+    ws = Workspace(trained)
+    params = ws.load_params()
+    client = connect(ws.mlflow_tracking_uri(params))
+    name = params.registry.detector_model_name
+    champion = get_version(client, name, CHAMPION).version
+    versions_before = data_state(trained)[0]
+    worker = _start_worker(trained, prefect_api_url, tmp_path / "worker.log")
+    kiwi = make_captures(trained, tmp_path / "kiwi", "kiwi")
+    args = ["learn", "-l", "kiwi", "--captures", str(kiwi / "front"), "--captures-back",
+            str(kiwi / "back")]
+    env = {**os.environ, "OBJREG_NO_PROGRESS": "1", "PYTHONPATH": str(REPO)}
+    env.pop("OBJREG_WORKSPACE", None)
+    request = subprocess.Popen([*OBJREG, *args], cwd=trained, env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not list((trained / ".objreg" / "runs").glob("learn-kiwi-*/train")):
+            assert request.poll() is None and time.monotonic() < deadline, request.communicate()
+            time.sleep(0.2)
+    finally:
+        worker.kill()
+        worker.wait(timeout=30)
+    _, stderr = request.communicate(timeout=120)
+    assert request.returncode == 1
+    errors = [ln for ln in stderr.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1 and "stopped during the registration" in errors[0], stderr
+    assert get_version(client, name, CHAMPION).version == champion
+    version, status = data_state(trained)
+    assert status == "" and version is not None  # committed: the old version or the new one
+    if version != versions_before:
+        assert "kiwi" in DataRepo(ws, params.workspace).classes().names
+
+    again = objreg(*args, cwd=trained)  # the worker's record is stale: this one runs cold
+    assert again.returncode == 0, again.stderr
+    assert "ran cold" in again.stdout
+    assert "kiwi" in DataRepo(ws, params.workspace).classes().names

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from engine_shapes import CLASSES, make_shapes, tiny_train_params
+from engine_shapes import CLASSES, make_shapes, tiny_model_params, tiny_train_params
 from torchvision import tv_tensors
 
 from ml.engine import (
@@ -164,3 +164,52 @@ def test_paste_object_gives_up_when_no_place_is_free_and_respects_p():
     assert target["labels"].tolist() == [1] and torch.equal(image, torch.ones(3, 100, 200))
     never = PasteObject([_disc_crop()], size_range=(0.3, 0.3), p=0.0)
     assert never(*_scene([]))[1]["labels"].tolist() == []
+
+
+def _source(tmp_path, records, hflip: float):
+    from ml.detector.feature_cache import FeatureSource, FeatureStore
+    from ml.detector.model import build_detector
+
+    model = build_detector(CLASSES, tiny_model_params()).eval()
+    sha_of = {r.image: f"{i:064x}" for i, r in enumerate(records) if r.group != "square"}
+    return model, FeatureSource(FeatureStore(model, tmp_path / "features"), sha_of, hflip)
+
+
+def test_covered_images_come_as_body_maps_with_their_boxes_mirrored_alike(tmp_path):
+    from ml.detector.features import BodyFeatures, compute_body_features
+
+    manifest = make_shapes(tmp_path, per_class=3)
+    records = image_records(manifest, CLASSES)
+    model, source = _source(tmp_path, records, hflip=0.5)
+    ds = DetectionDataset(records, tmp_path, train_transforms(tiny_train_params()), seed=1,
+                          features=source)
+    plain = DetectionDataset(records, tmp_path)
+    disc = [i for i, r in enumerate(records) if r.group == "disc"]
+    flips = set()
+    for epoch in range(6):
+        ds.set_epoch(epoch)
+        for i in disc:
+            item, target = ds[i]
+            assert isinstance(item, BodyFeatures)
+            image, truth = plain[i]
+            mirrored = not torch.equal(target["boxes"], truth["boxes"])
+            flips.add(mirrored)
+            with torch.no_grad():
+                (want,) = compute_body_features(model, [image.flip(-1) if mirrored else image])
+            assert all(torch.equal(a, b) for a, b in zip(item.maps, want.maps, strict=True))
+            if mirrored:
+                x1, y1, x2, y2 = truth["boxes"][0].tolist()
+                assert target["boxes"][0].tolist() == [128 - x2, y1, 128 - x1, y2]
+    assert flips == {True, False}  # both orientations drawn, each under the sample's seed
+    square = next(i for i, r in enumerate(records) if r.group == "square")
+    assert isinstance(ds[square][0], torch.Tensor)  # not covered: pixels, augmented
+
+
+def test_group_transforms_keep_their_group_on_pixels(tmp_path):
+    manifest = make_shapes(tmp_path, per_class=1)
+    records = image_records(manifest, CLASSES)
+    _, source = _source(tmp_path, records, hflip=0.0)
+    zoom = scene_zoom_out((2.0, 2.0), (1.0, 1.0, 1.0), p=1.0)
+    ds = DetectionDataset(records, tmp_path, group_transforms={"disc": zoom}, features=source)
+    disc = next(i for i, r in enumerate(records) if r.group == "disc")
+    assert ds[disc][0].shape == (3, 192, 256)

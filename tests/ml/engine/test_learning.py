@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import pytest
 import torch
 from engine_shapes import CLASSES, make_shapes, tiny_model_params, tiny_train_params
@@ -33,3 +35,30 @@ def test_tiny_model_learns_discs_and_squares(tmp_path):
     per_class = report.per_class.set_index("class")
     assert report.summary["map50"] > 0.5, report.per_class
     assert (per_class["ap50"] > 0.3).all(), report.per_class
+
+
+def test_training_on_cached_body_maps_learns_what_training_on_pixels_does(tmp_path):
+    """Frozen body, no augmentation: the same steps from maps reach the same weights (up to
+    the kernels' last bits: the body ran per image for the cache, per batch without it)."""
+    from ml.detector.feature_cache import FeatureSource, FeatureStore
+    from ml.learn.freeze import KeepFrozenInEval, freeze
+
+    root = tmp_path / "data"
+    manifest = make_shapes(root, per_class=3, size=(96, 64))
+    manifest["sha256"] = [hashlib.sha256(i.encode()).hexdigest() for i in manifest["image"]]
+    params = tiny_train_params(max_steps=4, hflip=0.0, time_budget_s=600.0)
+    trained = []
+    for cached in (False, True):
+        model = build_detector(CLASSES, tiny_model_params(backbone="efficientnet_lite0_fpn"))
+        hooks = [KeepFrozenInEval(freeze(model, "backbone"))]
+        source = None
+        if cached:
+            store = FeatureStore(model, tmp_path / "features")
+            source = FeatureSource(store, dict(zip(manifest["image"], manifest["sha256"], strict=True)))
+        result = train_detector(model, manifest, root, params, out_dir=tmp_path / f"out{cached}",
+                                hooks=hooks, features=source)
+        assert result.steps == 4
+        trained.append(model.state_dict())
+    assert store.stats["computed"] == manifest["image"].nunique()  # each image's maps once
+    for name, weight in trained[0].items():
+        torch.testing.assert_close(trained[1][name], weight, atol=1e-4, rtol=1e-3, msg=name)
