@@ -3,6 +3,7 @@ same base champion and the same captures.
 
     python -m benchmarks.warm_learn [--workspace DIR] [--base-budget 150] [--kind pear]
                                     [--fresh-per-class 40] [--set learn.lr=0.005 ...]
+                                    [--cold-budget 45] [--warm-budget 30]
 
 1. A base workspace (``objreg init`` + ``objreg train-base --time-budget B``) unless
    ``--workspace`` has a champion; two copies of it, one per mode, so that each registration
@@ -120,13 +121,15 @@ def _fresh(ws: Path, version: str, kind: str, scenes) -> dict[str, Any]:
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| mode | wall s | registered at s | startup s | train s | judge s | new AP50 (held-out) | "
+    lines = ["| mode | budget s | wall s | registered at s | startup s | train s | judge s | "
+             "new AP50 (held-out) | "
              "worst old drop (gate) | alias | fresh scenes: new AP50 | old mAP50 (before) | "
-             "worst old drop |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "worst old drop |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         s = r["stages_s"]
         lines.append(
-            f"| {r['mode']} | {r['wall_s']:.1f} | {r['registered_at_s']:.1f} | {s['startup']:.1f} | "
+            f"| {r['mode']} | {r['budget_s']:.0f} | {r['wall_s']:.1f} | {r['registered_at_s']:.1f} | "
+            f"{s['startup']:.1f} | "
             f"{s['train']:.1f} | {s['judge']:.1f} | {r['new_ap50']:.3f} | {r['worst_old_drop']:+.3f} | "
             f"{r['registered']['alias']} | {r['fresh_new_ap50']:.3f} | {r['fresh_old_map50']:.3f} "
             f"({r['fresh_old_map50_before']:.3f}) | {r['fresh_worst_old_drop']:+.3f} "
@@ -142,6 +145,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--fresh-per-class", type=int, default=40)
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="A params override for both registrations (repeatable).")
+    parser.add_argument("--cold-budget", type=float, default=None,
+                        help="learn.time_budget_s of the cold registration (default: params').")
+    parser.add_argument("--warm-budget", type=float, default=None,
+                        help="learn.time_budget_s of the warm registration (default: params').")
     args = parser.parse_args(argv)
     base_ws = args.workspace.resolve()
     base = ensure_base(base_ws, args.base_budget)
@@ -153,7 +160,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = []
     for mode in ("cold", "warm"):
         ws = _copy(base_ws, mode)
-        _apply(ws, args.set)
+        budget = args.cold_budget if mode == "cold" else args.warm_budget
+        _apply(ws, args.set + ([f"learn.time_budget_s={budget}"] if budget else []))
         worker = _start_worker(ws, ws.with_name(f"{ws.name}.log")) if mode == "warm" else None
         try:
             wall = _learn(ws, args.kind, folder)
@@ -162,11 +170,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 worker.send_signal(signal.SIGTERM)
                 worker.wait(timeout=120)
         summary = _summary(ws, args.kind)
-        rows.append({"mode": mode, "wall_s": round(wall, 1), **summary,
+        rows.append({"mode": mode, "budget_s": Workspace(ws).load_params().learn.time_budget_s,
+                     "wall_s": round(wall, 1), **summary,
                      **_fresh(ws, str(summary["registered"]["version"]), args.kind, scenes)})
     RESULTS.mkdir(exist_ok=True)
     path = _write(RESULTS / "warm_learn.json", {"workspace": str(base_ws), "base": base,
-                                                "kind": args.kind, "set": args.set, "runs": rows})
+                                                "kind": args.kind, "set": args.set,
+                                                "budgets": {"cold": args.cold_budget,
+                                                            "warm": args.warm_budget},
+                                                "runs": rows})
     print("\n" + _table(rows))
     print(f"wrote {path}")
     return {"runs": rows}
