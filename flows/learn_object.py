@@ -28,7 +28,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from prefect import flow
+from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from flows.learn_report import number, summary_markdown
@@ -50,7 +50,7 @@ from ml.faults import failpoint
 from ml.learn import registration_gate_images, sheet_images, training_seconds
 from ml.learn.budget import judge_seconds_per_image, save_judge_seconds_per_image
 from ml.learn.gates import learn_description
-from ml.learn.lock import registration_lock
+from ml.learn.lock import describe_place, registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.openset.rejection import report_unknowns
 from ml.workspace import Workspace
@@ -141,7 +141,11 @@ def learn_object(
         front, back = capture_folders(ws, params, label, captures, captures_back, camera)
         label, _ = check_label(ws, params, label, front, back, update, repo)
         check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
-    with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S) as waited:
+    def say_place(place: int) -> None:  # on the terminal and on the run's page in the UI
+        get_run_logger().warning(f"another registration is running in this workspace: "
+                                 f"{describe_place(place)}")
+
+    with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S, label, say_place) as waited:
         clock.started += waited  # the budget counts from when this registration may start
         clock.stages["queued"] = round(waited, 2)
         info = _register(ws, params, clock, repo, label, front, back, update, review, resume)
