@@ -312,8 +312,8 @@ serve:  # ``objreg serve``: the Prefect deployments and their schedules.
 
 demo:  # ``objreg demo``: the end-to-end run on the simulated cell.
   # Base training inside the demo. At 150 s on the pretrained backbone `objreg demo` took
-  # 4.9-5.1 min (2026-12-18, two runs; at 210 s from scratch ~6.5 min). The install comes on
-  # top on a fresh clone (4-6 min earlier).
+  # 4.9-5.4 min (2026-12-18, four runs; 5.4 with the cached body maps and the 81-image gate;
+  # at 210 s from scratch ~6.5 min). The install comes on top on a fresh clone (4-6 min earlier).
   base_time_budget_s: 150.0
   # The demo's gate for that short training (registry.base_min_map50 is for real use): 0, so
   # the demo always goes on to learning; the mAP50 it prints says how good the base is.
