@@ -273,6 +273,11 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
   # after a crash instead of starting the training over.
   checkpoint_every_s: 15.0
+  # Learning without forgetting (ml/learn/distill.py): the candidate's old-class logits kept
+  # near the champion's classifier on every RoI it trains on, with this weight (0: off) and
+  # softmax temperature.
+  distill_weight: 0.0
+  distill_temperature: 2.0
   # While the body is frozen, its maps of an image never change: they are cached
   # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a step
   # or a judgement runs only the FPN and the heads on them. old: the replayed old-class, unknown

@@ -376,6 +376,11 @@ class LearnParams(Section):
     # step or a judgement runs only the FPN and the heads on them. old: the replayed old-class,
     # unknown and background pictures and the gate images (flipped exactly: the mirrored
     # image's own maps; no scale or colour jitter for them); all: the new views too; off.
+    # Learning without forgetting (ml/learn/distill.py): the candidate's old-class logits kept
+    # near the champion's classifier on every RoI it trains on, with this weight (0: off) and
+    # softmax temperature.
+    distill_weight: float = Field(default=0.0, ge=0.0)
+    distill_temperature: float = Field(default=2.0, gt=0.0)
     feature_cache: Literal["off", "old", "all"] = "old"
     feature_cache_mb: float = Field(default=1024.0, gt=0)  # the folder's bound (least recently used go first)
 

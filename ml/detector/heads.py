@@ -174,6 +174,10 @@ class ObjregRoIHeads(RoIHeads):
 
     #: when True, eval results carry ``features`` (F(x) per detection) and ``proposal_index``
     return_features: bool = False
+    #: in training, ``distiller(pooled_rois, class_logits)`` -> an extra loss ``loss_distill``
+    #: (``ml.learn.distill``: the champion's classifier kept on the same RoIs); a plain
+    #: attribute, never part of the state dict
+    distiller = None
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -233,7 +237,8 @@ class ObjregRoIHeads(RoIHeads):
                 proposals, targets
             )
 
-        box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+        pooled = self.box_roi_pool(features, proposals, image_shapes)
+        box_features = self.box_head(pooled)
         class_logits, box_regression = self.box_predictor(box_features)
         flat_features = torch.flatten(box_features, 1)
         self.last_features = flat_features.detach()
@@ -246,6 +251,8 @@ class ObjregRoIHeads(RoIHeads):
             losses = self.box_loss(
                 class_logits, box_regression, labels, regression_targets, flat_features
             )
+            if self.distiller is not None:
+                losses["loss_distill"] = self.distiller(pooled, class_logits)
             return [], losses
 
         self.last_labels = None

@@ -15,6 +15,7 @@ from ml.detector.model import Detector, add_class
 from ml.engine.presets import PasteObject, scene_zoom_out
 from ml.engine.runner import TrainResult, train_detector
 from ml.learn.cached_features import feature_store, training_source
+from ml.learn.distill import BoxDistillation
 from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
 from ml.learn.merge import balance_repeats, training_manifest
 from ml.learn.scene_scale import (
@@ -77,6 +78,8 @@ def train_candidate(
         frozen += batch_norms(model)  # weights still learn; running statistics stay
     hooks = [KeepFrozenInEval(frozen)] if frozen else []
     hooks += open_set_hooks(model)
+    if learn.distill_weight > 0:
+        hooks.append(BoxDistillation(champion, learn.distill_weight, learn.distill_temperature))
     frame = training_manifest(manifest, added, learn.replay, replay_images)
     n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
     n_other = frame["image"].nunique() - n_new
