@@ -29,7 +29,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from ml.dataset.fsutil import atomic_write_text
-from ml.workspace import Workspace
+from ml.workspace import Workspace, process_alive
 
 POLL_S = 0.2  # how often ``objreg learn`` asks for the task run's state
 
@@ -59,19 +59,9 @@ def read_record(ws: Workspace) -> dict[str, Any] | None:
         pid, host, url = int(record["pid"]), record["host"], record["api_url"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    if host != socket.gethostname() or not _alive(pid) or not url:
+    if host != socket.gethostname() or not process_alive(pid) or not url:
         return None
     return record
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _write_record(ws: Workspace, api_url: str) -> None:
@@ -183,7 +173,7 @@ def _wait(record: dict[str, Any], task_run_id, on_wait) -> None:
             state = client.read_task_run(task_run_id).state
             if state is not None and state.is_final():
                 break
-            if not _alive(int(record["pid"])):
+            if not process_alive(int(record["pid"])):
                 raise WorkerGone(f"the warm worker (pid {record['pid']}) stopped during the "
                                  "registration; rerun objreg learn with --resume")
             if on_wait is not None:

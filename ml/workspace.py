@@ -115,3 +115,17 @@ def find_workspace(explicit: str | Path | None = None, start: Path | None = None
     raise WorkspaceError(
         f"no {PARAMS_FILE} in {here} or above: run `objreg init` or pass --workspace"
     )
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs on this host (the owner of a record in ``.objreg/``: the
+    warm worker, a registration waiting in the queue)."""
+    if pid <= 0:  # 0 and -1 would ask about a whole process group or every process
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, someone else's
+        return True
+    return True

@@ -22,6 +22,8 @@ from pathlib import Path
 
 from filelock import FileLock, Timeout
 
+from ml.workspace import process_alive
+
 log = logging.getLogger(__name__)
 
 POLL_S = 1.0  # how often a waiting registration looks at the lock and its place
@@ -29,16 +31,6 @@ POLL_S = 1.0  # how often a waiting registration looks at the lock and its place
 
 class BusyError(RuntimeError):
     """Another registration held the workspace for longer than the wait allowed."""
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class _Ticket:
@@ -61,7 +53,7 @@ class _Ticket:
                 info = json.loads(other.read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 continue  # being written or removed
-            if info.get("host") != socket.gethostname() or _alive(int(info.get("pid", -1))):
+            if info.get("host") != socket.gethostname() or process_alive(int(info.get("pid", -1))):
                 count += 1
         return count
 
