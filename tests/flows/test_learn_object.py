@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 
 import pytest
@@ -60,11 +61,17 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     run = client.get_run(info["run_id"])
     assert "gate/ap50/kiwi" in run.data.metrics and "time/train_s" in run.data.metrics
     assert info["training"]["added"] == ["kiwi"] and info["training"]["new_images"] > 0
-    # base training cached the body's maps of the replay memory and the gate images: the
-    # registration's training and judge found them, and computed only the pictures new to it
-    assert info["training"]["feature_cache"]["hits"] > 0
+    # base training cached the body's maps of the gate images: the judge found them and
+    # computed only the new views'. (The training's own hits depend on which pictures its few
+    # timed steps drew: on a loaded machine one step of new views only.)
     assert info["judge_feature_cache"]["hits"] > 0 and not info["judge_feature_cache"].get("rebuilt")
-    assert any((trained / ".objreg" / "cache" / "features").rglob("*.pt"))
+    assert info["training"]["feature_cache"] is not None
+    assert not info["training"]["feature_cache"].get("rebuilt")
+    memory = json.loads((trained / ".objreg" / "replay-memory.json").read_text())
+    replayed = {i for entry in memory["classes"].values() for i in entry["images"]}
+    shas = set(rows.loc[rows["image"].isin(replayed), "sha256"])
+    stored = {p.name.rsplit("-", 1)[0] for p in (trained / ".objreg" / "cache" / "features").rglob("*.pt")}
+    assert shas and shas <= stored  # the replay memory's maps, ready for the next registration
     assert set(info["stages_s"]) >= {"check", "ingest", "label", "merge", "train", "judge", "register"}
     log = subprocess.run(["git", "log", "--format=%s", "-3"], cwd=trained, capture_output=True,
                          text=True, check=True).stdout
