@@ -183,6 +183,7 @@ class FeatureStore:
                    "mirrored": bool(mirrored), "names": list(entry.names), "maps": list(entry.maps),
                    "image_size": list(entry.image_size), "padded_size": list(entry.padded_size),
                    "original_size": list(entry.original_size)}
+        tmp: str | None = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             # Temp file + rename: a reader sees a whole entry or none. No fsync: a lost entry is
@@ -194,8 +195,9 @@ class FeatureStore:
         except OSError as err:
             self._write_failed = True
             log.warning("feature cache not written (%s): going on without storing", err)
-            with contextlib.suppress(OSError, UnboundLocalError):
-                Path(tmp).unlink(missing_ok=True)
+            if tmp is not None:
+                with contextlib.suppress(OSError):
+                    Path(tmp).unlink(missing_ok=True)
 
     def trim(self) -> int:
         """Remove the least recently used entries (any body) until the root is within

@@ -43,6 +43,14 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     # task is the final checkpoint and the MLflow report (curve, sample images)
     assert info["training"]["stop_reason"] == "time_budget"
     assert info["training"]["seconds"] < 5.0 + 15.0
+    # the promotion primed the first registration: replay memory, body maps, and the judging
+    # speed a rehearsed judgement measured (instead of the budget's guess)
+    from ml.learn.budget import GUESSED_JUDGE_S_PER_IMAGE, judge_seconds_per_image
+
+    assert (ws.state_dir / "replay-memory.json").is_file()
+    assert any((ws.state_dir / "cache" / "features").rglob("*.pt"))
+    measured = judge_seconds_per_image(ws.state_dir)
+    assert 0 < measured and measured != GUESSED_JUDGE_S_PER_IMAGE
 
     # the registered model is usable by reference
     out = tmp_path / "preds.json"
