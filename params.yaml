@@ -19,8 +19,10 @@ workspace:  # Where the workspace's state lives. Relative paths are relative to 
 seed:  # The seed dataset ``objreg init`` generates (deterministic for ``seed``).
   seed: 0
   classes: [apple, tomato, lime, lemon, banana]
-  instances_per_class: 160
-  test_fraction: 0.15
+  # 200 a class, a fifth of the scenes as test: the learn gate then judges 36-44 old boxes a class
+  # (at 0.15 of 160: 24 banana boxes, where one box moves AP50 by 4 points; docs/learning.md).
+  instances_per_class: 200
+  test_fraction: 0.2
   unknown_kinds: 20
   unknown_images_per_kind: 2
   image_format: jpg
@@ -260,7 +262,7 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # Old-class test images the judge runs (shared out over the classes). 200: 40 a class, where
   # one box moves AP50 by ~2.5 points (at 60, ~8). With the cached body maps the ETH-80 gate of
   # 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The simulated
-  # seed has 61 test images: all of them (benchmarks.learn_object --variant-set cache).
+  # seed has 78 test images (36-44 boxes a class): all of them (docs/learning.md).
   old_eval_max_images: 200
   # Images showing only unknown objects (role unknown) the judge runs both models on, to count
   # the candidate's unknown false positives (registry.max_unknown_fp_increase); 0: not judged.

@@ -51,8 +51,8 @@ class SeedParams(Section):
 
     seed: int = 0
     classes: list[str] = Field(default_factory=lambda: ["apple", "tomato", "lime", "lemon", "banana"])
-    instances_per_class: int = Field(default=160, ge=1)
-    test_fraction: float = Field(default=0.15, ge=0.0, lt=1.0)
+    instances_per_class: int = Field(default=200, ge=1)
+    test_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)
     unknown_kinds: int = Field(default=20, ge=0)
     unknown_images_per_kind: int = Field(default=2, ge=0)
     image_format: Literal["png", "jpg"] = "jpg"
@@ -360,7 +360,7 @@ class LearnParams(Section):
     # Old-class test images the judge runs (shared out over the classes). 200: 40 a class, where
     # one box moves AP50 by ~2.5 points (at 60, ~8). With the cached body maps the ETH-80 gate
     # of 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The
-    # simulated seed has 61 test images: all of them.
+    # simulated seed has 78 test images (36-44 boxes a class): all of them.
     old_eval_max_images: int = Field(default=200, ge=1)
     unknown_eval_max_images: int = Field(default=20, ge=0)  # unknown-object images judged
     # Kept from the budget after training, besides the judging time (measured per gate image by
