@@ -264,7 +264,8 @@ def _unseen_row(before: dict[str, float], after: dict[str, float], label: str) -
     return {"unseen_new_ap50": after.get(label, 0.0),
             "unseen_old_map50": round(sum(after.get(c, 0.0) for c in old) / len(old), 4),
             "unseen_old_map50_before": round(sum(before[c] for c in old) / len(old), 4),
-            "unseen_worst_old_drop": round(drops[worst], 4), "unseen_worst_old_class": worst}
+            "unseen_worst_old_drop": round(drops[worst], 4), "unseen_worst_old_class": worst,
+            "unseen_drops": {c: round(d, 4) for c, d in drops.items()}}
 
 
 def _gate_row(verdict, size: int | None = None) -> dict[str, Any]:
@@ -276,7 +277,9 @@ def _gate_row(verdict, size: int | None = None) -> dict[str, Any]:
            "old_map50_before": round(float(old_rows["champion_ap50"].mean()), 4),
            "worst_old_drop": round(float(old_rows["drop"].max()), 4),
            "worst_old_class": str(old_rows.loc[old_rows["drop"].idxmax(), "class"]),
-           "gate": verdict.gate.describe(), "judge_s": round(verdict.seconds, 2)}
+           "gate": verdict.gate.describe(), "judge_s": round(verdict.seconds, 2),
+           "drops": {str(r["class"]): round(float(r["drop"]), 4) for r in old_rows.to_dict("records")},
+           "old_boxes": int(old_rows["n_gt"].sum())}
     return row if size is None else {f"{k}_g{size}": v for k, v in row.items()}
 
 
@@ -287,12 +290,11 @@ def _warm_features(w, params, frame, label: str, images: list[str]) -> dict[str,
     from ml.learn.cached_features import feature_store, sha_of
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect
-    from tasks.learn import feature_cache_dir
 
     client = connect(w.mlflow_tracking_uri(params))
     path, _ = resolve_checkpoint("champion", w, client, params.registry.detector_model_name)
     store = feature_store(load_checkpoint(path), params.learn.model_copy(update={"feature_cache": "old"}),
-                          feature_cache_dir(w))
+                          w.feature_cache_dir)
     train = frame[(frame["split"] == "train") & (frame["class_name"] != label)]
     started = time.perf_counter()
     old = {sha: w.data_dir / image for image, sha in sha_of(train).items()}
@@ -319,13 +321,13 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect, ensure_experiment
     from ml.workspace import Workspace
-    from tasks.learn import feature_cache_dir, prediction_cache, train_candidate, update_replay_memory
+    from tasks.learn import prediction_cache, train_candidate, update_replay_memory
 
     w = Workspace(ws)
     params = w.load_params()
     repo = DataRepo(w, params.workspace)
     manifest = repo.manifest()
-    classes = [n for n, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
+    classes = repo.classes().names
     classes = classes[: classes.index(label) + 1]  # the classes as they were for this label
     client = connect(w.mlflow_tracking_uri(params))
     name = params.registry.detector_model_name
@@ -355,11 +357,11 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
         trained = train_candidate.fn(base_path, frame, w.data_dir, classes, p, train_s, replay,
                                      w.runs_dir / "benchmark-variant", w.mlflow_tracking_uri(params),
                                      run.info.run_id, {"variant": title},
-                                     feature_cache_dir=feature_cache_dir(w))
+                                     feature_cache_dir=w.feature_cache_dir)
         train_wall = time.perf_counter() - started
         client.set_terminated(run.info.run_id)
         candidate = load_checkpoint(Path(trained["checkpoint"]))
-        store = feature_store(candidate, p.learn, feature_cache_dir(w))
+        store = feature_store(candidate, p.learn, w.feature_cache_dir)
         judged = {None: judge(candidate, champion, manifest, images, w.data_dir, p.evaluate, p.registry,
                               [label], prediction_cache(w, name, base_version), features=store)}
         for size, gate in more_gates.items():
@@ -475,6 +477,32 @@ def judge_unseen(ws: Path, info: dict[str, Any], category: str, instance: str) -
           f"{unseen['after'].get(category, 0.0):.3f}; old classes on instance "
           f"{REAL_TEST_INSTANCE}: mAP50 {sum(old_after) / len(old_after):.3f}", flush=True)
     return {"new_images": n_new, "old_images": int(len(truth)) - n_new, **unseen}
+
+
+def gate_agreement(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per gate: its old boxes and how far its per-class drops are from those on the unseen
+    pictures (mean and largest absolute difference over variants x old classes), and how often
+    the two agree on the verdict ``drop > registry.max_old_class_drop``."""
+    from ml.config import RegistryParams
+
+    limit = RegistryParams().max_old_class_drop
+    out = []
+    for suffix in sorted({k.removeprefix("drops") for r in rows for k in r if k.startswith("drops")}):
+        diffs, agree = [], []
+        for r in rows:
+            if "unseen_drops" not in r:
+                continue
+            for c, d in r[f"drops{suffix}"].items():
+                u = r["unseen_drops"][c]
+                diffs.append(abs(d - u))
+                agree.append((d > limit) == (u > limit))
+        if diffs:
+            out.append({"gate": suffix.removeprefix("_g") or "default",
+                        "old boxes": rows[0][f"old_boxes{suffix}"], "pairs": len(diffs),
+                        "mean |gate - unseen| drop": round(sum(diffs) / len(diffs), 4),
+                        "max |gate - unseen| drop": round(max(diffs), 4),
+                        f"verdicts agree (drop > {limit:g})": f"{sum(agree)}/{len(agree)}"})
+    return out
 
 
 def _flow_table(runs: list[dict[str, Any]]) -> str:
@@ -608,6 +636,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         written.append(_write(RESULTS / "learn_object.json", {
             "workspace": str(ws), "base": base, "flows": runs,
             "variants": rows, "variant_train_s": args.variant_train_s,
+            "gate_agreement": gate_agreement(rows),
             "fresh_per_class": args.fresh_per_class}))
     if real:
         written.append(_write(RESULTS / "learn_object_real.json", {
@@ -616,6 +645,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print("\n" + _flow_table(runs + ([real["flow"]] if real else [])))
     if rows:
         print("\nsimulated cell:\n" + _variant_table(rows, "fresh scenes"))
+        agreement = gate_agreement(rows)
+        if agreement:
+            import pandas as pd
+
+            print("\nthe gate against the fresh scenes, per old class:\n"
+                  + pd.DataFrame(agreement).to_markdown(index=False))
     if real.get("variants"):
         print(f"\nETH-80 ({', '.join(REAL_BASE)} + {args.real}):\n"
               + _variant_table(real["variants"], "unseen views"))

@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow
-from prefect.artifacts import create_markdown_artifact
 
-from ml.config import with_overrides
+from flows.reports import BaseTrainingSummary, base_training_line, publish_base_training
+from ml.config import Params, with_overrides
 from ml.dataset.versioning import DataRepo
 from ml.registry import base_description, base_gate
 from ml.workspace import Workspace
@@ -27,33 +27,6 @@ from tasks.registry import register_model
 from tasks.tracking import tracked_run
 from tasks.training import train_base_detector
 from tasks.versioning import recover_data
-
-
-def _summary_markdown(info: dict[str, Any]) -> str:
-    per_class = info["evaluation"]["per_class"]
-    rows = "\n".join(
-        f"| {r['class']} | {r['ap50']:.3f} | {r['ap50_95']:.3f} | {r['precision']:.3f} | "
-        f"{r['recall']:.3f} | {r['n_gt']} |" for r in per_class
-    )
-    s = info["evaluation"]["summary"]
-    t = info["training"]
-    return f"""# Base training
-
-| | |
-|---|---|
-| data version | `{info['data_version']}` |
-| classes | {', '.join(info['classes'])} |
-| training | {t['steps']} steps, {t['epochs']} epochs, {t['seconds']} s ({t['stop_reason']}) |
-| test mAP50 / mAP50:95 | {s['map50']:.3f} / {s['map50_95']:.3f} |
-| registered | `{info['registered']['model']}` v{info['registered']['version']} \
-as **{info['registered']['alias']}** |
-| gates | {info['gate']} |
-| MLflow run | `{info['run_id']}` |
-
-| class | AP50 | AP50:95 | precision | recall | boxes |
-|---|---|---|---|---|---|
-{rows}
-"""
 
 
 def _rebuild_labeler(ws: Workspace, params, uri: str, manifest, version: str, checkpoint: Path,
@@ -83,11 +56,43 @@ def _rebuild_labeler(ws: Workspace, params, uri: str, manifest, version: str, ch
     return {**trained, **reg}
 
 
+def _base_params(ws: Workspace, time_budget_s: float | None, min_map50: float | None) -> Params:
+    params = ws.load_params()
+    if time_budget_s is not None:
+        params = with_overrides(params, {"train": {"time_budget_s": float(time_budget_s)}})
+    if min_map50 is not None:
+        params = with_overrides(params, {"registry": {"base_min_map50": float(min_map50)}})
+    return params
+
+
+def _train_evaluate_register(ws: Workspace, params: Params, run_id: str, classes: list[str],
+                             manifest, version: str, resume: bool) -> dict[str, Any]:
+    """Inside the MLflow run: train, fit the unknown rule, evaluate, gate, register."""
+    uri = ws.mlflow_tracking_uri(params)
+    out_dir = ws.runs_dir / "base-training"  # --resume continues what was left here
+    training = train_base_detector(classes, manifest, ws.data_dir, params.model, params.train,
+                                   out_dir, uri, run_id, {"data_version": version, "run_id": run_id},
+                                   resume=resume, loss=params.loss)
+    checkpoint = Path(training["checkpoint"])
+    rejection = fit_unknown_rule(checkpoint, manifest, ws.data_dir, params.evaluate)
+    evaluation = evaluate_checkpoint(checkpoint, manifest, ws.data_dir, params.evaluate, uri, run_id,
+                                     split="test", artifact_key="base-training-evaluation")
+    publish_test_detections(checkpoint, manifest, ws.data_dir, params.evaluate,
+                            out_dir / "detections.jpg", uri, run_id)
+    gate = base_gate(evaluation["summary"], params.registry)
+    registered = register_model(
+        uri, run_id, params.registry.detector_model_name, checkpoint,
+        {"data_version": version, "kind": "base", "classes": ",".join(classes), "gate": gate.describe()},
+        promote=gate.passed, description=base_description(evaluation["summary"], gate, version))
+    return {"training": training, "evaluation": evaluation, "gate": gate, "registered": registered,
+            "unknown_rejection": rejection}
+
+
 @flow(name="base-training", flow_run_name="base-training", log_prints=True)
 def base_training(
     workspace: str, time_budget_s: float | None = None, resume: bool = False,
     min_map50: float | None = None,
-) -> dict[str, Any]:
+) -> BaseTrainingSummary:
     """Train, evaluate, register and (if the gates pass) promote a base detector.
 
     Args:
@@ -97,58 +102,33 @@ def base_training(
         min_map50: overrides the gate ``registry.base_min_map50`` for this run (the demo's
             short training).
     Returns:
-        A JSON-able summary: data version, run id, training stats, test metrics, registration.
+        A JSON-able summary (:class:`flows.reports.BaseTrainingSummary`).
     """
     started = time.perf_counter()
     ws = Workspace(Path(workspace))
-    params = ws.load_params()
-    if time_budget_s is not None:
-        params = with_overrides(params, {"train": {"time_budget_s": float(time_budget_s)}})
-    if min_map50 is not None:
-        params = with_overrides(params, {"registry": {"base_min_map50": float(min_map50)}})
+    params = _base_params(ws, time_budget_s, min_map50)
     recover_data(ws, params.workspace)
     repo = DataRepo(ws, params.workspace)
     repo.require_untouched()  # never train on (and register a model of) edited data
-    version = repo.current_version() or ""
-    classes = [name for name, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
+    version, classes = repo.current_version() or "", repo.classes().names
     if not classes:
         raise ValueError("the dataset has no classes yet (run `objreg init` or `objreg data import`)")
     manifest = repo.manifest()
     uri = ws.mlflow_tracking_uri(params)
     with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
                      f"base-{version[:8]}", {"objreg.flow": "base-training"}, manifest, version) as run_id:
-        out_dir = ws.runs_dir / "base-training"  # --resume continues what was left here
-        training = train_base_detector(
-            classes, manifest, ws.data_dir, params.model, params.train, out_dir, uri, run_id,
-            {"data_version": version, "run_id": run_id}, resume=resume, loss=params.loss)
-        rejection = fit_unknown_rule(Path(training["checkpoint"]), manifest, ws.data_dir,
-                                     params.evaluate)
-        evaluation = evaluate_checkpoint(Path(training["checkpoint"]), manifest, ws.data_dir,
-                                         params.evaluate, uri, run_id, split="test",
-                                         artifact_key="base-training-evaluation")
-        publish_test_detections(Path(training["checkpoint"]), manifest, ws.data_dir, params.evaluate,
-                                out_dir / "detections.jpg", uri, run_id)
-        gate = base_gate(evaluation["summary"], params.registry)
-        registered = register_model(
-            uri, run_id, params.registry.detector_model_name, Path(training["checkpoint"]),
-            {"data_version": version, "kind": "base", "classes": ",".join(classes),
-             "gate": gate.describe()}, promote=gate.passed,
-            description=base_description(evaluation["summary"], gate, version))
+        done = _train_evaluate_register(ws, params, run_id, classes, manifest, version, resume)
+    gate, registered, checkpoint = done["gate"], done["registered"], Path(done["training"]["checkpoint"])
+    labeler = None
     if gate.passed:  # the new champion: prepare what each registration on top of it reuses
-        prime_learning(ws, manifest, classes, params.learn, params.evaluate,
-                       Path(training["checkpoint"]), registered, params.train.seed,
-                       params.train.hflip)
-        labeler = _rebuild_labeler(ws, params, uri, manifest, version, Path(training["checkpoint"]),
-                                   registered)
-    info = {
-        "data_version": version, "run_id": run_id, "classes": classes, "training": training,
-        "evaluation": evaluation, "gate": gate.describe(), "registered": registered,
-        "seconds": round(time.perf_counter() - started, 1),
-        "labeler": labeler if gate.passed else None,
-        "unknown_rejection": rejection,
-    }
-    create_markdown_artifact(key="base-training", markdown=_summary_markdown(info),
-                             description="Base training summary")
-    print(f"{registered['model']} v{registered['version']} -> {registered['alias']} "
-          f"(test mAP50 {evaluation['summary']['map50']:.3f}; {gate.describe()})")
+        prime_learning(ws, manifest, classes, params.learn, params.evaluate, checkpoint, registered,
+                       params.train.seed, params.train.hflip)
+        labeler = _rebuild_labeler(ws, params, uri, manifest, version, checkpoint, registered)
+    info = BaseTrainingSummary(
+        data_version=version, run_id=run_id, classes=classes, training=done["training"],
+        evaluation=done["evaluation"], gate=gate.describe(), registered=registered,
+        seconds=round(time.perf_counter() - started, 1), labeler=labeler,
+        unknown_rejection=done["unknown_rejection"])
+    publish_base_training(info)
+    print(base_training_line(info))
     return info

@@ -10,15 +10,16 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 
-from flows.runtime import activate as _activate_env
-from flows.runtime import quiet_console_tracebacks
+from flows.runtime import activate
+
+if TYPE_CHECKING:
+    from ml.learn.request import LearnRequest
 
 app = typer.Typer(
     name="objreg",
@@ -35,12 +36,6 @@ app.add_typer(data_app, name="data", no_args_is_help=True)
 out = Console(soft_wrap=True)
 err = Console(stderr=True, soft_wrap=True)
 
-
-def activate(workspace: str | Path | None):
-    """Point this process at the workspace, then keep Prefect's console free of tracebacks."""
-    found = _activate_env(workspace)
-    quiet_console_tracebacks()
-    return found
 
 WorkspaceOpt = Annotated[
     Path | None,
@@ -192,15 +187,10 @@ def label(
 ) -> None:
     """Box every picture in a folder automatically; writes boxes.csv and a contact sheet."""
     from flows.label import label_folder
-    from ml.workspace import WorkspaceError, find_workspace
+    from ml.workspace import find_workspace_if_any
 
-    try:
-        root = str(find_workspace(workspace).root)
-    except WorkspaceError:
-        if workspace is not None:
-            raise
-        root = None  # outside a workspace: the default label params
-    out.print(label_folder(root, str(folder), str(out_csv), labeler,
+    ws = find_workspace_if_any(workspace)  # outside a workspace: the default label params
+    out.print(label_folder(str(ws.root) if ws else None, str(folder), str(out_csv), labeler,
                            str(sheet) if sheet else None))
 
 
@@ -254,58 +244,39 @@ def learn(
     """Learn a new object from its capture session and register the model (about a minute)."""
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
-    from flows.runtime import process_started_at, start_prefect_in_background
+    from flows.runtime import exit_skipping_prefect_teardown, learn_cold, process_started_at
+    from ml.learn.request import LearnRequest
 
     triggered_at = process_started_at()  # the budget covers the whole command
     ws, _ = activate(workspace)
-    front, back = (str(captures) if captures else None), (str(captures_back) if captures_back else None)
-    request = {"workspace": str(ws.root), "label": label, "captures": front, "captures_back": back,
-               "time_budget_s": time_budget, "update": update, "review": review, "camera": camera,
-               "replay": replay, "freeze": freeze, "export": export, "resume": resume,
-               "triggered_at": triggered_at}
+    request = LearnRequest(str(ws.root), label, str(captures) if captures else None,
+                           str(captures_back) if captures_back else None, time_budget, update,
+                           review, camera, replay, freeze, export, resume, triggered_at)
     from flows.learn_request import read_worker_record
 
     warm = read_worker_record(ws)
     if warm is not None:
         _learn_warm(warm, request)
         return
-    prefect_starting = start_prefect_in_background()  # beside the checks and the imports
-    from flows.learn_request import check_request, completed_registration
+    outcome = learn_cold(request)
+    from flows.reports import result_table
 
-    stored = check_request(str(ws.root), label, front, back, time_budget, update, camera, replay,
-                           freeze, export)  # a bad request fails here, before any flow run
-    from flows.learn_object import learn_object
-    from flows.learn_report import result_table
-
-    if prefect_starting is not None:
-        prefect_starting.join()
-    started = time.time()
-    try:
-        info = learn_object(str(ws.root), label, front, back, time_budget, update, review, camera,
-                            replay, freeze, export, resume=resume, triggered_at=triggered_at)
-    except Exception as error:
-        info = completed_registration(str(ws.root), stored, front, back, started)
-        if info is None:
-            raise
+    if outcome.unrecorded is not None:
         err.print(f"warning: the registration completed, but Prefect did not record its end "
-                  f"({_one_line(error)})", style="bold yellow", markup=False, highlight=False)
-        out.print(result_table(info))
-        # Prefect would retry each queued event and log against the API that went away, one
-        # reconnect cycle each (minutes) before exiting; everything of ours is written already.
-        out.file.flush()
-        err.file.flush()
-        os._exit(0)
-    out.print(result_table(info))
+                  f"({outcome.unrecorded})", style="bold yellow", markup=False, highlight=False)
+        out.print(result_table(outcome.info))
+        exit_skipping_prefect_teardown(0)
+    out.print(result_table(outcome.info))
     out.print("ran cold (no warm worker for this workspace; `objreg worker` keeps one and saves "
               "the start-up)", style="dim", markup=False, highlight=False)
 
 
-def _learn_warm(record: dict, request: dict) -> None:
+def _learn_warm(record: dict, request: LearnRequest) -> None:
     """``objreg learn`` through the workspace's warm worker, with a spinner while it works."""
-    from flows.learn_report import result_table
+    from flows.reports import result_table
     from flows.worker import learn_warm
 
-    what = f"registering {request['label']} on the warm worker (pid {record['pid']})"
+    what = f"registering {request.label} on the warm worker (pid {record['pid']})"
     with err.status(what) as status:
         info = learn_warm(record, request, on_wait=lambda s: status.update(f"{what}: {s:.0f} s"))
     out.print(result_table(info))
@@ -341,7 +312,7 @@ def detect(
     """Detect objects in images; writes COCO-format detections (file, class, bbox xywh, score)."""
     if unknown not in ("report", "drop", "off"):
         raise typer.BadParameter("must be report, drop or off", param_hint="--unknown")
-    ws, params = _activate_env(workspace)
+    ws, params = activate(workspace, runs_flows=False)
     from flows.inference import detect as run
     from flows.inference import detect_bundle
 
@@ -380,7 +351,7 @@ def evaluate(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Print the per-class evaluation table of a model."""
-    ws, params = _activate_env(workspace)
+    ws, params = activate(workspace, runs_flows=False)
     from flows.inference import evaluate_model
 
     out.print(evaluate_model(ws, params, model, data))
@@ -389,7 +360,7 @@ def evaluate(
 @app.command()
 def models(workspace: WorkspaceOpt = None) -> None:
     """The registered detector versions with their aliases and tags."""
-    ws, params = _activate_env(workspace)
+    ws, params = activate(workspace, runs_flows=False)
     from flows.registry import list_models
 
     out.print(list_models(ws, params))
@@ -402,7 +373,7 @@ def rollback(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Move the champion alias back: to --to, or to the previously promoted version."""
-    ws, params = _activate_env(workspace)
+    ws, params = activate(workspace, runs_flows=False)
     from flows.registry import rollback as run
 
     out.print(run(ws, params, to))
@@ -470,27 +441,11 @@ def experiment_open_set_cmd(
     if background_photos < 0:
         raise typer.BadParameter("must be >= 0", param_hint="--background-photos")
     ws, _ = activate(workspace)
-    from flows.experiment_open_set import experiment_open_set
+    from flows.experiment_open_set import open_set_experiments
 
-    eth80_root = eth80 or ws.root.parent / "shared" / "data" / "eth80"
-    fruit = real_unknowns or ws.root.parent / "shared" / "data" / "fruit-detection"
-    if real_unknowns is not None and not (real_unknowns / "test").is_dir():
-        raise FileNotFoundError(f"{real_unknowns}: no test/ folder of labelme photos")
-    if background_photos and not (fruit / "train").is_dir():
-        raise FileNotFoundError(f"{fruit}: no train/ folder of labelme photos for --background-photos "
-                                "(give --real-unknowns)")
-    for name in ("sim", "eth80") if data == "both" else (data,):
-        if name == "eth80" and not eth80_root.is_dir():
-            raise FileNotFoundError(f"{eth80_root}: ETH-80 folder not found (give --eth80)")
-        result = experiment_open_set(str(ws.root), data=name, time_budget_s=time_budget, seed=seed,
-                                     max_steps=max_steps, min_size=min_size,
-                                     # sim photos are 4:3, ETH-80's square
-                                     max_size=min_size and (min_size * 4 // 3 if name == "sim" else min_size),
-                                     eth80_root=str(eth80_root) if name == "eth80" else None,
-                                     figures_dir=str(figures.resolve()) if figures else None,
-                                     real_unknowns=str(fruit) if (fruit / "test").is_dir() else None,
-                                     background_photos=background_photos)
-        out.print(result["markdown"])
+    for markdown in open_set_experiments(ws, data, time_budget, seed, max_steps, min_size, eth80,
+                                         figures, real_unknowns, background_photos):
+        out.print(markdown)
 
 
 # ---------------------------------------------------------------------------- entry point

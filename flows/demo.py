@@ -41,7 +41,7 @@ def _learn_new_object(ws: Workspace, params, base: dict) -> tuple[str, str | Non
     from rich.console import Console
 
     from flows.learn_object import learn_object
-    from flows.learn_report import result_table
+    from flows.reports import result_table
 
     captures = ws.state_dir / "demo" / f"captures-{params.demo.new_object}"
     if not (captures / "front").is_dir():

@@ -11,13 +11,14 @@ Prefect markdown artifact and, with ``figures_dir``, next to the t-SNE PNGs.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, get_args
 
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
-from ml.config import LossParams, with_overrides
+from ml.config import LossParams, Params, with_overrides
 from ml.openset.data import ETH80_KNOWN, SIM_KNOWN
 from ml.openset.experiment import LOSSES, comparison_markdown
 from ml.workspace import Workspace
@@ -78,30 +79,58 @@ def experiment_open_set(
     Returns:
         ``{"parent_run_id", "rows", "markdown"}``.
     """
-    min_size = min_size or (240 if data == "sim" else 160)
-    max_size = max_size or (320 if data == "sim" else 160)
+    _check_losses(losses)
     ws = Workspace(Path(workspace))
-    params = ws.load_params()
-    params = with_overrides(params, {
+    params = with_overrides(ws.load_params(), {
         "train": {"time_budget_s": float(time_budget_s), "seed": seed, "val_fraction": 0.0,
                   "warmup_steps": warmup_steps, "max_steps": max_steps},
-        "model": {"min_size": min_size, "max_size": max_size},
-        "sim": {"image_width": image_width, "image_height": image_height},
-    })
-    unknown = sorted(set(losses) - set(get_args(LossParams.model_fields["kind"].annotation)))
-    if unknown:
-        raise ValueError(f"unknown loss kind(s): {', '.join(unknown)}")
+        "model": {"min_size": min_size or (240 if data == "sim" else 160),
+                  "max_size": max_size or (320 if data == "sim" else 160)},
+        "sim": {"image_width": image_width, "image_height": image_height}})
     root = ws.runs_dir / "open-set" / data
     manifest, data_root = prepare_open_set_data(
         data, root / f"data-seed{seed}", params.sim, seed, Path(eth80_root) if eth80_root else None,
         train_instances, test_instances, Path(real_unknowns) if real_unknowns else None,
         background_photos)
+    models_dir = root / _models_folder(seed, max_steps, time_budget_s, background_photos)
     classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
-    uri = ws.mlflow_tracking_uri(params)
-    artifacts = ws.mlflow_artifacts_dir(params)
     figures = Path(figures_dir) if figures_dir else None
-    models_dir = root / (f"seed{seed}-{f'{max_steps}steps' if max_steps else f'{time_budget_s:g}s'}"
-                         + (f"-bg{background_photos}" if background_photos else ""))
+    parent, rows, markdown = _compare_losses(ws, params, data, classes, losses, manifest, data_root,
+                                             models_dir, figures, seed,
+                                             _title(data, classes, params, background_photos))
+    _publish_comparison(data, markdown, figures)
+    return {"parent_run_id": parent, "rows": rows, "markdown": markdown}
+
+
+def _models_folder(seed: int, max_steps: int | None, time_budget_s: float, background_photos: int) -> str:
+    """One folder per seed, budget and background: a rerun with other settings trains anew."""
+    budget = f"{max_steps}steps" if max_steps else f"{time_budget_s:g}s"
+    return f"seed{seed}-{budget}{f'-bg{background_photos}' if background_photos else ''}"
+
+
+def _check_losses(losses: tuple[str, ...]) -> None:
+    unknown = sorted(set(losses) - set(get_args(LossParams.model_fields["kind"].annotation)))
+    if unknown:
+        raise ValueError(f"unknown loss kind(s): {', '.join(unknown)}")
+
+
+def _title(data: str, classes: list[str], params: Params, background_photos: int) -> str:
+    """The comparison's heading: data, classes, the budget per loss, seed and input size."""
+    t, m = params.train, params.model
+    budget = f"{t.time_budget_s:.0f} s"
+    if t.max_steps:
+        budget = f"{t.max_steps} steps (cap {budget})"
+    extra = f", + {background_photos} fruit photos as background" if background_photos else ""
+    return (f"{data}: {', '.join(classes)}; {budget} per loss, seed {t.seed}, "
+            f"input {m.min_size}-{m.max_size} px{extra}")
+
+
+def _compare_losses(ws: Workspace, params: Params, data: str, classes: list[str],
+                    losses: tuple[str, ...], manifest, data_root: Path, models_dir: Path,
+                    figures: Path | None, seed: int, title: str) -> tuple[str, list[dict[str, Any]], str]:
+    """One parent MLflow run, a child run per loss (trained and evaluated alike); returns the
+    parent's id, the comparison rows and their markdown table (logged to the parent)."""
+    uri, artifacts = ws.mlflow_tracking_uri(params), ws.mlflow_artifacts_dir(params)
     rows: list[dict[str, Any]] = []
     tags = {"objreg.flow": EXPERIMENT}
     with tracked_run(ws, uri, artifacts, EXPERIMENT, f"open-set-{data}", tags) as parent:
@@ -116,18 +145,46 @@ def experiment_open_set(
                     f"{data}: {kind} ({training['steps']} steps)",
                     figures / f"tsne_{data}_{kind}.png" if figures else None, seed))
             print(f"{kind}: {rows[-1]}")
-        budget = f"{max_steps} steps (cap {time_budget_s:.0f} s)" if max_steps else f"{time_budget_s:.0f} s"
-        extra = f", + {background_photos} fruit photos as background" if background_photos else ""
-        title = (f"{data}: {', '.join(classes)}; {budget} per loss, seed {seed}, "
-                 f"input {min_size}-{max_size} px{extra}")
         markdown = comparison_markdown(title, rows)
         log_comparison(uri, parent, rows, markdown, {
-            "data": data, "time_budget_s": time_budget_s, "seed": seed, "losses": ",".join(losses),
-            "model": params.model.model_dump(), "loss": params.loss.model_dump()})
+            "data": data, "time_budget_s": params.train.time_budget_s, "seed": seed,
+            "losses": ",".join(losses), "model": params.model.model_dump(),
+            "loss": params.loss.model_dump()})
+    return parent, rows, markdown
+
+
+def _publish_comparison(data: str, markdown: str, figures: Path | None) -> None:
     if figures is not None:
         figures.mkdir(parents=True, exist_ok=True)
         (figures / f"comparison_{data}.md").write_text(markdown, encoding="utf-8")
     create_markdown_artifact(key=f"open-set-{data}", markdown=markdown,
                              description="Open-set loss comparison")
     print(markdown)
-    return {"parent_run_id": parent, "rows": rows, "markdown": markdown}
+
+
+def open_set_experiments(ws: Workspace, data: str, time_budget_s: float, seed: int,
+                         max_steps: int | None, min_size: int | None, eth80: Path | None,
+                         figures: Path | None, real_unknowns: Path | None,
+                         background_photos: int) -> Iterator[str]:
+    """``objreg experiment open-set``: the flow on ``data`` (sim, eth80 or both, one after the
+    other), yielding each comparison's markdown. The shared data default to
+    ``../shared/data/{eth80,fruit-detection}`` beside the workspace; the fruit photos join
+    only when present (or named)."""
+    eth80_root = eth80 or ws.root.parent / "shared" / "data" / "eth80"
+    fruit = real_unknowns or ws.root.parent / "shared" / "data" / "fruit-detection"
+    if real_unknowns is not None and not (real_unknowns / "test").is_dir():
+        raise FileNotFoundError(f"{real_unknowns}: no test/ folder of labelme photos")
+    if background_photos and not (fruit / "train").is_dir():
+        raise FileNotFoundError(f"{fruit}: no train/ folder of labelme photos for --background-photos "
+                                "(give --real-unknowns)")
+    for name in ("sim", "eth80") if data == "both" else (data,):
+        if name == "eth80" and not eth80_root.is_dir():
+            raise FileNotFoundError(f"{eth80_root}: ETH-80 folder not found (give --eth80)")
+        yield experiment_open_set(str(ws.root), data=name, time_budget_s=time_budget_s, seed=seed,
+                                  max_steps=max_steps, min_size=min_size,
+                                  # sim photos are 4:3, ETH-80's square
+                                  max_size=min_size and (min_size * 4 // 3 if name == "sim" else min_size),
+                                  eth80_root=str(eth80_root) if name == "eth80" else None,
+                                  figures_dir=str(figures.resolve()) if figures else None,
+                                  real_unknowns=str(fruit) if (fruit / "test").is_dir() else None,
+                                  background_photos=background_photos)["markdown"]

@@ -25,13 +25,13 @@ import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 from prefect import flow, get_run_logger
-from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-from flows.learn_report import number, summary_markdown
 from flows.learn_request import (
     SUMMARY_FILE,
     LearnError,
@@ -42,6 +42,7 @@ from flows.learn_request import (
     request_params,
     session_id,
 )
+from flows.reports import LearnSummary, learn_line, publish_learning
 from flows.runtime import deployment_triggered_at
 from ml.config import Params
 from ml.dataset.fsutil import atomic_write_text
@@ -54,10 +55,9 @@ from ml.learn.lock import describe_place, registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.openset.rejection import report_unknowns
 from ml.workspace import Workspace
-from tasks.evaluation import detections_markdown, save_detections
+from tasks.evaluation import save_detections
 from tasks.labeling import label_images, publish_contact_sheet
 from tasks.learn import (
-    feature_cache_dir,
     judge_candidate,
     remember_predictions,
     train_candidate,
@@ -113,7 +113,7 @@ def learn_object(
     export: bool | None = None,
     resume: bool = False,
     triggered_at: float | None = None,
-) -> dict[str, Any]:
+) -> LearnSummary:
     """Learn the object ``label`` from its capture session and register the model.
 
     Args:
@@ -131,16 +131,14 @@ def learn_object(
             start): the budget then covers trigger to registered model, not just the flow. A
             deployment run passes nothing and counts from when it was due.
     Returns:
-        A JSON-able summary: stage times, counts, versions, the forgetting table, the gate.
+        A JSON-able summary (:class:`flows.reports.LearnSummary`), also written as summary.json.
     """
     clock = StageClock(triggered_at if triggered_at is not None else deployment_triggered_at())
     ws = Workspace(Path(workspace))
     with clock("check"):
-        params = request_params(ws, time_budget_s, replay, freeze, export)
-        repo = DataRepo(ws, params.workspace)
-        front, back = capture_folders(ws, params, label, captures, captures_back, camera)
-        label, _ = check_label(ws, params, label, front, back, update, repo)
-        check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
+        params, repo, front, back, label = _check(ws, label, captures, captures_back, time_budget_s,
+                                                  update, camera, replay, freeze, export)
+
     def say_place(place: int) -> None:  # on the terminal and on the run's page in the UI
         get_run_logger().warning(f"another registration is running in this workspace: "
                                  f"{describe_place(place)}")
@@ -149,8 +147,22 @@ def learn_object(
         clock.started += waited  # the budget counts from when this registration may start
         clock.stages["queued"] = round(waited, 2)
         info = _register(ws, params, clock, repo, label, front, back, update, review, resume)
-    _publish(info)
+    publish_learning(info)
+    print(learn_line(info))
     return info
+
+
+def _check(ws: Workspace, label: str, captures: str | None, captures_back: str | None,
+           time_budget_s: float | None, update: bool, camera: str | None, replay: str | None,
+           freeze: str | None, export: bool | None):
+    """Stage 1: ``(params, repo, front, back, label as stored)``, or the request's first problem
+    as a :class:`LearnError` before anything changes."""
+    params = request_params(ws, time_budget_s, replay, freeze, export)
+    repo = DataRepo(ws, params.workspace)
+    front, back = capture_folders(ws, params, label, captures, captures_back, camera)
+    label, _ = check_label(ws, params, label, front, back, update, repo)
+    check_disk(ws, params, [p for p in (front, back) if p], find_champion(ws, params)[0])
+    return params, repo, front, back, label
 
 
 def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, label: str,
@@ -170,18 +182,11 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
     info: dict[str, Any] = {"label": label, "session": session, "champion": champion,
                             "data_version_before": prior, "resumed": resuming}
     if not resuming:
-        results, ingest = _ingest_and_label(ws, params, clock, front, back, session, work, review)
-        info["ingest"] = ingest
-        with clock("merge"):
-            change, counts = session_change(results, label, session, ingest["labeler"],
-                                            params.learn.holdout_fraction, Path(ingest["staging"]),
-                                            new_class=label not in repo.classes().names)
-            version = commit_data(ws, params.workspace, f"learn {label} ({session})", change)
-        info["views"] = counts
+        info.update(_add_views(ws, params, clock, repo, label, session, front, back, work, review))
     else:
         print(f"session {session} is already in the data: continuing its registration")
-        version = prior
-    info["data_version"] = version
+        info["data_version"] = prior
+    version = info["data_version"]
     resume_from = _resume_from(work / "train") if resume and resuming else None
     try:
         info.update(_train_judge_register(ws, params, clock, repo, label, session, version,
@@ -193,12 +198,24 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
         raise
     with clock("export"):  # after registration: a failure here leaves data and model as they are
         info["export"] = _maybe_export(ws, params, info["registered"], version)
-    info["stages_s"] = dict(clock.stages)
-    info["seconds"] = round(clock.elapsed, 1)
+    info.update(stages_s=dict(clock.stages), seconds=round(clock.elapsed, 1))
     work.mkdir(parents=True, exist_ok=True)
     atomic_write_text(work / SUMMARY_FILE, json.dumps(info, indent=1, default=str))
     shutil.rmtree(ws.staging_dir / session, ignore_errors=True)  # the views are in data/ now
     return info
+
+
+def _add_views(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, label: str,
+               session: str, front: Path, back: Path | None, work: Path, review: bool) -> dict[str, Any]:
+    """Stages 2-4: ingest, label and commit the views as a new data version; ``{"ingest",
+    "views", "data_version"}``."""
+    results, ingest = _ingest_and_label(ws, params, clock, front, back, session, work, review)
+    with clock("merge"):
+        change, counts = session_change(results, label, session, ingest["labeler"],
+                                        params.learn.holdout_fraction, Path(ingest["staging"]),
+                                        new_class=label not in repo.classes().names)
+        version = commit_data(ws, params.workspace, f"learn {label} ({session})", change)
+    return {"ingest": ingest, "views": counts, "data_version": version}
 
 
 def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: Path,
@@ -273,77 +290,99 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
                           label: str, session: str, version: str, champion_path: Path,
                           champion: dict[str, str], work: Path,
                           resume_from: Path | None = None) -> dict[str, Any]:
-    manifest = repo.manifest()
-    classes = [n for n, _ in sorted(repo.classes().active().items(), key=lambda kv: kv[1])]
+    """Stages 5-7 in one MLflow run, then the registered version's leftovers (its gate
+    detections kept for the next registration, the detections sheet)."""
+    manifest, classes = repo.manifest(), repo.classes().names
     uri = ws.mlflow_tracking_uri(params)
     with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_learn,
                      f"learn-{label}", {"objreg.flow": "learn-object", "objreg.label": label,
                                         "objreg.session": session}, manifest, version) as run_id:
-        with clock("replay"):
-            old = [c for c in classes if c != label]
-            memory = update_replay_memory(ws, manifest, old, params.learn, champion_path,
-                                          champion["version"], params.train.seed)
-        replay_images = sorted({img for imgs in memory.values() for img in imgs})
-        images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images,
-                                          params.learn.unknown_eval_max_images)
-        train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
-                                   judge_seconds_per_image(ws.state_dir), params.learn.reserve_s)
-        train_s = min(train_s, params.learn.max_train_s or train_s)
-        with clock("train"):
-            training = train_candidate(champion_path, manifest, ws.data_dir, classes, params, train_s,
-                                       replay_images, work / "train", uri, run_id,
-                                       {"data_version": version, "run_id": run_id, "label": label},
-                                       resume_from, feature_cache_dir(ws))
+        run = _Run(ws, params, clock, manifest, classes, label, version, uri, run_id)
+        training, images, train_s = _train(run, champion_path, champion, work, resume_from)
         with clock("judge"):
             verdict = judge_candidate(ws, Path(training["checkpoint"]), champion_path, champion,
                                       manifest, images, params.evaluate, params.registry,
                                       training["added"], params.learn)
         _log_judgement(uri, run_id, verdict, clock, params)
         save_judge_seconds_per_image(ws.state_dir, verdict.seconds / max(len(images), 1))
-        with clock("register"):
-            registered = register_model(
-                uri, run_id, params.registry.detector_model_name, Path(training["checkpoint"]),
-                {"data_version": version, "kind": "learn", "label": label, "session": session,
-                 "classes": ",".join(classes), "gate": verdict.gate.describe(),
-                 "seconds_to_register": f"{clock.elapsed:.1f}"},
-                promote=verdict.gate.passed,
-                description=learn_description(verdict.table, verdict.gate, version),
-                unknown_rejection=verdict.unknown_rejection)
+        registered = _register_candidate(run, session, Path(training["checkpoint"]), verdict)
     registered_at = round(clock.elapsed, 1)
     with clock("after"):
-        remember_predictions(ws, registered["model"], registered["version"], classes,
-                             verdict.candidate_predictions)
-        shown = sheet_images(manifest, images, training["added"])
-        sheet = save_detections([ws.data_dir / i for i in shown],
-                                [report_unknowns(verdict.candidate_predictions[i],
-                                                 verdict.unknown_rejection) for i in shown],
-                                classes, work / "detections.jpg", params.evaluate.score_threshold,
-                                uri, run_id)
-    table = verdict.table
-    new_rows = table[table["status"] == "new"]
-    old_rows = table[table["status"] == "old"]
-    return {
-        "run_id": run_id, "classes": classes, "training": training, "train_budget_s": round(train_s, 1),
-        "gate_images": len(images), "table": table.round(4).to_dict("records"),
-        "judge_feature_cache": verdict.feature_cache,
-        "new_ap50": float(new_rows["candidate_ap50"].min()) if len(new_rows) else None,
-        "old_map50": float(old_rows["candidate_ap50"].mean()) if len(old_rows) else None,
-        "old_map50_before": float(old_rows["champion_ap50"].mean()) if len(old_rows) else None,
-        "worst_old_drop": float(old_rows["drop"].max()) if len(old_rows) else None,
-        "gate": verdict.gate.describe(), "promoted": verdict.gate.passed,
-        "registered": registered, "registered_at_s": registered_at,
-        "detections_sheet": {"path": str(sheet), "images": len(shown)},
-        "score_threshold": params.evaluate.score_threshold,
-        "open_set": {k: v for k, v in verdict.candidate.summary.items() if k not in ("map50",)},
-        "unknown_fp_s80": (dict(zip(("champion", "candidate", "objects"), verdict.unknown_fp, strict=True))
-                           if verdict.unknown_fp else None),
-        "unknown_rejection": verdict.unknown_rejection,
-    }
+        sheet = _after_registration(run, registered, verdict, images, training["added"], work)
+    return {"run_id": run_id, "classes": classes, "training": training,
+            "train_budget_s": round(train_s, 1), "gate_images": len(images), **verdict.summary(),
+            "registered": registered, "registered_at_s": registered_at, "detections_sheet": sheet,
+            "score_threshold": params.evaluate.score_threshold}
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What stages 5-7 of one registration share."""
+
+    ws: Workspace
+    params: Params
+    clock: StageClock
+    manifest: pd.DataFrame
+    classes: list[str]
+    label: str
+    version: str  # the data version trained on
+    uri: str
+    run_id: str
+
+
+def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
+           resume_from: Path | None) -> tuple[dict[str, Any], list[str], float]:
+    """Stage 5 (and the replay memory before it): the training's summary, the gate images and
+    the seconds the budget gave the training."""
+    ws, params, clock = run.ws, run.params, run.clock
+    with clock("replay"):
+        old = [c for c in run.classes if c != run.label]
+        memory = update_replay_memory(ws, run.manifest, old, params.learn, champion_path,
+                                      champion["version"], params.train.seed)
+    replay_images = sorted({img for imgs in memory.values() for img in imgs})
+    images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
+                                      params.learn.unknown_eval_max_images)
+    train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
+                               judge_seconds_per_image(ws.state_dir), params.learn.reserve_s)
+    train_s = min(train_s, params.learn.max_train_s or train_s)
+    with clock("train"):
+        training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
+                                   train_s, replay_images, work / "train", run.uri, run.run_id,
+                                   {"data_version": run.version, "run_id": run.run_id,
+                                    "label": run.label}, resume_from, ws.feature_cache_dir)
+    return training, images, train_s
+
+
+def _register_candidate(run: _Run, session: str, checkpoint: Path, verdict) -> dict[str, str]:
+    """Stage 7: the candidate as a new version, champion when the gates passed."""
+    with run.clock("register"):
+        tags = {"data_version": run.version, "kind": "learn", "label": run.label, "session": session,
+                "classes": ",".join(run.classes), "gate": verdict.gate.describe(),
+                "seconds_to_register": f"{run.clock.elapsed:.1f}"}
+        return register_model(run.uri, run.run_id, run.params.registry.detector_model_name,
+                              checkpoint, tags, promote=verdict.gate.passed,
+                              description=learn_description(verdict.table, verdict.gate, run.version),
+                              unknown_rejection=verdict.unknown_rejection)
+
+
+def _after_registration(run: _Run, registered: dict[str, str], verdict, images: list[str],
+                        added: list[str], work: Path) -> dict[str, Any]:
+    """The version's gate detections kept for the next registration; the detections sheet of
+    its held-out views and gate images (``{"path", "images"}``)."""
+    remember_predictions(run.ws, registered["model"], registered["version"], run.classes,
+                         verdict.candidate_predictions)
+    shown = sheet_images(run.manifest, images, added)
+    predictions = [report_unknowns(verdict.candidate_predictions[i], verdict.unknown_rejection)
+                   for i in shown]
+    sheet = save_detections([run.ws.data_dir / i for i in shown], predictions, run.classes,
+                            work / "detections.jpg", run.params.evaluate.score_threshold,
+                            run.uri, run.run_id)
+    return {"path": str(sheet), "images": len(shown)}
 
 
 def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Params) -> None:
     """Metrics named like every learn run's (comparable side by side in the MLflow UI)."""
-    from ml.tracking import connect, log_params
+    from ml.tracking import connect, log_metrics, log_params
 
     client = connect(uri)
     metrics = {f"gate/{k}": float(v) for k, v in verdict.candidate.summary.items()
@@ -358,8 +397,7 @@ def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Pa
         if row["drop"] is not None and row["drop"] == row["drop"]:
             metrics[f"gate/drop/{row['class']}"] = float(row["drop"])
     metrics.update({f"time/{k}_s": float(v) for k, v in clock.stages.items()})
-    for name, value in metrics.items():
-        client.log_metric(run_id, name, value)
+    log_metrics(client, run_id, metrics)
     client.log_table(run_id, data=verdict.table, artifact_file="eval/forgetting.json")
     log_params(client, run_id, {"learn": params.learn.model_dump(), "label": params.label.labeler,
                                 "loss": params.loss.model_dump()})
@@ -376,20 +414,3 @@ def _maybe_export(ws: Workspace, params: Params, registered: dict[str, str], ver
     out = default_out_dir(ws, registered["model"], registered["version"])
     return export_fpga_bundle(ws.mlflow_tracking_uri(params), registered["model"], registered["version"],
                               out, params.export, repo.manifest(), ws.data_dir, version)
-
-
-def _publish(info: dict[str, Any]) -> None:
-    """The run's Prefect artifacts: the forgetting table and a markdown summary."""
-    create_table_artifact(key="learn-forgetting", table=info["table"],
-                          description=f"learn {info['label']}: new and old classes, champion vs candidate")
-    create_markdown_artifact(key="learn-object", markdown=summary_markdown(info),
-                             description=f"learn {info['label']}")
-    title = f"learn {info['label']}: the candidate on its held-out views and on gate images"
-    sheet = info["detections_sheet"]
-    create_markdown_artifact(detections_markdown(Path(sheet["path"]), title, sheet["images"],
-                                                 info["score_threshold"]),
-                             key="learn-detections", description=title)
-    reg = info["registered"]
-    print(f"{reg['model']} v{reg['version']} -> {reg['alias']} in {info['registered_at_s']} s "
-          f"(new AP50 {number(info['new_ap50'], '.3f')}, old mAP50 {number(info['old_map50'], '.3f')}; "
-          f"{info['gate']})")

@@ -15,6 +15,7 @@ from typing import Any
 from ml.config import Params, with_overrides
 from ml.dataset.fsutil import folder_bytes, free_space_problem
 from ml.dataset.versioning import DataRepo
+from ml.learn.request import LearnRequest
 from ml.workspace import Workspace
 
 SUMMARY_FILE = "summary.json"  # in .objreg/runs/learn-<session>/: what the registration did
@@ -95,25 +96,22 @@ def check_label(ws: Workspace, params: Params, label: str, captures: Path, back:
         return label, True
 
 
-def check_request(workspace: str, label: str, captures: str | None = None,
-                  captures_back: str | None = None, time_budget_s: float | None = None,
-                  update: bool = False, camera: str | None = None, replay: str | None = None,
-                  freeze: str | None = None, export: bool | None = None,
-                  champion: bool = True) -> str:
+def check_request(request: LearnRequest, champion: bool = True) -> str:
     """Stage 1 without Prefect (the CLI calls it before starting a flow run): raises the
     request's first problem as a one-line error; returns the label as it will be stored.
     ``champion=False`` leaves the champion lookup (and the disk check, which needs its size) to
     the flow: a warm worker has MLflow imported, this process would need seconds for it."""
-    ws = Workspace(Path(workspace))
-    params = request_params(ws, time_budget_s, replay, freeze, export)
+    r = request
+    ws = Workspace(Path(r.workspace))
+    params = request_params(ws, r.time_budget_s, r.replay, r.freeze, r.export)
     repo = DataRepo(ws, params.workspace)
-    if camera is None:
-        front, back = capture_folders(ws, params, label, captures, captures_back, None)
+    if r.camera is None:
+        front, back = capture_folders(ws, params, r.label, r.captures, r.captures_back, None)
         folders = [p for p in (front, back) if p]
     else:  # the frames do not exist yet: the flow checks the disk again once they do
         front, back, folders = Path("."), None, []
-    label, _ = check_label(ws, params, label, front, back, update, repo)
-    if camera is None:
+    label, _ = check_label(ws, params, r.label, front, back, r.update, repo)
+    if r.camera is None:
         from ml.ingest import precheck_captures
 
         precheck_captures(front, back, params.ingest)  # an empty or undecodable folder: refused now
@@ -164,16 +162,15 @@ def capture_folders(ws: Workspace, params: Params, label: str, captures: str | N
     return folders[0], folders[1] if len(folders) > 1 else None
 
 
-def completed_registration(workspace: str, label: str, captures: str | None,
-                           captures_back: str | None, since: float) -> dict[str, Any] | None:
-    """The summary a registration of these captures wrote after ``since`` (epoch seconds), or
-    None. When the flow call failed, this tells whether the registration itself had completed
-    (the Prefect API went away before the run's final state was recorded). ``label`` as
-    :func:`check_request` returned it."""
-    if captures is None:
+def completed_registration(request: LearnRequest, label: str, since: float) -> dict[str, Any] | None:
+    """The summary a registration of ``request``'s captures wrote after ``since`` (epoch
+    seconds), or None. When the flow call failed, this tells whether the registration itself
+    had completed (the Prefect API went away before the run's final state was recorded).
+    ``label`` as :func:`check_request` returned it."""
+    if request.captures is None:
         return None
-    folders = [Path(c).expanduser() for c in (captures, captures_back) if c]
-    path = Workspace(Path(workspace)).runs_dir / f"learn-{session_id(label, folders)}" / SUMMARY_FILE
+    folders = [Path(c).expanduser() for c in request.folders]
+    path = Workspace(Path(request.workspace)).runs_dir / f"learn-{session_id(label, folders)}" / SUMMARY_FILE
     try:
         if path.stat().st_mtime < since:
             return None

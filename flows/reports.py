@@ -1,10 +1,68 @@
-"""What a registration's summary (the learn flow's JSON-able result) looks like to people: the
-terminal table, the Prefect markdown artifact. No torch and no Prefect here: ``objreg learn``
-prints a warm worker's result without importing either."""
+"""What the flows' results look like to people: the terminal table of a registration, the
+markdown and table artifacts the Prefect UI shows, the one-line verdicts the flows log.
+
+The flows compute (:mod:`flows.learn_object`, :mod:`flows.base_training`); this module only
+renders their JSON-able results (:class:`LearnSummary`, :class:`BaseTrainingSummary`). No torch
+here, and Prefect only inside the ``publish_*`` functions: ``objreg learn`` prints a warm
+worker's result without importing either.
+"""
 
 from __future__ import annotations
 
-from typing import Any
+from pathlib import Path
+from typing import Any, TypedDict
+
+
+class LearnSummary(TypedDict, total=False):
+    """The learn-object flow's result, also written as ``.objreg/runs/learn-<session>/summary.json``
+    (JSON: a warm worker's client and the crash recovery read it back)."""
+
+    label: str  # the class as stored
+    session: str  # the capture session's id (label + a hash of the folders)
+    champion: dict[str, str]  # the version trained from: model, version, run_id
+    data_version_before: str
+    data_version: str  # the version with the new views
+    resumed: bool  # the session was already in the data: its registration continued
+    ingest: dict[str, Any]  # accepted, quarantined, labelled, flagged, quarantine list, sheet
+    views: dict[str, int]  # train / held-out views
+    run_id: str  # the MLflow run
+    classes: list[str]
+    training: dict[str, Any]  # train_candidate's summary: steps, seconds, images, checkpoint ...
+    train_budget_s: float
+    gate_images: int
+    table: list[dict[str, Any]]  # per class: status, champion/candidate AP50, drop, boxes
+    judge_feature_cache: dict[str, int] | None
+    new_ap50: float | None  # the weakest new class's
+    old_map50: float | None
+    old_map50_before: float | None
+    worst_old_drop: float | None
+    gate: str  # the verdict in words
+    promoted: bool
+    registered: dict[str, str]  # model, version, alias
+    registered_at_s: float  # seconds from the operator's ask
+    detections_sheet: dict[str, Any]  # path, images
+    score_threshold: float
+    open_set: dict[str, float]  # A-OSE, unknown FPs, WI on the gate images
+    unknown_fp_s80: dict[str, int] | None  # champion, candidate, objects
+    unknown_rejection: dict[str, Any] | None  # the fitted ||F|| rule
+    export: dict[str, Any] | None  # the FPGA bundle, when exported
+    stages_s: dict[str, float]
+    seconds: float
+
+
+class BaseTrainingSummary(TypedDict):
+    """The base-training flow's result."""
+
+    data_version: str
+    run_id: str
+    classes: list[str]
+    training: dict[str, Any]  # TrainResult.summary()
+    evaluation: dict[str, Any]  # summary, per_class, confusion on the test split
+    gate: str
+    registered: dict[str, str]  # model, version, alias
+    seconds: float
+    labeler: dict[str, Any] | None  # the rebuilt learned labeler, when one was
+    unknown_rejection: dict[str, Any] | None
 
 
 def _open_set_text(summary: dict[str, Any]) -> str:
@@ -28,7 +86,7 @@ def number(value: float | None, spec: str) -> str:
     return "" if value is None or value != value else format(value, spec)
 
 
-def summary_markdown(info: dict[str, Any]) -> str:
+def summary_markdown(info: LearnSummary) -> str:
     stages = " | ".join(f"{k} {v:.1f} s" for k, v in info["stages_s"].items())
     rows = "\n".join(
         f"| {r['class']} | {r['status']} | {number(r['champion_ap50'], '.3f')} | "
@@ -63,7 +121,7 @@ Quarantined:
 """
 
 
-def result_table(info: dict[str, Any]):
+def result_table(info: LearnSummary):
     """A rich table of the registration for the terminal: classes, stage times, the verdict."""
     from rich.console import Group
     from rich.table import Table
@@ -85,3 +143,70 @@ def result_table(info: dict[str, Any]):
                f"open set on the gate images: {_open_set_text(info.get('open_set', {}))}\n"
                f"unknown objects: {_unknown_text(info)}")
     return Group(table, stages, verdict)
+
+
+def base_training_markdown(info: BaseTrainingSummary) -> str:
+    """The base-training artifact: data, training, test mAP, registration, per-class table."""
+    per_class = info["evaluation"]["per_class"]
+    rows = "\n".join(
+        f"| {r['class']} | {r['ap50']:.3f} | {r['ap50_95']:.3f} | {r['precision']:.3f} | "
+        f"{r['recall']:.3f} | {r['n_gt']} |" for r in per_class
+    )
+    s = info["evaluation"]["summary"]
+    t = info["training"]
+    return f"""# Base training
+
+| | |
+|---|---|
+| data version | `{info['data_version']}` |
+| classes | {', '.join(info['classes'])} |
+| training | {t['steps']} steps, {t['epochs']} epochs, {t['seconds']} s ({t['stop_reason']}) |
+| test mAP50 / mAP50:95 | {s['map50']:.3f} / {s['map50_95']:.3f} |
+| registered | `{info['registered']['model']}` v{info['registered']['version']} \
+as **{info['registered']['alias']}** |
+| gates | {info['gate']} |
+| MLflow run | `{info['run_id']}` |
+
+| class | AP50 | AP50:95 | precision | recall | boxes |
+|---|---|---|---|---|---|
+{rows}
+"""
+
+
+def base_training_line(info: BaseTrainingSummary) -> str:
+    reg = info["registered"]
+    return (f"{reg['model']} v{reg['version']} -> {reg['alias']} (test mAP50 "
+            f"{info['evaluation']['summary']['map50']:.3f}; {info['gate']})")
+
+
+def learn_line(info: LearnSummary) -> str:
+    reg = info["registered"]
+    return (f"{reg['model']} v{reg['version']} -> {reg['alias']} in {info['registered_at_s']} s "
+            f"(new AP50 {number(info['new_ap50'], '.3f')}, old mAP50 "
+            f"{number(info['old_map50'], '.3f')}; {info['gate']})")
+
+
+def publish_base_training(info: BaseTrainingSummary) -> None:
+    """The base-training run's Prefect artifact."""
+    from prefect.artifacts import create_markdown_artifact
+
+    create_markdown_artifact(key="base-training", markdown=base_training_markdown(info),
+                             description="Base training summary")
+
+
+def publish_learning(info: LearnSummary) -> None:
+    """The registration's Prefect artifacts: the forgetting table, a markdown summary and the
+    candidate's detections sheet."""
+    from prefect.artifacts import create_markdown_artifact, create_table_artifact
+
+    from tasks.artifacts import detections_markdown
+
+    create_table_artifact(key="learn-forgetting", table=info["table"],
+                          description=f"learn {info['label']}: new and old classes, champion vs candidate")
+    create_markdown_artifact(key="learn-object", markdown=summary_markdown(info),
+                             description=f"learn {info['label']}")
+    title = f"learn {info['label']}: the candidate on its held-out views and on gate images"
+    sheet = info["detections_sheet"]
+    create_markdown_artifact(detections_markdown(Path(sheet["path"]), title, sheet["images"],
+                                                 info["score_threshold"]),
+                             key="learn-detections", description=title)

@@ -9,13 +9,18 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import sys
 import threading
+import time
+from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
+from typing import Any, NoReturn
 
 import yaml
 
 from ml.config import Params
+from ml.learn.request import LearnRequest
 from ml.workspace import PARAMS_FILE, Workspace, WorkspaceError, find_workspace
 
 log = logging.getLogger(__name__)
@@ -54,11 +59,17 @@ def environment(ws: Workspace, params: Params) -> dict[str, str]:
     return env
 
 
-def activate(workspace: str | Path | None) -> tuple[Workspace, Params]:
-    """Find the workspace, load its params and export its environment into this process."""
+def activate(workspace: str | Path | None, *, runs_flows: bool = True) -> tuple[Workspace, Params]:
+    """Find the workspace, load its params and export its environment into this process.
+
+    ``runs_flows``: the command will run a Prefect flow, so Prefect is imported now and its console
+    keeps one line per failure (:func:`quiet_console_tracebacks`). Commands that run no flow
+    (detect, evaluate, models, rollback) pass False and skip Prefect's ~2 s import."""
     ws = find_workspace(workspace)
     params = ws.load_params()
     os.environ.update(environment(ws, params))
+    if runs_flows:
+        quiet_console_tracebacks()
     return ws, params
 
 
@@ -89,6 +100,47 @@ def start_prefect_in_background() -> threading.Thread | None:
     thread = threading.Thread(target=start, name="prefect-server-start", daemon=True)
     thread.start()
     return thread
+
+
+@dataclass(frozen=True)
+class LearnOutcome:
+    """A cold ``objreg learn``: the registration's summary, and ``unrecorded``, the one-line error
+    of a Prefect API that went away after the registration had completed (None when the flow run
+    ended normally). The caller then leaves with :func:`exit_skipping_prefect_teardown`."""
+
+    info: dict[str, Any]
+    unrecorded: str | None = None
+
+
+def learn_cold(request: LearnRequest) -> LearnOutcome:
+    """Run ``request`` in this process: the temporary Prefect server starts in a thread while
+    the request is checked (a bad one fails here, before any flow run) and the flow imported."""
+    prefect_starting = start_prefect_in_background()
+    from flows.learn_request import check_request, completed_registration
+
+    stored = check_request(request)
+    from flows.learn_object import learn_object
+
+    if prefect_starting is not None:
+        prefect_starting.join()
+    started = time.time()
+    try:
+        return LearnOutcome(learn_object(**request.arguments()))
+    except Exception as error:
+        info = completed_registration(request, stored, started)
+        if info is None:
+            raise
+        text = str(error).strip() or type(error).__name__
+        return LearnOutcome(info, text.splitlines()[0])
+
+
+def exit_skipping_prefect_teardown(code: int = 0) -> NoReturn:
+    """Leave now, output flushed. After the Prefect API went away, Prefect would retry each queued
+    event and log against it, one reconnect cycle each (minutes), before the process could end;
+    everything of objreg's is written already."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 class _NoTracebackFormatter(logging.Formatter):

@@ -29,6 +29,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from ml.dataset.fsutil import atomic_write_text
+from ml.learn.request import LearnRequest
 from ml.workspace import Workspace, process_alive
 
 POLL_S = 0.2  # how often ``objreg learn`` asks for the task run's state
@@ -43,7 +44,9 @@ def learn_request(workspace: str, label: str, captures: str | None, captures_bac
                   time_budget_s: float | None, update: bool, review: bool, camera: str | None,
                   replay: str | None, freeze: str | None, export: bool | None, resume: bool,
                   triggered_at: float) -> dict[str, Any]:
-    """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process."""
+    """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process. Its
+    arguments are :meth:`ml.learn.request.LearnRequest.arguments` (a task's parameters travel as
+    JSON)."""
     from flows.learn_object import learn_object
 
     return learn_object(workspace, label, captures, captures_back, time_budget_s, update, review,
@@ -125,30 +128,26 @@ def _interrupt(signum, frame) -> None:
 
 
 # -------------------------------------------------------------------------- the client
-def learn_warm(record: dict[str, Any], request: dict[str, Any], on_wait=None) -> dict[str, Any]:
+def learn_warm(record: dict[str, Any], request: LearnRequest, on_wait=None) -> dict[str, Any]:
     """One registration through the worker in ``record``: the request's cheap checks here (a
     bad one is refused without bothering the worker; the champion lookup is left to it), the
-    flow there; returns the registration's summary. ``request``: :func:`learn_request`'s
-    keyword arguments."""
+    flow there; returns the registration's summary."""
     from flows.learn_request import check_request, completed_registration
 
-    r = request
-    stored = check_request(r["workspace"], r["label"], r["captures"], r["captures_back"],
-                           r["time_budget_s"], r["update"], r["camera"], r["replay"], r["freeze"],
-                           r["export"], champion=False)
+    stored = check_request(request, champion=False)
     started = time.time()
     submit_and_wait(record, request, on_wait)
-    info = completed_registration(r["workspace"], stored, r["captures"], r["captures_back"], started)
+    info = completed_registration(request, stored, started)
     if info is None:
         raise RuntimeError("the warm worker finished, but the registration left no summary")
     return info
 
 
-def submit_and_wait(record: dict[str, Any], request: dict[str, Any], on_wait=None) -> None:
-    """Submit ``request`` (:func:`learn_request`'s keyword arguments) to the worker in
-    ``record`` and wait for its task run to end; raises the registration's error when it
-    failed, :class:`WorkerGone` when the worker died meanwhile. ``on_wait(seconds)`` is called
-    at every poll. The registration's summary is then on disk (``summary.json``)."""
+def submit_and_wait(record: dict[str, Any], request: LearnRequest, on_wait=None) -> None:
+    """Submit ``request`` to the worker in ``record`` and wait for its task run to end; raises
+    the registration's error when it failed, :class:`WorkerGone` when the worker died
+    meanwhile. ``on_wait(seconds)`` is called at every poll. The registration's summary is then
+    on disk (``summary.json``)."""
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
     # Prefect is already imported (the CLI configures its logging): its settings must be
@@ -158,7 +157,7 @@ def submit_and_wait(record: dict[str, Any], request: dict[str, Any], on_wait=Non
     with temporary_settings({PREFECT_API_URL: record["api_url"]}):
         tasks_logger.setLevel(logging.WARNING)
         try:
-            future = learn_request.delay(**request)
+            future = learn_request.delay(**request.arguments())
         finally:
             tasks_logger.setLevel(level)
         _wait(record, future.task_run_id, on_wait)

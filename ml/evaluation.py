@@ -521,6 +521,12 @@ def draw_detections(
     return canvas
 
 
+def sheet_test_images(manifest: pd.DataFrame, n_images: int) -> list[str]:
+    """The first ``n_images`` known-object test images by sha256: the same ones every time."""
+    test = manifest[(manifest["split"] == "test") & (manifest["role"] == "known")]
+    return list(dict.fromkeys(test.sort_values("sha256")["image"]))[:n_images]
+
+
 def detections_sheet(
     images: Sequence[Path],
     predictions: Sequence[Mapping[str, Any]],

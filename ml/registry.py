@@ -12,12 +12,21 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from mlflow import MlflowClient
 
 from ml.config import RegistryParams
-from ml.tracking import RegisteredModel, download_checkpoint, get_version, register_checkpoint
+from ml.tracking import (
+    CHALLENGER,
+    CHAMPION,
+    RegisteredModel,
+    download_checkpoint,
+    get_version,
+    mark_promoted,
+    register_checkpoint,
+    set_alias,
+)
 from ml.workspace import Workspace
 
 if TYPE_CHECKING:  # torch is imported only to load a model: resolving a reference stays quick
@@ -85,6 +94,39 @@ def publish_model(client: MlflowClient, run_id: str, model: Detector, model_name
     with tempfile.TemporaryDirectory() as folder:
         save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id, **tags})
         return register_checkpoint(client, run_id, model_name, Path(folder), tags, description)
+
+
+def register_and_alias(client: MlflowClient, run_id: str, model: Detector, model_name: str,
+                       tags: dict[str, str], alias: str | None, description: str = "") -> RegisteredModel:
+    """:func:`publish_model`, then point ``alias`` at the new version (None: no alias). The
+    champion alias only ever moves here, after the version exists, and a promotion is stamped
+    (:func:`ml.tracking.mark_promoted`: rollback walks back along those stamps)."""
+    version = publish_model(client, run_id, model, model_name, tags, description)
+    if alias is not None:
+        set_alias(client, model_name, alias, version.version)
+    if alias == CHAMPION:
+        mark_promoted(client, model_name, version.version)
+    return version
+
+
+def register_detector(client: MlflowClient, run_id: str, model_name: str, checkpoint: Path,
+                      tags: dict[str, str], promote: bool, description: str = "",
+                      unknown_rejection: dict[str, Any] | None = None) -> dict[str, str]:
+    """Register the detector ``checkpoint`` (hash-checked on load) as a new version with its
+    one-line ``description``, aliased ``champion`` if ``promote``, else ``challenger``.
+    ``unknown_rejection`` (a fitted :func:`ml.openset.rejection.rejection_rule`) goes into the
+    published sidecar, and its threshold into the tag ``unknown_threshold``. Returns ``{"model",
+    "version", "alias"}``."""
+    from ml.detector.checkpoint import load_checkpoint
+
+    model = load_checkpoint(checkpoint)
+    if unknown_rejection is not None:
+        model.unknown_rejection = dict(unknown_rejection)
+    if model.unknown_rejection:
+        tags = {**tags, "unknown_threshold": f"{model.unknown_rejection['threshold']:.4g}"}
+    alias = CHAMPION if promote else CHALLENGER
+    version = register_and_alias(client, run_id, model, model_name, tags, alias, description)
+    return {"model": model_name, "version": version.version, "alias": alias}
 
 
 @dataclass(frozen=True)

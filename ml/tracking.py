@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import numbers
 import os
+import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,7 +25,7 @@ import mlflow
 import pandas as pd
 from mlflow import MlflowClient
 from mlflow.data.dataset import Dataset
-from mlflow.entities import DatasetInput, InputTag
+from mlflow.entities import DatasetInput, InputTag, Metric
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
@@ -105,6 +108,51 @@ def ensure_experiment(client: MlflowClient, name: str, artifacts_dir: Path) -> s
     artifacts_dir.mkdir(parents=True, exist_ok=True)
     location = (artifacts_dir / name).resolve().as_uri()
     return client.create_experiment(name, artifact_location=location)
+
+
+def create_run(client: MlflowClient, experiment: str, artifacts_dir: Path, run_name: str,
+               tags: Mapping[str, str], dataset: Dataset | None = None) -> str:
+    """A new run of ``experiment`` (created when missing) named ``run_name`` with ``tags``;
+    ``dataset`` is logged as its training dataset. Returns the run id."""
+    experiment_id = ensure_experiment(client, experiment, artifacts_dir)
+    run = client.create_run(experiment_id, run_name=run_name,
+                            tags={"mlflow.runName": run_name, **tags})
+    if dataset is not None:
+        log_dataset(client, run.info.run_id, dataset, context="training")
+    return run.info.run_id
+
+
+def metric_name(text: str) -> str:
+    """``text`` as a part of an MLflow metric name: characters MLflow refuses become ``_``."""
+    return "".join(ch if ch.isalnum() or ch in "._-/" else "_" for ch in text)
+
+
+def log_metrics(client: MlflowClient, run_id: str, metrics: Mapping[str, float]) -> None:
+    """Every metric of ``metrics`` at step 0, in one request."""
+    stamp = int(time.time() * 1000)
+    items = [Metric(key, float(value), stamp, 0) for key, value in metrics.items()]
+    for start in range(0, len(items), 1000):  # MLflow's batch limit
+        client.log_batch(run_id, metrics=items[start:start + 1000])
+
+
+EVALUATION_KEYS = ("ap50", "ap50_95", "precision", "recall")
+
+
+def log_evaluation(client: MlflowClient, run_id: str, prefix: str, summary: Mapping[str, float],
+                   per_class: pd.DataFrame | None = None, confusion: pd.DataFrame | None = None) -> None:
+    """One evaluation (:class:`ml.evaluation.EvaluationReport`'s parts) under ``prefix``: the
+    metrics ``<prefix>/<summary key>``; with ``per_class`` also ``<prefix>/<ap50|ap50_95|
+    precision|recall>/<class>`` and the table ``eval/<prefix>_per_class.json``; with
+    ``confusion`` the table ``eval/<prefix>_confusion.json``."""
+    metrics = {f"{prefix}/{k}": float(v) for k, v in summary.items() if isinstance(v, numbers.Real)}
+    if per_class is not None:
+        for row in per_class.to_dict("records"):
+            metrics.update({f"{prefix}/{key}/{metric_name(str(row['class']))}": float(row[key])
+                            for key in EVALUATION_KEYS if key in row})
+        client.log_table(run_id, data=per_class, artifact_file=f"eval/{prefix}_per_class.json")
+    if confusion is not None:
+        client.log_table(run_id, data=confusion.reset_index(), artifact_file=f"eval/{prefix}_confusion.json")
+    log_metrics(client, run_id, metrics)
 
 
 def flatten(mapping: dict, prefix: str = "") -> dict[str, str]:

@@ -19,6 +19,7 @@ upwards from the current directory that holds ``params.yaml``.
 from __future__ import annotations
 
 import os
+import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,6 +76,21 @@ class Workspace:
     def lock_file(self) -> Path:
         return self.state_dir / "data.lock"
 
+    @property
+    def replay_memory_file(self) -> Path:
+        """The old classes' replayed images (:class:`ml.learn.replay.ReplayMemory`)."""
+        return self.state_dir / "replay-memory.json"
+
+    @property
+    def prediction_cache_dir(self) -> Path:
+        """Registered versions' detections on the gate images; safe to delete."""
+        return self.state_dir / "cache" / "predictions"
+
+    @property
+    def feature_cache_dir(self) -> Path:
+        """The frozen body's maps (``learn.feature_cache``); safe to delete."""
+        return self.state_dir / "cache" / "features"
+
     def load_params(self) -> Params:
         return load_params(self.params_file)
 
@@ -115,6 +131,23 @@ def find_workspace(explicit: str | Path | None = None, start: Path | None = None
     raise WorkspaceError(
         f"no {PARAMS_FILE} in {here} or above: run `objreg init` or pass --workspace"
     )
+
+
+def find_workspace_if_any(explicit: str | Path | None = None) -> Workspace | None:
+    """:func:`find_workspace`, or None when none was named and none is found (a command that also
+    works outside a workspace, such as ``objreg label``). A named folder that is not one raises."""
+    try:
+        return find_workspace(explicit)
+    except WorkspaceError:
+        if explicit is not None or os.environ.get(WORKSPACE_ENV):
+            raise
+        return None
+
+
+def git_revision(root: Path) -> str:
+    """HEAD of the git repository at ``root`` ("" outside git): the code a run was made with."""
+    done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True)
+    return done.stdout.strip() if done.returncode == 0 else ""
 
 
 def process_alive(pid: int) -> bool:

@@ -21,3 +21,9 @@ def image_markdown(path: Path, alt: str) -> str:
         image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 75])
     return f"![{alt}](data:image/jpeg;base64,{base64.b64encode(buf.tobytes()).decode('ascii')})" if ok else ""
+
+
+def detections_markdown(sheet: Path, title: str, n_images: int, score_threshold: float) -> str:
+    """The markdown of a detections-sheet artifact: what it shows, then the picture inline."""
+    return "\n".join([f"# {title}", "", f"{n_images} pictures, detections at score >= "
+                      f"{score_threshold:g}. Sheet: `{sheet}`", "", image_markdown(sheet, "detections")])

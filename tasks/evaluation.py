@@ -12,47 +12,26 @@ from prefect.cache_policies import NO_CACHE
 
 from ml.config import EvaluateParams
 from ml.detector.checkpoint import load_checkpoint, save_checkpoint
-from ml.evaluation import detections_sheet, evaluate, predict
-from ml.openset.rejection import fit_unknown_rejection, report_unknowns
+from ml.evaluation import detections_sheet, evaluate, sheet_test_images
+from ml.openset.rejection import fit_unknown_rejection, predict_reporting_unknowns
 from ml.progress import progress_bar
-from ml.tracking import connect
-from tasks.artifacts import image_markdown
-
-
-def _metric_name(text: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "._-/" else "_" for ch in text)
+from ml.tracking import connect, log_evaluation
+from tasks.artifacts import detections_markdown
 
 
 @task(name="evaluate-detector", cache_policy=NO_CACHE, log_prints=False)  # pycocotools prints
-def evaluate_checkpoint(
-    checkpoint: Path,
-    manifest: pd.DataFrame,
-    data_root: Path,
-    params: EvaluateParams,
-    tracking_uri: str,
-    run_id: str,
-    split: str = "test",
-    artifact_key: str = "evaluation",
-) -> dict[str, Any]:
+def evaluate_checkpoint(checkpoint: Path, manifest: pd.DataFrame, data_root: Path, params: EvaluateParams,
+                        tracking_uri: str, run_id: str, split: str = "test",
+                        artifact_key: str = "evaluation") -> dict[str, Any]:
     """Per-class AP50/AP50:95/precision/recall + summary, logged as ``<split>/...`` metrics."""
-    model = load_checkpoint(checkpoint)
     with progress_bar(f"evaluate ({split})") as progress:
-        report = evaluate(model, manifest, data_root, params, split=split, progress=progress)
-    client = connect(tracking_uri)
-    metrics = {f"{split}/{k}": float(v) for k, v in report.summary.items()}
-    for row in report.per_class.to_dict("records"):
-        for key in ("ap50", "ap50_95", "precision", "recall"):
-            metrics[f"{split}/{key}/{_metric_name(str(row['class']))}"] = float(row[key])
-    for name, value in metrics.items():
-        client.log_metric(run_id, name, value)
-    client.log_table(run_id, data=report.per_class, artifact_file=f"eval/{split}_per_class.json")
-    client.log_table(run_id, data=report.confusion.reset_index(),
-                     artifact_file=f"eval/{split}_confusion.json")
+        report = evaluate(load_checkpoint(checkpoint), manifest, data_root, params, split=split,
+                          progress=progress)
+    log_evaluation(connect(tracking_uri), run_id, split, report.summary, report.per_class, report.confusion)
     table = report.per_class.round(4).to_dict("records")
     create_table_artifact(key=artifact_key, table=table,
                           description=f"Per-class results on the {split} split")
-    return {"summary": report.summary, "per_class": table,
-            "confusion": report.confusion.to_string()}
+    return {"summary": report.summary, "per_class": table, "confusion": report.confusion.to_string()}
 
 
 @task(name="fit-unknown-rejection", cache_policy=NO_CACHE)
@@ -85,36 +64,22 @@ def save_detections(
     return sheet
 
 
-def detections_markdown(sheet: Path, title: str, n_images: int, score_threshold: float) -> str:
-    """The markdown of a detections-sheet artifact: what it shows, then the picture inline."""
-    return "\n".join([f"# {title}", "", f"{n_images} pictures, detections at score >= "
-                      f"{score_threshold:g}. Sheet: `{sheet}`", "", image_markdown(sheet, "detections")])
+TEST_SHEET_TITLE = "base model on test images"
 
 
 @task(name="test-detections-sheet", cache_policy=NO_CACHE)
-def publish_test_detections(
-    checkpoint: Path,
-    manifest: pd.DataFrame,
-    data_root: Path,
-    params: EvaluateParams,
-    out_path: Path,
-    tracking_uri: str,
-    run_id: str,
-    n_images: int = 8,
-) -> Path | None:
-    """The detections sheet of ``checkpoint`` on the first ``n_images`` known-object test
-    images (by sha256, so the same ones every time); None when the test split has none."""
-    test = manifest[(manifest["split"] == "test") & (manifest["role"] == "known")]
-    chosen = list(dict.fromkeys(test.sort_values("sha256")["image"]))[:n_images]
-    if not chosen:
+def publish_test_detections(checkpoint: Path, manifest: pd.DataFrame, data_root: Path,
+                            params: EvaluateParams, out_path: Path, tracking_uri: str, run_id: str,
+                            n_images: int = 8) -> Path | None:
+    """The detections sheet of ``checkpoint`` on :func:`ml.evaluation.sheet_test_images`; None
+    when the test split has no known-object images."""
+    paths = [data_root / i for i in sheet_test_images(manifest, n_images)]
+    if not paths:
         return None
     model = load_checkpoint(checkpoint)
-    paths = [data_root / i for i in chosen]
-    predictions = [report_unknowns(p, model.unknown_rejection)
-                   for p in predict(model, paths, params.score_threshold)]
+    predictions = predict_reporting_unknowns(model, paths, params.score_threshold)
     sheet = save_detections.fn(paths, predictions, model.classes, out_path, params.score_threshold,
                                tracking_uri, run_id)
-    title = "base model on test images"
-    create_markdown_artifact(detections_markdown(sheet, title, len(paths), params.score_threshold),
-                             key="base-detections", description=title)
+    markdown = detections_markdown(sheet, TEST_SHEET_TITLE, len(paths), params.score_threshold)
+    create_markdown_artifact(markdown, key="base-detections", description=TEST_SHEET_TITLE)
     return sheet

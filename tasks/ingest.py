@@ -26,14 +26,9 @@ def quarantine_table(result: IngestResult) -> list[dict[str, str]]:
 
 
 @task(name="ingest-captures", cache_policy=NO_CACHE)
-def ingest_captures_task(
-    workspace: Workspace,
-    captures: Path,
-    captures_back: Path | None,
-    params: IngestParams,
-    session_id: str,
-    artifact_key: str | None = QUARANTINE_ARTIFACT,
-) -> IngestResult:
+def ingest_captures_task(workspace: Workspace, captures: Path, captures_back: Path | None,
+                         params: IngestParams, session_id: str,
+                         artifact_key: str | None = QUARANTINE_ARTIFACT) -> IngestResult:
     """Validate and stage a capture session into ``workspace`` (:func:`ml.ingest.ingest_captures`)
     and publish what was quarantined as a Prefect table artifact (``artifact_key``; None: none)."""
     with progress_bar(f"ingest {session_id}") as progress:

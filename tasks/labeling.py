@@ -14,6 +14,7 @@ from prefect.cache_policies import NO_CACHE
 
 from ml.config import LabelParams, TrainParams
 from ml.labeling import LabelResult, contact_sheet, make_labeler, split_flagged
+from ml.tracking import connect
 from tasks.artifacts import image_markdown
 
 
@@ -45,14 +46,9 @@ def sheet_markdown(results: list[LabelResult], sheet: Path, title: str) -> str:
 
 
 @task(name="label-contact-sheet", cache_policy=NO_CACHE)
-def publish_contact_sheet(
-    results: list[LabelResult],
-    out_path: Path,
-    title: str = "labels",
-    artifact_key: str | None = "label-contact-sheet",
-    tracking_uri: str | None = None,
-    run_id: str | None = None,
-) -> Path:
+def publish_contact_sheet(results: list[LabelResult], out_path: Path, title: str = "labels",
+                          artifact_key: str | None = "label-contact-sheet",
+                          tracking_uri: str | None = None, run_id: str | None = None) -> Path:
     """Draw the contact sheet, show it as a Prefect markdown artifact (``artifact_key``; None:
     none) and log it to the MLflow run (``tracking_uri`` + ``run_id``) under ``labels/``."""
     sheet = contact_sheet(results, out_path, title=title)
@@ -60,53 +56,29 @@ def publish_contact_sheet(
         create_markdown_artifact(sheet_markdown(results, sheet, title), key=artifact_key,
                                  description=f"automatic labels: {title}")
     if tracking_uri is not None and run_id is not None:
-        from ml.tracking import connect
-
         connect(tracking_uri).log_artifact(run_id, str(sheet), artifact_path="labels")
     return sheet
 
 
 @task(name="train-labeler", cache_policy=NO_CACHE)
-def train_labeler(
-    base_checkpoint: Path,
-    manifest: pd.DataFrame,
-    data_root: Path,
-    train_params: TrainParams,
-    out_dir: Path,
-    label_params: LabelParams,
-    tracking_uri: str | None = None,
-    run_id: str | None = None,
-    extra: dict[str, Any] | None = None,
-) -> dict[str, Any]:
+def train_labeler(base_checkpoint: Path, manifest: pd.DataFrame, data_root: Path,
+                  train_params: TrainParams, out_dir: Path, label_params: LabelParams,
+                  tracking_uri: str | None = None, run_id: str | None = None,
+                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train the class-agnostic labeler from the base checkpoint on the base data."""
     from ml.labeling.learned import train_learned_labeler
 
-    client = None
-    if tracking_uri is not None and run_id is not None:
-        from ml.tracking import connect
-
-        client = connect(tracking_uri)
-    trained = train_learned_labeler(
-        base_checkpoint, manifest, data_root, train_params, out_dir,
-        trainable=label_params.learned_trainable, mlflow_client=client,
-        run_id=run_id if client is not None else None, extra=extra,
-    )
-    return {"checkpoint": str(trained.checkpoint), "steps": trained.result.steps,
-            "seconds": trained.result.seconds, "stop_reason": trained.result.stop_reason,
-            "images": trained.images, "trainable": trained.trainable}
+    client = connect(tracking_uri) if tracking_uri is not None and run_id is not None else None
+    return train_learned_labeler(base_checkpoint, manifest, data_root, train_params, out_dir,
+                                 trainable=label_params.learned_trainable, mlflow_client=client,
+                                 run_id=run_id if client is not None else None, extra=extra).summary()
 
 
 @task(name="register-labeler", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
-def register_labeler(
-    tracking_uri: str,
-    run_id: str,
-    checkpoint: Path,
-    model_name: str,
-    tags: dict[str, str],
-) -> dict[str, str]:
+def register_labeler(tracking_uri: str, run_id: str, checkpoint: Path, model_name: str,
+                     tags: dict[str, str]) -> dict[str, str]:
     """Register the labeler checkpoint as a new ``model_name`` version, alias ``champion``."""
     from ml.labeling.registry import register_labeler as register
-    from ml.tracking import connect
 
     version = register(connect(tracking_uri), run_id, checkpoint, model_name, tags)
     return {"model": model_name, "version": version.version, "alias": "champion"}

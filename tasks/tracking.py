@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -13,43 +12,21 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 from prefect.runtime import flow_run
 
-from ml.tracking import connect, ensure_experiment, log_dataset, manifest_dataset
-from ml.workspace import Workspace
-
-
-def git_revision(root: Path) -> str:
-    """HEAD of the workspace repository ("" outside git)."""
-    done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True)
-    return done.stdout.strip() if done.returncode == 0 else ""
+from ml.tracking import connect, create_run, manifest_dataset
+from ml.workspace import Workspace, git_revision
 
 
 @task(name="mlflow-start-run", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])
-def start_run(
-    ws: Workspace,
-    tracking_uri: str,
-    artifacts_dir: Path,
-    experiment: str,
-    run_name: str,
-    tags: dict[str, str],
-    manifest: pd.DataFrame | None = None,
-    data_version: str = "",
-) -> str:
+def start_run(ws: Workspace, tracking_uri: str, artifacts_dir: Path, experiment: str, run_name: str,
+              tags: dict[str, str], manifest: pd.DataFrame | None = None, data_version: str = "") -> str:
     """Create a run; tags it with the data version, git revision and Prefect flow run id, and
     logs the manifest as the run's training dataset (digest = the data version)."""
-    client = connect(tracking_uri)
-    experiment_id = ensure_experiment(client, experiment, artifacts_dir)
-    all_tags = {
-        "data.version": data_version,
-        "git.commit": git_revision(ws.root),
-        "prefect.flow_run_id": str(flow_run.get_id() or ""),
-        "mlflow.runName": run_name,
-        **tags,
-    }
-    run = client.create_run(experiment_id, run_name=run_name, tags=all_tags)
-    if manifest is not None and data_version:
-        dataset = manifest_dataset(manifest, ws.data_dvc, data_version)
-        log_dataset(client, run.info.run_id, dataset, context="training")
-    return run.info.run_id
+    dataset = manifest_dataset(manifest, ws.data_dvc, data_version) if manifest is not None \
+        and data_version else None
+    lineage = {"data.version": data_version, "git.commit": git_revision(ws.root),
+               "prefect.flow_run_id": str(flow_run.get_id() or "")}
+    return create_run(connect(tracking_uri), experiment, artifacts_dir, run_name,
+                      {**lineage, **tags}, dataset)
 
 
 @task(name="mlflow-end-run", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[2, 5])

@@ -60,6 +60,14 @@ class TrainResult:
     evals: list[dict[str, Any]] = field(default_factory=list)
     loss_history: list[tuple[int, dict[str, float]]] = field(default_factory=list)
 
+    def summary(self) -> dict[str, Any]:
+        """JSON-able: the checkpoint to use (the best evaluated, else the last), steps, epochs,
+        seconds, why it stopped, images per second and the last losses."""
+        return {"checkpoint": str(self.best_checkpoint_path or self.checkpoint_path),
+                "steps": self.steps, "epochs": round(self.epochs, 2),
+                "seconds": round(self.seconds, 1), "stop_reason": self.stop_reason,
+                "images_per_s": round(self.images_per_s, 2), "final_losses": self.final_losses}
+
 
 def resolve_device(name: str = "auto") -> torch.device:
     """``auto``: CUDA when available, else CPU; anything else as ``torch.device(name)``."""

@@ -137,6 +137,12 @@ class LabelerTraining:
     trainable: str
     images: int  # training images
 
+    def summary(self) -> dict[str, Any]:
+        """JSON-able: the checkpoint, steps, seconds, why it stopped, images, what trained."""
+        return {"checkpoint": str(self.checkpoint), "steps": self.result.steps,
+                "seconds": self.result.seconds, "stop_reason": self.result.stop_reason,
+                "images": self.images, "trainable": self.trainable}
+
 
 def train_learned_labeler(
     base_checkpoint: str | Path | Detector,

@@ -7,8 +7,8 @@ from pathlib import Path
 from mlflow import MlflowClient
 
 from ml.detector.checkpoint import load_checkpoint
-from ml.registry import publish_model
-from ml.tracking import CHAMPION, RegisteredModel, set_alias
+from ml.registry import register_and_alias
+from ml.tracking import CHAMPION, RegisteredModel
 
 LABELER_MODEL_NAME = "objreg-labeler"
 
@@ -33,7 +33,4 @@ def register_labeler(
             f"{checkpoint}: a labeler has one class ('object'), this one has {model.classes}"
         )
     tags = {"role": "labeler", **{k: str(v) for k, v in (tags or {}).items()}}
-    version = publish_model(client, run_id, model, model_name, tags)
-    if alias is not None:
-        set_alias(client, model_name, alias, version.version)
-    return version
+    return register_and_alias(client, run_id, model, model_name, tags, alias)

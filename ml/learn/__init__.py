@@ -8,37 +8,28 @@ Pure library (no Prefect); ``flows/learn_object.py`` composes it:
 - :mod:`~ml.learn.candidate`: the champion grown by the new classes, and its timed training;
 - :mod:`~ml.learn.scene_scale`: the new object learned at the scenes' object size (paste, zoom);
 - :mod:`~ml.learn.budget`: the training's share of the registration's wall-clock budget;
-- :mod:`~ml.learn.gates`: gate images, the forgetting table and the promotion gates.
+- :mod:`~ml.learn.gates`: gate images, the forgetting table and the promotion gates;
+- :mod:`~ml.learn.request`: one learn request as the operator made it.
+
+The names below load their module on first use (PEP 562), so that importing
+:mod:`ml.learn.request` on the CLI's quick path does not import torch.
 """
 
-from ml.learn.budget import BudgetError, training_seconds
-from ml.learn.freeze import FREEZE_CHOICES, KeepFrozenInEval, freeze
-from ml.learn.gates import (
-    forgetting_table,
-    gate_images,
-    learn_gate,
-    registration_gate_images,
-    sheet_images,
-)
-from ml.learn.merge import balance_repeats, holdout_views, training_manifest
-from ml.learn.replay import ReplayMemory, box_features, by_class, herding
+from importlib import import_module
 
-__all__ = [
-    "FREEZE_CHOICES",
-    "BudgetError",
-    "KeepFrozenInEval",
-    "ReplayMemory",
-    "balance_repeats",
-    "box_features",
-    "by_class",
-    "forgetting_table",
-    "freeze",
-    "gate_images",
-    "herding",
-    "holdout_views",
-    "learn_gate",
-    "registration_gate_images",
-    "sheet_images",
-    "training_manifest",
-    "training_seconds",
-]
+_HOMES = {
+    "BudgetError": "budget", "training_seconds": "budget",
+    "FREEZE_CHOICES": "freeze", "KeepFrozenInEval": "freeze", "freeze": "freeze",
+    "forgetting_table": "gates", "gate_images": "gates", "learn_gate": "gates",
+    "registration_gate_images": "gates", "sheet_images": "gates",
+    "balance_repeats": "merge", "holdout_views": "merge", "training_manifest": "merge",
+    "ReplayMemory": "replay", "box_features": "replay", "by_class": "replay", "herding": "replay",
+    "LearnRequest": "request",
+}
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str):
+    if name not in _HOMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f"ml.learn.{_HOMES[name]}"), name)

@@ -6,6 +6,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import torch
@@ -42,6 +43,26 @@ class Judgement:
     unknown_fp: tuple[int, int, int] | None = None
     # The body-map store's hits / computed / rebuilt while judging (None: no feature cache)
     feature_cache: dict[str, int] | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able: the per-class table, the weakest new class's AP50, old mAP50 after and
+        before, the worst old drop, the verdict, the open-set figures and unknown counts."""
+        new_rows = self.table[self.table["status"] == "new"]
+        old_rows = self.table[self.table["status"] == "old"]
+        old = len(old_rows) > 0
+        return {
+            "table": self.table.round(4).to_dict("records"),
+            "judge_feature_cache": self.feature_cache,
+            "new_ap50": float(new_rows["candidate_ap50"].min()) if len(new_rows) else None,
+            "old_map50": float(old_rows["candidate_ap50"].mean()) if old else None,
+            "old_map50_before": float(old_rows["champion_ap50"].mean()) if old else None,
+            "worst_old_drop": float(old_rows["drop"].max()) if old else None,
+            "gate": self.gate.describe(), "promoted": self.gate.passed,
+            "open_set": {k: v for k, v in self.candidate.summary.items() if k != "map50"},
+            "unknown_fp_s80": (dict(zip(("champion", "candidate", "objects"), self.unknown_fp, strict=True))
+                               if self.unknown_fp else None),
+            "unknown_rejection": self.unknown_rejection,
+        }
 
 
 def records_for(manifest: pd.DataFrame, images: Sequence[str], classes: Sequence[str]) -> list[ImageRecord]:

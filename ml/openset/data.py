@@ -178,3 +178,28 @@ def build_eth80_open_set(
                        "unknown", "train"))
     parts.append(_rows(_spread(gt[gt["class_name"] == unseen], unseen_images, rng), "unknown", "test"))
     return _tag_unknown_sets(pd.concat(parts, ignore_index=True)), root
+
+
+def open_set_data(data: str, out_dir: Path, sim: SimParams, seed: int, eth80_root: Path | None,
+                  train_instances: int = 60, test_instances: int = 30,
+                  real_unknowns: Path | None = None,
+                  background_photos: int = 0) -> tuple[pd.DataFrame, Path]:
+    """``(manifest, data_root)`` of the ``sim`` or ``eth80`` experiment; ``real_unknowns``: the
+    fruit-detection folder, whose test photos without a known kind join the test as unknowns,
+    and ``background_photos`` of its train photos without one the training as background."""
+    if data == "sim":
+        manifest, root = build_sim_open_set(out_dir, sim, seed, train_instances=train_instances,
+                                            test_instances=test_instances)
+    elif data == "eth80":
+        if eth80_root is None:
+            raise ValueError("the eth80 experiment needs the ETH-80 folder (--eth80)")
+        manifest, root = build_eth80_open_set(eth80_root, seed)
+    else:
+        raise ValueError(f"unknown experiment data '{data}' (known: sim, eth80)")
+    known = SIM_KNOWN if data == "sim" else ETH80_KNOWN
+    if real_unknowns is not None:
+        manifest = add_real_unknowns(manifest, real_unknowns, known)
+        if background_photos:
+            manifest = add_real_unknowns(manifest, real_unknowns, known, split="train",
+                                         max_images=background_photos)
+    return manifest, root

@@ -8,11 +8,14 @@ RoI features with t-SNE (:func:`evaluate_open_set`).
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import torch
@@ -22,7 +25,7 @@ from ml.detector.checkpoint import load_checkpoint
 from ml.detector.model import Detector
 from ml.engine.data import DetectionDataset, image_records, read_image
 from ml.engine.runner import TrainResult, train_detector
-from ml.evaluation import EvaluationReport, evaluate_predictions
+from ml.evaluation import EvaluationReport, detections_sheet, evaluate_predictions
 from ml.openset.heads import build_open_set_detector, open_set_hooks
 from ml.openset.metrics import open_set_summary
 from ml.openset.rejection import (
@@ -33,6 +36,7 @@ from ml.openset.rejection import (
     spread,
 )
 from ml.openset.tsne import object_embeddings, tsne_figure
+from ml.tracking import log_evaluation, log_metrics
 
 LOSSES: tuple[str, ...] = ("standard", "objectosphere", "intraspread_objectosphere")
 # Quantiles of the training true positives' ||F|| the rejection threshold is tried at
@@ -262,3 +266,25 @@ def _by_set_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
                          f"{c['unknown_fp_s50']:.0f} | {c['unknown_fp_s80']:.0f} | "
                          f"{c['unknown_obj_s80']:.0f} | {c['rej_unknown_fp_s80']:.0f} |")
     return [*lines, ""]
+
+
+def log_open_set_evaluation(client, run_id: str, ev: OpenSetEvaluation, classes: list[str],
+                            score_threshold: float, figure_path: Path | None = None) -> None:
+    """``ev`` to the MLflow run: the metrics ``test/...`` and ``test_rejected/...``, the
+    rejection threshold, the per-class and confusion tables, the t-SNE figure and a detections
+    sheet; with ``figure_path`` the figure (and the sheet beside it, ``detections_*.jpg``) are
+    also written there. Closes the figure."""
+    log_evaluation(client, run_id, "test", ev.report.summary, ev.report.per_class, ev.report.confusion)
+    log_evaluation(client, run_id, "test_rejected", ev.rejected.summary)
+    log_metrics(client, run_id, {"rejection/threshold": ev.threshold})
+    client.log_figure(run_id, ev.figure, "tsne.png")
+    with tempfile.TemporaryDirectory() as tmp:
+        sheet = detections_sheet(ev.sheet_images, ev.sheet_predictions, classes,
+                                 Path(tmp) / "detections.jpg", score_threshold)
+        client.log_artifact(run_id, str(sheet), artifact_path="eval")
+        if figure_path is not None:
+            figure_path.parent.mkdir(parents=True, exist_ok=True)
+            ev.figure.savefig(figure_path, dpi=110)
+            shutil.copyfile(sheet, figure_path.with_name(figure_path.stem.replace("tsne_", "detections_")
+                                                         + ".jpg"))
+    plt.close(ev.figure)

@@ -205,3 +205,13 @@ def open_set_hooks(model: Detector) -> list[HookBase]:
     loss the epoch-end class means (without it mu_c stays the running mean of all epochs)."""
     hooks = getattr(model.roi_heads, "training_hooks", None)
     return list(hooks()) if callable(hooks) else []
+
+
+def detector_for_loss(classes: Sequence[str], model_params: ModelParams,
+                      loss: LossParams | None) -> tuple[Detector, list[HookBase]]:
+    """A fresh detector for ``classes`` trained with ``loss`` and the hooks that loss needs:
+    torchvision's plain detector and none for the standard loss (or None)."""
+    if loss is None or loss.kind == "standard":
+        return build_detector(classes, model_params), []
+    model = build_open_set_detector(classes, model_params, loss)
+    return model, open_set_hooks(model)

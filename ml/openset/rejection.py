@@ -194,3 +194,11 @@ def report_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | Non
     """:func:`label_unknowns` in ``report`` mode with a model's fitted ``rule`` (its
     ``unknown_rejection``; None: nothing is marked), as the detections sheets draw them."""
     return label_unknowns(prediction, rule["threshold"] if rule else None, "report")
+
+
+def predict_reporting_unknowns(model, paths: Sequence[Path], score_threshold: float) -> list[dict[str, Any]]:
+    """``model``'s detections on ``paths`` at ``score_threshold``, those below its fitted unknown
+    rule (``model.unknown_rejection``) reported as category ``unknown`` (:func:`report_unknowns`)."""
+    from ml.evaluation import predict
+
+    return [report_unknowns(p, model.unknown_rejection) for p in predict(model, paths, score_threshold)]

@@ -138,7 +138,7 @@ def test_every_command_activates_the_workspace_before_importing_a_flow_module():
     late = []
     for fn in (n for n in tree.body if isinstance(n, ast.FunctionDef)):
         calls = [n.lineno for n in ast.walk(fn) if isinstance(n, ast.Call)
-                 and getattr(n.func, "id", "") in ("activate", "_activate_env")]
+                 and getattr(n.func, "id", "") == "activate"]
         late += [f"{fn.name}: {node.module}" for node in ast.walk(fn)
                  if calls and isinstance(node, ast.ImportFrom)
                  and (node.module or "").startswith("flows.")

@@ -23,6 +23,7 @@ from flows.learn_object import LearnError, learn_object
 from flows.learn_request import check_request
 from flows.runtime import environment
 from ml.dataset.versioning import DataChangeError, DataRepo
+from ml.learn.request import LearnRequest
 from ml.tracking import CHAMPION, connect, get_version
 from ml.workspace import Workspace
 from tests.flows.learning import LEARN, data_state, make_captures, set_params
@@ -144,7 +145,7 @@ def test_too_little_disk_is_refused_before_anything_changes(trained, tmp_path):
     before = data_state(trained)
     with pytest.raises(LearnError, match=r"disk nearly full: [\d,]+ MB free on .* needs about "
                                          r"[\d,]+ MB; nothing was changed"):
-        check_request(str(trained), "kiwi", str(cap / "front"))
+        check_request(LearnRequest(str(trained), "kiwi", str(cap / "front")))
     with pytest.raises(LearnError, match="disk nearly full"):
         learn_object(str(trained), "kiwi", str(cap / "front"))
     assert data_state(trained) == before

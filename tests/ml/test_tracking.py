@@ -12,6 +12,8 @@ from ml.tracking import (
     flatten,
     get_version,
     list_versions,
+    log_evaluation,
+    log_metrics,
     log_params,
     register_checkpoint,
     set_alias,
@@ -106,3 +108,31 @@ def test_manifest_dataset_is_logged_without_warnings(mlflow_uri, tmp_path):
     assert [str(w.message) for w in caught] == []
     logged = client.get_run(run.info.run_id).inputs.dataset_inputs[0].dataset
     assert (logged.name, logged.digest) == ("data-01234567", "0123456789abcdef.dir")
+
+
+def test_an_evaluation_is_logged_under_its_prefix_with_safe_metric_names(mlflow_uri, tmp_path):
+    import pandas as pd
+
+    client = connect(mlflow_uri)
+    run = client.create_run(ensure_experiment(client, "test-evaluation", tmp_path / "artifacts"))
+    per_class = pd.DataFrame([{"class": "apple", "ap50": 0.9, "ap50_95": 0.5, "precision": 0.8,
+                               "recall": 0.7, "n_gt": 10},
+                              {"class": "red onion (big)", "ap50": 0.4, "ap50_95": 0.2,
+                               "precision": 0.3, "recall": 0.6, "n_gt": 4}])
+    confusion = pd.DataFrame({"apple": [3, 1]}, index=["apple", "background"])
+    log_evaluation(client, run.info.run_id, "test", {"map50": 0.65, "backend": "pycocotools"},
+                   per_class, confusion)
+    metrics = client.get_run(run.info.run_id).data.metrics
+    assert metrics["test/map50"] == 0.65 and "test/backend" not in metrics
+    assert metrics["test/ap50/red_onion__big_"] == 0.4 and metrics["test/recall/apple"] == 0.7
+    assert len(metrics) == 1 + 2 * 4
+    files = {f.path for f in client.list_artifacts(run.info.run_id, "eval")}
+    assert files == {"eval/test_per_class.json", "eval/test_confusion.json"}
+
+
+def test_metrics_beyond_one_batch_are_all_logged(mlflow_uri, tmp_path):
+    client = connect(mlflow_uri)
+    run = client.create_run(ensure_experiment(client, "test-batch", tmp_path / "artifacts"))
+    log_metrics(client, run.info.run_id, {f"m/{i}": float(i) for i in range(1203)})
+    metrics = client.get_run(run.info.run_id).data.metrics
+    assert len(metrics) == 1203 and metrics["m/1202"] == 1202.0

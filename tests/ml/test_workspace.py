@@ -1,7 +1,7 @@
 import pytest
 
 from ml.config import Params
-from ml.workspace import Workspace, WorkspaceError, find_workspace
+from ml.workspace import Workspace, WorkspaceError, find_workspace, find_workspace_if_any
 
 
 def test_found_upwards_from_a_subfolder(tmp_path):
@@ -42,3 +42,17 @@ def test_remote_urls_and_tracking_server_are_kept(tmp_path, monkeypatch):
     assert ws.dvc_remote_url(params) == "s3://bucket/objreg"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
     assert ws.mlflow_tracking_uri(params) == "http://127.0.0.1:5000"
+
+
+def test_a_command_that_works_without_a_workspace_gets_none_only_when_none_was_named(tmp_path, monkeypatch):
+    monkeypatch.delenv("OBJREG_WORKSPACE", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert find_workspace_if_any() is None
+    with pytest.raises(WorkspaceError, match="no params.yaml there"):
+        find_workspace_if_any(tmp_path)  # named, but not a workspace: an error, not the defaults
+    monkeypatch.setenv("OBJREG_WORKSPACE", str(tmp_path / "gone"))
+    with pytest.raises(WorkspaceError, match="no params.yaml there"):
+        find_workspace_if_any()
+    (tmp_path / "params.yaml").write_text("{}\n")
+    monkeypatch.delenv("OBJREG_WORKSPACE")
+    assert find_workspace_if_any().root == tmp_path.resolve()

@@ -1,0 +1,74 @@
+"""What a registration needs ready before its minute starts: the replay memory of the old
+classes, the champion's detections on the gate images, the frozen body's maps of both, and a
+measured judging speed. Base training primes it all after a promotion; each registration
+refreshes the replay memory of the classes it lacks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from ml.config import EvaluateParams, LearnParams, RegistryParams
+from ml.detector.checkpoint import load_checkpoint
+from ml.detector.feature_cache import FeatureSource, FeatureStore
+from ml.detector.model import Detector
+from ml.engine.data import image_records
+from ml.learn.budget import save_judge_seconds_per_image
+from ml.learn.cached_features import sha_of
+from ml.learn.gates import PredictionCache, registration_gate_images
+from ml.learn.judge import judge, predictions_on, records_for
+from ml.learn.replay import ReplayMemory, by_class
+from ml.progress import progress_bar
+
+
+def refresh_replay_memory(memory_file: Path, manifest: pd.DataFrame, classes: list[str],
+                          learn: LearnParams, model_path: Path, model_version: str, data_root: Path,
+                          seed: int = 0) -> dict[str, list[str]]:
+    """The replay memory of ``classes`` (``learn.replay_per_class`` training images each, chosen
+    now by ``learn.replay_selection`` for the classes missing or stale), saved to
+    ``memory_file``; returns each class's images."""
+    memory = ReplayMemory.load(memory_file)
+    records = image_records(manifest[manifest["split"] == "train"], classes, other_known="unknown")
+    groups = by_class(records, classes)
+    stale = memory.missing(groups, learn.replay_per_class, learn.replay_selection)
+    if stale:
+        model = load_checkpoint(model_path) if learn.replay_selection == "herding" else None
+        with progress_bar("replay memory") as progress:
+            for name in stale:
+                memory.choose(name, groups[name], learn.replay_per_class, learn.replay_selection,
+                              model=model, data_root=data_root, model_version=model_version,
+                              seed=seed, progress=progress)
+        memory.save(memory_file)
+    return {name: memory.images(name) for name in classes}
+
+
+def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list[str]],
+                 learn: LearnParams, evaluate: EvaluateParams, data_root: Path, state_dir: Path,
+                 cache: PredictionCache, store: FeatureStore | None, hflip: float = 0.0) -> dict[str, Any]:
+    """Fill ``cache`` with ``model``'s detections on the gate images and ``store`` (None: no
+    feature cache) with its body's maps of the gate images and of ``memory``'s images, in both
+    orientations when training flips (``hflip``); then rehearse a judgement (the model against
+    itself) and save its seconds per gate image in ``state_dir`` for the first registration's
+    budget. Returns counts and the rehearsal's seconds."""
+    classes = list(memory)
+    images = registration_gate_images(manifest, classes, learn.old_eval_max_images,
+                                      learn.unknown_eval_max_images)
+    source = FeatureSource(store, sha_of(manifest, images)) if store is not None else None
+    with progress_bar("gate images") as progress:
+        predictions, ran = predictions_on(model, records_for(manifest, images, model.classes),
+                                          data_root, evaluate.batch_size, cache, progress, source)
+    cache.store(model.classes, predictions)
+    if store is not None:  # the replay memory's maps, as training flips them
+        replay = sha_of(manifest, [i for name in classes for i in memory[name]])
+        with progress_bar("feature cache") as progress:
+            store.warm({sha: data_root / image for image, sha in replay.items()},
+                       (False, True) if hflip > 0 else (False,), progress)
+        store.trim()
+    rehearsal = judge(model, model, manifest, images, data_root, evaluate, RegistryParams(), [],
+                      cache, features=store)
+    save_judge_seconds_per_image(state_dir, rehearsal.seconds / max(len(images), 1))
+    return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
+            "body_maps_computed": store.stats["computed"] if store is not None else 0,
+            "judge_s": round(rehearsal.seconds, 2)}

@@ -1,0 +1,39 @@
+"""The training's share of a registration's budget, and the measured judging speed it uses."""
+
+from __future__ import annotations
+
+import pytest
+
+from ml.learn.budget import (
+    GUESSED_JUDGE_S_PER_IMAGE,
+    JUDGE_SPEED_FILE,
+    BudgetError,
+    judge_seconds_per_image,
+    save_judge_seconds_per_image,
+    training_seconds,
+)
+
+
+def test_training_gets_what_is_left_after_the_judge_and_the_reserve():
+    # 60 s budget, 14 s spent, 81 gate images at 0.05 s, 6 s kept for registering
+    assert training_seconds(60.0, 14.0, 81, 0.05, 6.0) == pytest.approx(60 - 14 - 4.05 - 6)
+
+
+def test_a_budget_spent_before_training_says_what_took_it():
+    with pytest.raises(BudgetError, match=r"time budget 20 s leaves 0\.0 s to train \(needs >= 5 s; "
+                                          r"18\.0 s spent before training, about 10\.0 s needed "
+                                          r"after it\): raise --time-budget"):
+        training_seconds(20.0, 18.0, 40, 0.1, 6.0)
+    with pytest.raises(BudgetError):  # 4 s left, under the 5 s minimum
+        training_seconds(30.0, 20.0, 0, 0.1, 6.0)
+    assert training_seconds(30.0, 20.0, 0, 0.1, 6.0, min_train_s=4.0) == pytest.approx(4.0)
+
+
+def test_the_judging_speed_is_the_last_measurement_else_a_guess(tmp_path):
+    assert judge_seconds_per_image(tmp_path) == GUESSED_JUDGE_S_PER_IMAGE
+    save_judge_seconds_per_image(tmp_path, 0.051234)
+    assert judge_seconds_per_image(tmp_path) == 0.0512
+    (tmp_path / JUDGE_SPEED_FILE).write_text("{not json")  # a torn or edited file: the guess
+    assert judge_seconds_per_image(tmp_path) == GUESSED_JUDGE_S_PER_IMAGE
+    (tmp_path / JUDGE_SPEED_FILE).write_text('{"judge_s_per_image": "fast"}')
+    assert judge_seconds_per_image(tmp_path) == GUESSED_JUDGE_S_PER_IMAGE
