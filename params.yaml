@@ -280,6 +280,14 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # softmax temperature.
   distill_weight: 0.0
   distill_temperature: 2.0
+  # The old classes the champion detects on the new object's training views (ml/learn/confusion.py:
+  # at the operating score, on at least confusion_min_share of confusion_views of them) are the
+  # ones the new class takes detections from; their replayed images are listed this many times
+  # per epoch (1: off). 3: on ETH-80 no old class fell on unseen views in 3 of 3 paired seeds
+  # (at 1: cow -3.5 in one); on the sim pear +4.6 points in fresh scenes (docs/learning.md).
+  confused_replay_repeats: 3
+  confusion_views: 8
+  confusion_min_share: 0.25
   # While the body is frozen, its maps of an image never change: they are cached
   # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a step
   # or a judgement runs only the FPN and the heads on them. old: the replayed old-class, unknown

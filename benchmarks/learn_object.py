@@ -215,6 +215,9 @@ FORGETTING_VARIANTS = [  # --variant-set forgetting: the knobs against the new c
     ("lr 0.005", {**_B, "lr": 0.005}, None),
     ("distillation (LwF) weight 1", {**_B, "distill_weight": 1.0}, None),
     ("distillation (LwF) weight 4", {**_B, "distill_weight": 4.0}, None),
+    ("classes mistaken for the new one not replayed more (1x)", {**_B, "confused_replay_repeats": 1},
+     None),
+    ("classes mistaken for the new one replayed 2x", {**_B, "confused_replay_repeats": 2}, None),
 ]
 CACHE_VARIANTS = [  # --variant-set cache: the frozen body's maps computed every step or cached
     ("body maps not cached", {**_B, "feature_cache": "off"}, None),
@@ -305,13 +308,16 @@ def _warm_features(w, params, frame, label: str, images: list[str]) -> dict[str,
 
 
 def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=None, only: str = "",
-             table=None, gate_sizes: tuple[int, ...] = ()) -> list[dict[str, Any]]:
+             table=None, gate_sizes: tuple[int, ...] = (),
+             seeds: tuple[int, ...] = (0,)) -> list[dict[str, Any]]:
     """Each variant trained from base version ``base_version`` for ``train_s`` seconds, judged
     on the registration's gate images and, when ``unseen`` = (truth, root) is given, on those
     pictures too (more boxes per class than the gate has). ``only``: comma-separated numbers
     (1-based, in :data:`VARIANTS` order) of the variants to run; empty: all. ``table``: another
     list of variants (:data:`FORGETTING_VARIANTS`, :data:`CACHE_VARIANTS`). ``gate_sizes``:
-    more gates (``learn.old_eval_max_images`` values) each candidate is also judged on."""
+    more gates (``learn.old_eval_max_images`` values) each candidate is also judged on.
+    ``seeds``: each variant is trained once per ``train.seed`` (paired: every variant gets the
+    same seeds)."""
     from ml.config import with_overrides
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
@@ -343,9 +349,9 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
     print(f"  feature cache warmed: {warmed}", flush=True)
     rows, before = [], None
     chosen = {int(n) for n in only.split(",") if n.strip()}
-    for title, learn, captured in [v for i, v in enumerate(table or VARIANTS, 1)
-                                   if not chosen or i in chosen]:
-        p = with_overrides(params, {"learn": learn})
+    for (title, learn, captured), seed in [(v, seed) for i, v in enumerate(table or VARIANTS, 1)
+                                           if not chosen or i in chosen for seed in seeds]:
+        p = with_overrides(params, {"learn": learn, "train": {"seed": seed}})
         frame, n_new = manifest, None
         if captured is not None:
             frame, n_new = _fewer_views(manifest, label, captured, p.learn.holdout_fraction)
@@ -372,14 +378,15 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
             before = before or ap50_by_class(champion, *unseen)
             after = ap50_by_class(candidate, *unseen)
         rows.append({
-            "variant": title, "train_s": round(train_wall, 1), "steps": trained["steps"],
+            "variant": title, "seed": seed, "train_s": round(train_wall, 1), "steps": trained["steps"],
+            "mistaken_for": trained.get("mistaken_for"),
             "steps_per_s": round(trained["steps"] / trained["seconds"], 3),
             "feature_cache": trained["feature_cache"], "gate_images": len(images),
             "new_train_views": n_new or trained["new_images"],
             **{k: v for size, verdict in judged.items() for k, v in _gate_row(verdict, size).items()},
             **(_unseen_row(before, after, label) if unseen is not None else {}),
         })
-        print(f"  {title}: new AP50 {rows[-1]['new_ap50']:.3f}, old mAP50 "
+        print(f"  {title} (seed {seed}): new AP50 {rows[-1]['new_ap50']:.3f}, old mAP50 "
               f"{rows[-1]['old_map50']:.3f}, worst drop {rows[-1]['worst_old_drop']:+.3f}", flush=True)
     return rows
 
@@ -479,6 +486,24 @@ def judge_unseen(ws: Path, info: dict[str, Any], category: str, instance: str) -
     return {"new_images": n_new, "old_images": int(len(truth)) - n_new, **unseen}
 
 
+def paired_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per variant over its seeds: the median and range of the new class's AP50 and of the worst
+    old drop, on the gate and on the unseen pictures (when judged there)."""
+    import statistics
+
+    out = []
+    for name in dict.fromkeys(r["variant"] for r in rows):
+        mine = [r for r in rows if r["variant"] == name]
+        row: dict[str, Any] = {"variant": name, "seeds": len(mine)}
+        for key in ("new_ap50", "worst_old_drop", "unseen_new_ap50", "unseen_worst_old_drop"):
+            values = [r[key] for r in mine if key in r]
+            if values:
+                row[key] = (f"{statistics.median(values):.3f} "
+                            f"({min(values):.3f}-{max(values):.3f})")
+        out.append(row)
+    return out
+
+
 def gate_agreement(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per gate: its old boxes and how far its per-class drops are from those on the unseen
     pictures (mean and largest absolute difference over variants x old classes), and how often
@@ -542,8 +567,10 @@ def _variant_table(rows: list[dict[str, Any]], unseen: str = "") -> str:
     if more:
         head += f" {unseen}: new AP50 | old mAP50 (before) | worst old drop (class) |"
     lines = [head, "|---" * head.count(" |") + "|"]
+    seeded = len({r.get("seed", 0) for r in rows}) > 1
     for r in rows:
-        line = (f"| {r['variant']} | {r['train_s']:.1f} | {r['steps']} ({r.get('steps_per_s', 0):.2f}) | "
+        name = f"{r['variant']} (seed {r['seed']})" if seeded else r["variant"]
+        line = (f"| {name} | {r['train_s']:.1f} | {r['steps']} ({r.get('steps_per_s', 0):.2f}) | "
                 f"{r['new_train_views']} | {r['new_ap50']:.3f} | {r['old_map50']:.3f} "
                 f"({r['old_map50_before']:.3f}) | {r['worst_old_drop']:+.3f} ({r['worst_old_class']}) | "
                 f"{r.get('judge_s', float('nan')):.1f} |")
@@ -582,12 +609,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--gate-sizes", default="", help="Comma-separated learn.old_eval_max_images "
                         "values each variant is also judged with (the gate's agreement with the "
                         "unseen pictures, by its size).")
+    parser.add_argument("--seeds", default="0", help="Comma-separated train.seed values each variant "
+                        "is trained with (paired runs: the same seeds for every variant).")
     parser.add_argument("--real-only", action="store_true", help="Only the ETH-80 workspace.")
     parser.add_argument("--fresh-per-class", type=int, default=120, help="Boxes per class in the "
                         "fresh simulated scenes the variants are also judged on (0: none).")
     args = parser.parse_args(argv)
     ws = args.workspace.resolve()
     gate_sizes = tuple(int(n) for n in args.gate_sizes.split(",") if n.strip())
+    seeds = tuple(int(n) for n in args.seeds.split(",") if n.strip()) or (0,)
 
     base, runs, rows = {}, [], []
     if not args.real_only:
@@ -610,7 +640,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             old = Workspace(ws).load_params().seed.classes  # the base champion's
             unseen = fresh_scenes(ws, [*old, args.kind], args.fresh_per_class)
         rows = variants(ws, args.kind, runs[0]["champion"]["version"], args.variant_train_s,
-                        unseen, args.variants, VARIANT_SETS[args.variant_set], gate_sizes)
+                        unseen, args.variants, VARIANT_SETS[args.variant_set], gate_sizes, seeds)
     real = {}
     if args.real and not (ETH80 / "boxes.csv").is_file():
         print(f"skipped the real object: {ETH80} is absent", flush=True)
@@ -628,7 +658,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             real["variants"] = variants(real_ws, category, real["flow"]["champion"]["version"],
                                         args.variant_train_s, (eth80_unseen(category, instance),
                                                                ETH80), args.variants,
-                                        VARIANT_SETS[args.variant_set], gate_sizes)
+                                        VARIANT_SETS[args.variant_set], gate_sizes, seeds)
     # each part to its own file: a run of one part leaves the other's figures alone
     RESULTS.mkdir(exist_ok=True)
     written = []
@@ -636,7 +666,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         written.append(_write(RESULTS / "learn_object.json", {
             "workspace": str(ws), "base": base, "flows": runs,
             "variants": rows, "variant_train_s": args.variant_train_s,
-            "gate_agreement": gate_agreement(rows),
+            "gate_agreement": gate_agreement(rows), "paired": paired_summary(rows),
             "fresh_per_class": args.fresh_per_class}))
     if real:
         written.append(_write(RESULTS / "learn_object_real.json", {
@@ -645,6 +675,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print("\n" + _flow_table(runs + ([real["flow"]] if real else [])))
     if rows:
         print("\nsimulated cell:\n" + _variant_table(rows, "fresh scenes"))
+        if len({r.get("seed", 0) for r in rows}) > 1:
+            import pandas as pd
+
+            print("\nmedian (range) over the seeds:\n"
+                  + pd.DataFrame(paired_summary(rows)).to_markdown(index=False))
         agreement = gate_agreement(rows)
         if agreement:
             import pandas as pd

@@ -81,6 +81,20 @@ def _unknown_text(info: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
+def _mistaken_text(info: LearnSummary) -> str:
+    """What the champion took the new object for, and which classes were replayed more for it."""
+    training = info.get("training", {})
+    mistaken = training.get("mistaken_for")
+    if mistaken is None:
+        return "not looked at (learn.confused_replay_repeats 1)"
+    if not mistaken:
+        return "no old class"
+    repeats = {c: r for c, r in training.get("repeats", {}).items() if c in mistaken}
+    seen = ", ".join(f"{c} on {share:.0%} of the views" for c, share in mistaken.items())
+    more = ", ".join(f"{c} x{r}" for c, r in repeats.items())
+    return f"{seen}; replayed more: {more or 'none'}"
+
+
 def number(value: float | None, spec: str) -> str:
     """``value`` formatted by ``spec``; "" for None or NaN (a class the champion did not know)."""
     return "" if value is None or value != value else format(value, spec)
@@ -111,6 +125,7 @@ def summary_markdown(info: LearnSummary) -> str:
 | stages | {stages} |
 | open set (gate images) | {_open_set_text(info.get('open_set', {}))} |
 | unknown objects | {_unknown_text(info)} |
+| the champion took it for | {_mistaken_text(info)} |
 
 | class | status | champion AP50 | candidate AP50 | drop | boxes |
 |---|---|---|---|---|---|
@@ -141,7 +156,8 @@ def result_table(info: LearnSummary):
     verdict = (f"{reg['model']} v{reg['version']} is [bold]{reg['alias']}[/bold], registered "
                f"{info['registered_at_s']} s after the start ({info['gate']})\n"
                f"open set on the gate images: {_open_set_text(info.get('open_set', {}))}\n"
-               f"unknown objects: {_unknown_text(info)}")
+               f"unknown objects: {_unknown_text(info)}\n"
+               f"the champion took {info['label']} for: {_mistaken_text(info)}")
     return Group(table, stages, verdict)
 
 

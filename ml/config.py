@@ -381,6 +381,14 @@ class LearnParams(Section):
     # softmax temperature.
     distill_weight: float = Field(default=0.0, ge=0.0)
     distill_temperature: float = Field(default=2.0, gt=0.0)
+    # The old classes the champion detects on the new object's training views (ml/learn/confusion.py:
+    # at the operating score, on at least confusion_min_share of confusion_views of them) are the
+    # ones the new class takes detections from; their replayed images are listed this many times
+    # per epoch (1: off). 3: on ETH-80 no old class fell on unseen views in 3 of 3 paired seeds
+    # (at 1: cow -3.5 in one); on the sim pear +4.6 points in fresh scenes (docs/learning.md).
+    confused_replay_repeats: int = Field(default=3, ge=1, le=10)
+    confusion_views: int = Field(default=8, ge=1)
+    confusion_min_share: float = Field(default=0.25, gt=0.0, le=1.0)
     feature_cache: Literal["off", "old", "all"] = "old"
     feature_cache_mb: float = Field(default=1024.0, gt=0)  # the folder's bound (least recently used go first)
 

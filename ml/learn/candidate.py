@@ -3,18 +3,21 @@ for the seconds the registration's budget leaves."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from ml.config import LearnParams, LossParams, Params, TrainParams
+from ml.config import EvaluateParams, LearnParams, LossParams, Params, TrainParams
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.detector.model import Detector, add_class
+from ml.engine.data import image_records
 from ml.engine.presets import PasteObject, scene_zoom_out
 from ml.engine.runner import TrainResult, train_detector
 from ml.learn.cached_features import feature_store, training_source
+from ml.learn.confusion import confused_repeats, listed_images, mistaken_for, spread_views
 from ml.learn.distill import BoxDistillation
 from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
 from ml.learn.merge import balance_repeats, training_manifest
@@ -83,9 +86,15 @@ def train_candidate(
     frame = training_manifest(manifest, added, learn.replay, replay_images)
     n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
     n_other = frame["image"].nunique() - n_new
-    repeats = {name: balance_repeats(n_new, n_other, learn.new_share) for name in added} if n_other else {}
-    train = learn_train_params(params.train, learn, train_s)
     old = [c for c in classes if c not in added]
+    started = time.perf_counter()
+    mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
+                                          learn, params.evaluate)
+    train_s = max(1.0, train_s - (time.perf_counter() - started))  # its look comes out of the budget
+    repeats = {name: balance_repeats(n_new, n_other + extra, learn.new_share) for name in added} \
+        if n_other else {}
+    repeats = {**focus, **repeats}
+    train = learn_train_params(params.train, learn, train_s)
     zoom = scene_zoom_range(frame, added, old)
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
     group_transforms |= new_object_paste(frame, added, old, model.classes, Path(data_root),
@@ -104,11 +113,28 @@ def train_candidate(
             "epochs": round(result.epochs, 2), "seconds": round(result.seconds, 1),
             "stop_reason": result.stop_reason, "images_per_s": round(result.images_per_s, 2),
             "train_images": int(frame["image"].nunique()), "new_images": int(n_new),
-            "repeats": repeats, "final_losses": result.final_losses,
+            "repeats": repeats, "final_losses": result.final_losses, "mistaken_for": mistaken,
             "scene_zoom": [round(z, 2) for z in zoom] if zoom and learn.scene_zoom_p else None,
             "pasted_into": sorted(g for g in group_transforms if g not in added),
             "resumed_from": str(resume_from) if resume_from else None,
             "feature_cache": dict(store.stats) if store is not None else None}
+
+
+def replay_focus(champion: Detector, frame: pd.DataFrame, classes: list[str], added: list[str],
+                 old: list[str], data_root: Path, learn: LearnParams,
+                 evaluate: EvaluateParams) -> tuple[dict[str, float] | None, dict[str, int], int]:
+    """``(mistaken_for, repeat groups, extra images listed)``: the old classes the champion
+    detects on the new object's training views (:mod:`ml.learn.confusion`) and, with
+    ``learn.confused_replay_repeats`` > 1, their replayed images repeated; ``(None, {}, 0)``
+    when off (or nothing is old)."""
+    if learn.confused_replay_repeats <= 1 or not old:
+        return None, {}, 0
+    records = image_records(frame, classes, other_known="unknown")
+    views = spread_views([r for r in records if r.group in added], learn.confusion_views)
+    mistaken = mistaken_for(champion, views, data_root, evaluate.score_threshold, evaluate.batch_size)
+    focus = confused_repeats(mistaken, old, learn.confusion_min_share, learn.confused_replay_repeats)
+    others = [r.group for r in records if r.group not in added]
+    return mistaken, focus, listed_images(others, focus) - len(others)
 
 
 def load_with_loss(path: Path, loss: LossParams):

@@ -61,6 +61,13 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     run = client.get_run(info["run_id"])
     assert "gate/ap50/kiwi" in run.data.metrics and "time/train_s" in run.data.metrics
     assert info["training"]["added"] == ["kiwi"] and info["training"]["new_images"] > 0
+    # the champion looked at the kiwi's views: what it took them for (maybe nothing) is reported
+    mistaken = info["training"]["mistaken_for"]
+    assert isinstance(mistaken, dict) and set(mistaken) <= {"apple", "lime"}
+    assert all(info["training"]["repeats"].get(c, 1) == 3 for c, share in mistaken.items() if share >= 0.25)
+    from flows.reports import summary_markdown
+
+    assert "| the champion took it for | " in summary_markdown(info)
     # base training cached the body's maps of the gate images: the judge found them and
     # computed only the new views'. (The training's own hits depend on which pictures its few
     # timed steps drew: on a loaded machine one step of new views only.)

@@ -1,0 +1,66 @@
+"""The old classes the champion mistakes a new object for, and their extra replay."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ml.config import EvaluateParams, LearnParams
+from ml.detector import build_detector
+from ml.engine.data import image_records
+from ml.learn.candidate import replay_focus
+from ml.learn.confusion import confused_repeats, listed_images, mistaken_for, spread_views
+from tests.ml.engine.engine_shapes import CLASSES, make_shapes, tiny_model_params
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("shapes")
+    return root, make_shapes(root, per_class=6)
+
+
+def _naming_everything(name: str):
+    """A tiny real detector whose classifier calls every region ``name``."""
+    model = build_detector(CLASSES, tiny_model_params()).eval()
+    cls_score = model.roi_heads.box_predictor.cls_score
+    with torch.no_grad():
+        cls_score.weight.zero_()
+        cls_score.bias.fill_(-10.0)
+        cls_score.bias[1 + CLASSES.index(name)] = 10.0
+    return model
+
+
+def test_the_views_are_spread_round_the_capture_order():
+    views = list(range(10))
+    assert spread_views(views, 4) == [0, 2, 5, 7]
+    assert spread_views(views[:3], 8) == [0, 1, 2]
+    assert spread_views(views, 0) == []
+
+
+def test_the_champion_that_names_a_view_square_has_mistaken_it_for_square(shapes):
+    root, manifest = shapes
+    discs = [r for r in image_records(manifest, CLASSES) if r.group == "disc"]
+    shares = mistaken_for(_naming_everything("square"), discs[:4], root, score_threshold=0.5)
+    assert shares == {"square": 1.0}
+    assert mistaken_for(_naming_everything("square"), [], root, 0.5) == {}
+
+
+def test_only_old_classes_seen_often_enough_are_repeated():
+    shares = {"banana": 0.5, "lemon": 0.125, "pear": 1.0}
+    assert confused_repeats(shares, ["banana", "lemon"], 0.25, 3) == {"banana": 3}
+    assert confused_repeats(shares, ["banana", "lemon"], 0.25, 1) == {}
+    assert listed_images(["banana", "banana", "lemon", "unknown"], {"banana": 3}) == 8
+
+
+def test_the_registration_replays_the_mistaken_class_more(shapes):
+    root, manifest = shapes
+    champion = _naming_everything("square")
+    learn = LearnParams(confused_replay_repeats=3, confusion_views=4)
+    mistaken, focus, extra = replay_focus(champion, manifest, CLASSES, ["disc"], ["square"], root,
+                                          learn, EvaluateParams())
+    squares = sum(r.group == "square" for r in image_records(manifest, CLASSES))
+    assert mistaken == {"square": 1.0} and focus == {"square": 3} and extra == 2 * squares
+    off = replay_focus(champion, manifest, CLASSES, ["disc"], ["square"], root,
+                       LearnParams(confused_replay_repeats=1),
+                       EvaluateParams())
+    assert off == (None, {}, 0)
