@@ -34,81 +34,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from ml.config import IngestParams, SimParams
-from ml.ingest import BadImage, decode, ingest_captures, judge, measure, work_copy
-from ml.ingest.dedup import DuplicateIndex, fingerprint
+from ml.ingest import ingest_captures
+from ml.ingest.calibration import BAD_KINDS, bad_counts, session_views
+from ml.ingest.dedup import fingerprint
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 ETH80 = REPO.parent / "shared" / "data" / "eth80"
 SIM_SESSIONS = [("kiwi", 0), ("apple", 1), ("banana", 2), ("mug", 3), ("nut", 4), ("lime", 5),
                 ("screwdriver", 6), ("cube", 7)]
-BAD_KINDS = ("blurred", "overexposed", "underexposed", "one-colour", "duplicate", "blurred+noise")
-
-
-def _degrade(bgr: np.ndarray, kind: str, rng: np.random.Generator) -> list[np.ndarray]:
-    if kind == "blurred":
-        return [cv2.GaussianBlur(bgr, (0, 0), 0.01 * max(bgr.shape[:2]))]
-    if kind == "blurred+noise":
-        blurred = cv2.GaussianBlur(bgr, (0, 0), 0.01 * max(bgr.shape[:2])).astype(np.float32)
-        return [np.clip(blurred + rng.normal(0, 3, bgr.shape), 0, 255).astype(np.uint8)]
-    if kind == "overexposed":
-        return [cv2.convertScaleAbs(bgr, alpha=3.0)]
-    if kind == "underexposed":
-        return [cv2.convertScaleAbs(bgr, alpha=0.125)]
-    if kind == "one-colour":
-        flat = np.empty_like(bgr, dtype=np.float32)
-        flat[:] = bgr.reshape(-1, 3).mean(axis=0)
-        return [np.clip(flat + rng.normal(0, 2, bgr.shape), 0, 255).astype(np.uint8)]
-    jpeg70 = cv2.imdecode(cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 70])[1], cv2.IMREAD_COLOR)
-    resized = cv2.resize(bgr, None, fx=0.8, fy=0.8, interpolation=cv2.INTER_AREA)
-    return [bgr.copy(), jpeg70, resized, cv2.convertScaleAbs(bgr, alpha=1.0, beta=8)]
-
-
-def _encoded(bgr: np.ndarray, ext: str) -> bytes:
-    args = [cv2.IMWRITE_JPEG_QUALITY, 92] if ext == ".jpg" else []
-    return cv2.imencode(ext, bgr, args)[1].tobytes()
-
-
-def _caught(data: bytes, params: IngestParams) -> bool:
-    try:
-        judge(measure(work_copy(decode(data, params).bgr, params.work_side_px)), params)
-    except BadImage:
-        return True
-    return False
-
-
-def _session_views(folder: Path) -> list[Path]:
-    sides = [folder / "front", folder / "back"] if (folder / "front").is_dir() else [folder]
-    return [p for side in sides for p in sorted(side.iterdir()) if p.suffix in (".jpg", ".png")
-            and p.name != "empty.png"]
-
-
-def _bad_counts(views: list[Path], params: IngestParams, rng: np.random.Generator) -> dict[str, list[int]]:
-    """{kind: [caught, tried]} for the degraded copies of ``views``."""
-    counts = {k: [0, 0] for k in BAD_KINDS}
-    index = DuplicateIndex(params.duplicate_max_distance, params.duplicate_max_diff)
-    originals = [decode(p.read_bytes(), params).bgr for p in views]
-    for path, bgr in zip(views, originals, strict=True):
-        index.add(path.name, fingerprint(work_copy(bgr, params.work_side_px), path.name))
-    for path, bgr in zip(views, originals, strict=True):
-        for kind in BAD_KINDS:
-            for bad in _degrade(bgr, kind, rng):
-                data = _encoded(bad, path.suffix)
-                if kind == "duplicate":
-                    work = work_copy(decode(data, params).bgr, params.work_side_px)
-                    hit = index.find(fingerprint(work, "new"))
-                    ok = hit is not None and hit.split(" (")[0] == f"duplicate of {path.name}"
-                else:
-                    ok = _caught(data, params)
-                counts[kind][0] += int(ok)
-                counts[kind][1] += 1
-    return counts
-
-
 def _ingest(folder: Path, params: IngestParams, tmp: Path, sid: str) -> dict[str, Any]:
     result = ingest_captures(folder, None, tmp / "st", tmp / "q",
                              params.model_copy(update={"min_images": 1}), sid)
@@ -186,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 continue
             runs = [_ingest(folder, params, Path(tmp), f"{source}{k}")
                     for k, (_, folder) in enumerate(sessions)]
-            bad = [_bad_counts(_session_views(folder), params, rng) for _, folder in sessions]
+            bad = [bad_counts(session_views(folder), params, rng) for _, folder in sessions]
             rows.append(_summarise(source, runs, bad))
     report = {"params": params.model_dump(), "rows": rows,
               "machine": platform.processor() or platform.machine(),

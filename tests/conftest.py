@@ -32,3 +32,15 @@ def mlflow_uri(tmp_path_factory: pytest.TempPathFactory) -> str:
     uri = f"sqlite:///{tmp_path_factory.mktemp('mlflow') / 'mlflow.db'}"
     ensure_store(uri)
     return uri
+
+
+@pytest.fixture(scope="session")
+def sim_sessions(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Three tiny capture sessions (3 views a side) of kinds the base classes do not hold."""
+    from ml.config import SimParams
+    from ml.sim import capture_session
+
+    small = SimParams(image_width=192, image_height=144)
+    root = tmp_path_factory.mktemp("sessions")
+    return {kind: capture_session(root / kind, kind, small, seed=7, views_per_side=3)
+            for kind in ("orange", "mug", "gear")}

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from benchmarks.ingest import BAD_KINDS, _bad_counts, _session_views
 from ml.config import IngestParams, SimParams
 from ml.ingest import ingest_captures
+from ml.ingest.calibration import BAD_KINDS, bad_counts, session_views
 from ml.sim import capture_session
 from tests.conftest import shared_data
 
@@ -30,7 +30,7 @@ def test_no_simulated_view_is_refused_and_every_synthetic_bad_one_is_caught(tmp_
     for k, folder in enumerate(sim_sessions):
         result = ingest_captures(folder, None, tmp_path / "st", tmp_path / "q", params, f"s{k}")
         assert result.n_quarantined == 0, result.quarantined.reason.tolist()
-        counts = _bad_counts(_session_views(folder), params, rng)
+        counts = bad_counts(session_views(folder), params, rng)
         for kind in BAD_KINDS[:5]:
             caught, tried = counts[kind]
             assert caught == tried, (folder.name, kind, counts[kind])

@@ -1,24 +1,8 @@
-"""Fixtures for the labelling tests: small simulated capture sessions (cached per test run)."""
+"""Fixtures for the labelling tests (the capture sessions, ``sim_sessions``, are tests/conftest.py's)."""
 
 from __future__ import annotations
 
 import pytest
-
-from ml.config import SimParams
-
-SMALL = SimParams(image_width=192, image_height=144)
-
-
-@pytest.fixture(scope="session")
-def sim_sessions(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """Three tiny capture sessions (3 views a side) of kinds the base classes do not hold."""
-    from ml.sim import capture_session
-
-    root = tmp_path_factory.mktemp("sessions")
-    return {
-        kind: capture_session(root / kind, kind, SMALL, seed=7, views_per_side=3)
-        for kind in ("orange", "mug", "gear")
-    }
 
 
 def _truth_of(session) -> dict[str, tuple[int, int, int, int]]:

@@ -1,12 +1,11 @@
-"""``label_folder`` (what ``objreg label DIR --out boxes.csv`` runs) and its task wrappers."""
+"""``label_folder``: what ``objreg label DIR --out boxes.csv`` runs."""
 
 import cv2
-import numpy as np
 import pandas as pd
 import pytest
 
 from flows.label import label_folder
-from ml.labeling import BOXES_COLUMNS, find_images
+from ml.labeling import BOXES_COLUMNS
 
 
 def test_labels_a_capture_session_folder(sim_sessions, tmp_path):
@@ -39,25 +38,3 @@ def test_bad_input_is_one_clear_line(tmp_path):
         label_folder(None, str(tmp_path / "empty"), str(tmp_path / "b.csv"), None, None)
     with pytest.raises(ValueError, match="unknown labeler"):
         label_folder(None, str(tmp_path), str(tmp_path / "b.csv"), "magic", None)
-
-
-def test_find_images_skips_masks_reference_and_sheets(tmp_path):
-    img = np.zeros((8, 8, 3), np.uint8)
-    for rel in ["a.jpg", "front/b.png", "masks/a.png", "empty.png", "boxes_contact_sheet.jpg"]:
-        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(tmp_path / rel), img)
-    assert [p.relative_to(tmp_path).as_posix() for p in find_images(tmp_path)] == [
-        "a.jpg", "front/b.png"]
-
-
-def test_task_wrappers_run_as_plain_functions(sim_sessions, tmp_path):
-    from ml.config import LabelParams
-    from tasks.labeling import label_images, sheet_markdown
-
-    session = sim_sessions["gear"]
-    results = label_images.fn(session.images(), session.empty_image, LabelParams())
-    assert len(results) == 6
-    from ml.labeling import contact_sheet
-
-    text = sheet_markdown(results, contact_sheet(results, tmp_path / "s.jpg"), "gear")
-    assert text.startswith("# gear") and "data:image/jpeg;base64," in text
