@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 
 MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed", "learn_object",
-           "warm_learn"]
+           "warm_learn", "refusal"]
 
 
 def main() -> None:
