@@ -18,7 +18,7 @@ from prefect import flow
 from flows.reports import BaseTrainingSummary, base_training_line, publish_base_training
 from ml.config import Params, with_overrides
 from ml.dataset.versioning import DataRepo
-from ml.registry import base_description, base_gate
+from ml.gates import base_description, base_gate
 from ml.workspace import Workspace
 from tasks.evaluation import evaluate_checkpoint, fit_unknown_rule, publish_test_detections
 from tasks.labeling import register_labeler, train_labeler

@@ -48,9 +48,9 @@ from ml.config import Params
 from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
+from ml.gates import learn_description
 from ml.learn import registration_gate_images, sheet_images, training_seconds
 from ml.learn.budget import judge_seconds_per_image, save_judge_seconds_per_image
-from ml.learn.gates import learn_description
 from ml.learn.lock import describe_place, registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.openset.rejection import report_unknowns

@@ -1,8 +1,9 @@
 """Model references: ``champion`` / ``challenger`` (aliases), ``3`` (a version) or a checkpoint path.
 
 :func:`resolve_checkpoint` turns a reference into a local weights file (downloading a registered
-version once into ``.objreg/models/``); :func:`load_model` also loads it. Gates that decide
-whether a candidate becomes ``champion`` live here too, so every flow judges models the same way.
+version once into ``.objreg/models/``); :func:`load_model` also loads it;
+:func:`register_detector` publishes a new version and moves its alias. The gates that decide
+whether a candidate becomes ``champion`` are :mod:`ml.gates`.
 """
 
 from __future__ import annotations
@@ -10,13 +11,11 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mlflow import MlflowClient
 
-from ml.config import RegistryParams
 from ml.tracking import (
     CHALLENGER,
     CHAMPION,
@@ -127,30 +126,3 @@ def register_detector(client: MlflowClient, run_id: str, model_name: str, checkp
     alias = CHAMPION if promote else CHALLENGER
     version = register_and_alias(client, run_id, model, model_name, tags, alias, description)
     return {"model": model_name, "version": version.version, "alias": alias}
-
-
-@dataclass(frozen=True)
-class GateResult:
-    """Whether a candidate may become champion, and why (one reason per failed gate)."""
-
-    passed: bool
-    reasons: tuple[str, ...]
-
-    def describe(self) -> str:
-        return "all gates passed" if self.passed else "; ".join(self.reasons)
-
-
-def base_description(summary: dict[str, float], gate: GateResult, data_version: str) -> str:
-    """The one line a base version (and its run) carries in MLflow."""
-    verdict = "promoted" if gate.passed else f"held back: {gate.describe()}"
-    return (f"base training: test mAP50 {float(summary.get('map50', 0.0)):.3f}; {verdict}; "
-            f"data {data_version[:8]}")
-
-
-def base_gate(summary: dict[str, float], gates: RegistryParams) -> GateResult:
-    """A base model must reach ``base_min_map50`` mAP50 on the base test split."""
-    map50 = float(summary.get("map50", 0.0))
-    if map50 >= gates.base_min_map50:
-        return GateResult(True, ())
-    return GateResult(False, (f"test mAP50 {map50:.3f} < gate {gates.base_min_map50:.3f}",))
-

@@ -15,8 +15,8 @@ from ml.config import EvaluateParams, LearnParams, RegistryParams
 from ml.detector.checkpoint import load_checkpoint
 from ml.learn import candidate
 from ml.learn.cached_features import feature_store
-from ml.learn.gates import PredictionCache
 from ml.learn.judge import Judgement, judge
+from ml.learn.predictions import PredictionCache
 from ml.learn.prime import prime_caches, refresh_replay_memory
 from ml.progress import progress_bar
 from ml.workspace import Workspace

@@ -8,20 +8,22 @@ Pure library (no Prefect); ``flows/learn_object.py`` composes it:
 - :mod:`~ml.learn.candidate`: the champion grown by the new classes, and its timed training;
 - :mod:`~ml.learn.scene_scale`: the new object learned at the scenes' object size (paste, zoom);
 - :mod:`~ml.learn.budget`: the training's share of the registration's wall-clock budget;
-- :mod:`~ml.learn.gates`: gate images, the forgetting table and the promotion gates;
+- :mod:`~ml.learn.gate_selection`: the images a registration is judged on (the gates: :mod:`ml.gates`);
+- :mod:`~ml.learn.predictions`: a version's gate detections, kept between registrations;
 - :mod:`~ml.learn.request`: one learn request as the operator made it.
 
 The names below load their module on first use (PEP 562), so that importing
-:mod:`ml.learn.request` on the CLI's quick path does not import torch.
+:mod:`ml.learn.request` on the CLI's quick path does not import torch. No name here is also a
+module's name: once that module is imported, the package attribute would be the module.
 """
 
 from importlib import import_module
 
 _HOMES = {
     "BudgetError": "budget", "training_seconds": "budget",
-    "FREEZE_CHOICES": "freeze", "KeepFrozenInEval": "freeze", "freeze": "freeze",
-    "forgetting_table": "gates", "gate_images": "gates", "learn_gate": "gates",
-    "registration_gate_images": "gates", "sheet_images": "gates",
+    "FREEZE_CHOICES": "freeze", "KeepFrozenInEval": "freeze",
+    "gate_images": "gate_selection", "registration_gate_images": "gate_selection",
+    "sheet_images": "gate_selection",
     "balance_repeats": "merge", "holdout_views": "merge", "training_manifest": "merge",
     "ReplayMemory": "replay", "box_features": "replay", "by_class": "replay", "herding": "replay",
     "LearnRequest": "request",

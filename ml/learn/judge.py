@@ -17,12 +17,12 @@ from ml.detector.features import body_fingerprint
 from ml.detector.model import Detector
 from ml.engine.data import DetectionDataset, ImageRecord, image_records
 from ml.evaluation import EvaluationReport, evaluate_predictions, predict_dataset
+from ml.gates import GateResult, forgetting_table, learn_gate
 from ml.learn.cached_features import sha_of
-from ml.learn.gates import PredictionCache, forgetting_table, learn_gate
+from ml.learn.predictions import PredictionCache
 from ml.openset.metrics import open_set_summary
 from ml.openset.rejection import fit_rejection_rule
 from ml.progress import ProgressFn
-from ml.registry import GateResult
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,7 @@ class Judgement:
 
     candidate: EvaluationReport
     champion: EvaluationReport
-    table: pd.DataFrame  # ml.learn.gates.TABLE_COLUMNS
+    table: pd.DataFrame  # ml.gates.TABLE_COLUMNS
     gate: GateResult
     candidate_predictions: dict[str, dict[str, torch.Tensor]]  # image -> detections
     seconds: float

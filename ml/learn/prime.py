@@ -17,8 +17,9 @@ from ml.detector.model import Detector
 from ml.engine.data import image_records
 from ml.learn.budget import save_judge_seconds_per_image
 from ml.learn.cached_features import sha_of
-from ml.learn.gates import PredictionCache, registration_gate_images
+from ml.learn.gate_selection import registration_gate_images
 from ml.learn.judge import judge, predictions_on, records_for
+from ml.learn.predictions import PredictionCache
 from ml.learn.replay import ReplayMemory, by_class
 from ml.progress import progress_bar
 

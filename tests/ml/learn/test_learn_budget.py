@@ -37,3 +37,10 @@ def test_the_judging_speed_is_the_last_measurement_else_a_guess(tmp_path):
     assert judge_seconds_per_image(tmp_path) == GUESSED_JUDGE_S_PER_IMAGE
     (tmp_path / JUDGE_SPEED_FILE).write_text('{"judge_s_per_image": "fast"}')
     assert judge_seconds_per_image(tmp_path) == GUESSED_JUDGE_S_PER_IMAGE
+
+
+def test_training_seconds_leaves_room_for_judging():
+    assert training_seconds(60, elapsed_s=10, eval_images=50, seconds_per_image=0.2,
+                            reserve_s=10) == pytest.approx(30)
+    with pytest.raises(BudgetError, match="raise --time-budget"):
+        training_seconds(20, elapsed_s=10, eval_images=50, seconds_per_image=0.2, reserve_s=5)

@@ -1,0 +1,107 @@
+"""The gates that decide whether ``champion`` moves, and the one line a version carries.
+
+- A base model: :func:`base_gate` (test mAP50 at least ``registry.base_min_map50``).
+- A registration: :func:`learn_gate` on the :func:`forgetting_table` of candidate against
+  champion on the same gate images (:mod:`ml.learn.gate_selection`): every new class at
+  ``new_class_min_ap50``, no old class dropping more than ``max_old_class_drop``, and no more
+  unknown false positives than ``max_unknown_fp_increase`` allows.
+
+Pure pandas: the CLI and the registry import it without torch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import pandas as pd
+
+from ml.config import RegistryParams, unknown_fp_allowance
+
+TABLE_COLUMNS = ("class", "status", "champion_ap50", "candidate_ap50", "drop", "n_gt")
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """Whether a candidate may become champion, and why (one reason per failed gate)."""
+
+    passed: bool
+    reasons: tuple[str, ...]
+
+    def describe(self) -> str:
+        return "all gates passed" if self.passed else "; ".join(self.reasons)
+
+
+def base_description(summary: dict[str, float], gate: GateResult, data_version: str) -> str:
+    """The one line a base version (and its run) carries in MLflow."""
+    verdict = "promoted" if gate.passed else f"held back: {gate.describe()}"
+    return (f"base training: test mAP50 {float(summary.get('map50', 0.0)):.3f}; {verdict}; "
+            f"data {data_version[:8]}")
+
+
+def base_gate(summary: dict[str, float], gates: RegistryParams) -> GateResult:
+    """A base model must reach ``base_min_map50`` mAP50 on the base test split."""
+    map50 = float(summary.get("map50", 0.0))
+    if map50 >= gates.base_min_map50:
+        return GateResult(True, ())
+    return GateResult(False, (f"test mAP50 {map50:.3f} < gate {gates.base_min_map50:.3f}",))
+
+
+def forgetting_table(
+    candidate: Mapping[str, float],
+    champion: Mapping[str, float],
+    new_classes: Iterable[str],
+    n_gt: Mapping[str, int] | None = None,
+) -> pd.DataFrame:
+    """One row per candidate class: status (new/old), champion and candidate AP50, the drop
+    (champion - candidate, old classes only) and the ground-truth box count."""
+    new = set(new_classes)
+    rows = []
+    for name, ap in candidate.items():
+        before = None if name in new else champion.get(name)
+        rows.append({
+            "class": name, "status": "new" if name in new else "old",
+            "champion_ap50": before, "candidate_ap50": float(ap),
+            "drop": None if before is None else round(float(before) - float(ap), 4),
+            "n_gt": int((n_gt or {}).get(name, 0)),
+        })
+    return pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
+
+
+def learn_description(table: pd.DataFrame, gate: GateResult, data_version: str) -> str:
+    """The one line a registration's version (and its run) carries in MLflow: the classes
+    added, the verdict, their AP50, the worst old drop and the data version, e.g. ``added
+    tomato: held back (old class cow ...); tomato AP50 0.97; worst old drop cow -12.5 points;
+    data 3f2a9c01``."""
+    new = table[table["status"] == "new"]
+    old = table[(table["status"] == "old") & table["drop"].notna()]
+    verdict = "promoted" if gate.passed else f"held back ({gate.describe()})"
+    aps = ", ".join(f"{r['class']} AP50 {r['candidate_ap50']:.2f}" for _, r in new.iterrows())
+    worst = (f"worst old drop {old.loc[old['drop'].idxmax(), 'class']} "
+             f"{-100 * old['drop'].max():+.1f} points" if len(old) else "no old class")
+    added = ", ".join(new["class"]) or "no class"
+    return f"added {added}: {verdict}; {aps or 'no new class'}; {worst}; data {data_version[:8]}"
+
+
+def learn_gate(table: pd.DataFrame, gates: RegistryParams,
+               unknown_fp: tuple[int, int, int] | None = None) -> GateResult:
+    """Every new class reaches ``new_class_min_ap50``; no old class drops more than
+    ``max_old_class_drop`` AP50; with ``unknown_fp`` = (champion's, candidate's unknown false
+    positives at score >= 0.8, unknown objects judged), the candidate makes at most
+    ``max_unknown_fp_increase`` more. One reason per failed gate."""
+    reasons = []
+    if unknown_fp is not None:
+        before, after, n_objects = unknown_fp
+        allowed = unknown_fp_allowance(gates.max_unknown_fp_increase, n_objects)
+        if after - before > allowed:
+            reasons.append(f"unknown objects: {after} false positives at score >= 0.8 on "
+                           f"{n_objects} (champion {before}; allowed +{allowed:g})")
+    for row in table.to_dict("records"):
+        name, ap, drop = row["class"], row["candidate_ap50"], row["drop"]
+        if row["status"] == "new" and ap < gates.new_class_min_ap50:
+            reasons.append(f"new class {name}: AP50 {ap:.3f} < gate {gates.new_class_min_ap50:.3f}")
+        elif row["status"] == "old" and drop is not None and not pd.isna(drop) \
+                and drop > gates.max_old_class_drop:
+            reasons.append(f"old class {name}: AP50 fell {drop:.3f} ({row['champion_ap50']:.3f} -> "
+                           f"{ap:.3f}) > allowed {gates.max_old_class_drop:.3f}")
+    return GateResult(not reasons, tuple(reasons))

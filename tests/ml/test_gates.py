@@ -1,0 +1,62 @@
+"""The promotion gates: the forgetting table, the learn gate and its unknown-object limit, the
+version's one-line description."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from ml.config import RegistryParams
+from ml.gates import forgetting_table, learn_description, learn_gate
+
+GATES = RegistryParams(new_class_min_ap50=0.8, max_old_class_drop=0.05)
+
+
+def test_forgetting_table_and_gates():
+    table = forgetting_table({"apple": 0.90, "lime": 0.70, "kiwi": 0.95},
+                             {"apple": 0.92, "lime": 0.80}, ["kiwi"], {"kiwi": 5})
+    assert list(table["status"]) == ["old", "old", "new"]
+    assert table.loc[table["class"] == "lime", "drop"].item() == pytest.approx(0.10)
+    assert pd.isna(table.loc[table["class"] == "kiwi", "champion_ap50"]).item()
+    verdict = learn_gate(table, GATES)
+    assert not verdict.passed and len(verdict.reasons) == 1 and "lime" in verdict.reasons[0]
+    ok = forgetting_table({"apple": 0.90, "kiwi": 0.85}, {"apple": 0.92}, ["kiwi"])
+    assert learn_gate(ok, GATES).passed
+    weak = forgetting_table({"apple": 0.92, "kiwi": 0.5}, {"apple": 0.92}, ["kiwi"])
+    assert "new class kiwi" in learn_gate(weak, GATES).describe()
+
+
+def test_learn_description_names_the_class_verdict_and_worst_drop():
+
+    table = forgetting_table({"apple": 0.80, "cow": 0.70, "tomato": 0.97},
+                             {"apple": 0.81, "cow": 0.825}, ["tomato"])
+    line = learn_description(table, learn_gate(table, GATES), "3f2a9c01deadbeef.dir")
+    assert line.startswith("added tomato: held back (old class cow: AP50 fell 0.125")
+    assert "tomato AP50 0.97; worst old drop cow -12.5 points; data 3f2a9c01" in line
+    kept = forgetting_table({"apple": 0.80, "tomato": 0.97}, {"apple": 0.81}, ["tomato"])
+    assert learn_description(kept, learn_gate(kept, GATES), "ab").startswith("added tomato: promoted;")
+
+
+def test_a_candidate_that_names_more_unknown_objects_is_held_back():
+    ok = forgetting_table({"apple": 0.92, "kiwi": 0.95}, {"apple": 0.92}, ["kiwi"])
+    assert learn_gate(ok, GATES, unknown_fp=(3, 5, 20)).passed  # +2 of 20 objects: 10 % allowed
+    verdict = learn_gate(ok, GATES, unknown_fp=(3, 6, 20))
+    assert not verdict.passed
+    assert verdict.describe() == ("unknown objects: 6 false positives at score >= 0.8 on 20 "
+                                  "(champion 3; allowed +2)")
+    strict = RegistryParams(max_unknown_fp_increase=0)
+    assert not learn_gate(ok, strict, unknown_fp=(0, 1, 20)).passed
+    assert learn_gate(ok, strict, unknown_fp=(4, 1, 20)).passed  # fewer is always fine
+
+
+@pytest.mark.parametrize(("limit", "objects", "allowed"), [(2, 50, 2.0), ("10%", 20, 2.0), ("0%", 9, 0.0)])
+def test_unknown_fp_allowance_is_a_count_or_a_share(limit, objects, allowed):
+    from ml.config import unknown_fp_allowance
+
+    assert unknown_fp_allowance(limit, objects) == pytest.approx(allowed)
+
+
+@pytest.mark.parametrize("bad", ["ten", "150%", -1])
+def test_a_bad_unknown_fp_limit_is_refused(bad):
+    with pytest.raises(ValueError, match="max_unknown_fp_increase"):
+        RegistryParams(max_unknown_fp_increase=bad)
