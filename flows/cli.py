@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.console import Console
 
-from flows.runtime import activate
+from flows.runtime import activate, one_line
 
 if TYPE_CHECKING:
     from ml.learn.request import LearnRequest
@@ -449,11 +449,6 @@ def experiment_open_set_cmd(
 
 
 # ---------------------------------------------------------------------------- entry point
-def _one_line(error: BaseException) -> str:
-    text = str(error).strip() or type(error).__name__
-    return text.splitlines()[0] if "\n" in text else text
-
-
 def main() -> None:
     """Console entry point: run the app, turn any failure into one line and exit code 1."""
     try:
@@ -469,7 +464,7 @@ def main() -> None:
             sys.exit(error.exit_code)
         if os.environ.get("OBJREG_DEBUG"):
             raise
-        err.print(f"error: {_one_line(error)}", style="bold red", markup=False, highlight=False)
+        err.print(f"error: {one_line(error)}", style="bold red", markup=False, highlight=False)
         sys.exit(1)
 
 

@@ -130,8 +130,13 @@ def learn_cold(request: LearnRequest) -> LearnOutcome:
         info = completed_registration(request, stored, started)
         if info is None:
             raise
-        text = str(error).strip() or type(error).__name__
-        return LearnOutcome(info, text.splitlines()[0])
+        return LearnOutcome(info, one_line(error))
+
+
+def one_line(error: BaseException) -> str:
+    """The first line of ``error``'s message (its type's name when it has none)."""
+    text = str(error).strip() or type(error).__name__
+    return text.splitlines()[0]
 
 
 def exit_skipping_prefect_teardown(code: int = 0) -> NoReturn:

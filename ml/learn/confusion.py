@@ -1,6 +1,6 @@
 """Which old classes the champion takes a new object for: those are the ones the new class
-will take detections from (the simulated cell's pear from banana, ETH-80's cup from apple), so
-a registration replays them more often.
+will take detections from (ETH-80's cup from apple and cow, the simulated pear from apple,
+lemon or lime, depending on the champion), so a registration replays them more often.
 
 Before training, the champion runs on a few of the new object's training views (never the
 held-out ones: they judge the candidate). An old class it detects on at least
