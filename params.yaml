@@ -301,8 +301,8 @@ export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, 
   opset: 17
   num_rois: 150  # box head's fixed RoI batch (150 = one call per image)
   calibration_images: 32  # INT8 calibration, from the train split
-  # onnxruntime calibration before the scales are rounded up to powers of two (percentile:
-  # |INT8 - FP32| mAP50 <= 1.2 points in benchmarks.export_speed; minmax: up to 3.2)
+  # onnxruntime calibration before the scales become powers of two (percentile: INT8 - FP32
+  # mAP50 -2.9 / -2.5 points on sim / ETH-80 in benchmarks.export_speed; minmax -3.6 / -2.9)
   calibration_method: percentile
 
 registry:  # MLflow registry names and the gates that decide whether ``champion`` moves.

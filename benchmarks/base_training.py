@@ -79,7 +79,8 @@ class TestProbe(HookBase):
             self.trainer.request_stop("target reached")
 
 
-def _render_seed(folder: Path, params: Params) -> tuple[Path, object]:
+def render_seed(folder: Path, params: Params) -> tuple[Path, object]:
+    """The seed dataset of ``params`` rendered into ``folder/data``: (data root, manifest)."""
     data = folder / "data"
     (data / "images").mkdir(parents=True)
     ClassRegistry().save(data / CLASSES_FILE)
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
     model_params, train = params.model, params.train
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
-        data, manifest = _render_seed(Path(tmp), params)
+        data, manifest = render_seed(Path(tmp), params)
         render_s = time.perf_counter() - started
         classes = list(params.seed.classes)
         print(f"seed: {manifest['image'].nunique()} images rendered in {render_s:.0f} s; "

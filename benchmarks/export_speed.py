@@ -1,84 +1,118 @@
-"""FPGA export: latency and accuracy of torch eager vs the edge runtime in ONNX FP32 and INT8.
+"""FPGA export of the default detector: latency and accuracy of torch eager against the edge
+runtime in ONNX FP32 and INT8.
 
-Two trained mobilenet_v3_large_fpn + conv-head detectors (the only trained ones this CPU could
-afford; the labelling benchmark made them, ``benchmarks/results/cache``):
+    python -m benchmarks.export_speed [--train-s 150] [--fold 5] [--images 0] [--calibration 32]
+                                      [--threads 2] [--method percentile] [--retrain]
 
-* **sim**: the one-class ("object") learned labeler trained on the base scenes, run on simulated
-  capture sessions of 4 kinds it never saw (``cache/sessions/sim-30``); INT8 calibrated on base
-  scenes (its training images).
-* **eth80**: the same further trained on ETH-80 instances 1-3 (RPN too), run on instances 4-5 of
-  ``../shared/data/eth80``; calibrated on instances 1-3.
+Two detectors with the default ``params.yaml`` (since 2026-12-18 the ImageNet-pretrained
+EfficientNet-Lite0 body) are trained for ``--train-s`` seconds each and kept in
+``benchmarks/results/cache/export/<data>/`` (reused while the params and the budget are the
+same; ``--retrain`` trains anew):
 
-Per image: wall time of torch eager (``model([image])``) and of the edge runtime (preprocess,
-DPU parts in onnxruntime, numpy CPU part; the CPU part's share of the wall time shown), one image
-at a time, median over the images; also the process CPU time (all threads), which a loaded
-machine disturbs less than the wall time. Accuracy: mAP50 (``ml.evaluation.evaluate_predictions``)
-and the FP32 edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3).
+* **sim**: on the default seed's train scenes; judged on its test scenes;
+* **eth80**: on ETH-80 instance fold ``--fold`` (four instances of apple, car, cow, cup and pear;
+  ``benchmarks.real_folds``), judged on the fifth instance's views, which no model saw.
 
-``python -m benchmarks.export_speed [--images 40] [--calibration 16] [--threads 2]``; prints a
+Each is exported (``ml.export.export_bundle``, INT8 calibrated on ``--calibration`` training
+images). Per image: wall time of torch eager and of the edge runtime (preprocess, DPU parts in
+onnxruntime, numpy CPU part, whose share of the wall time is shown), one image at a time, median
+over the images; also the process CPU time (all threads), which a loaded machine disturbs less.
+Accuracy: mAP50 and per-class AP50 (``ml.evaluation.evaluate_predictions``) of each runtime, and
+the FP32 edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3). Prints a
 table, writes ``benchmarks/results/export_speed.json`` and ``.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import shutil
 import statistics
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import pandas as pd
 import torch
 
-from ml.config import ExportParams
+from benchmarks.base_training import render_seed
+from benchmarks.real_folds import CATEGORIES, ETH80, fold_manifest
+from ml.config import ExportParams, Params, load_params, with_overrides
+from ml.dataset.manifest import read_manifest
 from ml.detector.checkpoint import load_checkpoint
+from ml.detector.model import Detector, build_detector
 from ml.edge import EdgeDetector, read_rgb
+from ml.engine.data import image_records
+from ml.engine.runner import train_detector
 from ml.evaluation import evaluate_predictions
 from ml.export import export_bundle
-from ml.export.calibration import torch_detections
+from ml.export.calibration import calibration_images, torch_detections
 from ml.export.verify import match_report
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
-CACHE = RESULTS / "cache"
-ETH80 = REPO.parent / "shared" / "data" / "eth80"
+CACHE = RESULTS / "cache" / "export"
 
 
 def _spread(items: list, n: int) -> list:
-    step = max(1, len(items) // n)
-    return items[::step][:n]
+    """``n`` items evenly spaced over ``items`` (all of them when ``n`` is 0)."""
+    if n <= 0 or n >= len(items):
+        return list(items)
+    step = len(items) / n
+    return [items[int(i * step)] for i in range(n)]
 
 
-def sim_data(n: int, n_cal: int) -> dict[str, Any] | None:
-    """Simulated capture views with their boxes, and base scenes to calibrate on."""
-    sessions = sorted((CACHE / "sessions" / "sim-30").glob("*/ground_truth.csv"))
-    ckpt = CACHE / "labeler-sim" / "last.pt"
-    if not sessions or not ckpt.is_file():
+def _trained(name: str, classes: list[str], manifest, data_root: Path, params: Params,
+             train_s: float, retrain: bool) -> Detector:
+    """The default detector trained on ``manifest``'s train split for ``train_s`` seconds, from
+    the cache when one was trained with the same params, data and budget."""
+    folder = CACHE / name
+    key = hashlib.sha256(json.dumps([params.model.model_dump(mode="json"),
+                                     params.train.model_dump(mode="json"), classes, train_s,
+                                     sorted(manifest["image"].unique())]).encode()).hexdigest()
+    checkpoint = folder / "run" / "last.pt"
+    if not retrain and checkpoint.is_file() and (folder / "key.txt").is_file() \
+            and (folder / "key.txt").read_text() == key:
+        print(f"{name}: the cached model ({checkpoint})", flush=True)
+        return load_checkpoint(checkpoint)
+    print(f"{name}: training the default detector for {train_s:.0f} s", flush=True)
+    train = with_overrides(params, {"train": {"time_budget_s": train_s, "early_stop_patience": 1000,
+                                              "eval_every_s": train_s * 10}}).train
+    shutil.rmtree(folder, ignore_errors=True)
+    model = build_detector(classes, params.model)
+    train_detector(model, manifest, data_root, train, out_dir=folder / "run", progress=False)
+    (folder / "key.txt").write_text(key)
+    return load_checkpoint(checkpoint)
+
+
+def _source(name: str, manifest, data_root: Path, classes: list[str], params: Params,
+            args: argparse.Namespace) -> dict[str, Any]:
+    """A trained model, its test images and boxes, and its calibration images."""
+    model = _trained(name, classes, manifest, data_root, params, args.train_s, args.retrain)
+    records = _spread(image_records(manifest[manifest["split"] == "test"], classes), args.images)
+    return {"model": model, "files": [data_root / r.image for r in records],
+            "targets": [{"boxes": torch.from_numpy(r.boxes), "labels": torch.from_numpy(r.labels)}
+                        for r in records],
+            "calibration": calibration_images(manifest, data_root, args.calibration)}
+
+
+def sim_source(params: Params, args: argparse.Namespace) -> dict[str, Any]:
+    """The default seed (rendered once into the cache): train scenes to train, test to judge."""
+    folder = CACHE / "sim-seed"
+    if not (folder / "data" / "manifest.csv").is_file():
+        shutil.rmtree(folder, ignore_errors=True)
+        print("sim: rendering the default seed", flush=True)
+        render_seed(folder, params)
+    data = folder / "data"
+    return _source("sim", read_manifest(data / "manifest.csv"), data, list(params.seed.classes),
+                   params, args)
+
+
+def eth80_source(params: Params, args: argparse.Namespace) -> dict[str, Any] | None:
+    """ETH-80 instance fold ``args.fold``: four instances to train, the fifth to judge."""
+    if not (ETH80 / "boxes.csv").is_file():
         return None
-    rows = pd.concat([pd.read_csv(c).assign(root=str(c.parent)) for c in sessions])
-    rows = rows.iloc[_spread(list(range(len(rows))), n)]
-    files = [Path(r) / f for r, f in zip(rows["root"], rows["file"], strict=True)]
-    boxes = rows[["x1", "y1", "x2", "y2"]].to_numpy(np.float32)
-    cal = _spread(sorted((CACHE / "base" / "images").glob("*.jpg")), n_cal)
-    return {"checkpoint": ckpt, "files": files, "boxes": [b[None] for b in boxes], "calibration": cal}
-
-
-def eth80_data(n: int, n_cal: int) -> dict[str, Any] | None:
-    """ETH-80 instances 4-5 (held out) with their boxes, instances 1-3 to calibrate on."""
-    ckpt = CACHE / "labeler-eth80-heads" / "last.pt"
-    if not (ETH80 / "boxes.csv").is_file() or not ckpt.is_file():
-        return None
-    frame = pd.read_csv(ETH80 / "boxes.csv")
-    ranks = {inst: i + 1 for _, g in frame.groupby("category")
-             for i, inst in enumerate(sorted(g["instance"].unique()))}
-    frame["rank"] = frame["instance"].map(ranks)
-    test = frame[frame["rank"] >= 4].iloc[_spread(list(range(int((frame["rank"] >= 4).sum()))), n)]
-    train = frame[frame["rank"] <= 3]
-    return {"checkpoint": ckpt, "files": [ETH80 / p for p in test["image"]],
-            "boxes": [b[None] for b in test[["xmin", "ymin", "xmax", "ymax"]].to_numpy(np.float32)],
-            "calibration": _spread([ETH80 / p for p in train["image"]], n_cal)}
+    return _source("eth80", fold_manifest(args.fold), ETH80, list(CATEGORIES), params, args)
 
 
 def _time_torch(model, images) -> tuple[list, list[float], list[float]]:
@@ -105,24 +139,28 @@ def _time_edge(edge: EdgeDetector, images) -> tuple[list, list[float], list[floa
     return dets, secs, cpu, proc
 
 
-def _map50(dets, truth, classes) -> float:
+def _scores(dets, targets, classes) -> dict[str, Any]:
+    """mAP50 and per-class AP50 of ``(boxes, labels, scores)`` triples against ``targets``."""
     preds = [{"boxes": torch.from_numpy(b), "labels": torch.from_numpy(lab), "scores": torch.from_numpy(s)}
              for b, lab, s in dets]
-    targets = [{"boxes": torch.from_numpy(b), "labels": torch.ones(len(b), dtype=torch.int64)} for b in truth]
-    return float(evaluate_predictions(preds, targets, classes, backend="pycocotools").summary["map50"])
+    report = evaluate_predictions(preds, targets, classes, backend="pycocotools")
+    return {"map50": float(report.summary["map50"]),
+            "per_class_ap50": dict(zip(report.per_class["class"], report.per_class["ap50"].round(4),
+                                       strict=True))}
 
 
 def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, threads: int) -> list[dict]:
-    model = load_checkpoint(data["checkpoint"])
+    """Export ``data``'s model into ``out``; time and score torch, FP32 and INT8 on its images."""
+    model = data["model"]
     t0 = time.perf_counter()
-    manifest = export_bundle(model, out, params, [read_rgb(p) for p in data["calibration"]],
-                             data_version=None, model_info={"checkpoint": str(data["checkpoint"])})
+    manifest = export_bundle(model, out, params, data["calibration"], data_version=None,
+                             model_info={"benchmark": name})
     export_s = time.perf_counter() - t0
     images = [read_rgb(p) for p in data["files"]]
     ref, torch_s, torch_proc = _time_torch(model, images)
     rows = [{"data": name, "runtime": "torch eager", "ms": 1000 * statistics.median(torch_s),
-             "cpu_ms": 1000 * statistics.median(torch_proc),
-             "cpu_share": None, "map50": _map50(ref, data["boxes"], model.classes), "match": None}]
+             "cpu_ms": 1000 * statistics.median(torch_proc), "cpu_share": None, "match": None,
+             **_scores(ref, data["targets"], model.classes)}]
     for precision in ("fp32", "int8"):
         edge = EdgeDetector(out, precision, threads=threads)
         edge.detect(images[0])  # warm-up (session allocation)
@@ -131,49 +169,62 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
         rows.append({"data": name, "runtime": f"ONNX {precision.upper()}",
                      "ms": 1000 * statistics.median(secs), "cpu_ms": 1000 * statistics.median(proc),
                      "cpu_share": statistics.median(c / s for c, s in zip(cpu, secs, strict=True)),
-                     "map50": _map50(dets, data["boxes"], model.classes),
                      "match": match and {k: match[k] for k in ("matched", "n_reference", "n_candidate",
-                                                               "min_iou", "max_score_diff")}})
+                                                               "min_iou", "max_score_diff")},
+                     **_scores(dets, data["targets"], model.classes)})
     for row in rows:
         row.update(images=len(images), export_s=round(export_s, 1), dpu_check=manifest["dpu_report"],
-                   input=[manifest["input"]["height"], manifest["input"]["width"]])
+                   input=[manifest["input"]["height"], manifest["input"]["width"]],
+                   calibration=manifest["quantization"]["calibration_method"])
     return rows
 
 
 def table(rows: list[dict]) -> str:
     lines = ["| data | runtime | wall ms/image | vs torch | CPU-time ms/image | vs torch | CPU-part share "
-             "| mAP50 | FP32 match |", "|---|---|---|---|---|---|---|---|---|"]
-    base = {r["data"]: r["ms"] for r in rows if r["runtime"] == "torch eager"}
-    base_cpu = {r["data"]: r["cpu_ms"] for r in rows if r["runtime"] == "torch eager"}
+             "| mAP50 | vs torch, points | worst class change | FP32 match |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    torch_rows = {r["data"]: r for r in rows if r["runtime"] == "torch eager"}
     for r in rows:
+        base = torch_rows[r["data"]]
         share = "" if r["cpu_share"] is None else f"{100 * r['cpu_share']:.0f} %"
         match = "" if not r["match"] else f"{r['match']['matched']}/{r['match']['n_reference']}"
-        lines.append(f"| {r['data']} | {r['runtime']} | {r['ms']:.0f} | {base[r['data']] / r['ms']:.2f}x | "
-                     f"{r['cpu_ms']:.0f} | {base_cpu[r['data']] / r['cpu_ms']:.2f}x | "
-                     f"{share} | {r['map50']:.3f} | {match} |")
+        change = {c: 100 * (ap - base["per_class_ap50"][c]) for c, ap in r["per_class_ap50"].items()}
+        worst = min(change, key=change.get)
+        lines.append(f"| {r['data']} | {r['runtime']} | {r['ms']:.0f} | {base['ms'] / r['ms']:.2f}x | "
+                     f"{r['cpu_ms']:.0f} | {base['cpu_ms'] / r['cpu_ms']:.2f}x | {share} | "
+                     f"{r['map50']:.3f} | {100 * (r['map50'] - base['map50']):+.1f} | "
+                     f"{worst} {change[worst]:+.1f} | {match} |")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--images", type=int, default=40, help="test images per data source")
-    ap.add_argument("--calibration", type=int, default=16, help="INT8 calibration images")
+    ap.add_argument("--train-s", type=float, default=150.0, help="training seconds of each model")
+    ap.add_argument("--fold", type=int, default=5, choices=range(1, 6), help="ETH-80 instance fold")
+    ap.add_argument("--images", type=int, default=0, help="test images per data source (0: all)")
+    ap.add_argument("--calibration", type=int, default=ExportParams().calibration_images,
+                    help="INT8 calibration images")
     ap.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
     ap.add_argument("--method", default=ExportParams().calibration_method,
                     choices=["minmax", "percentile", "entropy"], help="INT8 calibration before pow2 rounding")
+    ap.add_argument("--data", default="sim,eth80", help="which sources, comma-separated")
+    ap.add_argument("--retrain", action="store_true", help="train the models even when cached")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    params = ExportParams(calibration_images=args.calibration, calibration_method=args.method)
+    params = load_params(REPO / "params.yaml")
+    export = params.export.model_copy(update={"calibration_images": args.calibration,
+                                              "calibration_method": args.method})
     rows: list[dict] = []
     skipped = {}
-    for name, loader in (("sim", sim_data), ("eth80", eth80_data)):
-        data = loader(args.images, args.calibration)
+    for name in args.data.split(","):
+        data = {"sim": sim_source, "eth80": eth80_source}[name](params, args)
         if data is None:
-            skipped[name] = "no trained model or data in benchmarks/results/cache (run benchmarks.labeling)"
+            skipped[name] = f"{ETH80} is missing"
             continue
-        rows += run_one(name, data, RESULTS / "export_bundles" / name, params, args.threads)
+        rows += run_one(name, data, RESULTS / "export_bundles" / name, export, args.threads)
         print(table(rows), flush=True)
-    report = {"args": vars(args), "rows": rows, "skipped": skipped, "table": table(rows) if rows else ""}
+    report = {"args": vars(args), "backbone": params.model.backbone, "rows": rows, "skipped": skipped,
+              "table": table(rows) if rows else ""}
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "export_speed.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
     (RESULTS / "export_speed.md").write_text(report["table"] + "\n")

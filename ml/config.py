@@ -400,8 +400,8 @@ class ExportParams(Section):
     opset: int = Field(default=17, ge=11)
     num_rois: int = Field(default=150, ge=1)  # box head's fixed RoI batch (150 = one call per image)
     calibration_images: int = Field(default=32, ge=1)  # INT8 calibration, from the train split
-    # onnxruntime calibration before the scales are rounded up to powers of two (percentile:
-    # |INT8 - FP32| mAP50 <= 1.2 points in benchmarks.export_speed; minmax: up to 3.2)
+    # onnxruntime calibration before the scales become powers of two (percentile: INT8 - FP32
+    # mAP50 -2.9 / -2.5 points on sim / ETH-80 in benchmarks.export_speed; minmax -3.6 / -2.9)
     calibration_method: Literal["minmax", "percentile", "entropy"] = "percentile"
 
 

@@ -127,6 +127,11 @@ class EdgeDetector:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
+        if precision == "int8":
+            # Run the QDQ graph as written, as the DPU computes it. onnxruntime's fused x86 int8
+            # kernels (ORT_ENABLE_EXTENDED and up) saturate 16-bit partial sums when weights use
+            # the full int8 range: 10x the output error on tests/ml/export's small conv net.
+            options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
         self._options = options
         self._roi_sessions: dict[float, ort.InferenceSession] = {}
         self.backbone = self._session("backbone", options)

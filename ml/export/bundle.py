@@ -142,7 +142,8 @@ def _quantize(out: Path, manifest: dict, images: Sequence[np.ndarray], params: E
     if problems:
         raise ExportError(f"INT8 scales are not power-of-two symmetric: {problems[0]}")
     return {"format": "QDQ", "dtype": "int8", "symmetric": True, "per_tensor": True,
-            "scale": "2 ** -fix_pos (rounded up from onnxruntime's calibration)",
+            "scale": "2 ** -fix_pos (from onnxruntime's calibration: activations the nearest power of "
+                     "two, weights the least squared error; no fix point before a Relu/Clip)",
             "calibration_method": methods, "calibration_images": len(images),
             "fix_pos": {part: scales_of(out / f["int8"]) for part, f in files.items()}}
 

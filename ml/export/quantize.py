@@ -2,12 +2,22 @@
 
 onnxruntime's ``quantize_static`` does the calibration and inserts the QuantizeLinear /
 DequantizeLinear pairs (QDQ format, int8 activations and weights, symmetric, per tensor, weights
-kept as float behind their own Q/DQ pair so that their scale can change). Then every scale is
-rounded **up** to a power of two, as the DPU needs ("The quantization for DPU uses power-of-2
-scales, symmetry, per-tensor quantizers", UG1414): rounding up never clips the calibrated range
-(Vitis AI's ``NonOverflow`` method). The int32 biases are re-quantized with their new scale
-``s_input * s_weight``. The result: each tensor's scale is ``2 ** -fix_pos`` with an integer
-``fix_pos`` (Xilinx's "fix point"), listed by :func:`scales_of`.
+kept as float behind their own Q/DQ pair so that their scale can change). Then:
+
+* :func:`fuse_activations` drops the Q/DQ pair between a convolution and its Relu / Clip
+  (ReLU6): the DPU quantizes only the activation's output;
+* every scale becomes a power of two, as the DPU needs ("The quantization for DPU uses power-of-2
+  scales, symmetry, per-tensor quantizers", UG1414). An activation's calibrated scale goes to the
+  nearest power of two (in log2); a weight's to the power of two whose int8 grid reproduces the
+  weights with the least squared error (Vitis AI's ``MinMSE``), which may clip a few outlier
+  weights. Depthwise convolutions (EfficientNet-Lite, MobileNet) have per-tensor scales over
+  channels whose weights differ by orders of magnitude: rounding every scale up (Vitis AI's
+  ``NonOverflow``, this module's rule until 2026-12-18) cost the default detector 4.6 and 6.0
+  mAP50 points on the simulated cell and ETH-80 (``benchmarks.export_speed``, docs/fpga.md).
+
+The int32 biases are re-quantized with their new scale ``s_input * s_weight``. The result: each
+tensor's scale is ``2 ** -fix_pos`` with an integer ``fix_pos`` (Xilinx's "fix point"), listed by
+:func:`scales_of`.
 """
 
 from __future__ import annotations
@@ -43,8 +53,31 @@ class _Reader(CalibrationDataReader):
         return None if item is None else {self._name: item}
 
 
+INT8_RANGE = (-128, 127)
+WEIGHT_SCALE_HALVINGS = 3  # how far below the rounded-up scale the weights' MSE search goes
+
+
 def _pow2_up(scale: np.ndarray) -> np.ndarray:
     return np.exp2(np.ceil(np.log2(scale))).astype(scale.dtype)
+
+
+def _pow2_nearest(scale: np.ndarray) -> np.ndarray:
+    return np.exp2(np.round(np.log2(scale))).astype(scale.dtype)
+
+
+def pow2_weight_scale(weights: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The power-of-two scale whose int8 grid gives ``weights`` the least squared error: ``scale``
+    rounded up, or one of the ``WEIGHT_SCALE_HALVINGS`` halvings below that."""
+    w = weights.astype(np.float64)
+    top = float(_pow2_up(scale).reshape(-1)[0])
+    if not np.any(w):
+        return _pow2_up(scale)
+
+    def error(s: float) -> float:
+        return float(np.mean((w - np.clip(np.round(w / s), *INT8_RANGE) * s) ** 2))
+
+    best = min((top / 2 ** k for k in range(WEIGHT_SCALE_HALVINGS + 1)), key=error)
+    return np.full_like(scale, best)
 
 
 def _producers(graph: onnx.GraphProto) -> dict[str, onnx.NodeProto]:
@@ -52,10 +85,15 @@ def _producers(graph: onnx.GraphProto) -> dict[str, onnx.NodeProto]:
 
 
 def round_scales_to_pow2(model: onnx.ModelProto) -> onnx.ModelProto:
-    """Round every Q/DQ scale of ``model`` up to a power of two and re-quantize int32 biases."""
+    """Make every Q/DQ scale of ``model`` a power of two (activations the nearest, weights by
+    least squared error) and re-quantize the int32 biases."""
     graph = model.graph
     inits = {t.name: t for t in graph.initializer}
     qdq = [n for n in graph.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")]
+    weight_of_scale = {n.input[1]: numpy_helper.to_array(inits[n.input[0]]) for n in qdq
+                       if n.op_type == "QuantizeLinear" and n.input[0] in inits
+                       and inits[n.input[0]].data_type == onnx.TensorProto.FLOAT}
+    new_scales: dict[str, np.ndarray] = {}
     bias_dq = {n.output[0]: n for n in qdq if n.op_type == "DequantizeLinear" and n.input[0] in inits
                and inits[n.input[0]].data_type == onnx.TensorProto.INT32}
     old = {n.input[1]: numpy_helper.to_array(inits[n.input[1]]).astype(np.float64) for n in bias_dq.values()}
@@ -63,8 +101,11 @@ def round_scales_to_pow2(model: onnx.ModelProto) -> onnx.ModelProto:
         name = node.input[1]
         if node.output[0] in bias_dq or name not in inits:
             continue
-        value = numpy_helper.to_array(inits[name])
-        inits[name].CopyFrom(numpy_helper.from_array(_pow2_up(value), name))
+        if name not in new_scales:  # a weight's Q and DQ share one scale: decide it once
+            value = numpy_helper.to_array(inits[name])
+            new_scales[name] = (pow2_weight_scale(weight_of_scale[name], value)
+                                if name in weight_of_scale else _pow2_nearest(value))
+            inits[name].CopyFrom(numpy_helper.from_array(new_scales[name], name))
     producers = _producers(graph)
     for node in graph.node:
         if len(node.input) < 3 or node.input[2] not in bias_dq:
@@ -80,6 +121,38 @@ def round_scales_to_pow2(model: onnx.ModelProto) -> onnx.ModelProto:
         inits[dq.input[0]].CopyFrom(numpy_helper.from_array(requantized, dq.input[0]))
         inits[dq.input[1]].CopyFrom(numpy_helper.from_array(new_scale.astype(np.float32),
                                                             dq.input[1]))
+    return model
+
+
+def fuse_activations(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Drop the Q/DQ pair between a Conv and the Relu or Clip (ReLU6) that alone reads it.
+
+    The DPU computes convolution, bias and activation in one step and quantizes only the
+    activation's output, as Vitis AI's quantizer places its fix points. onnxruntime's QDQ
+    quantizer also quantizes the convolution's output, a symmetric int8 grid half of whose
+    values the activation then throws away.
+    """
+    graph = model.graph
+    readers: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    producers = _producers(graph)
+    drop: list[onnx.NodeProto] = []
+    for q in [n for n in graph.node if n.op_type == "QuantizeLinear"]:
+        source = producers.get(q.input[0])
+        if source is None or source.op_type != "Conv" or len(readers.get(q.input[0], [])) != 1:
+            continue
+        dqs = readers.get(q.output[0], [])
+        if len(dqs) != 1 or dqs[0].op_type != "DequantizeLinear":
+            continue
+        acts = readers.get(dqs[0].output[0], [])
+        if len(acts) != 1 or acts[0].op_type not in ("Relu", "Clip"):
+            continue
+        acts[0].input[0] = q.input[0]
+        drop += [q, dqs[0]]
+    for node in drop:
+        graph.node.remove(node)
     return model
 
 
@@ -100,7 +173,7 @@ def quantize_pow2(fp32_path: str | Path, int8_path: str | Path, input_name: str,
             raise
         method = "minmax"
         _quantize_static(fp32_path, int8_path, input_name, batches, method)
-    model = round_scales_to_pow2(onnx.load(str(int8_path)))
+    model = round_scales_to_pow2(fuse_activations(onnx.load(str(int8_path))))
     onnx.save(model, str(int8_path))
     onnx.checker.check_model(str(int8_path), full_check=True)
     return method

@@ -1,14 +1,16 @@
-"""INT8 QDQ with power-of-two scales: the rounding, the biases, the accuracy on a plain conv net."""
+"""INT8 QDQ with power-of-two scales: the rounding, the weights' scales, the biases, the accuracy on a
+plain conv net."""
 
 from __future__ import annotations
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import torch
 from torch import nn
 
 from ml.export.parts import export_onnx
-from ml.export.quantize import check_pow2, quantize_pow2, scales_of
+from ml.export.quantize import INT8_RANGE, check_pow2, pow2_weight_scale, quantize_pow2, scales_of
 
 
 def test_pow2_int8_of_a_small_conv_net_stays_close_to_fp32(tmp_path):
@@ -28,11 +30,40 @@ def test_pow2_int8_of_a_small_conv_net_stays_close_to_fp32(tmp_path):
     assert check_pow2(int8) == []
     fix = scales_of(int8)
     assert fix and all(isinstance(v, int) for v in fix.values())
+    graph = onnx.load(str(int8)).graph
+    producer = {out: node.op_type for node in graph.node for out in node.output}
+    relus = [node for node in graph.node if node.op_type == "Relu"]
+    assert len(relus) == 2 and all(producer[r.input[0]] == "Conv" for r in relus)  # one fix point: after it
     x = rng.random((1, 3, 16, 16), dtype=np.float32)
     want = ort.InferenceSession(str(fp32), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
-    got = ort.InferenceSession(str(int8), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    unfused = ort.SessionOptions()  # the QDQ graph as written, as ml.edge runs INT8 (see there)
+    unfused.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    got = ort.InferenceSession(str(int8), unfused, providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
     rel = np.linalg.norm(got - want) / np.linalg.norm(want)
     assert rel < 0.05, rel
+
+
+def _int8_error(weights: np.ndarray, scale: float) -> float:
+    return float(np.mean((weights - np.clip(np.round(weights / scale), *INT8_RANGE) * scale) ** 2))
+
+
+def test_a_weights_scale_is_the_power_of_two_with_the_least_int8_error():
+    """One outlier weight would stretch a rounded-up scale over the whole tensor; a smaller power
+    of two clips the outlier and keeps the other weights' precision."""
+    weights = np.random.default_rng(0).normal(0.0, 0.01, 2000).astype(np.float32)
+    weights[0] = 1.0
+    calibrated = np.asarray(np.abs(weights).max() / 127, np.float32)  # onnxruntime's symmetric scale
+    chosen = float(pow2_weight_scale(weights, calibrated))
+    rounded_up = 2.0 ** np.ceil(np.log2(calibrated))
+    assert np.log2(chosen) == round(np.log2(chosen))  # a power of two
+    assert chosen < rounded_up
+    assert _int8_error(weights, chosen) < _int8_error(weights, rounded_up)
+    for k in range(4):
+        assert _int8_error(weights, chosen) <= _int8_error(weights, rounded_up / 2 ** k)
+
+
+def test_all_zero_weights_keep_the_rounded_up_scale():
+    assert float(pow2_weight_scale(np.zeros(8, np.float32), np.asarray(0.3, np.float32))) == 0.5
 
 
 def test_a_histogram_calibration_that_cannot_bin_falls_back_to_minmax(tmp_path, monkeypatch):
