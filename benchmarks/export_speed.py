@@ -48,18 +48,11 @@ from ml.evaluation import evaluate_predictions
 from ml.export import export_bundle
 from ml.export.calibration import calibration_images, torch_detections
 from ml.export.verify import match_report
+from ml.sampling import evenly_spaced
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 CACHE = RESULTS / "cache" / "export"
-
-
-def _spread(items: list, n: int) -> list:
-    """``n`` items evenly spaced over ``items`` (all of them when ``n`` is 0)."""
-    if n <= 0 or n >= len(items):
-        return list(items)
-    step = len(items) / n
-    return [items[int(i * step)] for i in range(n)]
 
 
 def _trained(name: str, classes: list[str], manifest, data_root: Path, params: Params,
@@ -89,7 +82,8 @@ def _source(name: str, manifest, data_root: Path, classes: list[str], params: Pa
             args: argparse.Namespace) -> dict[str, Any]:
     """A trained model, its test images and boxes, and its calibration images."""
     model = _trained(name, classes, manifest, data_root, params, args.train_s, args.retrain)
-    records = _spread(image_records(manifest[manifest["split"] == "test"], classes), args.images)
+    records = image_records(manifest[manifest["split"] == "test"], classes)
+    records = evenly_spaced(records, args.images) if args.images > 0 else records
     return {"model": model, "files": [data_root / r.image for r in records],
             "targets": [{"boxes": torch.from_numpy(r.boxes), "labels": torch.from_numpy(r.labels)}
                         for r in records],

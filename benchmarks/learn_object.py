@@ -42,6 +42,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ml.sampling import evenly_spaced
+
 RESULTS = Path(__file__).parent / "results"
 OBJREG = str(Path(sys.executable).with_name("objreg"))
 
@@ -232,8 +234,7 @@ def _fewer_views(manifest, label: str, captured: int, holdout: float):
     train = manifest[(manifest["class_name"] == label) & (manifest["split"] == "train")]
     images = list(dict.fromkeys(train["image"]))
     keep_n = max(1, round(captured * (1 - holdout)))
-    step = len(images) / keep_n
-    keep = {images[int(i * step)] for i in range(keep_n)}
+    keep = set(evenly_spaced(images, keep_n))
     drop = set(images) - keep
     return manifest[~manifest["image"].isin(drop)], len(keep)
 

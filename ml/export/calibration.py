@@ -13,6 +13,7 @@ import torch
 from ml.detector.model import Detector
 from ml.edge import EdgeDetector, read_rgb
 from ml.export.verify import match_report
+from ml.sampling import evenly_spaced
 
 
 def calibration_images(manifest: pd.DataFrame, data_root: str | Path, n: int,
@@ -22,8 +23,7 @@ def calibration_images(manifest: pd.DataFrame, data_root: str | Path, n: int,
     files = sorted(manifest.loc[manifest["split"] == split, "image"].unique())
     if not files:
         raise ValueError(f"INT8 calibration: the manifest has no '{split}' images")
-    step = max(1, len(files) // n)
-    images = [read_rgb(Path(data_root) / f) for f in files[::step][:n]]
+    images = [read_rgb(Path(data_root) / f) for f in evenly_spaced(files, n)]
     camera = Counter(im.shape for im in images).most_common(1)[0][0]
     return [im for im in images if im.shape == camera]
 

@@ -31,6 +31,7 @@ from ml.labeling.base import BaseLabeler
 from ml.labeling.masks import clean, proposal_from_mask, to_work, work_scale
 from ml.labeling.postprocess import union
 from ml.labeling.types import Proposal, read_bgr
+from ml.sampling import evenly_spaced
 
 _EPS = np.float32(3.0)  # grey levels added before dividing (dark-pixel noise)
 _SAMPLE_STEP = 3  # pixel stride of the median estimates
@@ -219,9 +220,8 @@ class BackgroundLabeler(BaseLabeler):
         are darker than ``shadow_min_ratio`` (see :func:`session_shadow_floor`)."""
         floor = self.params.shadow_min_ratio
         if reference is not None and self.params.shadow_floor == "session" and images:
-            step = max(1, len(images) // _CALIBRATION_VIEWS)
             floor = session_shadow_floor(
-                [read_bgr(p) for p in list(images)[::step][:_CALIBRATION_VIEWS]], reference,
+                [read_bgr(p) for p in evenly_spaced(images, _CALIBRATION_VIEWS)], reference,
                 self.params, self._reference)
         self.shadow_floor = floor
         self._session = self.params.model_copy(update={"shadow_min_ratio": floor})

@@ -17,7 +17,7 @@ from ml.engine.data import image_records
 from ml.engine.presets import PasteObject, scene_zoom_out
 from ml.engine.runner import TrainResult, train_detector
 from ml.learn.cached_features import feature_store, training_source
-from ml.learn.confusion import confused_repeats, listed_images, mistaken_for, spread_views
+from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
 from ml.learn.distill import BoxDistillation
 from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
 from ml.learn.merge import balance_repeats, training_manifest
@@ -28,6 +28,7 @@ from ml.learn.scene_scale import (
     work_area_colour,
 )
 from ml.openset.heads import open_set_hooks
+from ml.sampling import evenly_spaced
 from ml.tracking import connect
 
 COLOUR_VIEWS = 8  # new views whose frame gives the zoom-out's fill colour
@@ -130,7 +131,7 @@ def replay_focus(champion: Detector, frame: pd.DataFrame, classes: list[str], ad
     if learn.confused_replay_repeats <= 1 or not old:
         return None, {}, 0
     records = image_records(frame, classes, other_known="unknown")
-    views = spread_views([r for r in records if r.group in added], learn.confusion_views)
+    views = evenly_spaced([r for r in records if r.group in added], learn.confusion_views)
     mistaken = mistaken_for(champion, views, data_root, evaluate.score_threshold, evaluate.batch_size)
     focus = confused_repeats(mistaken, old, learn.confusion_min_share, learn.confused_replay_repeats)
     others = [r.group for r in records if r.group not in added]

@@ -20,14 +20,6 @@ from ml.engine.data import ImageRecord
 from ml.learn.judge import predictions_on
 
 
-def spread_views(records: Sequence[ImageRecord], n: int) -> list[ImageRecord]:
-    """``n`` of ``records`` evenly spaced (capture order goes round the object), all when fewer."""
-    if n <= 0 or not records:
-        return []
-    step = max(1.0, len(records) / n)
-    return [records[int(i * step)] for i in range(min(n, len(records)))]
-
-
 def mistaken_for(champion: Detector, views: Sequence[ImageRecord], data_root: Path,
                  score_threshold: float, batch_size: int = 4) -> dict[str, float]:
     """Class -> share of ``views`` on which ``champion`` detects that class at ``score_threshold``

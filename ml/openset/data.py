@@ -126,7 +126,7 @@ def add_real_unknowns(manifest: pd.DataFrame, fruit_root: str | Path, known: Seq
     return pd.concat([base, real], ignore_index=True)
 
 
-def _spread(frame: pd.DataFrame, n: int, rng: np.random.Generator) -> pd.DataFrame:
+def _random_rows(frame: pd.DataFrame, n: int, rng: np.random.Generator) -> pd.DataFrame:
     """``n`` rows of ``frame`` drawn without replacement (all when it has fewer), in file order."""
     if len(frame) <= n:
         return frame
@@ -170,13 +170,13 @@ def build_eth80_open_set(
         test_instance = sorted(rows["instance"].unique())[-1]
         for inst in sorted(rows["instance"].unique()):
             if inst != test_instance:
-                parts.append(_rows(_spread(rows[rows["instance"] == inst], train_per_instance, rng),
+                parts.append(_rows(_random_rows(rows[rows["instance"] == inst], train_per_instance, rng),
                                    "known", "train"))
-        parts.append(_rows(_spread(rows[rows["instance"] == test_instance], test_images, rng),
+        parts.append(_rows(_random_rows(rows[rows["instance"] == test_instance], test_images, rng),
                            "known", "test"))
-    parts.append(_rows(_spread(gt[gt["class_name"] == background], background_images, rng),
+    parts.append(_rows(_random_rows(gt[gt["class_name"] == background], background_images, rng),
                        "unknown", "train"))
-    parts.append(_rows(_spread(gt[gt["class_name"] == unseen], unseen_images, rng), "unknown", "test"))
+    parts.append(_rows(_random_rows(gt[gt["class_name"] == unseen], unseen_images, rng), "unknown", "test"))
     return _tag_unknown_sets(pd.concat(parts, ignore_index=True)), root
 
 

@@ -33,9 +33,9 @@ from ml.openset.rejection import (
     label_unknowns,
     predict_with_features,
     reject_by_magnitude,
-    spread,
 )
 from ml.openset.tsne import object_embeddings, tsne_figure
+from ml.sampling import evenly_spaced
 from ml.tracking import log_evaluation, log_metrics
 
 LOSSES: tuple[str, ...] = ("standard", "objectosphere", "intraspread_objectosphere")
@@ -136,7 +136,7 @@ def evaluate_open_set(
     classes = list(model.classes)
     train_rows = manifest[(manifest["split"] == "train") & (manifest["role"] == "known")]
     records = image_records(train_rows, classes)
-    fit_set = DetectionDataset(spread(records, fit_max_images), data_root)
+    fit_set = DetectionDataset(evenly_spaced(records, fit_max_images), data_root)
     fit_preds, fit_targets = predict_with_features(model, fit_set, batch_size=params.batch_size)
 
     def fitted(q: float) -> float:

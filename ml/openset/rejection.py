@@ -28,6 +28,7 @@ from torchvision.ops import box_iou, nms
 
 from ml.config import EvaluateParams
 from ml.engine.data import DetectionDataset, image_records
+from ml.sampling import evenly_spaced
 
 log = logging.getLogger(__name__)
 
@@ -139,11 +140,6 @@ def fit_rejection_rule(
                           fitted_on)
 
 
-def spread(items: Sequence[Any], n: int) -> list[Any]:
-    """At most ``n`` of ``items``, evenly spaced (the manifest lists images class by class)."""
-    return list(items[:: max(1, len(items) // n)][:n])
-
-
 def fit_unknown_rejection(
     model: nn.Module,
     manifest: pd.DataFrame,
@@ -161,7 +157,7 @@ def fit_unknown_rejection(
     records = image_records(rows, classes)
     if not records:
         return None
-    dataset = DetectionDataset(spread(records, max_images), data_root)
+    dataset = DetectionDataset(evenly_spaced(records, max_images), data_root)
     predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
     return fit_rejection_rule(predictions, targets, f"{len(dataset)} {split} images",
                               quantile=params.unknown_quantile, score_threshold=params.score_threshold,

@@ -9,7 +9,7 @@ from ml.config import EvaluateParams, LearnParams
 from ml.detector import build_detector
 from ml.engine.data import image_records
 from ml.learn.candidate import replay_focus
-from ml.learn.confusion import confused_repeats, listed_images, mistaken_for, spread_views
+from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
 from tests.ml.engine.engine_shapes import CLASSES, make_shapes, tiny_model_params
 
 
@@ -28,13 +28,6 @@ def _naming_everything(name: str):
         cls_score.bias.fill_(-10.0)
         cls_score.bias[1 + CLASSES.index(name)] = 10.0
     return model
-
-
-def test_the_views_are_spread_round_the_capture_order():
-    views = list(range(10))
-    assert spread_views(views, 4) == [0, 2, 5, 7]
-    assert spread_views(views[:3], 8) == [0, 1, 2]
-    assert spread_views(views, 0) == []
 
 
 def test_the_champion_that_names_a_view_square_has_mistaken_it_for_square(shapes):
