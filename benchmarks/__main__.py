@@ -10,6 +10,8 @@ import importlib
 
 MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed", "learn_object",
            "warm_learn", "refusal"]
+# Not listed: ui_check, which needs Debian's Chromium and a workspace with a registration
+# (`make demo`), and measures nothing: `python -m benchmarks.ui_check`.
 
 
 def main() -> None:

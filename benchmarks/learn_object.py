@@ -35,17 +35,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks.services import OBJREG, child, prefect_server, wait_for_deployment
 from ml.sampling import evenly_spaced
 
 RESULTS = Path(__file__).parent / "results"
-OBJREG = str(Path(sys.executable).with_name("objreg"))
 
 
 def _run(args: list[str], env: dict[str, str] | None = None, timeout: float = 3600) -> float:
@@ -106,84 +104,35 @@ def learn_ephemeral(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
     return {"mode": "ephemeral (objreg learn)", "wall_s": round(wall, 1), **_summary(ws, kind)}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_healthy(url: str, timeout: float = 180.0) -> None:
-    import urllib.request
-
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            with urllib.request.urlopen(f"{url}/health", timeout=2) as reply:
-                if reply.status == 200:
-                    return
-        except OSError:
-            time.sleep(1)
-    raise RuntimeError(f"the Prefect server at {url} did not come up in {timeout:.0f} s")
-
-
 def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
     """Through the ``learn-object`` deployment of ``objreg serve`` on a real Prefect server."""
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}/api"
-    env = {**os.environ, "PREFECT_API_URL": url, "PREFECT_HOME": str(ws / ".prefect"),
-           "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
-    server = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host",
-                               "127.0.0.1", "--port", str(port)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    serving, previous_url = None, os.environ.get("PREFECT_API_URL")
-    try:
-        _wait_healthy(url)
-        serving = subprocess.Popen([OBJREG, "serve", "-w", str(ws)], env=env,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        os.environ["PREFECT_API_URL"] = url
-        from prefect.deployments import run_deployment
+    env = {**os.environ, "PREFECT_HOME": str(ws / ".prefect"), "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
+    previous_url = os.environ.get("PREFECT_API_URL")
+    with prefect_server(env) as url:
+        env["PREFECT_API_URL"] = url
+        try:
+            with child([OBJREG, "serve", "-w", str(ws)], env):
+                os.environ["PREFECT_API_URL"] = url
+                from prefect.deployments import run_deployment
 
-        _wait_for_deployment(url, "learn-object/learn-object", ws)
-        started = time.perf_counter()
-        run = run_deployment("learn-object/learn-object", timeout=1800, poll_interval=1, parameters={
-            "label": kind, "captures": str(folder / "front"), "captures_back": str(folder / "back")})
-        wall = time.perf_counter() - started
-        if not run.state.is_completed():
-            raise RuntimeError(f"the served run ended {run.state.type}: {run.state.message}")
-        # The API's own figure: from the run's creation (the trigger) to its Completed state.
-        api_wall = (run.end_time - run.created).total_seconds()
-        return {"mode": "served (learn-object deployment)", "wall_s": round(api_wall, 1),
-                "wall_s_polled": round(wall, 1), **_summary(ws, kind)}
-    finally:
-        # the server is going: later commands must not inherit its URL
-        if previous_url is None:
-            os.environ.pop("PREFECT_API_URL", None)
-        else:
-            os.environ["PREFECT_API_URL"] = previous_url
-        for proc in (serving, server):
-            if proc is not None:
-                proc.terminate()
-                try:
-                    proc.wait(30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-
-
-def _wait_for_deployment(url: str, name: str, ws: Path, timeout: float = 120.0) -> None:
-    """Until ``objreg serve`` has registered ``name`` for ``ws`` (a copied workspace's Prefect
-    database still holds the deployment bound to the folder it was copied from)."""
-    from prefect.client.orchestration import get_client
-
-    deadline = time.time() + timeout
-    with get_client(sync_client=True) as client:
-        while time.time() < deadline:
-            try:
-                if client.read_deployment_by_name(name).parameters.get("workspace") == str(ws):
-                    return
-            except Exception:  # noqa: BLE001 - not registered yet
-                pass
-            time.sleep(1)
-    raise RuntimeError(f"deployment {name} did not appear on {url}")
+                wait_for_deployment(url, "learn-object/learn-object", ws)
+                started = time.perf_counter()
+                run = run_deployment("learn-object/learn-object", timeout=1800, poll_interval=1,
+                                     parameters={"label": kind, "captures": str(folder / "front"),
+                                                 "captures_back": str(folder / "back")})
+                wall = time.perf_counter() - started
+        finally:
+            # the server is going: later commands must not inherit its URL
+            if previous_url is None:
+                os.environ.pop("PREFECT_API_URL", None)
+            else:
+                os.environ["PREFECT_API_URL"] = previous_url
+    if not run.state.is_completed():
+        raise RuntimeError(f"the served run ended {run.state.type}: {run.state.message}")
+    # The API's own figure: from the run's creation (the trigger) to its Completed state.
+    api_wall = (run.end_time - run.created).total_seconds()
+    return {"mode": "served (learn-object deployment)", "wall_s": round(api_wall, 1),
+            "wall_s_polled": round(wall, 1), **_summary(ws, kind)}
 
 
 VARIANTS = [  # each names what it trains, whatever the workspace's params say

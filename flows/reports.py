@@ -77,7 +77,8 @@ def _unknown_text(info: dict[str, Any]) -> str:
     fp, rule = info.get("unknown_fp_s80"), info.get("unknown_rejection")
     parts = [f"false positives at score >= 0.8 on {fp['objects']} unknown objects: champion "
              f"{fp['champion']}, candidate {fp['candidate']}" if fp else "no unknown-object images"]
-    parts.append(f"||F|| rule {rule['threshold']:.3g} ({rule['fitted_on']})" if rule else "no ||F|| rule")
+    # ‖F‖, not ||F||: the line goes into a markdown table cell, where "|" ends the cell
+    parts.append(f"‖F‖ rule {rule['threshold']:.3g} ({rule['fitted_on']})" if rule else "no ‖F‖ rule")
     return "; ".join(parts)
 
 
@@ -101,7 +102,8 @@ def number(value: float | None, spec: str) -> str:
 
 
 def summary_markdown(info: LearnSummary) -> str:
-    stages = " | ".join(f"{k} {v:.1f} s" for k, v in info["stages_s"].items())
+    # commas, not pipes: a "|" would end the table cell and hide every stage but the first
+    stages = ", ".join(f"{k} {v:.1f} s" for k, v in info["stages_s"].items())
     rows = "\n".join(
         f"| {r['class']} | {r['status']} | {number(r['champion_ap50'], '.3f')} | "
         f"{r['candidate_ap50']:.3f} | {number(r['drop'], '+.3f')} | {r['n_gt']} |" for r in info["table"])

@@ -67,7 +67,12 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert all(info["training"]["repeats"].get(c, 1) == 3 for c, share in mistaken.items() if share >= 0.25)
     from flows.reports import summary_markdown
 
-    assert "| the champion took it for | " in summary_markdown(info)
+    summary = summary_markdown(info)
+    assert "| the champion took it for | " in summary
+    facts = summary.split("\n\n")[1].splitlines()[2:]  # the first table's rows: two cells each
+    assert len(facts) >= 9 and all(row.count("|") == 3 for row in facts), facts
+    stages_row = next(row for row in facts if row.startswith("| stages |"))
+    assert all(f"{stage} " in stages_row for stage in info["stages_s"])
     # base training cached the body's maps of the gate images: the judge found them and
     # computed only the new views'. (The training's own hits depend on which pictures its few
     # timed steps drew: on a loaded machine one step of new views only.)
