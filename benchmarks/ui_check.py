@@ -188,10 +188,10 @@ def _dismiss_overlays(page) -> None:
 
 
 def _shows(page, expect: Expect, timeout_ms: float) -> bool:
-    locator = page.locator(expect.selector).first
     if expect.absent:
         page.wait_for_timeout(1000)  # the form is built after load: give it the time to appear
         return page.locator(expect.selector).count() == 0
+    locator = page.locator(expect.selector).first
     try:
         locator.wait_for(state="visible", timeout=timeout_ms)
     except Exception:  # noqa: BLE001 - Playwright's TimeoutError: not there
@@ -235,6 +235,7 @@ def check_uis(ws_path: Path, out: Path, timeout_s: float) -> dict[str, Any]:
     logs = RESULTS / "cache" / "ui_check"
     logs.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
+    print("starting a Prefect server, objreg serve and the MLflow UI on loopback ...", flush=True)
     with prefect_server(env, logs / "prefect.log") as api, \
             child([OBJREG, "serve", "-w", str(ws.root)], {**env, "PREFECT_API_URL": api},
                   logs / "serve.log"), \
@@ -246,7 +247,10 @@ def check_uis(ws_path: Path, out: Path, timeout_s: float) -> dict[str, Any]:
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             try:
-                pages = [run_page(browser, c, out, timeout_s * 1000) for c in checks]
+                pages = []
+                for i, check in enumerate(checks, 1):
+                    print(f"[{i}/{len(checks)}] {check.name}", flush=True)
+                    pages.append(run_page(browser, check, out, timeout_s * 1000))
             finally:
                 browser.close()
     return {"workspace": str(ws.root), "learn_run": run["name"], "champion": facts["champion"],

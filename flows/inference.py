@@ -45,11 +45,11 @@ def _unknown_summary(predictions: list[dict], rule: dict | None, mode: str) -> s
     if mode == "off":
         return "unknown objects: off"
     if rule is None:
-        return "unknown objects: not checked (the model has no fitted ||F|| rule)"
+        return "unknown objects: not checked (the model has no fitted ‖F‖ rule)"
     if mode == "drop":
-        return f"unknown objects dropped (||F|| < {rule['threshold']:.3g})"
+        return f"unknown objects dropped (‖F‖ < {rule['threshold']:.3g})"
     n = sum(int(p["unknown"].sum()) for p in predictions)
-    return f"{n} reported as unknown (||F|| < {rule['threshold']:.3g})"
+    return f"{n} reported as unknown (‖F‖ < {rule['threshold']:.3g})"
 
 
 def _finish(predictions: list[dict], files: list[Path], classes: list[str], out_file: Path,

@@ -44,7 +44,7 @@ class LearnSummary(TypedDict, total=False):
     score_threshold: float
     open_set: dict[str, float]  # A-OSE, unknown FPs, WI on the gate images
     unknown_fp_s80: dict[str, int] | None  # champion, candidate, objects
-    unknown_rejection: dict[str, Any] | None  # the fitted ||F|| rule
+    unknown_rejection: dict[str, Any] | None  # the fitted ‖F‖ rule
     export: dict[str, Any] | None  # the FPGA bundle, when exported
     stages_s: dict[str, float]
     seconds: float
@@ -77,7 +77,6 @@ def _unknown_text(info: dict[str, Any]) -> str:
     fp, rule = info.get("unknown_fp_s80"), info.get("unknown_rejection")
     parts = [f"false positives at score >= 0.8 on {fp['objects']} unknown objects: champion "
              f"{fp['champion']}, candidate {fp['candidate']}" if fp else "no unknown-object images"]
-    # ‖F‖, not ||F||: the line goes into a markdown table cell, where "|" ends the cell
     parts.append(f"‖F‖ rule {rule['threshold']:.3g} ({rule['fitted_on']})" if rule else "no ‖F‖ rule")
     return "; ".join(parts)
 
@@ -101,8 +100,13 @@ def number(value: float | None, spec: str) -> str:
     return "" if value is None or value != value else format(value, spec)
 
 
+def table_cell(text: str) -> str:
+    """``text`` safe inside a markdown table cell, where a bare "|" ends the cell (and the
+    renderer drops whatever follows it in that row)."""
+    return text.replace("|", "\\|")
+
+
 def summary_markdown(info: LearnSummary) -> str:
-    # commas, not pipes: a "|" would end the table cell and hide every stage but the first
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in info["stages_s"].items())
     rows = "\n".join(
         f"| {r['class']} | {r['status']} | {number(r['champion_ap50'], '.3f')} | "
@@ -118,16 +122,16 @@ def summary_markdown(info: LearnSummary) -> str:
 |---|---|
 | session | `{info['session']}` |
 | registered | `{reg['model']}` v{reg['version']} as **{reg['alias']}** after {info['registered_at_s']} s |
-| gates | {info['gate']} |
+| gates | {table_cell(info['gate'])} |
 | data version | `{info['data_version_before'][:8]}` -> `{info['data_version'][:8]}` |
 | views | {ingest.get('accepted', '-')} accepted, {ingest.get('quarantined', '-')} quarantined, \
 {ingest.get('labelled', '-')} labelled ({info.get('views', {})}) |
 | training | {t['steps']} steps, {t['seconds']} s of {info['train_budget_s']} s, {t['train_images']} images \
 ({t['new_images']} new, repeats {t['repeats']}) |
 | stages | {stages} |
-| open set (gate images) | {_open_set_text(info.get('open_set', {}))} |
-| unknown objects | {_unknown_text(info)} |
-| the champion took it for | {_mistaken_text(info)} |
+| open set (gate images) | {table_cell(_open_set_text(info.get('open_set', {})))} |
+| unknown objects | {table_cell(_unknown_text(info))} |
+| the champion took it for | {table_cell(_mistaken_text(info))} |
 
 | class | status | champion AP50 | candidate AP50 | drop | boxes |
 |---|---|---|---|---|---|
@@ -182,7 +186,7 @@ def base_training_markdown(info: BaseTrainingSummary) -> str:
 | test mAP50 / mAP50:95 | {s['map50']:.3f} / {s['map50_95']:.3f} |
 | registered | `{info['registered']['model']}` v{info['registered']['version']} \
 as **{info['registered']['alias']}** |
-| gates | {info['gate']} |
+| gates | {table_cell(info['gate'])} |
 | MLflow run | `{info['run_id']}` |
 
 | class | AP50 | AP50:95 | precision | recall | boxes |

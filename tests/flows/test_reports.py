@@ -1,0 +1,14 @@
+"""The learn and base-training reports' markdown."""
+
+from flows.reports import table_cell
+
+
+def test_a_pipe_in_a_table_cell_is_escaped_so_the_cell_keeps_all_its_text():
+    cell = table_cell("held back (old class a|b: AP50 fell)")
+    row = f"| gates | {cell} |"
+    assert cell == "held back (old class a\\|b: AP50 fell)"
+    assert row.replace("\\|", "").count("|") == 3  # two cells, nothing split off
+
+
+def test_text_without_a_pipe_is_kept_as_it_is():
+    assert table_cell("all gates passed") == "all gates passed"
