@@ -17,13 +17,13 @@ side by side); ``--set`` overrides any ``model``/``train`` param. Prints a table
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import yaml
 
+from benchmarks.common import RESULTS, write_result
 from ml.config import EvaluateParams, ModelParams, Params, with_overrides
 from ml.dataset.classes import ClassRegistry
 from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
@@ -33,8 +33,6 @@ from ml.engine.runner import train_detector
 from ml.engine.trainer import HookBase
 from ml.evaluation import evaluate
 from ml.seed import seed_change
-
-RESULTS = Path(__file__).parent / "results"
 
 
 class TestProbe(HookBase):
@@ -140,10 +138,9 @@ def main(argv: list[str] | None = None) -> dict:
         "best": best, "steps": result.steps, "images_per_s": round(result.images_per_s, 2),
         "stop_reason": result.stop_reason, "probes": probe.records,
     }
-    RESULTS.mkdir(exist_ok=True)
     tag = f"_{args.tag}" if args.tag else ""
     name = f"base_training_{model_params.backbone}_{model_params.head}{tag}.json"
-    (RESULTS / name).write_text(json.dumps(summary, indent=2) + "\n")
+    write_result(RESULTS / name, summary)
     print(f"\n| backbone | head | time to mAP50 >= {args.target} | best mAP50 (at s) | steps | img/s |")
     print("|---|---|---|---|---|---|")
     to_target = f"{reached['train_s']:.0f} s" if reached else f"not reached in {args.budget:.0f} s"

@@ -16,18 +16,16 @@ Writes ``benchmarks/results/detector_speed.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
+from benchmarks.common import RESULTS, write_result
 from ml.config import ModelParams
 from ml.detector import BACKBONES, HEADS, build_detector
 
 CLASSES = ["apple", "tomato", "lime", "lemon", "banana"]
-RESULTS = Path(__file__).parent / "results"
 BEFORE = {"min_size": 320, "max_size": 427, "box_batch_size_per_image": 64}  # until commit e75892e
 # (row label, ModelParams overrides, NCHW weights): the old default, then one change at a time
 LADDER = [
@@ -126,11 +124,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{r['backbone']:45} {head:5} {r['params_m']:8.1f} {r['step_min_s']:10.2f} "
               f"{r['step_median_s']:10.2f} {r['img_per_s']:6.2f} {r['step_cpu_s']:6.2f} "
               f"{r['infer_min_ms']:12.0f} {r['infer_median_ms']:12.0f}", flush=True)
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / "detector_speed.json"
-    out.write_text(json.dumps({"device": str(device), "threads": torch.get_num_threads(),
-                               "min_size": default.min_size, "before": BEFORE, "rows": rows},
-                              indent=2) + "\n")
+    out = write_result(RESULTS / "detector_speed.json", {
+        "device": str(device), "threads": torch.get_num_threads(), "min_size": default.min_size,
+        "before": BEFORE, "rows": rows})
     print(f"wrote {out}")
 
 

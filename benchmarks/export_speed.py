@@ -36,6 +36,7 @@ from typing import Any
 import torch
 
 from benchmarks.base_training import render_seed
+from benchmarks.common import RESULTS, write_result
 from benchmarks.real_folds import CATEGORIES, ETH80, fold_manifest
 from ml.config import ExportParams, Params, load_params, with_overrides
 from ml.dataset.manifest import read_manifest
@@ -51,7 +52,6 @@ from ml.export.verify import match_report
 from ml.sampling import evenly_spaced
 
 REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 CACHE = RESULTS / "cache" / "export"
 
 
@@ -219,8 +219,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(table(rows), flush=True)
     report = {"args": vars(args), "backbone": params.model.backbone, "rows": rows, "skipped": skipped,
               "table": table(rows) if rows else ""}
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "export_speed.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
+    write_result(RESULTS / "export_speed.json", report, indent=1)
     (RESULTS / "export_speed.md").write_text(report["table"] + "\n")
     print(report["table"] or f"nothing run: {skipped}")
     return report

@@ -27,7 +27,6 @@ Prints a table and writes ``benchmarks/results/ingest.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import tempfile
 import time
@@ -36,13 +35,13 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.common import RESULTS, write_result
 from ml.config import IngestParams, SimParams
 from ml.ingest import ingest_captures
 from ml.ingest.calibration import BAD_KINDS, bad_counts, session_views
 from ml.ingest.dedup import fingerprint
 
 REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 ETH80 = REPO.parent / "shared" / "data" / "eth80"
 SIM_SESSIONS = [("kiwi", 0), ("apple", 1), ("banana", 2), ("mug", 3), ("nut", 4), ("lime", 5),
                 ("screwdriver", 6), ("cube", 7)]
@@ -129,9 +128,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               "machine": platform.processor() or platform.machine(),
               "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     print(_table(rows))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
+    out = write_result(Path(args.out), report)
     print(f"wrote {out}")
     return report
 

@@ -45,12 +45,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from benchmarks.common import RESULTS, write_result
 from ml.config import LabelParams, ModelParams, SimParams, TrainParams
 from ml.labeling import BackgroundLabeler, ClassicalLabeler, LabelResult, contact_sheet, iou
 from ml.labeling.base import BaseLabeler
 
 REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 CACHE = RESULTS / "cache"
 ETH80 = REPO.parent / "shared" / "data" / "eth80"
 BASE_CLASSES = ["apple", "tomato", "lime", "lemon", "banana"]
@@ -367,9 +367,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report["machine"]["load_avg_end"] = list(os.getloadavg())
     text = table(rows)
     print("\n" + text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    out = write_result(Path(args.out), report)
     (out.with_suffix(".md")).write_text(text + "\n")
     print(f"\nwrote {out} (and {out.with_suffix('.md').name}); contact sheets in {sheets}")
     return report

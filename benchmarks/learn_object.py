@@ -35,22 +35,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import RESULTS, newest_summary, timed_run, write_result
 from benchmarks.services import OBJREG, child, prefect_server, wait_for_deployment
 from ml.sampling import evenly_spaced
-
-RESULTS = Path(__file__).parent / "results"
-
-
-def _run(args: list[str], env: dict[str, str] | None = None, timeout: float = 3600) -> float:
-    """Run a command, streaming its output; its wall seconds (raises on failure)."""
-    started = time.perf_counter()
-    subprocess.run(args, check=True, env=env, timeout=timeout)
-    return time.perf_counter() - started
 
 
 def _has_champion(ws: Path) -> bool:
@@ -74,8 +65,8 @@ def ensure_base(ws: Path, budget: float) -> dict[str, float]:
     if _has_champion(ws):
         print(f"using the champion in {ws}", flush=True)
         return {}
-    times = {"init_s": _run([OBJREG, "init", str(ws)])}
-    times["train_base_s"] = _run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
+    times = {"init_s": timed_run([OBJREG, "init", str(ws)])}
+    times["train_base_s"] = timed_run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
     return times
 
 
@@ -89,19 +80,10 @@ def capture(ws: Path, kind: str, seed: int, views: int | None = None) -> Path:
     return folder
 
 
-def _summary(ws: Path, label: str) -> dict[str, Any]:
-    """The newest registration summary of ``label``."""
-    found = sorted((ws / ".objreg" / "runs").glob(f"learn-{label}-*/summary.json"),
-                   key=lambda p: p.stat().st_mtime)
-    if not found:
-        raise RuntimeError(f"no registration summary of {label} in {ws}")
-    return json.loads(found[-1].read_text())
-
-
 def learn_ephemeral(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
-    wall = _run([OBJREG, "learn", "--label", kind, "--captures", str(folder / "front"),
+    wall = timed_run([OBJREG, "learn", "--label", kind, "--captures", str(folder / "front"),
                  "--captures-back", str(folder / "back"), "-w", str(ws)])
-    return {"mode": "ephemeral (objreg learn)", "wall_s": round(wall, 1), **_summary(ws, kind)}
+    return {"mode": "ephemeral (objreg learn)", "wall_s": round(wall, 1), **newest_summary(ws, kind)}
 
 
 def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
@@ -132,7 +114,7 @@ def learn_served(ws: Path, kind: str, folder: Path) -> dict[str, Any]:
     # The API's own figure: from the run's creation (the trigger) to its Completed state.
     api_wall = (run.end_time - run.created).total_seconds()
     return {"mode": "served (learn-object deployment)", "wall_s": round(api_wall, 1),
-            "wall_s_polled": round(wall, 1), **_summary(ws, kind)}
+            "wall_s_polled": round(wall, 1), **newest_summary(ws, kind)}
 
 
 VARIANTS = [  # each names what it trains, whatever the workspace's params say
@@ -375,14 +357,14 @@ def ensure_real_base(ws: Path, budget: float) -> dict[str, float]:
     boxes = pd.read_csv(ETH80 / "boxes.csv")
     base = boxes[boxes["category"].isin(REAL_BASE)]
     test = base["instance"].str.endswith(str(REAL_TEST_INSTANCE))
-    times = {"init_s": _run([OBJREG, "init", "--no-seed", str(ws)])}
+    times = {"init_s": timed_run([OBJREG, "init", "--no-seed", str(ws)])}
     started = time.perf_counter()
     for split, rows in (("train", base[~test]), ("test", base[test])):
         coco = _eth80_coco(rows, ws.parent / f"{ws.name}-eth80-{split}.json")
-        _run([OBJREG, "data", "import", str(coco), "--format", "coco", "--split", split,
+        timed_run([OBJREG, "data", "import", str(coco), "--format", "coco", "--split", split,
               "--session", f"eth80-{split}", "-w", str(ws)])
     times["import_s"] = round(time.perf_counter() - started, 1)
-    times["train_base_s"] = _run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
+    times["train_base_s"] = timed_run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
     return times
 
 
@@ -407,10 +389,10 @@ def eth80_unseen(category: str, instance: str):
 def learn_real(ws: Path, category: str, instance: str) -> dict[str, Any]:
     """Learn an ETH-80 object from its 41 views (blue cloth, no empty shot) on top of the real
     workspace's champion with ``objreg learn``."""
-    wall = _run([OBJREG, "learn", "--label", category, "--captures", str(ETH80 / category / instance),
+    wall = timed_run([OBJREG, "learn", "--label", category, "--captures", str(ETH80 / category / instance),
                  "-w", str(ws)])
     return {"mode": "ephemeral (objreg learn), real ETH-80 views", "wall_s": round(wall, 1),
-            **_summary(ws, category)}
+            **newest_summary(ws, category)}
 
 
 def judge_unseen(ws: Path, info: dict[str, Any], category: str, instance: str) -> dict[str, Any]:
@@ -574,10 +556,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         base = ensure_base(ws, args.base_budget)
         if args.reuse_flows:
             runs = [{"mode": "ephemeral (objreg learn)", "wall_s": float("nan"),
-                     **_summary(ws, args.kind)}]
+                     **newest_summary(ws, args.kind)}]
             if not args.no_served:
                 runs.append({"mode": "served (learn-object deployment)", "wall_s": float("nan"),
-                             **_summary(ws, args.second_kind)})
+                             **newest_summary(ws, args.second_kind)})
         else:
             runs = [learn_ephemeral(ws, args.kind, capture(ws, args.kind, seed=11))]
             if not args.no_served:
@@ -600,7 +582,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         real["base"] = ensure_real_base(real_ws, args.real_base_budget)
         if args.reuse_flows:
             real["flow"] = {"mode": "ephemeral (objreg learn), real ETH-80 views",
-                            "wall_s": float("nan"), **_summary(real_ws, category)}
+                            "wall_s": float("nan"), **newest_summary(real_ws, category)}
         else:
             real["flow"] = learn_real(real_ws, category, instance)
         real["flow"]["unseen"] = judge_unseen(real_ws, real["flow"], category, instance)
@@ -610,16 +592,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                                                ETH80), args.variants,
                                         VARIANT_SETS[args.variant_set], gate_sizes, seeds)
     # each part to its own file: a run of one part leaves the other's figures alone
-    RESULTS.mkdir(exist_ok=True)
     written = []
     if not args.real_only:
-        written.append(_write(RESULTS / "learn_object.json", {
+        written.append(write_result(RESULTS / "learn_object.json", {
             "workspace": str(ws), "base": base, "flows": runs,
             "variants": rows, "variant_train_s": args.variant_train_s,
             "gate_agreement": gate_agreement(rows), "paired": paired_summary(rows),
             "fresh_per_class": args.fresh_per_class}))
     if real:
-        written.append(_write(RESULTS / "learn_object_real.json", {
+        written.append(write_result(RESULTS / "learn_object_real.json", {
             "real": args.real, "base_classes": list(REAL_BASE), "variant_train_s":
             args.variant_train_s, **real}))
     print("\n" + _flow_table(runs + ([real["flow"]] if real else [])))
@@ -643,11 +624,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print("\n" + _unseen_table(real["flow"]))
     print("wrote " + ", ".join(map(str, written)))
     return {"flows": runs, "variants": rows, "real": real}
-
-
-def _write(path: Path, result: dict[str, Any]) -> Path:
-    path.write_text(json.dumps(result, indent=2, default=str) + "\n")
-    return path
 
 
 if __name__ == "__main__":

@@ -25,7 +25,6 @@ copied).
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import tempfile
 from pathlib import Path
@@ -35,6 +34,7 @@ import pandas as pd
 import yaml
 
 from benchmarks.base_training import TestProbe
+from benchmarks.common import RESULTS, write_result
 from ml.config import Params, load_params, with_overrides
 from ml.dataset.schema import COLUMNS
 from ml.detector.model import build_detector
@@ -42,7 +42,6 @@ from ml.engine.runner import train_detector
 
 ROOT = Path(__file__).resolve().parents[1]
 ETH80 = ROOT.parent / "shared" / "data" / "eth80"
-RESULTS = Path(__file__).parent / "results"
 CATEGORIES = ("apple", "car", "cow", "cup", "pear")
 
 # Layout and recipe of torchvision's fasterrcnn_mobilenet_v3_large_320_fpn, trained plainly.
@@ -170,9 +169,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{s['ms_per_image']:.0f} |")
     result = {"budget_s": args.budget, "target_map50": args.target, "overrides": args.set,
               "summary": summary, "runs": runs}
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / f"real_folds{'_' + args.tag if args.tag else ''}.json"
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    out = write_result(RESULTS / f"real_folds{'_' + args.tag if args.tag else ''}.json", result)
     print(f"wrote {out}")
     return result
 

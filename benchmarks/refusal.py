@@ -20,7 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.learn_object import OBJREG, RESULTS, _write
+from benchmarks.common import RESULTS, write_result
+from benchmarks.services import OBJREG
 
 
 def _cases(root: Path) -> list[tuple[str, list[str], str]]:
@@ -81,8 +82,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{r['exit_1']} | {r['one_line']} | {r['names_it']} | {r['nothing_changed']} | "
               f"{r['error'][:70]} |" for r in rows]
     print("\n".join(lines))
-    RESULTS.mkdir(exist_ok=True)
-    out = _write(RESULTS / "refusal.json", {"workspace": str(ws), "repeats": args.repeats, "rows": rows})
+    out = write_result(RESULTS / "refusal.json",
+                       {"workspace": str(ws), "repeats": args.repeats, "rows": rows})
     print(f"wrote {out}")
     return {"rows": rows}
 

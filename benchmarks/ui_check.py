@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import RESULTS, write_result
 from benchmarks.services import (
     OBJREG,
     child,
@@ -43,7 +44,6 @@ from benchmarks.services import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "benchmarks" / "results"
 CHROMIUM = "/usr/bin/chromium"
 # Without the background-networking flags Chromium keeps calling Google's hosts, which this
 # closed network refuses; as root it needs --no-sandbox.
@@ -281,8 +281,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"ui_check: {error}", file=sys.stderr)
         raise SystemExit(1) from None
     print(_table(result))
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "ui_check.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_result(RESULTS / "ui_check.json", result)
     if not result["passed"]:
         missing = [f"{p['page']}: {m}" for p in result["pages"] for m in p["missing"]]
         print(f"ui_check: missing {'; '.join(missing)}", file=sys.stderr)

@@ -28,17 +28,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.learn_object import (
-    OBJREG,
-    RESULTS,
-    _run,
-    _summary,
-    _write,
-    ap50_by_class,
-    capture,
-    ensure_base,
-    fresh_scenes,
-)
+from benchmarks.common import RESULTS, newest_summary, timed_run, write_result
+from benchmarks.learn_object import ap50_by_class, capture, ensure_base, fresh_scenes
+from benchmarks.services import OBJREG
 
 
 def _copy(base: Path, mode: str) -> Path:
@@ -79,7 +71,7 @@ def _apply(ws: Path, overrides: list[str]) -> None:
 
 
 def _learn(ws: Path, kind: str, folder: Path) -> float:
-    return _run([OBJREG, "learn", "--label", kind, "--captures", str(folder / "front"),
+    return timed_run([OBJREG, "learn", "--label", kind, "--captures", str(folder / "front"),
                  "--captures-back", str(folder / "back"), "-w", str(ws)])
 
 
@@ -169,12 +161,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             if worker is not None:
                 worker.send_signal(signal.SIGTERM)
                 worker.wait(timeout=120)
-        summary = _summary(ws, args.kind)
+        summary = newest_summary(ws, args.kind)
         rows.append({"mode": mode, "budget_s": Workspace(ws).load_params().learn.time_budget_s,
                      "wall_s": round(wall, 1), **summary,
                      **_fresh(ws, str(summary["registered"]["version"]), args.kind, scenes)})
-    RESULTS.mkdir(exist_ok=True)
-    path = _write(RESULTS / "warm_learn.json", {"workspace": str(base_ws), "base": base,
+    path = write_result(RESULTS / "warm_learn.json", {"workspace": str(base_ws), "base": base,
                                                 "kind": args.kind, "set": args.set,
                                                 "budgets": {"cold": args.cold_budget,
                                                             "warm": args.warm_budget},

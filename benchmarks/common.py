@@ -1,0 +1,38 @@
+"""What every benchmark shares: where results go, how a result is written, how a command is timed.
+
+Results are git-ignored (``benchmarks/results/``); the docs quote them with the command that
+made them.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def write_result(path: Path, result: dict[str, Any], indent: int = 2) -> Path:
+    """``result`` as JSON at ``path`` (its folder made); values JSON lacks are written as text."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=indent, default=str) + "\n")
+    return path
+
+
+def timed_run(args: list[str], env: dict[str, str] | None = None, timeout: float = 3600) -> float:
+    """Run a command, its output streaming to this terminal; its wall seconds (raises on failure)."""
+    started = time.perf_counter()
+    subprocess.run(args, check=True, env=env, timeout=timeout)
+    return time.perf_counter() - started
+
+
+def newest_summary(ws: Path, label: str) -> dict[str, Any]:
+    """The newest registration ``summary.json`` of ``label`` in workspace ``ws``."""
+    found = sorted((ws / ".objreg" / "runs").glob(f"learn-{label}-*/summary.json"),
+                   key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise RuntimeError(f"no registration summary of {label} in {ws}")
+    return json.loads(found[-1].read_text())
