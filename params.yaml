@@ -3,6 +3,9 @@
 
 workspace:  # Where the workspace's state lives. Relative paths are relative to the workspace.
   mlflow_tracking_uri: ''  # empty: sqlite:///<workspace>/mlflow.db
+  # A Prefect server's API (http://host:4200/api); empty: $PREFECT_API_URL, else a temporary
+  # server per command.
+  prefect_api_url: ''
   mlflow_artifacts: mlartifacts
   prefect_home: .prefect
   dvc_remote: .dvc-remote  # a folder, or s3://bucket/path, ssh://host/path
@@ -15,6 +18,9 @@ workspace:  # Where the workspace's state lives. Relative paths are relative to 
   service_timeout_s: 30  # one MLflow HTTP request
   # A registration refuses to start with less free disk than its copies need plus this.
   min_free_mb: 200.0
+  # This robot cell's name (letters, digits, - and _; empty: one cell alone). Tagged objreg.cell
+  # on every MLflow run and model version (docs/cells.md).
+  cell: ''
 
 seed:  # The seed dataset ``objreg init`` generates (deterministic for ``seed``).
   seed: 0
@@ -307,6 +313,8 @@ export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, 
 
 registry:  # MLflow registry names and the gates that decide whether ``champion`` moves.
   detector_model_name: objreg-detector
+  # false: all cells register into detector_model_name; true: each into <name>-<cell>.
+  model_per_cell: false
   labeler_model_name: objreg-labeler
   experiment_base: base-training
   experiment_learn: learn-object

@@ -53,7 +53,7 @@ def _has_champion(ws: Path) -> bool:
     w = Workspace(ws)
     params = w.load_params()
     try:
-        get_version(connect(w.mlflow_tracking_uri(params)), params.registry.detector_model_name,
+        get_version(connect(w.mlflow_tracking_uri(params)), params.detector_model,
                     "champion")
         return True
     except Exception:  # noqa: BLE001 - no store, no model, no alias: all mean "train one"
@@ -227,7 +227,7 @@ def _warm_features(w, params, frame, label: str, images: list[str]) -> dict[str,
     from ml.tracking import connect
 
     client = connect(w.mlflow_tracking_uri(params))
-    path, _ = resolve_checkpoint("champion", w, client, params.registry.detector_model_name)
+    path, _ = resolve_checkpoint("champion", w, client, params.detector_model)
     store = feature_store(load_checkpoint(path), params.learn.model_copy(update={"feature_cache": "old"}),
                           w.feature_cache_dir)
     train = frame[(frame["split"] == "train") & (frame["class_name"] != label)]
@@ -268,7 +268,7 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
     classes = repo.classes().names
     classes = classes[: classes.index(label) + 1]  # the classes as they were for this label
     client = connect(w.mlflow_tracking_uri(params))
-    name = params.registry.detector_model_name
+    name = params.detector_model
     base_path, _ = resolve_checkpoint(base_version, w, client, name)
     champion = load_checkpoint(base_path)
     images = registration_gate_images(manifest, classes, params.learn.old_eval_max_images,
@@ -406,7 +406,7 @@ def judge_unseen(ws: Path, info: dict[str, Any], category: str, instance: str) -
     w = Workspace(ws)
     params = w.load_params()
     client = connect(w.mlflow_tracking_uri(params))
-    name = params.registry.detector_model_name
+    name = params.detector_model
     unseen = {role: ap50_by_class(load_model(version, w, client, name), truth, ETH80)
               for role, version in (("before", info["champion"]["version"]),
                                     ("after", info["registered"]["version"]))}

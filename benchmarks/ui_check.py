@@ -228,7 +228,7 @@ def check_uis(ws_path: Path, out: Path, timeout_s: float) -> dict[str, Any]:
         raise CheckFailed(str(error)) from error
     params = ws.load_params()
     env = {**os.environ, **environment(ws, params), "PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT": "false"}
-    model = params.registry.detector_model_name
+    model = params.detector_model
     uri = ws.mlflow_tracking_uri(params)
     facts = registry_facts(uri, model)
     out.mkdir(parents=True, exist_ok=True)

@@ -65,7 +65,7 @@ def _apply(ws: Path, overrides: list[str]) -> None:
     w = Workspace(ws)
     params = w.load_params()
     path, version = resolve_checkpoint("champion", w, connect(w.mlflow_tracking_uri(params)),
-                                       params.registry.detector_model_name)
+                                       params.detector_model)
     update_replay_memory.fn(w, DataRepo(w, params.workspace).manifest(), list(params.seed.classes),
                             params.learn, path, str(version.version))
 
@@ -100,7 +100,7 @@ def _fresh(ws: Path, version: str, kind: str, scenes) -> dict[str, Any]:
     w = Workspace(ws)
     params = w.load_params()
     client = connect(w.mlflow_tracking_uri(params))
-    name = params.registry.detector_model_name
+    name = params.detector_model
     truth, root = scenes
     after = ap50_by_class(load_model(version, w, client, name), truth, root)
     before = ap50_by_class(load_model("1", w, client, name), truth, root)

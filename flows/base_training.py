@@ -44,7 +44,7 @@ def _rebuild_labeler(ws: Workspace, params, uri: str, manifest, version: str, ch
             return None  # already built on this data
     except Exception:  # noqa: BLE001 - none registered yet: build the first
         pass
-    with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
+    with tracked_run(ws, params, params.registry.experiment_base,
                      f"labeler-{version[:8]}", {"objreg.flow": "base-training", "kind": "labeler"},
                      manifest, version) as run_id:
         budget = with_overrides(params, {"train": {"time_budget_s": params.label.labeler_time_budget_s}})
@@ -81,7 +81,7 @@ def _train_evaluate_register(ws: Workspace, params: Params, run_id: str, classes
                             out_dir / "detections.jpg", uri, run_id)
     gate = base_gate(evaluation["summary"], params.registry)
     registered = register_model(
-        uri, run_id, params.registry.detector_model_name, checkpoint,
+        uri, run_id, params.detector_model, checkpoint,
         {"data_version": version, "kind": "base", "classes": ",".join(classes), "gate": gate.describe()},
         promote=gate.passed, description=base_description(evaluation["summary"], gate, version))
     return {"training": training, "evaluation": evaluation, "gate": gate, "registered": registered,
@@ -115,7 +115,7 @@ def base_training(
         raise ValueError("the dataset has no classes yet (run `objreg init` or `objreg data import`)")
     manifest = repo.manifest()
     uri = ws.mlflow_tracking_uri(params)
-    with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_base,
+    with tracked_run(ws, params, params.registry.experiment_base,
                      f"base-{version[:8]}", {"objreg.flow": "base-training"}, manifest, version) as run_id:
         done = _train_evaluate_register(ws, params, run_id, classes, manifest, version, resume)
     gate, registered, checkpoint = done["gate"], done["registered"], Path(done["training"]["checkpoint"])

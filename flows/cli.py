@@ -388,6 +388,57 @@ def serve(workspace: WorkspaceOpt = None) -> None:
     serve_workspace(ws, params)
 
 
+# ---------------------------------------------------------------------------- services
+services_app = typer.Typer(help="PostgreSQL, an MLflow server and a Prefect server for many cells, "
+                           "on loopback, their data in one folder (docs/cells.md).")
+app.add_typer(services_app, name="services", no_args_is_help=True)
+
+ServicesDirOpt = Annotated[Path, typer.Option("--dir", "-d", help="The services' folder (data, logs, "
+                                              "credentials, services.json).")]
+SERVICES_DIR = Path(".objreg-services")
+
+
+@services_app.command("up")
+def services_up(
+    folder: ServicesDirOpt = SERVICES_DIR,
+    host: Annotated[str, typer.Option(help="Address to listen on (loopback: this machine only).")
+                    ] = "127.0.0.1",
+) -> None:
+    """Start whatever is not running; print the two URLs a workspace needs."""
+    from flows.services import status, up, urls
+
+    record = up(folder, host, say=out.print)
+    _print_services(status(folder))
+    out.print("point a workspace at them (params.yaml workspace: mlflow_tracking_uri, prefect_api_url), "
+              "or export:")
+    out.print("  export " + " ".join(f"{k}={v}" for k, v in urls(record).items()))
+
+
+@services_app.command("down")
+def services_down(folder: ServicesDirOpt = SERVICES_DIR) -> None:
+    """Stop the servers, then PostgreSQL; the data stays in the folder."""
+    from flows.services import down
+
+    if not down(folder, say=out.print):
+        out.print("nothing was running")
+
+
+@services_app.command("status")
+def services_status(folder: ServicesDirOpt = SERVICES_DIR) -> None:
+    """Each service: up or down, its address and pid (exit 1 when any is down)."""
+    from flows.services import status
+
+    rows = status(folder)
+    _print_services(rows)
+    if any(row["state"] != "up" for row in rows):
+        raise typer.Exit(1)
+
+
+def _print_services(rows: list[dict]) -> None:
+    for row in rows:
+        out.print(f"{row['service']:<9} {row['state']:<5} {row['address']}  pid {row['pid'] or '-'}")
+
+
 # ---------------------------------------------------------------------------- demo
 @app.command()
 def demo(
@@ -452,7 +503,7 @@ def experiment_open_set_cmd(
 def main() -> None:
     """Console entry point: run the app, turn any failure into one line and exit code 1."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)  # a command's `raise typer.Exit(n)` comes back as n
     except typer.Exit as exit_:
         sys.exit(exit_.exit_code)
     except (typer.Abort, KeyboardInterrupt):
@@ -466,6 +517,8 @@ def main() -> None:
             raise
         err.print(f"error: {one_line(error)}", style="bold red", markup=False, highlight=False)
         sys.exit(1)
+    if isinstance(code, int) and code:
+        sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -63,7 +63,7 @@ def demo(root: str) -> str:
                          min_map50=params.demo.base_min_map50)
     learned, version = _learn_new_object(ws, params, info)
     client = connect(ws.mlflow_tracking_uri(params))
-    name = params.registry.detector_model_name
+    name = params.detector_model
     # the model that knows the new object, promoted or not: what the operator wants to see
     ref = version or CHAMPION
     model = load_model(ref, ws, client, name)

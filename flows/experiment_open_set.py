@@ -130,13 +130,13 @@ def _compare_losses(ws: Workspace, params: Params, data: str, classes: list[str]
                     figures: Path | None, seed: int, title: str) -> tuple[str, list[dict[str, Any]], str]:
     """One parent MLflow run, a child run per loss (trained and evaluated alike); returns the
     parent's id, the comparison rows and their markdown table (logged to the parent)."""
-    uri, artifacts = ws.mlflow_tracking_uri(params), ws.mlflow_artifacts_dir(params)
+    uri = ws.mlflow_tracking_uri(params)
     rows: list[dict[str, Any]] = []
     tags = {"objreg.flow": EXPERIMENT}
-    with tracked_run(ws, uri, artifacts, EXPERIMENT, f"open-set-{data}", tags) as parent:
+    with tracked_run(ws, params, EXPERIMENT, f"open-set-{data}", tags) as parent:
         for kind in losses:
             loss = params.loss.model_copy(update={"kind": kind})
-            with tracked_run(ws, uri, artifacts, EXPERIMENT, f"{data}-{kind}",
+            with tracked_run(ws, params, EXPERIMENT, f"{data}-{kind}",
                              {**tags, "mlflow.parentRunId": parent, "loss": kind}) as child:
                 training = train_open_set_model(classes, manifest, data_root, params.model, params.train,
                                                 loss, models_dir / kind, uri, child)

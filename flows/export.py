@@ -57,7 +57,7 @@ def export_fpga(workspace: str, ref: str = "champion", out_dir: str | None = Non
     recover_data(ws, params.workspace)
     repo = DataRepo(ws, params.workspace)
     uri = ws.mlflow_tracking_uri(params)
-    name = params.registry.detector_model_name
+    name = params.detector_model
     weights, registered = resolve_checkpoint(ref, ws, connect(uri), name)
     version = registered.version if registered else None
     out = Path(out_dir).expanduser().resolve() if out_dir else default_out_dir(ws, name, version)

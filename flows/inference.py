@@ -37,7 +37,7 @@ def collect_images(paths: list[Path]) -> list[Path]:
 
 def _model(ws: Workspace, params: Params, ref: str):
     client = connect(ws.mlflow_tracking_uri(params))
-    return load_model(ref, ws, client, params.registry.detector_model_name)
+    return load_model(ref, ws, client, params.detector_model)
 
 
 def _unknown_summary(predictions: list[dict], rule: dict | None, mode: str) -> str:

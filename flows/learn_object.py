@@ -294,7 +294,7 @@ def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo
     detections kept for the next registration, the detections sheet)."""
     manifest, classes = repo.manifest(), repo.classes().names
     uri = ws.mlflow_tracking_uri(params)
-    with tracked_run(ws, uri, ws.mlflow_artifacts_dir(params), params.registry.experiment_learn,
+    with tracked_run(ws, params, params.registry.experiment_learn,
                      f"learn-{label}", {"objreg.flow": "learn-object", "objreg.label": label,
                                         "objreg.session": session}, manifest, version) as run_id:
         run = _Run(ws, params, clock, manifest, classes, label, version, uri, run_id)
@@ -359,7 +359,7 @@ def _register_candidate(run: _Run, session: str, checkpoint: Path, verdict) -> d
         tags = {"data_version": run.version, "kind": "learn", "label": run.label, "session": session,
                 "classes": ",".join(run.classes), "gate": verdict.gate.describe(),
                 "seconds_to_register": f"{run.clock.elapsed:.1f}"}
-        return register_model(run.uri, run.run_id, run.params.registry.detector_model_name,
+        return register_model(run.uri, run.run_id, run.params.detector_model,
                               checkpoint, tags, promote=verdict.gate.passed,
                               description=learn_description(verdict.table, verdict.gate, run.version),
                               unknown_rejection=verdict.unknown_rejection)

@@ -41,7 +41,7 @@ def find_champion(ws: Workspace, params: Params) -> tuple[Path, dict[str, str]]:
     from ml.registry import resolve_checkpoint
     from ml.tracking import RegistryError, TrackingUnavailable, connect
 
-    name = params.registry.detector_model_name
+    name = params.detector_model
     client = connect(ws.mlflow_tracking_uri(params))
     try:
         path, version = resolve_checkpoint("champion", ws, client, name)

@@ -13,7 +13,7 @@ from ml.workspace import Workspace
 
 def list_models(ws: Workspace, params: Params) -> str:
     """One line per registered detector version, newest first."""
-    name = params.registry.detector_model_name
+    name = params.detector_model
     versions = list_versions(connect(ws.mlflow_tracking_uri(params)), name)
     if not versions:
         return f"no versions of '{name}' yet (run `objreg train-base`)"
@@ -29,7 +29,7 @@ def list_models(ws: Workspace, params: Params) -> str:
 def rollback(ws: Workspace, params: Params, to: str | None) -> str:
     """Move ``champion`` to version ``to``, or to the previously promoted version."""
     client = connect(ws.mlflow_tracking_uri(params))
-    name = params.registry.detector_model_name
+    name = params.detector_model
     current = get_version(client, name, CHAMPION)
     target = get_version(client, name, to) if to else previous_champion(client, name)
     if target.version == current.version:

@@ -56,6 +56,8 @@ def environment(ws: Workspace, params: Params) -> dict[str, str]:
         "DVC_NO_ANALYTICS": "1",
         "GIT_TERMINAL_PROMPT": "0",
     }
+    if params.workspace.prefect_api_url and not os.environ.get("PREFECT_API_URL"):
+        env["PREFECT_API_URL"] = params.workspace.prefect_api_url
     return env
 
 

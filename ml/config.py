@@ -32,6 +32,9 @@ class WorkspaceParams(Section):
     """Where the workspace's state lives. Relative paths are relative to the workspace."""
 
     mlflow_tracking_uri: str = ""  # empty: sqlite:///<workspace>/mlflow.db
+    # A Prefect server's API (http://host:4200/api); empty: $PREFECT_API_URL, else a temporary
+    # server per command.
+    prefect_api_url: str = ""
     mlflow_artifacts: str = "mlartifacts"
     prefect_home: str = ".prefect"
     dvc_remote: str = ".dvc-remote"  # a folder, or s3://bucket/path, ssh://host/path
@@ -44,6 +47,9 @@ class WorkspaceParams(Section):
     service_timeout_s: int = Field(default=30, ge=1)  # one MLflow HTTP request
     # A registration refuses to start with less free disk than its copies need plus this.
     min_free_mb: float = Field(default=200.0, ge=0)
+    # This robot cell's name (letters, digits, - and _; empty: a single cell). Tagged
+    # ``objreg.cell`` on every MLflow run and model version the workspace makes.
+    cell: str = Field(default="", pattern=r"^([A-Za-z0-9][A-Za-z0-9_-]{0,63})?$")
 
 
 class SeedParams(Section):
@@ -409,6 +415,9 @@ class RegistryParams(Section):
     """MLflow registry names and the gates that decide whether ``champion`` moves."""
 
     detector_model_name: str = "objreg-detector"
+    # false: every cell registers into ``detector_model_name``; true: each into its own model,
+    # ``<detector_model_name>-<workspace.cell>`` (see Params.detector_model).
+    model_per_cell: bool = False
     labeler_model_name: str = "objreg-labeler"
     experiment_base: str = "base-training"
     experiment_learn: str = "learn-object"
@@ -485,14 +494,28 @@ class Params(Section):
     serve: ServeParams = Field(default_factory=ServeParams)
     demo: DemoParams = Field(default_factory=DemoParams)
 
+    @model_validator(mode="after")
+    def _check_cell_model(self) -> Params:
+        if self.registry.model_per_cell and not self.workspace.cell:
+            raise ValueError("registry.model_per_cell needs workspace.cell (the cell's name)")
+        return self
+
+    @property
+    def detector_model(self) -> str:
+        """The registered detector model this workspace reads its champion from and registers
+        into: one shared by all cells, or this cell's own (``registry.model_per_cell``)."""
+        name = self.registry.detector_model_name
+        return f"{name}-{self.workspace.cell}" if self.registry.model_per_cell else name
+
 
 def _describe(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
-    key = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    key = ".".join(str(part) for part in first["loc"])
     message = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+    message = message.removeprefix("Value error, ")  # a validator's own words name their keys
     more = len(err.errors()) - 1
     suffix = f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""
-    return f"{source}: {key}: {message}{suffix}"
+    return f"{source}: {key + ': ' if key else ''}{message}{suffix}"
 
 
 def parse_params(raw: dict[str, Any] | None, source: str = "params.yaml") -> Params:

@@ -38,6 +38,7 @@ CHALLENGER = "challenger"
 PROMOTED_AT = "objreg.promoted_at"
 MODEL_ARTIFACT_DIR = "model"
 RUN_DESCRIPTION = "mlflow.note.content"  # the tag the MLflow UI shows as a run's description
+CELL_TAG = "objreg.cell"  # the robot cell (``workspace.cell``) a run or model version came from
 
 # Offline cell: never phone home.
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
@@ -100,11 +101,25 @@ def ensure_store(tracking_uri: str) -> None:
     connect(tracking_uri).search_experiments(max_results=1)
 
 
+def cell_tags(cell: str) -> dict[str, str]:
+    """``{objreg.cell: cell}``, or nothing for a workspace that names no cell."""
+    return {CELL_TAG: cell} if cell else {}
+
+
+def is_tracking_server(tracking_uri: str) -> bool:
+    """Whether ``tracking_uri`` is an MLflow server (http/https), not a store opened in-process."""
+    return tracking_uri.split("://", 1)[0].lower() in ("http", "https")
+
+
 def ensure_experiment(client: MlflowClient, name: str, artifacts_dir: Path) -> str:
-    """The id of experiment ``name``, created with an absolute artifact location if missing."""
+    """The id of experiment ``name``, created if missing: with an absolute artifact location under
+    ``artifacts_dir`` for a local store, and with the server's own (its proxied
+    ``--artifacts-destination``) for an MLflow server, which other machines must reach too."""
     experiment = client.get_experiment_by_name(name)
     if experiment is not None:
         return experiment.experiment_id
+    if is_tracking_server(client.tracking_uri):
+        return client.create_experiment(name)
     artifacts_dir.mkdir(parents=True, exist_ok=True)
     location = (artifacts_dir / name).resolve().as_uri()
     return client.create_experiment(name, artifact_location=location)
@@ -213,12 +228,13 @@ def register_checkpoint(
         client.get_registered_model(model_name)
     except MlflowException:
         client.create_registered_model(model_name)
-    artifact_uri = client.get_run(run_id).info.artifact_uri
+    run = client.get_run(run_id)
+    cell = cell_tags(run.data.tags.get(CELL_TAG, ""))  # a version names the cell its run did
     mv = client.create_model_version(
         model_name,
-        source=f"{artifact_uri}/{MODEL_ARTIFACT_DIR}",
+        source=f"{run.info.artifact_uri}/{MODEL_ARTIFACT_DIR}",
         run_id=run_id,
-        tags={k: str(v) for k, v in tags.items()},
+        tags={**cell, **{k: str(v) for k, v in tags.items()}},
         description=description or None,
     )
     if description:

@@ -24,7 +24,7 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     info = base_training(str(workspace), time_budget_s=5.0)
     params = ws.load_params()
     client = connect(ws.mlflow_tracking_uri(params))
-    champion = get_version(client, params.registry.detector_model_name, CHAMPION)
+    champion = get_version(client, params.detector_model, CHAMPION)
     assert info["registered"] == {"model": "objreg-detector", "version": champion.version,
                                   "alias": CHAMPION}
     assert champion.tags["data_version"] == info["data_version"]
@@ -98,7 +98,7 @@ def test_base_training_refuses_data_edited_behind_objregs_back(workspace):
     with pytest.raises(DataRepoError, match=r"differs from its recorded version .*objreg data checkout"):
         base_training(str(workspace), time_budget_s=2.0)
     client = connect(ws.mlflow_tracking_uri(params))
-    assert list_versions(client, params.registry.detector_model_name) == []  # nothing registered
+    assert list_versions(client, params.detector_model) == []  # nothing registered
     assert not DataRepo(ws, params.workspace).status().clean  # and the edit is left for a person
 
 

@@ -34,8 +34,8 @@ def _register_untrained(ws: Workspace) -> str:
     model.unknown_rejection = RULE
     with tempfile.TemporaryDirectory() as folder:
         save_checkpoint(model, Path(folder) / WEIGHTS_FILE, extra={"run_id": run_id})
-        version = register_checkpoint(client, run_id, params.registry.detector_model_name, Path(folder), {})
-    set_alias(client, params.registry.detector_model_name, CHAMPION, version.version)
+        version = register_checkpoint(client, run_id, params.detector_model, Path(folder), {})
+    set_alias(client, params.detector_model, CHAMPION, version.version)
     return version.version
 
 
@@ -56,9 +56,9 @@ def test_export_attaches_the_bundle_and_detect_runs_it(workspace, tmp_path):
 
     params = ws.load_params()
     client = connect(ws.mlflow_tracking_uri(params))
-    tags = get_version(client, params.registry.detector_model_name, version).tags
+    tags = get_version(client, params.detector_model, version).tags
     assert tags["fpga_bundle"] == info["artifact_uri"] and tags["fpga_dpu_check"] == "clean"
-    run_id = get_version(client, params.registry.detector_model_name, version).run_id
+    run_id = get_version(client, params.detector_model, version).run_id
     listed = {Path(a.path).name for a in client.list_artifacts(run_id, f"fpga/v{version}")}
     assert {"manifest.json", "dpu_report.json", "backbone_rpn.int8.onnx", "box_head.fp32.onnx"} <= listed
 

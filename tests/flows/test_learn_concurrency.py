@@ -44,8 +44,8 @@ def _outcome(workspace: Path, labels: list[str], registrations: int) -> None:
     assert sorted(s.rsplit("-", 1)[0] for s in sessions if s.rsplit("-", 1)[0] in labels) == sorted(labels)
     assert repo.status().clean
     client = connect(ws.mlflow_tracking_uri(params))
-    assert len(list_versions(client, params.registry.detector_model_name)) == 1 + registrations
-    last, _ = resolve_checkpoint("champion", ws, client, params.registry.detector_model_name)
+    assert len(list_versions(client, params.detector_model)) == 1 + registrations
+    last, _ = resolve_checkpoint("champion", ws, client, params.detector_model)
     assert set(labels) <= set(load_checkpoint(last).classes)
 
 

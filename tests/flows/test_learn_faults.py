@@ -57,7 +57,7 @@ def test_killed_at_every_stage_nothing_is_lost_and_the_rerun_completes(
     params = ws.load_params()
     repo = DataRepo(ws, params.workspace)
     client = connect(ws.mlflow_tracking_uri(params))
-    model = params.registry.detector_model_name
+    model = params.detector_model
     before = repo.current_version()
     cap = make_captures(workspace, tmp_path / "kiwi")
     captured = _digest(cap)

@@ -38,10 +38,10 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert info["views"]["train"] + info["views"]["test"] == info["ingest"]["labelled"]
 
     client = connect(ws.mlflow_tracking_uri(params))
-    champion = get_version(client, params.registry.detector_model_name, CHAMPION)
+    champion = get_version(client, params.detector_model, CHAMPION)
     assert champion.version == info["registered"]["version"] == "2"
     assert champion.tags["label"] == "kiwi" and champion.tags["data_version"] == info["data_version"]
-    description = client.get_model_version(params.registry.detector_model_name, "2").description
+    description = client.get_model_version(params.detector_model, "2").description
     assert description.startswith("added kiwi: promoted; kiwi AP50 ")
     assert description.endswith(f"data {info['data_version'][:8]}")
     assert client.get_run(info["run_id"]).data.tags["mlflow.note.content"] == description
@@ -53,7 +53,7 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
         (sheet,) = prefect.read_artifacts(
             artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["learn-detections"])), limit=1)
     assert "data:image/jpeg;base64," in sheet.data  # the picture itself, on the run page
-    weights, _ = resolve_checkpoint(CHAMPION, ws, client, params.registry.detector_model_name)
+    weights, _ = resolve_checkpoint(CHAMPION, ws, client, params.detector_model)
     assert read_sidecar(weights)["loss"]["kind"] == "intraspread_objectosphere"
     assert {"a_ose", "wi_r80", "unknown_fp_s80"} <= set(info["open_set"])  # open-set metrics
     table = {r["class"]: r for r in info["table"]}

@@ -42,7 +42,7 @@ def _closed_port() -> int:
 def _champion(workspace: Path) -> str:
     ws = Workspace(workspace)
     params = ws.load_params()
-    return get_version(connect(ws.mlflow_tracking_uri(params)), params.registry.detector_model_name,
+    return get_version(connect(ws.mlflow_tracking_uri(params)), params.detector_model,
                        CHAMPION).version
 
 

@@ -13,7 +13,7 @@ def test_a_run_ends_finished_or_failed_with_its_block(workspace, prefect_api):
     ws = Workspace(workspace)
     params = ws.load_params()
     uri = ws.mlflow_tracking_uri(params)
-    args = (ws, uri, ws.mlflow_artifacts_dir(params), "tracked-run-test")
+    args = (ws, params, "tracked-run-test")
     with tracked_run(*args, "ok", {"objreg.flow": "test"}) as good:
         pass
     with pytest.raises(RuntimeError, match="boom"), tracked_run(*args, "bad", {}) as bad:

@@ -94,7 +94,7 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
     ws = Workspace(trained)
     params = ws.load_params()
     client = connect(ws.mlflow_tracking_uri(params))
-    name = params.registry.detector_model_name
+    name = params.detector_model
     champion = get_version(client, name, CHAMPION).version
     versions_before = data_state(trained)[0]
     worker = _start_worker(trained, prefect_api_url, tmp_path / "worker.log")
