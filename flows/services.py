@@ -202,8 +202,12 @@ class _Postgres:
     def _run(self, tool: str, *args: str, as_server: bool = False,
              **kwargs: Any) -> subprocess.CompletedProcess:
         env = {**os.environ, "PGPASSFILE": str(self.folder.pgpass)}
+        identity = {}
+        if as_server and self.user:  # its own group too: root's would bring root's group bits
+            entry = _system_user(self.user)
+            identity = {"user": entry.pw_uid, "group": entry.pw_gid, "extra_groups": []}
         return subprocess.run([str(self.bin / tool), *args], capture_output=True, text=True, env=env,
-                              user=self.user if as_server else None, **kwargs)
+                              **identity, **kwargs)
 
     def pid(self) -> int | None:
         pid_file = self.folder.pgdata / "postmaster.pid"
@@ -250,14 +254,7 @@ class _Postgres:
 
     def _hand_over(self, pwfile: Path) -> None:
         """Run as root: the server runs as its own user, which must own its data and reach it."""
-        import pwd
-
-        try:
-            entry = pwd.getpwnam(POSTGRES_SYSTEM_USER)
-        except KeyError:
-            subprocess.run(["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin",
-                            POSTGRES_SYSTEM_USER], check=True, capture_output=True)
-            entry = pwd.getpwnam(POSTGRES_SYSTEM_USER)
+        entry = _system_user(POSTGRES_SYSTEM_USER)
         for path in (self.folder.pgdata, pwfile):
             os.chown(path, entry.pw_uid, entry.pw_gid)
         for path in (self.folder.pgdata.parent, self.bin):
@@ -282,6 +279,18 @@ class _Postgres:
                          as_server=True)
         if done.returncode != 0:
             raise ServicesError(f"PostgreSQL did not stop: {done.stderr.strip()[-200:]}")
+
+
+def _system_user(name: str):
+    """The passwd entry of system user ``name``, created (no home, no login) when missing."""
+    import pwd
+
+    try:
+        return pwd.getpwnam(name)
+    except KeyError:
+        subprocess.run(["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", name],
+                       check=True, capture_output=True)
+        return pwd.getpwnam(name)
 
 
 def _make_traversable(path: Path) -> None:

@@ -274,22 +274,35 @@ def get_version(client: MlflowClient, model_name: str, ref: str) -> RegisteredMo
             mv = client.get_model_version_by_alias(model_name, ref)
     except MlflowException as err:
         if err.error_code not in _NOT_FOUND:
-            raise TrackingUnavailable(f"MLflow at {redact(client._registry_uri)} did not answer: "
-                                      f"{redact(' '.join(str(err).split()))[:240]}") from None
+            raise _unavailable(client, err) from None
         what = f"version {ref}" if ref.isdigit() else f"alias '{ref}'"
         hint = " (run `objreg train-base`)" if ref == CHAMPION else ""
         raise RegistryError(f"model '{model_name}' has no {what}{hint}") from None
     return _as_registered(mv)
 
 
+def _unavailable(client: MlflowClient, err: MlflowException) -> TrackingUnavailable:
+    """The one line for a registry that failed to answer: where it is, and why (redacted)."""
+    return TrackingUnavailable(f"MLflow at {redact(client._registry_uri)} did not answer: "
+                               f"{redact(' '.join(str(err).split()))[:240]}")
+
+
 def list_versions(client: MlflowClient, model_name: str) -> list[RegisteredModel]:
-    """All versions of ``model_name``, newest first (empty when it was never registered)."""
-    versions = client.search_model_versions(f"name='{model_name}'")
-    if not versions:
-        return []
+    """All versions of ``model_name``, newest first (empty when it was never registered).
+
+    Raises:
+        TrackingUnavailable: the registry did not answer.
+    """
+    try:
+        versions = client.search_model_versions(f"name='{model_name}'")
+        if not versions:
+            return []
+        registered = client.get_registered_model(model_name)
+    except MlflowException as err:
+        raise _unavailable(client, err) from None
     # search results carry no aliases; the registered model holds them
     aliases: dict[str, list[str]] = {}
-    for alias, version in (client.get_registered_model(model_name).aliases or {}).items():
+    for alias, version in (registered.aliases or {}).items():
         aliases.setdefault(str(version), []).append(alias)
     found = [
         dataclasses.replace(_as_registered(mv), aliases=tuple(sorted(aliases.get(str(mv.version), []))))

@@ -1,0 +1,177 @@
+"""``objreg services``: real PostgreSQL, a real MLflow server on it and a real Prefect server on
+it, on loopback; two cells' workspaces register through them at the same moment.
+
+The tests run in file order on one xdist worker (``--dist loadfile``); the last one stops the
+services and checks that nothing is left running.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import stat
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from flows.services import ServicesFolder, urls
+from ml.tracking import CELL_TAG, CHAMPION, connect, get_version, list_versions
+from tests.flows.learning import LEARN, OPEN_GATES, make_captures, set_params
+
+pytestmark = pytest.mark.slow
+OBJREG = str(Path(sys.executable).with_name("objreg"))
+CONSOLE: list[str] = []  # every command's output, searched for the password at the end
+CELLS: list[Path] = []  # every cell workspace made here, searched likewise
+
+
+def _objreg(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    done = subprocess.run([OBJREG, *args], capture_output=True, text=True, timeout=timeout, env=_clean_env())
+    CONSOLE.append(done.stdout + done.stderr)
+    return done
+
+
+def _clean_env() -> dict[str, str]:
+    """No Prefect or MLflow address from the test session: the workspaces name their own."""
+    return {k: v for k, v in os.environ.items()
+            if not k.startswith(("PREFECT_", "MLFLOW_TRACKING", "OBJREG_"))}
+
+
+def _at_once(*commands: list[str]) -> list[subprocess.CompletedProcess]:
+    procs = [subprocess.Popen([OBJREG, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, env=_clean_env()) for args in commands]
+    done = []
+    for args, proc in zip(commands, procs, strict=True):
+        output, _ = proc.communicate(timeout=600)
+        CONSOLE.append(output)
+        done.append(subprocess.CompletedProcess(args, proc.returncode, output, ""))
+    return done
+
+
+@pytest.fixture(scope="module")
+def services(tmp_path_factory) -> tuple[Path, dict]:
+    folder = tmp_path_factory.mktemp("services")
+    up = _objreg("services", "up", "--dir", str(folder))
+    assert up.returncode == 0, up.stdout + up.stderr
+    record = json.loads((folder / "services.json").read_text())
+    yield folder, record
+    _objreg("services", "down", "--dir", str(folder))
+
+
+def _cell(initialised_template: Path, root: Path, cell: str, record: dict, own_model: bool) -> Path:
+    shutil.copytree(initialised_template, root, symlinks=True)
+    address = urls(record)
+    set_params(root, {**LEARN, **OPEN_GATES,
+                      "workspace": {"cell": cell, "mlflow_tracking_uri": address["MLFLOW_TRACKING_URI"],
+                                    "prefect_api_url": address["PREFECT_API_URL"], "service_retries": 4},
+                      "registry": {**OPEN_GATES["registry"], "model_per_cell": own_model}})
+    CELLS.append(root)
+    return root
+
+
+def test_up_starts_three_servers_and_a_second_up_changes_nothing(services):
+    folder, record = services
+    rows = _objreg("services", "status", "--dir", str(folder))
+    assert rows.returncode == 0 and rows.stdout.count(" up ") == 3, rows.stdout
+    again = _objreg("services", "up", "--dir", str(folder))
+    assert again.returncode == 0 and "starting" not in again.stdout
+    assert json.loads((folder / "services.json").read_text())["pids"] == record["pids"]
+    assert stat.S_IMODE(ServicesFolder(folder).pgpass.stat().st_mode) == 0o600
+    with urllib.request.urlopen(urls(record)["MLFLOW_TRACKING_URI"] + "/health", timeout=5) as reply:
+        assert reply.status == 200
+
+
+def test_two_cells_register_at_once_each_into_its_own_model(services, initialised_template, tmp_path):
+    _, record = services
+    cells = {name: _cell(initialised_template, tmp_path / name, name, record, own_model=True)
+             for name in ("a", "b")}
+    for done in _at_once(*(["train-base", "--time-budget", "3", "-w", str(ws)] for ws in cells.values())):
+        assert done.returncode == 0, done.stdout[-2000:]
+    kinds = {"a": "kiwi", "b": "plum"}
+    captures = {name: make_captures(ws, tmp_path / f"{kinds[name]}-views", kinds[name])
+                for name, ws in cells.items()}
+    runs = _at_once(*(["learn", "--label", kinds[name], "--captures", str(captures[name] / "front"),
+                       "--captures-back", str(captures[name] / "back"), "-w", str(ws)]
+                      for name, ws in cells.items()))
+    for done in runs:
+        assert done.returncode == 0, done.stdout[-2000:]
+
+    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
+    for name, kind in kinds.items():
+        champion = get_version(client, f"objreg-detector-{name}", CHAMPION)
+        assert champion.version == "2" and champion.tags[CELL_TAG] == name
+        assert champion.tags["classes"].split(",") == ["apple", "lime", kind]
+        assert client.get_run(champion.run_id).data.tags[CELL_TAG] == name
+        assert champion.source.startswith("mlflow-artifacts:")  # kept by the server, not the cell
+    for ws in cells.values():  # each cell's data version is whole and checked out
+        status = _objreg("data", "status", "-w", str(ws))
+        assert status.returncode == 0 and status.stdout.startswith("clean at "), status.stdout
+    flow_runs = _prefect_flow_runs(urls(record)["PREFECT_API_URL"])
+    assert sum(run["state_type"] == "COMPLETED" and run["name"].startswith(("learn-kiwi", "learn-plum"))
+               for run in flow_runs) == 2, [run["name"] for run in flow_runs]
+
+
+def test_two_cells_sharing_one_model_each_version_names_its_cell(services, initialised_template, tmp_path):
+    _, record = services
+    cells = [_cell(initialised_template, tmp_path / name, name, record, own_model=False)
+             for name in ("c", "d")]
+    for done in _at_once(*(["train-base", "--time-budget", "3", "-w", str(ws)] for ws in cells)):
+        assert done.returncode == 0, done.stdout[-2000:]
+    versions = list_versions(connect(urls(record)["MLFLOW_TRACKING_URI"]), "objreg-detector")
+    assert sorted(v.tags[CELL_TAG] for v in versions) == ["c", "d"]
+    assert sum(CHAMPION in v.aliases for v in versions) == 1
+
+
+def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
+    folder, record = services
+    password = ServicesFolder(folder).pgpass.read_text().strip().rsplit(":", 1)[1]
+    assert len(password) >= 24
+    assert not [text for text in CONSOLE if password in text]
+    secret = ServicesFolder(folder).pgpass.parent
+    holders = [path for path in folder.rglob("*") if path.is_file() and secret not in path.parents
+               and password.encode() in path.read_bytes()]
+    assert holders == []
+    assert len(CELLS) == 4
+    holders = [path for cell in CELLS for path in cell.rglob("*") if path.is_file() and not path.is_symlink()
+               and password.encode() in path.read_bytes()]
+    assert holders == []  # the cells' workspaces: params, logs, Prefect and DVC state
+    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    for run in client.search_runs(experiments, max_results=500):
+        assert password not in json.dumps({**run.data.params, **run.data.tags})
+
+
+def test_down_stops_everything_and_a_cell_then_gets_one_line_naming_mlflow(services, initialised_template,
+                                                                          tmp_path):
+    folder, record = services
+    ws = _cell(initialised_template, tmp_path / "e", "e", record, own_model=True)
+    stopped = _objreg("services", "down", "--dir", str(folder))
+    assert stopped.returncode == 0
+    for name in ("mlflow", "prefect", "postgres"):
+        assert f"{name}: stopped" in stopped.stdout
+    for port in record["ports"].values():
+        with socket.socket() as probe:
+            assert probe.connect_ex((record["host"], port)) != 0
+    assert _objreg("services", "status", "--dir", str(folder)).returncode == 1
+    set_params(ws, {"workspace": {"service_retries": 1}})
+    models = _objreg("models", "-w", str(ws))
+    lines = models.stderr.strip().splitlines()
+    assert models.returncode == 1 and len(lines) == 1
+    assert f"MLflow at {urls(record)['MLFLOW_TRACKING_URI']}" in lines[0] and "did not answer" in lines[0]
+
+
+def test_status_of_a_folder_without_services_is_one_line(tmp_path):
+    done = _objreg("services", "status", "--dir", str(tmp_path))
+    assert done.returncode == 1 and done.stderr.strip().splitlines() == [
+        f"error: {tmp_path}: no services here (run `objreg services up --dir {tmp_path}`)"]
+
+
+def _prefect_flow_runs(api_url: str) -> list[dict]:
+    request = urllib.request.Request(f"{api_url}/flow_runs/filter", data=b'{"limit": 200}',
+                                     headers={"Content-Type": "application/json"}, method="POST")
+    with urllib.request.urlopen(request, timeout=10) as reply:
+        return json.loads(reply.read())
