@@ -15,6 +15,7 @@ from typing import Any
 
 from prefect import flow
 
+from flows.cells import follow_champion_data, model_slot
 from flows.reports import BaseTrainingSummary, base_training_line, publish_base_training
 from ml.config import Params, with_overrides
 from ml.dataset.versioning import DataRepo
@@ -27,6 +28,8 @@ from tasks.registry import register_model
 from tasks.tracking import tracked_run
 from tasks.training import train_base_detector
 from tasks.versioning import recover_data
+
+SLOT_WAIT_S = 3 * 3600.0  # a shared model's base training waits for the others' this long
 
 
 def _rebuild_labeler(ws: Workspace, params, uri: str, manifest, version: str, checkpoint: Path,
@@ -88,6 +91,34 @@ def _train_evaluate_register(ws: Workspace, params: Params, run_id: str, classes
             "unknown_rejection": rejection}
 
 
+def _train_register_prime(ws: Workspace, params: Params, resume: bool, started: float) -> BaseTrainingSummary:
+    """On the current data (a shared model's: its champion's): train, evaluate, register; a new
+    champion also gets the caches a registration reuses, and the labeller rebuilt."""
+    recover_data(ws, params.workspace)
+    repo = DataRepo(ws, params.workspace)
+    repo.require_untouched()  # never train on (and register a model of) edited data
+    follow_champion_data(ws, params, repo)
+    version, classes = repo.current_version() or "", repo.classes().names
+    if not classes:
+        raise ValueError("the dataset has no classes yet (run `objreg init` or `objreg data import`)")
+    manifest = repo.manifest()
+    uri = ws.mlflow_tracking_uri(params)
+    with tracked_run(ws, params, params.registry.experiment_base,
+                     f"base-{version[:8]}", {"objreg.flow": "base-training"}, manifest, version) as run_id:
+        done = _train_evaluate_register(ws, params, run_id, classes, manifest, version, resume)
+    gate, registered, checkpoint = done["gate"], done["registered"], Path(done["training"]["checkpoint"])
+    labeler = None
+    if gate.passed:  # the new champion: prepare what each registration on top of it reuses
+        prime_learning(ws, manifest, classes, params.learn, params.evaluate, checkpoint, registered,
+                       params.train.seed, params.train.hflip)
+        labeler = _rebuild_labeler(ws, params, uri, manifest, version, checkpoint, registered)
+    return BaseTrainingSummary(
+        data_version=version, run_id=run_id, classes=classes, training=done["training"],
+        evaluation=done["evaluation"], gate=gate.describe(), registered=registered,
+        seconds=round(time.perf_counter() - started, 1), labeler=labeler,
+        unknown_rejection=done["unknown_rejection"])
+
+
 @flow(name="base-training", flow_run_name="base-training", log_prints=True)
 def base_training(
     workspace: str, time_budget_s: float | None = None, resume: bool = False,
@@ -107,28 +138,8 @@ def base_training(
     started = time.perf_counter()
     ws = Workspace(Path(workspace))
     params = _base_params(ws, time_budget_s, min_map50)
-    recover_data(ws, params.workspace)
-    repo = DataRepo(ws, params.workspace)
-    repo.require_untouched()  # never train on (and register a model of) edited data
-    version, classes = repo.current_version() or "", repo.classes().names
-    if not classes:
-        raise ValueError("the dataset has no classes yet (run `objreg init` or `objreg data import`)")
-    manifest = repo.manifest()
-    uri = ws.mlflow_tracking_uri(params)
-    with tracked_run(ws, params, params.registry.experiment_base,
-                     f"base-{version[:8]}", {"objreg.flow": "base-training"}, manifest, version) as run_id:
-        done = _train_evaluate_register(ws, params, run_id, classes, manifest, version, resume)
-    gate, registered, checkpoint = done["gate"], done["registered"], Path(done["training"]["checkpoint"])
-    labeler = None
-    if gate.passed:  # the new champion: prepare what each registration on top of it reuses
-        prime_learning(ws, manifest, classes, params.learn, params.evaluate, checkpoint, registered,
-                       params.train.seed, params.train.hflip)
-        labeler = _rebuild_labeler(ws, params, uri, manifest, version, checkpoint, registered)
-    info = BaseTrainingSummary(
-        data_version=version, run_id=run_id, classes=classes, training=done["training"],
-        evaluation=done["evaluation"], gate=gate.describe(), registered=registered,
-        seconds=round(time.perf_counter() - started, 1), labeler=labeler,
-        unknown_rejection=done["unknown_rejection"])
+    with model_slot(params, SLOT_WAIT_S):  # cells sharing the model: one training at a time
+        info = _train_register_prime(ws, params, resume, started)
     publish_base_training(info)
     print(base_training_line(info))
     return info

@@ -32,6 +32,7 @@ from typing import Any
 import pandas as pd
 from prefect import flow, get_run_logger
 
+from flows.cells import follow_champion_data, model_slot
 from flows.learn_request import (
     SUMMARY_FILE,
     LearnError,
@@ -143,7 +144,9 @@ def learn_object(
         get_run_logger().warning(f"another registration is running in this workspace: "
                                  f"{describe_place(place)}")
 
-    with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S, label, say_place) as waited:
+    with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S, label, say_place) as waited, \
+            model_slot(params, LOCK_WAIT_S) as waited_for_cells:
+        waited += waited_for_cells
         clock.started += waited  # the budget counts from when this registration may start
         clock.stages["queued"] = round(waited, 2)
         info = _register(ws, params, clock, repo, label, front, back, update, review, resume)
@@ -174,6 +177,7 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
         repo.require_untouched()
     except DataRepoError as err:
         raise LearnError(f"{err}; nothing was changed") from None
+    follow_champion_data(ws, params, repo)  # a shared model's cell: on what the champion knows
     label, resuming = check_label(ws, params, label, front, back, update, repo)  # again: after the queue
     champion_path, champion = find_champion(ws, params)
     session = session_id(label, [p for p in (front, back) if p is not None])

@@ -62,12 +62,15 @@ def services(tmp_path_factory) -> tuple[Path, dict]:
     _objreg("services", "down", "--dir", str(folder))
 
 
-def _cell(initialised_template: Path, root: Path, cell: str, record: dict, own_model: bool) -> Path:
+def _cell(initialised_template: Path, root: Path, cell: str, record: dict, own_model: bool,
+          dvc_remote: Path | None = None) -> Path:
     shutil.copytree(initialised_template, root, symlinks=True)
     address = urls(record)
+    remote = {"dvc_remote": str(dvc_remote)} if dvc_remote else {}
     set_params(root, {**LEARN, **OPEN_GATES,
                       "workspace": {"cell": cell, "mlflow_tracking_uri": address["MLFLOW_TRACKING_URI"],
-                                    "prefect_api_url": address["PREFECT_API_URL"], "service_retries": 4},
+                                    "prefect_api_url": address["PREFECT_API_URL"], "service_retries": 4,
+                                    **remote},
                       "registry": {**OPEN_GATES["registry"], "model_per_cell": own_model}})
     CELLS.append(root)
     return root
@@ -115,15 +118,37 @@ def test_two_cells_register_at_once_each_into_its_own_model(services, initialise
                for run in flow_runs) == 2, [run["name"] for run in flow_runs]
 
 
-def test_two_cells_sharing_one_model_each_version_names_its_cell(services, initialised_template, tmp_path):
+def test_two_cells_sharing_one_model_take_turns_and_the_champion_knows_both_new_classes(
+        services, initialised_template, tmp_path):
     _, record = services
-    cells = [_cell(initialised_template, tmp_path / name, name, record, own_model=False)
-             for name in ("c", "d")]
-    for done in _at_once(*(["train-base", "--time-budget", "3", "-w", str(ws)] for ws in cells)):
+    remote = tmp_path / "plant-dvc-remote"  # the DVC remote both cells push to and pull from
+    cells = {name: _cell(initialised_template, tmp_path / name, name, record, own_model=False,
+                         dvc_remote=remote) for name in ("c", "d")}
+    for ws in cells.values():
+        assert _objreg("init", str(ws)).returncode == 0  # points DVC at the shared remote
+    for done in _at_once(*(["train-base", "--time-budget", "3", "-w", str(ws)] for ws in cells.values())):
         assert done.returncode == 0, done.stdout[-2000:]
-    versions = list_versions(connect(urls(record)["MLFLOW_TRACKING_URI"]), "objreg-detector")
-    assert sorted(v.tags[CELL_TAG] for v in versions) == ["c", "d"]
-    assert sum(CHAMPION in v.aliases for v in versions) == 1
+    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
+    assert sorted(v.tags[CELL_TAG] for v in list_versions(client, "objreg-detector")) == ["c", "d"]
+
+    kinds = {"c": "kiwi", "d": "plum"}
+    captures = {name: make_captures(ws, tmp_path / f"{kinds[name]}-views", kinds[name])
+                for name, ws in cells.items()}
+    runs = _at_once(*(["learn", "--label", kinds[name], "--captures", str(captures[name] / "front"),
+                       "--captures-back", str(captures[name] / "back"), "-w", str(ws)]
+                      for name, ws in cells.items()))
+    for done in runs:
+        assert done.returncode == 0, done.stdout[-2000:]
+    assert sum("checking it out" in done.stdout for done in runs) == 1  # the second on the first's data
+    champion = get_version(client, "objreg-detector", CHAMPION)
+    assert champion.version == "4"
+    assert sorted(champion.tags["classes"].split(",")) == ["apple", "kiwi", "lime", "plum"]
+    for ws in cells.values():
+        status = _objreg("data", "status", "-w", str(ws))
+        assert status.returncode == 0 and status.stdout.startswith("clean at "), status.stdout
+    last = cells[champion.tags[CELL_TAG]]  # the cell that registered last is on the champion's data
+    assert _objreg("data", "status", "-w", str(last)).stdout.startswith(
+        f"clean at {champion.tags['data_version']}")
 
 
 def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
