@@ -388,6 +388,23 @@ def serve(workspace: WorkspaceOpt = None) -> None:
     serve_workspace(ws, params)
 
 
+@app.command()
+def deploy(
+    pool: Annotated[str, typer.Option(help="Process work pool to put the deployments on (made when "
+                                      "missing).")] = "objreg",
+    queue: Annotated[str | None, typer.Option(help="Its work queue (default: the cell's name).")] = None,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Put learn-object and base-retrain on a Prefect work pool: `prefect worker start` runs them."""
+    ws, params = activate(workspace)
+    from flows.deployments import deploy_to_pool
+
+    names = deploy_to_pool(ws, params, pool, queue)
+    queue = queue or params.workspace.cell
+    out.print(f"deployed {', '.join(names)} to work pool {pool!r}; on this cell, run:")
+    out.print(f"  prefect worker start --pool {pool}" + (f" --work-queue {queue}" if queue else ""))
+
+
 # ---------------------------------------------------------------------------- services
 services_app = typer.Typer(help="PostgreSQL, an MLflow server and a Prefect server for many cells, "
                            "on loopback, their data in one folder (docs/cells.md).")

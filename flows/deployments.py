@@ -12,15 +12,17 @@ Schedules need a real Prefect server: start one with ``prefect server start`` an
 
 from __future__ import annotations
 
-from typing import get_args
+import os
+from typing import Any, get_args
 
-from prefect import serve
-from prefect.deployments.runner import RunnerDeployment
+from prefect import deploy, serve
+from prefect.deployments.runner import EntrypointType, RunnerDeployment
 from prefect.schedules import Cron
 from prefect.utilities.callables import ParameterSchema
 
 from flows.base_training import base_training
 from flows.learn_object import learn_object
+from flows.runtime import environment as runtime_environment
 from ml.config import LearnParams, Params
 from ml.workspace import Workspace
 
@@ -28,22 +30,26 @@ BASE_RETRAIN = "base-retrain"
 LEARN_OBJECT = "learn-object"
 
 
-def build_deployments(ws: Workspace, params: Params) -> list[RunnerDeployment]:
-    """The deployments ``objreg serve`` offers, bound to this workspace."""
+def build_deployments(ws: Workspace, params: Params, **placement: Any) -> list[RunnerDeployment]:
+    """The deployments ``objreg serve`` offers, bound to this workspace. ``placement``: what
+    :func:`deploy_to_pool` adds (work pool and queue, the flow runs' environment)."""
+    name_suffix = f"-{params.workspace.cell}" if params.workspace.cell else ""
     retrain = base_training.to_deployment(
-        name=BASE_RETRAIN,
+        name=BASE_RETRAIN + name_suffix,
         schedules=[Cron(params.serve.base_retrain_cron, timezone=params.serve.timezone)],
         parameters={"workspace": str(ws.root)},
         description="Retrain the base detector on the current data version.",
         tags=["objreg"],
         concurrency_limit=1,
+        **placement,
     )
     learn = learn_object.to_deployment(
-        name=LEARN_OBJECT,
+        name=LEARN_OBJECT + name_suffix,
         parameters={"workspace": str(ws.root)},
         description="Learn a new object from its capture folder(s) and register the model.",
         tags=["objreg"],
         concurrency_limit=1,
+        **placement,
     )
     # Prefect builds the form from the flow's signature; there is no public way to shape it
     learn._parameter_openapi_schema = operator_form(learn._parameter_openapi_schema, params)
@@ -89,6 +95,49 @@ def operator_form(schema: ParameterSchema, params: Params) -> ParameterSchema:
         kept = {k: v for k, v in value.items() if k in ("title", "position")}
         properties[key] = {**kept, **fields.get(key, value)}
     return schema.model_copy(update={"properties": properties, "required": ["label", "captures"]})
+
+
+def deploy_to_pool(ws: Workspace, params: Params, pool: str, queue: str | None = None) -> list[str]:
+    """Put this workspace's deployments on process work pool ``pool`` (created when missing), in
+    work queue ``queue`` (default: the cell's name, else the pool's default queue), so that
+    ``prefect worker start --pool <pool> --work-queue <queue>`` on the cell runs them. The flow
+    runs get the workspace's environment; the code is found by module path, so any machine with
+    objreg installed can be the worker. Returns the deployments' full names.
+
+    Raises:
+        RuntimeError: no Prefect server is configured (deployments need one that lasts).
+    """
+    if not os.environ.get("PREFECT_API_URL"):
+        raise RuntimeError("deploying to a work pool needs a Prefect server: set "
+                           "workspace.prefect_api_url (or PREFECT_API_URL)")
+    _ensure_process_pool(pool)
+    queue = queue or params.workspace.cell or None
+    environment = {k: v for k, v in runtime_environment(ws, params).items() if k != "PREFECT_API_URL"}
+    deployments = build_deployments(ws, params, work_pool_name=pool, work_queue_name=queue,
+                                    job_variables={"env": environment},
+                                    entrypoint_type=EntrypointType.MODULE_PATH)
+    deploy(*deployments, work_pool_name=pool, build=False, push=False, print_next_steps_message=False,
+           ignore_warnings=True)
+    return [f"{d.flow_name}/{d.name}" for d in deployments]
+
+
+def _ensure_process_pool(pool: str) -> None:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.actions import WorkPoolCreate
+    from prefect.exceptions import ObjectAlreadyExists, ObjectNotFound
+
+    with get_client(sync_client=True) as client:
+        try:
+            found = client.read_work_pool(pool)
+        except ObjectNotFound:
+            try:
+                client.create_work_pool(WorkPoolCreate(name=pool, type="process"))
+            except ObjectAlreadyExists:  # another cell made it meanwhile
+                pass
+            return
+    if found.type != "process":
+        raise RuntimeError(f"work pool {pool!r} is of type {found.type!r}; objreg deploys to process "
+                           "pools (docs/cells.md shows Docker and Kubernetes job variables)")
 
 
 def serve_workspace(ws: Workspace, params: Params) -> None:

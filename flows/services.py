@@ -326,7 +326,10 @@ def _command(folder: ServicesFolder, record: dict[str, Any], name: str) -> tuple
     folder.prefect_home.mkdir(parents=True, exist_ok=True)
     env.update(PREFECT_HOME=str(folder.prefect_home),
                PREFECT_API_DATABASE_CONNECTION_URL=_database_url(record, "asyncpg", "prefect"),
-               PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT="false")
+               PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT="false",
+               # A run whose worker died holds its deployment's slot until the lease ends (300 s by
+               # default): 60 s lets the next request in sooner. objreg's own locks still guard data.
+               PREFECT_SERVER_CONCURRENCY_INITIAL_DEPLOYMENT_LEASE_DURATION="60")
     return [str(bin_dir / "prefect"), "server", "start", "--host", host, "--port", port], env
 
 

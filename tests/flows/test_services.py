@@ -14,6 +14,7 @@ import socket
 import stat
 import subprocess
 import sys
+import time
 import urllib.request
 from pathlib import Path
 
@@ -151,6 +152,35 @@ def test_two_cells_sharing_one_model_take_turns_and_the_champion_knows_both_new_
         f"clean at {champion.tags['data_version']}")
 
 
+def test_a_cell_worker_killed_mid_registration_loses_nothing_and_a_rerun_finishes_it(
+        services, tmp_path):
+    _, record = services
+    ws = CELLS[0]  # cell a, own model, champion v2 from the registrations above
+    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
+    deployed = _objreg("deploy", "--pool", "cells", "-w", str(ws))
+    assert deployed.returncode == 0 and "prefect worker start --pool cells --work-queue a" in deployed.stdout
+    views = make_captures(ws, tmp_path / "pear-views", "pear")
+    api = urls(record)["PREFECT_API_URL"]
+    first = _flow_run(api, "learn-object/learn-object-a", {"label": "pear", "captures": str(views / "front"),
+                                                          "captures_back": str(views / "back")})
+    worker = _worker(api, tmp_path / "worker-1.log")
+    _wait(lambda: _last_commit(ws).startswith("data: learn pear"), 180, "the views to be committed")
+    _kill_with_children(worker)  # as a power cut would: the worker and the flow run it started
+    assert get_version(client, "objreg-detector-a", CHAMPION).version == "2"
+    assert _objreg("data", "status", "-w", str(ws)).returncode == 0
+
+    # the operator asks again from the cell's terminal: the same session continues
+    again = _objreg("learn", "--label", "pear", "--captures", str(views / "front"), "--captures-back",
+                    str(views / "back"), "-w", str(ws))
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
+    assert "already in the data: continuing its registration" in again.stdout + again.stderr
+    assert _state(api, first) != "COMPLETED"
+    champion = get_version(client, "objreg-detector-a", CHAMPION)
+    assert champion.version == "3"
+    assert champion.tags["classes"].split(",") == ["apple", "lime", "kiwi", "pear"]
+    assert champion.tags["data_version"] in (ws / "data.dvc").read_text()
+
+
 def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
     folder, record = services
     password = ServicesFolder(folder).pgpass.read_text().strip().rsplit(":", 1)[1]
@@ -200,3 +230,52 @@ def _prefect_flow_runs(api_url: str) -> list[dict]:
                                      headers={"Content-Type": "application/json"}, method="POST")
     with urllib.request.urlopen(request, timeout=10) as reply:
         return json.loads(reply.read())
+
+
+def _flow_run(api_url: str, deployment: str, parameters: dict) -> str:
+    """A new run of ``deployment`` ("flow/deployment") with ``parameters``; its id."""
+    with urllib.request.urlopen(f"{api_url}/deployments/name/{deployment}", timeout=10) as reply:
+        deployment_id = json.loads(reply.read())["id"]
+    body = json.dumps({"parameters": parameters}).encode()
+    request = urllib.request.Request(f"{api_url}/deployments/{deployment_id}/create_flow_run", data=body,
+                                     headers={"Content-Type": "application/json"}, method="POST")
+    with urllib.request.urlopen(request, timeout=10) as reply:
+        return json.loads(reply.read())["id"]
+
+
+def _state(api_url: str, flow_run_id: str) -> str:
+    with urllib.request.urlopen(f"{api_url}/flow_runs/{flow_run_id}", timeout=10) as reply:
+        return json.loads(reply.read())["state_type"]
+
+
+def _worker(api_url: str, log: Path) -> subprocess.Popen:
+    """``prefect worker start`` for cell a's queue, in a process group of its own."""
+    env = {**_clean_env(), "PREFECT_API_URL": api_url}
+    with log.open("w") as out:
+        return subprocess.Popen([str(Path(sys.executable).with_name("prefect")), "worker", "start",
+                                 "--pool", "cells", "--work-queue", "a", "--prefetch-seconds", "5"],
+                                stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+
+def _kill_with_children(proc: subprocess.Popen) -> None:
+    """SIGKILL ``proc`` and every process under it (a worker starts each flow run in a process
+    group of its own, which a signal to the worker's group would miss)."""
+    import psutil
+
+    family = [*psutil.Process(proc.pid).children(recursive=True), psutil.Process(proc.pid)]
+    for member in family:
+        member.kill()
+    psutil.wait_procs(family, timeout=30)
+    proc.wait()
+
+
+def _last_commit(ws: Path) -> str:
+    return subprocess.run(["git", "log", "-1", "--format=%s"], cwd=ws, capture_output=True, text=True).stdout
+
+
+def _wait(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"waited {timeout_s:g} s for {what}")
+        time.sleep(0.2)
