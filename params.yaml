@@ -10,6 +10,9 @@ workspace:  # Where the workspace's state lives. Relative paths are relative to 
   prefect_home: .prefect
   dvc_remote: .dvc-remote  # a folder, or s3://bucket/path, ssh://host/path
   dvc_remote_name: local
+  # An ssh:// remote's private key file (kept in .dvc/config.local, never committed); empty:
+  # the SSH agent's or ~/.ssh's keys.
+  dvc_remote_keyfile: ''
   git_commit_data: true  # commit data.dvc after every data change
   data_lock_timeout_s: 600.0  # wait for another data change
   # A service that does not answer (MLflow server, Prefect API, DVC remote) is retried this

@@ -19,11 +19,13 @@ import os
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
 
 from ml.config import Params
-from ml.dataset.versioning import DataRepo
-from ml.tracking import CHAMPION, RegistryError, TrackingUnavailable, connect, get_version
 from ml.workspace import Workspace
+
+if TYPE_CHECKING:  # the CLI's request check imports this module: no MLflow, no DVC at import
+    from ml.dataset.versioning import DataRepo
 
 LEASE_S = 60.0  # renewed while held; what a killed holder keeps the others waiting, at most
 
@@ -41,6 +43,14 @@ def slot_name(model_name: str) -> str:
     return f"objreg-model-{model_name}"
 
 
+def require_prefect_server(params: Params) -> None:
+    """Raises :class:`CellsError` when this workspace shares a model but no Prefect server is set
+    (a temporary one would be this process's alone, and hold no other cell back)."""
+    if shares_model(params) and not os.environ.get("PREFECT_API_URL"):
+        raise CellsError(f"cell {params.workspace.cell!r} shares model {params.detector_model!r}: "
+                         "that needs the Prefect server all cells use (workspace.prefect_api_url)")
+
+
 @contextmanager
 def model_slot(params: Params, timeout_s: float, say=print) -> Iterator[float]:
     """Hold the shared model's slot for the block; yields the seconds spent waiting for it (0 and
@@ -53,9 +63,7 @@ def model_slot(params: Params, timeout_s: float, say=print) -> Iterator[float]:
     if not shares_model(params):
         yield 0.0
         return
-    if not os.environ.get("PREFECT_API_URL"):
-        raise CellsError(f"cell {params.workspace.cell!r} shares model {params.detector_model!r}: "
-                         "that needs the Prefect server all cells use (workspace.prefect_api_url)")
+    require_prefect_server(params)
     from prefect.client.orchestration import get_client
     from prefect.concurrency.sync import concurrency
 
@@ -91,6 +99,8 @@ def follow_champion_data(ws: Workspace, params: Params, repo: DataRepo, say=prin
     that version when it differed (None: nothing to do, or no champion yet)."""
     if not shares_model(params):
         return None
+    from ml.tracking import CHAMPION, RegistryError, TrackingUnavailable, connect, get_version
+
     try:
         champion = get_version(connect(ws.mlflow_tracking_uri(params)), params.detector_model, CHAMPION)
     except TrackingUnavailable:

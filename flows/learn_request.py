@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from flows.cells import require_prefect_server
 from ml.config import Params, with_overrides
 from ml.dataset.fsutil import folder_bytes, free_space_problem
 from ml.dataset.versioning import DataRepo
@@ -104,6 +105,7 @@ def check_request(request: LearnRequest, champion: bool = True) -> str:
     r = request
     ws = Workspace(Path(r.workspace))
     params = request_params(ws, r.time_budget_s, r.replay, r.freeze, r.export)
+    require_prefect_server(params)
     repo = DataRepo(ws, params.workspace)
     if r.camera is None:
         front, back = capture_folders(ws, params, r.label, r.captures, r.captures_back, None)

@@ -39,6 +39,9 @@ class WorkspaceParams(Section):
     prefect_home: str = ".prefect"
     dvc_remote: str = ".dvc-remote"  # a folder, or s3://bucket/path, ssh://host/path
     dvc_remote_name: str = "local"
+    # An ssh:// remote's private key file (kept in .dvc/config.local, never committed); empty:
+    # the SSH agent's or ~/.ssh's keys.
+    dvc_remote_keyfile: str = ""
     git_commit_data: bool = True  # commit data.dvc after every data change
     data_lock_timeout_s: float = Field(default=600.0, gt=0)  # wait for another data change
     # A service that does not answer (MLflow server, Prefect API, DVC remote) is retried this

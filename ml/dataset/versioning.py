@@ -254,6 +254,9 @@ class DataRepo:
         if url and (config.get(section, "url", fallback=None) != url
                     or config.get("core", "remote", fallback=None) != name):
             self._dvc("remote", "add", "-d", "-f", name, url)
+        keyfile = self.params.dvc_remote_keyfile
+        if url and keyfile and config.get(section, "keyfile", fallback=None) != keyfile:
+            self._dvc("remote", "modify", "--local", name, "keyfile", keyfile)  # not in git
         self._ensure_lines(self.root / ".dvcignore", _DVCIGNORE)
         ignore = ["/.objreg/"]
         if url and "://" not in url and not Path(url).is_absolute():

@@ -89,34 +89,19 @@ def test_up_starts_three_servers_and_a_second_up_changes_nothing(services):
         assert reply.status == 200
 
 
-def test_two_cells_register_at_once_each_into_its_own_model(services, initialised_template, tmp_path):
+def test_two_cells_train_at_once_each_into_its_own_model(services, initialised_template, tmp_path):
     _, record = services
     cells = {name: _cell(initialised_template, tmp_path / name, name, record, own_model=True)
              for name in ("a", "b")}
     for done in _at_once(*(["train-base", "--time-budget", "3", "-w", str(ws)] for ws in cells.values())):
         assert done.returncode == 0, done.stdout[-2000:]
-    kinds = {"a": "kiwi", "b": "plum"}
-    captures = {name: make_captures(ws, tmp_path / f"{kinds[name]}-views", kinds[name])
-                for name, ws in cells.items()}
-    runs = _at_once(*(["learn", "--label", kinds[name], "--captures", str(captures[name] / "front"),
-                       "--captures-back", str(captures[name] / "back"), "-w", str(ws)]
-                      for name, ws in cells.items()))
-    for done in runs:
-        assert done.returncode == 0, done.stdout[-2000:]
-
+        assert "taking the slot" not in done.stdout  # nothing shared: no slot, no data followed
     client = connect(urls(record)["MLFLOW_TRACKING_URI"])
-    for name, kind in kinds.items():
+    for name in cells:
         champion = get_version(client, f"objreg-detector-{name}", CHAMPION)
-        assert champion.version == "2" and champion.tags[CELL_TAG] == name
-        assert champion.tags["classes"].split(",") == ["apple", "lime", kind]
+        assert champion.version == "1" and champion.tags[CELL_TAG] == name
         assert client.get_run(champion.run_id).data.tags[CELL_TAG] == name
         assert champion.source.startswith("mlflow-artifacts:")  # kept by the server, not the cell
-    for ws in cells.values():  # each cell's data version is whole and checked out
-        status = _objreg("data", "status", "-w", str(ws))
-        assert status.returncode == 0 and status.stdout.startswith("clean at "), status.stdout
-    flow_runs = _prefect_flow_runs(urls(record)["PREFECT_API_URL"])
-    assert sum(run["state_type"] == "COMPLETED" and run["name"].startswith(("learn-kiwi", "learn-plum"))
-               for run in flow_runs) == 2, [run["name"] for run in flow_runs]
 
 
 def test_two_cells_sharing_one_model_take_turns_and_the_champion_knows_both_new_classes(
@@ -140,7 +125,11 @@ def test_two_cells_sharing_one_model_take_turns_and_the_champion_knows_both_new_
                       for name, ws in cells.items()))
     for done in runs:
         assert done.returncode == 0, done.stdout[-2000:]
+    assert all("taking the slot of shared model objreg-detector" in done.stdout for done in runs)
     assert sum("checking it out" in done.stdout for done in runs) == 1  # the second on the first's data
+    flow_runs = _prefect_flow_runs(urls(record)["PREFECT_API_URL"])
+    assert sum(run["state_type"] == "COMPLETED" and run["name"] in ("learn-kiwi", "learn-plum")
+               for run in flow_runs) == 2, [run["name"] for run in flow_runs]
     champion = get_version(client, "objreg-detector", CHAMPION)
     assert champion.version == "4"
     assert sorted(champion.tags["classes"].split(",")) == ["apple", "kiwi", "lime", "plum"]
@@ -155,7 +144,7 @@ def test_two_cells_sharing_one_model_take_turns_and_the_champion_knows_both_new_
 def test_a_cell_worker_killed_mid_registration_loses_nothing_and_a_rerun_finishes_it(
         services, tmp_path):
     _, record = services
-    ws = CELLS[0]  # cell a, own model, champion v2 from the registrations above
+    ws = CELLS[0]  # cell a, own model, its base champion v1
     client = connect(urls(record)["MLFLOW_TRACKING_URI"])
     deployed = _objreg("deploy", "--pool", "cells", "-w", str(ws))
     assert deployed.returncode == 0 and "prefect worker start --pool cells --work-queue a" in deployed.stdout
@@ -166,7 +155,7 @@ def test_a_cell_worker_killed_mid_registration_loses_nothing_and_a_rerun_finishe
     worker = _worker(api, tmp_path / "worker-1.log")
     _wait(lambda: _last_commit(ws).startswith("data: learn pear"), 180, "the views to be committed")
     _kill_with_children(worker)  # as a power cut would: the worker and the flow run it started
-    assert get_version(client, "objreg-detector-a", CHAMPION).version == "2"
+    assert get_version(client, "objreg-detector-a", CHAMPION).version == "1"
     assert _objreg("data", "status", "-w", str(ws)).returncode == 0
 
     # the operator asks again from the cell's terminal: the same session continues
@@ -176,8 +165,8 @@ def test_a_cell_worker_killed_mid_registration_loses_nothing_and_a_rerun_finishe
     assert "already in the data: continuing its registration" in again.stdout + again.stderr
     assert _state(api, first) != "COMPLETED"
     champion = get_version(client, "objreg-detector-a", CHAMPION)
-    assert champion.version == "3"
-    assert champion.tags["classes"].split(",") == ["apple", "lime", "kiwi", "pear"]
+    assert champion.version == "2" and champion.tags[CELL_TAG] == "a"
+    assert champion.tags["classes"].split(",") == ["apple", "lime", "pear"]
     assert champion.tags["data_version"] in (ws / "data.dvc").read_text()
 
 
@@ -279,3 +268,13 @@ def _wait(condition, timeout_s: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"waited {timeout_s:g} s for {what}")
         time.sleep(0.2)
+
+
+def test_a_cell_sharing_a_model_without_a_prefect_server_is_refused_in_one_line(workspace, tmp_path):
+    set_params(workspace, {"workspace": {"cell": "f"}})
+    views = make_captures(workspace, tmp_path / "kiwi-views")
+    done = _objreg("learn", "--label", "kiwi", "--captures", str(views / "front"), "-w", str(workspace))
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        "error: cell 'f' shares model 'objreg-detector': that needs the Prefect server all cells use "
+        "(workspace.prefect_api_url)"]

@@ -298,3 +298,92 @@ def test_data_version_reads_data_dvc(tmp_path):
         "outs:\n- md5: 0123456789abcdef0123456789abcdef.dir\n  hash: md5\n  path: data\n")
     ws = Workspace(tmp_path)
     assert DataRepo(ws, WorkspaceParams()).current_version() == "0123456789abcdef0123456789abcdef.dir"
+
+
+class _SftpServer:
+    """A real SSH server with SFTP (asyncssh) on loopback, in a thread: the DVC remote's host.
+    Key authentication only; ``stop()`` closes it (an unreachable remote)."""
+
+    def __init__(self, folder):
+        import asyncio
+        import threading
+
+        import asyncssh
+
+        folder.mkdir(parents=True, exist_ok=True)
+        self.keyfile = folder / "client_key"
+        client_key = asyncssh.generate_private_key("ssh-ed25519")
+        client_key.write_private_key(str(self.keyfile))
+        self.keyfile.chmod(0o600)
+        client_key.write_public_key(str(folder / "client_key.pub"))
+        self.loop = asyncio.new_event_loop()
+        threading.Thread(target=self.loop.run_forever, daemon=True).start()
+
+        async def listen():
+            return await asyncssh.listen(
+                "127.0.0.1", 0, server_host_keys=[asyncssh.generate_private_key("ssh-ed25519")],
+                authorized_client_keys=str(folder / "client_key.pub"), sftp_factory=True)
+
+        self.server = asyncio.run_coroutine_threadsafe(listen(), self.loop).result(timeout=30)
+        self.port = self.server.sockets[0].getsockname()[1]
+
+    def url(self, path) -> str:
+        import getpass
+
+        return f"ssh://{getpass.getuser()}@127.0.0.1:{self.port}{path}"
+
+    def stop(self) -> None:
+        import asyncio
+
+        async def close():
+            self.server.close()
+            await self.server.wait_closed()
+
+        asyncio.run_coroutine_threadsafe(close(), self.loop).result(timeout=30)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+
+
+@pytest.fixture
+def sftp(tmp_path):
+    server = _SftpServer(tmp_path / "ssh")
+    yield server
+    if server.loop.is_running():
+        server.stop()
+
+
+def test_an_ssh_remote_takes_every_push_and_gives_back_a_version_the_cache_lost(
+        tmp_path, workspace_factory, sftp, image_factory, hash_tree):
+    remote = tmp_path / "remote-on-ssh-host"
+    ws = workspace_factory(tmp_path / "ws", dvc_remote=sftp.url(remote), dvc_remote_keyfile=str(sftp.keyfile),
+                           service_retries=0)
+    repo = DataRepo(ws, ws.load_params().workspace)
+    repo.init()
+    assert f"keyfile = {sftp.keyfile}" in (ws.root / ".dvc" / "config.local").read_text()
+    assert str(sftp.keyfile) not in (ws.root / ".dvc" / "config").read_text()  # not in git
+    v1 = add_session(repo, tmp_path, image_factory, "s1", n=2)
+    snapshot = hash_tree(ws.data_dir)
+    add_session(repo, tmp_path, image_factory, "s2", n=1, seed=9)
+    assert len(list((remote / "files" / "md5").rglob("*"))) > 6  # images, manifest, listings
+    shutil.rmtree(ws.root / ".dvc" / "cache")
+    repo.checkout(v1)  # fetched over SFTP
+    assert hash_tree(ws.data_dir) == snapshot
+
+
+def test_an_unreachable_ssh_remote_fails_a_pull_or_a_change_and_leaves_the_data_as_it_was(
+        tmp_path, workspace_factory, sftp, image_factory, hash_tree):
+    ws = workspace_factory(tmp_path / "ws", dvc_remote=sftp.url(tmp_path / "remote"),
+                           dvc_remote_keyfile=str(sftp.keyfile), service_retries=0)
+    repo = DataRepo(ws, ws.load_params().workspace)
+    repo.init()
+    v1 = add_session(repo, tmp_path, image_factory, "s1", n=2)
+    add_session(repo, tmp_path, image_factory, "s2", n=1, seed=9)
+    shutil.rmtree(ws.root / ".dvc" / "cache" / "files" / "md5" / v1[:2])  # v1's listing: on the remote only
+    before, version = hash_tree(ws.data_dir), repo.current_version()
+    sftp.stop()
+    with pytest.raises(DataChangeError, match=r"rolled back: .*`dvc fetch -q data.dvc` failed"):
+        repo.checkout(v1)  # what a cell sharing a model does to get the champion's data
+    assert hash_tree(ws.data_dir) == before and repo.current_version() == version
+    with pytest.raises(DataChangeError, match="rolled back: `dvc push -q data.dvc` failed"):
+        add_session(repo, tmp_path, image_factory, "s3", n=2, seed=20)
+    assert hash_tree(ws.data_dir) == before and repo.current_version() == version
+    assert repo.status().clean
