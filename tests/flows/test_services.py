@@ -110,12 +110,10 @@ def test_two_cells_sharing_one_model_take_turns_and_the_champion_knows_both_new_
     remote = tmp_path / "plant-dvc-remote"  # the DVC remote both cells push to and pull from
     cells = {name: _cell(initialised_template, tmp_path / name, name, record, own_model=False,
                          dvc_remote=remote) for name in ("c", "d")}
-    for ws in cells.values():
-        assert _objreg("init", str(ws)).returncode == 0  # points DVC at the shared remote
-    for done in _at_once(*(["train-base", "--time-budget", "3", "-w", str(ws)] for ws in cells.values())):
+    for done in _at_once(*(["init", str(ws)] for ws in cells.values())):  # DVC to the shared remote
         assert done.returncode == 0, done.stdout[-2000:]
-    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
-    assert sorted(v.tags[CELL_TAG] for v in list_versions(client, "objreg-detector")) == ["c", "d"]
+    base = _objreg("train-base", "--time-budget", "3", "-w", str(cells["c"]))  # the plant's base: v1
+    assert base.returncode == 0, base.stdout[-2000:]
 
     kinds = {"c": "kiwi", "d": "plum"}
     captures = {name: make_captures(ws, tmp_path / f"{kinds[name]}-views", kinds[name])
@@ -130,8 +128,12 @@ def test_two_cells_sharing_one_model_take_turns_and_the_champion_knows_both_new_
     flow_runs = _prefect_flow_runs(urls(record)["PREFECT_API_URL"])
     assert sum(run["state_type"] == "COMPLETED" and run["name"] in ("learn-kiwi", "learn-plum")
                for run in flow_runs) == 2, [run["name"] for run in flow_runs]
+    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
+    versions = list_versions(client, "objreg-detector")
+    cells_of = [v.tags[CELL_TAG] for v in versions]  # newest first: the two registrations, the base
+    assert sorted(cells_of[:2]) == ["c", "d"] and cells_of[2:] == ["c"]
     champion = get_version(client, "objreg-detector", CHAMPION)
-    assert champion.version == "4"
+    assert champion.version == "3"
     assert sorted(champion.tags["classes"].split(",")) == ["apple", "kiwi", "lime", "plum"]
     for ws in cells.values():
         status = _objreg("data", "status", "-w", str(ws))
