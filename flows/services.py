@@ -109,7 +109,7 @@ def up(root: Path, host: str = "127.0.0.1", say: Callable[[str], None] = print) 
     starting = {name: _start_server(folder, record, name) for name in ("mlflow", "prefect")
                 if not _server_running(record, name)}
     for name, proc in starting.items():
-        say(f"{name.capitalize()}: starting on {urls(record)[_URL_KEY[name]]}")
+        say(f"{_TITLE[name]}: starting on {urls(record)[_URL_KEY[name]]}")
         record["pids"][name] = proc.pid
     _write_record(folder, record)
     for name, proc in starting.items():
@@ -303,6 +303,7 @@ def _make_traversable(path: Path) -> None:
 
 # ---------------------------------------------------------------------------- MLflow and Prefect
 _URL_KEY = {"mlflow": "MLFLOW_TRACKING_URI", "prefect": "PREFECT_API_URL"}
+_TITLE = {"mlflow": "MLflow", "prefect": "Prefect"}
 _HEALTH = {"mlflow": "/health", "prefect": "/health"}
 
 
