@@ -171,6 +171,16 @@ def test_a_cell_worker_killed_mid_registration_loses_nothing_and_a_rerun_finishe
     assert champion.tags["classes"].split(",") == ["apple", "lime", "pear"]
     assert champion.tags["data_version"] in (ws / "data.dvc").read_text()
 
+    # the engineer's commands against the server: detect downloads the champion through it
+    detected = _objreg("detect", str(views / "front"), "--out", str(tmp_path / "preds.json"),
+                       "--score-threshold", "0", "-w", str(ws))
+    assert detected.returncode == 0 and "detections in" in detected.stdout, detected.stderr[-2000:]
+    named = {entry["file_name"] for entry in json.loads((tmp_path / "preds.json").read_text())}
+    assert named and named <= {str(path) for path in (views / "front").iterdir()}
+    rolled = _objreg("rollback", "-w", str(ws))
+    assert rolled.returncode == 0 and "champion: v2 -> v1" in rolled.stdout
+    assert get_version(client, "objreg-detector-a", CHAMPION).version == "1"
+
 
 def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
     folder, record = services
