@@ -99,7 +99,7 @@ def follow_champion_data(ws: Workspace, params: Params, repo: DataRepo, say=prin
     that version when it differed (None: nothing to do, or no champion yet)."""
     if not shares_model(params):
         return None
-    from ml.tracking import CHAMPION, RegistryError, TrackingUnavailable, connect, get_version
+    from ml.tracking import CELL_TAG, CHAMPION, RegistryError, TrackingUnavailable, connect, get_version
 
     try:
         champion = get_version(connect(ws.mlflow_tracking_uri(params)), params.detector_model, CHAMPION)
@@ -112,7 +112,7 @@ def follow_champion_data(ws: Workspace, params: Params, repo: DataRepo, say=prin
         return None
     from tasks.versioning import checkout_data
 
-    cell = champion.tags.get("objreg.cell", "?")
+    cell = champion.tags.get(CELL_TAG, "?")
     say(f"champion v{champion.version} (cell {cell}) was trained on data {version[:8]}: checking it out")
     checkout_data(ws, params.workspace, version)
     return version

@@ -304,7 +304,6 @@ def _make_traversable(path: Path) -> None:
 # ---------------------------------------------------------------------------- MLflow and Prefect
 _URL_KEY = {"mlflow": "MLFLOW_TRACKING_URI", "prefect": "PREFECT_API_URL"}
 _TITLE = {"mlflow": "MLflow", "prefect": "Prefect"}
-_HEALTH = {"mlflow": "/health", "prefect": "/health"}
 
 
 def _database_url(record: dict[str, Any], driver: str, database: str) -> str:
@@ -344,8 +343,7 @@ def _start_server(folder: ServicesFolder, record: dict[str, Any], name: str) -> 
 
 
 def _healthy(record: dict[str, Any], name: str) -> bool:
-    base = f"http://{record['host']}:{record['ports'][name]}"
-    url = base + ("/api" if name == "prefect" else "") + _HEALTH[name]
+    url = urls(record)[_URL_KEY[name]] + "/health"  # both servers answer there
     try:
         with urllib.request.urlopen(url, timeout=2) as response:
             return response.status == 200

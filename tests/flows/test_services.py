@@ -290,3 +290,11 @@ def test_a_cell_sharing_a_model_without_a_prefect_server_is_refused_in_one_line(
     assert done.stderr.strip().splitlines() == [
         "error: cell 'f' shares model 'objreg-detector': that needs the Prefect server all cells use "
         "(workspace.prefect_api_url)"]
+
+
+def test_deploy_without_a_prefect_server_is_refused_in_one_line(workspace):
+    done = _objreg("deploy", "--pool", "cells", "-w", str(workspace))
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        "error: deploying to a work pool needs a Prefect server: set workspace.prefect_api_url "
+        "(or PREFECT_API_URL)"]

@@ -27,6 +27,16 @@ def test_out_of_range_value_is_named():
         parse_params({"train": {"time_budget_s": -5}})
 
 
+def test_cell_settings_are_checked_and_name_the_model():
+    with pytest.raises(ParamsError, match=r"^params.yaml: registry.model_per_cell needs workspace.cell"):
+        parse_params({"registry": {"model_per_cell": True}})
+    with pytest.raises(ParamsError, match=r"workspace\.cell: String should match pattern"):
+        parse_params({"workspace": {"cell": "cell/a"}})
+    assert parse_params({"workspace": {"cell": "a"}}).detector_model == "objreg-detector"
+    own = parse_params({"workspace": {"cell": "a"}, "registry": {"model_per_cell": True}})
+    assert own.detector_model == "objreg-detector-a"
+
+
 def test_integers_are_accepted_for_floats():
     assert parse_params({"train": {"lr": 1}}).train.lr == 1.0
 
