@@ -275,10 +275,17 @@ def _learn_warm(record: dict, request: LearnRequest) -> None:
     """``objreg learn`` through the workspace's warm worker, with a spinner while it works."""
     from flows.reports import result_table
     from flows.worker import learn_warm
+    from ml.learn.lock import describe_place
 
     what = f"registering {request.label} on the warm worker (pid {record['pid']})"
+
+    def say_place(place: int) -> None:  # a line that stays: the spinner's text does not
+        err.print(f"the warm worker is busy: {describe_place(place)}", style="yellow", markup=False,
+                  highlight=False)
+
     with err.status(what) as status:
-        info = learn_warm(record, request, on_wait=lambda s: status.update(f"{what}: {s:.0f} s"))
+        info = learn_warm(record, request, on_wait=lambda s: status.update(f"{what}: {s:.0f} s"),
+                          on_place=say_place)
     out.print(result_table(info))
     out.print(f"ran warm (worker pid {record['pid']})", style="dim", markup=False,
               highlight=False)

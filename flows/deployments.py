@@ -57,8 +57,9 @@ def build_deployments(ws: Workspace, params: Params, **placement: Any) -> list[R
 
 
 # Parameters an operator never types: the deployment binds the workspace, a deployment run's
-# budget counts from when it was due, and the camera is the cell's terminal's business.
-FORM_HIDDEN = ("workspace", "triggered_at", "camera")
+# budget counts from when it was due (its own queue is Prefect's), and the camera is the cell's
+# terminal's business.
+FORM_HIDDEN = ("workspace", "triggered_at", "queued_s", "camera")
 
 
 def operator_form(schema: ParameterSchema, params: Params) -> ParameterSchema:

@@ -74,12 +74,15 @@ LOCK_WAIT_S = 3600.0  # a queued registration waits this long for the one before
 class StageClock:
     """Seconds per stage, from the flow's start, or from ``triggered_at`` (epoch seconds) when
     the caller says when the operator asked: the time before the flow began is stage
-    ``startup`` and counts against the budget."""
+    ``startup`` and counts against the budget, but for ``queued_s`` of it, spent waiting for
+    another registration (stage ``queued``)."""
 
-    def __init__(self, triggered_at: float | None = None) -> None:
+    def __init__(self, triggered_at: float | None = None, queued_s: float = 0.0) -> None:
         self.started = time.perf_counter()
         self.stages: dict[str, float] = {}
-        lead = max(0.0, time.time() - triggered_at) if triggered_at else 0.0
+        if queued_s > 0:
+            self.stages["queued"] = round(queued_s, 2)
+        lead = max(0.0, time.time() - triggered_at - queued_s) if triggered_at else 0.0
         if lead:
             self.started -= lead
             self.stages["startup"] = round(lead, 2)
@@ -114,6 +117,7 @@ def learn_object(
     export: bool | None = None,
     resume: bool = False,
     triggered_at: float | None = None,
+    queued_s: float = 0.0,
 ) -> LearnSummary:
     """Learn the object ``label`` from its capture session and register the model.
 
@@ -131,10 +135,13 @@ def learn_object(
         triggered_at: epoch seconds when the operator asked (``objreg learn`` passes its process
             start): the budget then covers trigger to registered model, not just the flow. A
             deployment run passes nothing and counts from when it was due.
+        queued_s: seconds of that lead the request waited for another registration before this
+            flow began (the warm worker's queue): stage ``queued``, not counted in the budget.
     Returns:
         A JSON-able summary (:class:`flows.reports.LearnSummary`), also written as summary.json.
     """
-    clock = StageClock(triggered_at if triggered_at is not None else deployment_triggered_at())
+    clock = StageClock(triggered_at if triggered_at is not None else deployment_triggered_at(),
+                       queued_s)
     ws = Workspace(Path(workspace))
     with clock("check"):
         params, repo, front, back, label = _check(ws, label, captures, captures_back, time_budget_s,
@@ -148,7 +155,7 @@ def learn_object(
             model_slot(params, LOCK_WAIT_S) as waited_for_cells:
         waited += waited_for_cells
         clock.started += waited  # the budget counts from when this registration may start
-        clock.stages["queued"] = round(waited, 2)
+        clock.stages["queued"] = round(clock.stages.get("queued", 0.0) + waited, 2)
         info = _register(ws, params, clock, repo, label, front, back, update, review, resume)
     publish_learning(info)
     print(learn_line(info))

@@ -33,24 +33,36 @@ from ml.learn.request import LearnRequest
 from ml.workspace import Workspace, process_alive
 
 POLL_S = 0.2  # how often ``objreg learn`` asks for the task run's state
+REQUEST_TASK = "learn-object-request"
+
+# epoch seconds when this worker last became free: a request sent before it waited in the
+# queue until then (the worker runs one request at a time)
+_free_since = 0.0
 
 
 class WorkerGone(RuntimeError):
     """The warm worker stopped while it held a request."""
 
 
-@task(name="learn-object-request", cache_policy=NO_CACHE, persist_result=True)
+@task(name=REQUEST_TASK, cache_policy=NO_CACHE, persist_result=True)
 def learn_request(workspace: str, label: str, captures: str | None, captures_back: str | None,
                   time_budget_s: float | None, update: bool, review: bool, camera: str | None,
                   replay: str | None, freeze: str | None, export: bool | None, resume: bool,
-                  triggered_at: float) -> dict[str, Any]:
+                  triggered_at: float, submitted_at: float | None = None) -> dict[str, Any]:
     """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process. Its
     arguments are :meth:`ml.learn.request.LearnRequest.arguments` (a task's parameters travel as
-    JSON)."""
+    JSON) and ``submitted_at``, the epoch seconds when the client sent it: the time it then
+    waited for the request before it is the flow's stage ``queued``, outside the budget."""
+    global _free_since
     from flows.learn_object import learn_object
 
-    return learn_object(workspace, label, captures, captures_back, time_budget_s, update, review,
-                        camera, replay, freeze, export, resume=resume, triggered_at=triggered_at)
+    queued_s = max(0.0, _free_since - submitted_at) if submitted_at else 0.0
+    try:
+        return learn_object(workspace, label, captures, captures_back, time_budget_s, update,
+                            review, camera, replay, freeze, export, resume=resume,
+                            triggered_at=triggered_at, queued_s=queued_s)
+    finally:
+        _free_since = time.time()
 
 
 # -------------------------------------------------------------------------- the record
@@ -128,26 +140,31 @@ def _interrupt(signum, frame) -> None:
 
 
 # -------------------------------------------------------------------------- the client
-def learn_warm(record: dict[str, Any], request: LearnRequest, on_wait=None) -> dict[str, Any]:
+def learn_warm(record: dict[str, Any], request: LearnRequest, on_wait=None,
+               on_place=None) -> dict[str, Any]:
     """One registration through the worker in ``record``: the request's cheap checks here (a
     bad one is refused without bothering the worker; the champion lookup is left to it), the
-    flow there; returns the registration's summary."""
+    flow there; returns the registration's summary. ``on_wait`` and ``on_place``: see
+    :func:`submit_and_wait`."""
     from flows.learn_request import check_request, completed_registration
 
     stored = check_request(request, champion=False)
     started = time.time()
-    submit_and_wait(record, request, on_wait)
+    submit_and_wait(record, request, on_wait, on_place)
     info = completed_registration(request, stored, started)
     if info is None:
         raise RuntimeError("the warm worker finished, but the registration left no summary")
     return info
 
 
-def submit_and_wait(record: dict[str, Any], request: LearnRequest, on_wait=None) -> None:
+def submit_and_wait(record: dict[str, Any], request: LearnRequest, on_wait=None,
+                    on_place=None) -> None:
     """Submit ``request`` to the worker in ``record`` and wait for its task run to end; raises
     the registration's error when it failed, :class:`WorkerGone` when the worker died
-    meanwhile. ``on_wait(seconds)`` is called at every poll. The registration's summary is then
-    on disk (``summary.json``)."""
+    meanwhile. ``on_wait(seconds)`` is called at every poll; ``on_place(place)`` whenever the
+    request's place in the worker's queue changes while it waits (1 = next, after the running
+    one; see :func:`ml.learn.lock.describe_place`). The registration's summary is then on disk
+    (``summary.json``)."""
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
     # Prefect is already imported (the CLI configures its logging): its settings must be
@@ -157,21 +174,28 @@ def submit_and_wait(record: dict[str, Any], request: LearnRequest, on_wait=None)
     with temporary_settings({PREFECT_API_URL: record["api_url"]}):
         tasks_logger.setLevel(logging.WARNING)
         try:
-            future = learn_request.delay(**request.arguments())
+            future = learn_request.delay(**request.arguments(), submitted_at=time.time())
         finally:
             tasks_logger.setLevel(level)
-        _wait(record, future.task_run_id, on_wait)
+        _wait(record, future.task_run_id, on_wait, on_place)
 
 
-def _wait(record: dict[str, Any], task_run_id, on_wait) -> None:
+def _wait(record: dict[str, Any], task_run_id, on_wait, on_place) -> None:
     from prefect.client.orchestration import get_client
 
     started = time.perf_counter()
+    place = 0
     with get_client(sync_client=True) as client:
         while True:
-            state = client.read_task_run(task_run_id).state
+            run = client.read_task_run(task_run_id)
+            state = run.state
             if state is not None and state.is_final():
                 break
+            if on_place is not None and state is not None and not state.is_running():
+                now = queue_place(client, run, float(record.get("started_at") or 0.0))
+                if now != place and now > 0:
+                    on_place(now)
+                place = now
             if not process_alive(int(record["pid"])):
                 raise WorkerGone(f"the warm worker (pid {record['pid']}) stopped during the "
                                  "registration; rerun objreg learn with --resume")
@@ -183,3 +207,34 @@ def _wait(record: dict[str, Any], task_run_id, on_wait) -> None:
         if isinstance(error, BaseException):
             raise error
         raise RuntimeError(f"the registration ended {state.name}: {state.message}")
+
+
+def queue_place(client, run, worker_started_at: float) -> int:
+    """How many requests are ahead of the waiting task run ``run`` in the worker's queue: the
+    running one and those sent before it, counting only runs sent since the worker started (a
+    dead worker's run stays "Running" for ever). 0: none, it starts next."""
+    from prefect.client.schemas.filters import (
+        TaskRunFilter,
+        TaskRunFilterFlowRunId,
+        TaskRunFilterName,
+        TaskRunFilterState,
+        TaskRunFilterStateType,
+    )
+    from prefect.client.schemas.objects import StateType
+    from prefect.client.schemas.sorting import TaskRunSort
+
+    waiting = TaskRunFilter(
+        name=TaskRunFilterName(like_=REQUEST_TASK),
+        flow_run_id=TaskRunFilterFlowRunId(is_null_=True),  # requests, not the flows' own tasks
+        state=TaskRunFilterState(type=TaskRunFilterStateType(
+            any_=[StateType.SCHEDULED, StateType.PENDING, StateType.RUNNING])))
+    mine = run.expected_start_time or run.created
+    ahead = 0
+    for other in client.read_task_runs(task_run_filter=waiting, sort=TaskRunSort.EXPECTED_START_TIME_ASC,
+                                       limit=200):
+        sent = other.expected_start_time or other.created
+        if other.id == run.id or sent is None or sent.timestamp() < worker_started_at:
+            continue
+        if (other.state is not None and other.state.is_running()) or (mine is not None and sent < mine):
+            ahead += 1
+    return ahead

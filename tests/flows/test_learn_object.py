@@ -143,3 +143,11 @@ def test_the_clock_counts_from_the_trigger_when_told():
     assert 5.0 <= clock.elapsed < 6.0 and 5.0 <= clock.stages["startup"] < 6.0
     plain = StageClock()
     assert plain.elapsed < 1.0 and "startup" not in plain.stages
+
+
+def test_time_queued_behind_another_registration_is_not_in_the_budget():
+    import time
+
+    clock = StageClock(triggered_at=time.time() - 5.0, queued_s=3.0)  # 3 of the 5 s in a queue
+    assert clock.stages["queued"] == 3.0
+    assert 2.0 <= clock.elapsed < 3.0 and 2.0 <= clock.stages["startup"] < 3.0

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from flows.worker import read_record
+from flows.worker import learn_request, queue_place, read_record
 from ml.dataset.versioning import DataRepo
+from ml.learn.request import LearnRequest
 from ml.workspace import Workspace
 from tests.flows.learning import data_state, make_captures
 from tests.flows.test_cli import OBJREG, REPO, _error_line, objreg
@@ -127,3 +128,29 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
     assert again.returncode == 0, again.stderr
     assert "ran cold" in again.stdout
     assert "kiwi" in DataRepo(ws, params.workspace).classes().names
+
+
+def test_a_waiting_request_knows_its_place_in_the_worker_queue(prefect_api):
+    """Requests sent to a busy worker count the running one and those sent before them; a run
+    left "Running" by a worker that died before this one started is not counted."""
+    from prefect.client.orchestration import get_client
+    from prefect.states import Completed, Running
+
+    arguments = LearnRequest(workspace="/nowhere", label="kiwi").arguments()
+    with get_client(sync_client=True) as client:
+        dead_workers_run = learn_request.delay(**arguments).task_run_id
+        client.set_task_run_state(dead_workers_run, Running(), force=True)
+        time.sleep(0.05)
+        worker_started_at = time.time()
+        first, second, third = (learn_request.delay(**arguments).task_run_id for _ in range(3))
+
+        def places() -> list[int]:
+            return [queue_place(client, client.read_task_run(run), worker_started_at)
+                    for run in (second, third)]
+
+        assert queue_place(client, client.read_task_run(first), worker_started_at) == 0
+        assert places() == [1, 2]
+        client.set_task_run_state(first, Running(), force=True)  # the worker took the first
+        assert places() == [1, 2]
+        client.set_task_run_state(first, Completed(), force=True)
+        assert places() == [0, 1]
