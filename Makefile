@@ -27,7 +27,10 @@ demo: $(STAMP)
 # Two workers (pytest-xdist), a test file each at a time: much of the suite waits on objreg
 # subprocesses, servers and git/DVC. 573 s against 769 s in one process, back to back on the
 # same 2 cores (at commit 9edd5cb). On the pretrained backbone (2026-12-18): 518-531 s, and 571 s
-# in a fresh-clone .ci/run after a 5 min install.
+# in a fresh-clone .ci/run after a 5 min install; 888 s at 1eb21cc. tests/conftest.py then set
+# OMP_NUM_THREADS=1 (and the tiny workspace train.num_threads: 1): two workers with a thread a
+# core each had oversubscribed the 2 cores. Back to back, the learn faults and concurrency files
+# took 129 s against 157 s; the whole suite 536 s (2026-12-19).
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
 

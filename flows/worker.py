@@ -48,15 +48,17 @@ class WorkerGone(RuntimeError):
 def learn_request(workspace: str, label: str, captures: str | None, captures_back: str | None,
                   time_budget_s: float | None, update: bool, review: bool, camera: str | None,
                   replay: str | None, freeze: str | None, export: bool | None, resume: bool,
-                  triggered_at: float, submitted_at: float | None = None) -> dict[str, Any]:
+                  triggered_at: float, queued_s: float = 0.0,
+                  submitted_at: float | None = None) -> dict[str, Any]:
     """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process. Its
     arguments are :meth:`ml.learn.request.LearnRequest.arguments` (a task's parameters travel as
     JSON) and ``submitted_at``, the epoch seconds when the client sent it: the time it then
-    waited for the request before it is the flow's stage ``queued``, outside the budget."""
+    waited for the request before it adds to the flow's stage ``queued``, outside the budget."""
     global _free_since
     from flows.learn_object import learn_object
 
-    queued_s = max(0.0, _free_since - submitted_at) if submitted_at else 0.0
+    if submitted_at:
+        queued_s += max(0.0, _free_since - submitted_at)
     try:
         return learn_object(workspace, label, captures, captures_back, time_budget_s, update,
                             review, camera, replay, freeze, export, resume=resume,

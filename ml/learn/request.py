@@ -30,6 +30,7 @@ class LearnRequest:
     export: bool | None = None
     resume: bool = False
     triggered_at: float | None = None  # epoch seconds of the operator's ask (the CLI's start)
+    queued_s: float = 0.0  # of the time since, spent waiting for another registration's turn
 
     def arguments(self) -> dict[str, Any]:
         """The flow's (and the worker task's) keyword arguments: plain JSON values."""

@@ -69,14 +69,16 @@ def test_export_attaches_the_bundle_and_detect_runs_it(workspace, tmp_path):
     assert "bundle int8" in done.stdout and isinstance(json.loads(out.read_text()), list)
     assert manifest["unknown_rejection"] == RULE
     # the rule calls every detection unknown, in torch and on the edge alike; drop leaves none
-    for source in (("--bundle", str(bundle), "--precision", "fp32"), ()):
-        for mode, category in (("report", {"unknown"}), ("drop", set())):
-            done = objreg("detect", str(ws.data_dir / "images"), *source, "--out", str(out),
-                          "--score-threshold", "0", "--unknown", mode, cwd=workspace)
-            assert done.returncode == 0, done.stderr
-            found = json.loads(out.read_text())
-            assert {d["category_name"] for d in found} == category, (source, mode)
-            assert mode != "report" or (found and all(d["known_as"] in ("apple", "lime") for d in found))
+    # (both sources share the code that applies the mode: drop is run once)
+    fp32 = ("--bundle", str(bundle), "--precision", "fp32")
+    for source, mode, category in ((fp32, "report", {"unknown"}), ((), "report", {"unknown"}),
+                                   ((), "drop", set())):
+        done = objreg("detect", str(ws.data_dir / "images"), *source, "--out", str(out),
+                      "--score-threshold", "0", "--unknown", mode, cwd=workspace)
+        assert done.returncode == 0, done.stderr
+        found = json.loads(out.read_text())
+        assert {d["category_name"] for d in found} == category, (source, mode)
+        assert mode != "report" or (found and all(d["known_as"] in ("apple", "lime") for d in found))
     refused = objreg("detect", str(ws.data_dir / "images"), "--out", str(out), "--unknown", "hide",
                      cwd=workspace)
     assert refused.returncode != 0 and "report, drop or off" in refused.stderr

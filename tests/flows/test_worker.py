@@ -74,18 +74,6 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
     assert not (trained / ".objreg" / "worker.json").exists()
 
 
-def test_learn_runs_cold_when_the_recorded_worker_is_gone(trained, tmp_path, prefect_api_url):
-    dead = subprocess.Popen(["true"])
-    dead.wait()
-    (trained / ".objreg" / "worker.json").write_text(json.dumps(
-        {"pid": dead.pid, "host": os.uname().nodename, "api_url": prefect_api_url}))
-    kiwi = make_captures(trained, tmp_path / "kiwi", "kiwi")
-    done = objreg("learn", "-l", "kiwi", "--captures", str(kiwi / "front"), "--captures-back",
-                  str(kiwi / "back"), cwd=trained, env={"PREFECT_API_URL": prefect_api_url})
-    assert done.returncode == 0, done.stderr
-    assert "ran cold (no warm worker" in done.stdout
-
-
 def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained, tmp_path,
                                                                           prefect_api_url):
     """SIGKILL while the registration trains: the client says so in one line, the data is at
@@ -126,7 +114,7 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
 
     again = objreg(*args, cwd=trained)  # the worker's record is stale: this one runs cold
     assert again.returncode == 0, again.stderr
-    assert "ran cold" in again.stdout
+    assert "ran cold (no warm worker" in again.stdout
     assert "kiwi" in DataRepo(ws, params.workspace).classes().names
 
 

@@ -9,6 +9,6 @@ TINY_PARAMS = {
               "rpn_pre_nms_top_n_test": 50, "rpn_post_nms_top_n_test": 25,
               "box_batch_size_per_image": 16, "rpn_batch_size_per_image": 32},
     "train": {"time_budget_s": 6.0, "batch_size": 2, "warmup_steps": 2, "eval_every_s": 3.0,
-              "checkpoint_every_s": 3.0},
+              "checkpoint_every_s": 3.0, "num_threads": 1},
     "registry": {"base_min_map50": 0.0},
 }
