@@ -98,29 +98,32 @@ def test_a_cli_run_and_a_deployment_run_at_once_both_register(trained, tmp_path,
 
 
 def test_ten_registrations_queued_at_once_all_complete_and_none_is_lost(trained, tmp_path):
+    """Ten labels at the same moment, and one of them sent twice (two trainers that picked up
+    the same request): the ten register, and the twin that came second is refused."""
     set_params(trained, QUICK)
     labels = [f"part{i}" for i in range(10)]
     captures = {label: make_captures(trained, tmp_path / label, kind=KNOWN_KINDS[i], seed=20 + i)
                 for i, label in enumerate(labels)}
-    results: dict[str, object] = {}
-    start = threading.Barrier(len(labels))
+    requests = [*labels, "part0"]
+    results: dict[int, object] = {}
+    start = threading.Barrier(len(requests))
 
-    def register(label: str) -> None:
-        start.wait()  # all ten ask at the same moment
+    def register(index: int, label: str) -> None:
+        start.wait()  # all eleven ask at the same moment
         try:
-            results[label] = learn_object(str(trained), label, str(captures[label] / "front"),
+            results[index] = learn_object(str(trained), label, str(captures[label] / "front"),
                                           str(captures[label] / "back"))
         except Exception as err:  # noqa: BLE001 - kept: each failure must say why
-            results[label] = err
+            results[index] = err
 
-    threads = [threading.Thread(target=register, args=(label,)) for label in labels]
+    threads = [threading.Thread(target=register, args=pair) for pair in enumerate(requests)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join(900)
-    assert sorted(results) == labels  # every request answered
-    failed = {k: v for k, v in results.items() if isinstance(v, Exception)}
-    assert not failed, failed
-    waits = sorted(info["stages_s"]["queued"] for info in results.values())
+    assert sorted(results) == list(range(len(requests)))  # every request answered
+    failed = {requests[k]: v for k, v in results.items() if isinstance(v, Exception)}
+    assert list(failed) == ["part0"] and "already a class" in str(failed["part0"]), failed
+    waits = sorted(info["stages_s"]["queued"] for info in results.values() if isinstance(info, dict))
     assert waits[0] < 5 < waits[-1]  # one went first, the rest waited their turn
     _outcome(trained, labels, 10)
