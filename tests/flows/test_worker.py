@@ -35,33 +35,55 @@ def _start_worker(ws: Path, api_url: str, log: Path) -> subprocess.Popen:
     return worker
 
 
-def _summary_champion(ws: Path, label: str) -> str:
+def _summary(ws: Path, label: str) -> dict:
     [path] = (ws / ".objreg" / "runs").glob(f"learn-{label}-*/summary.json")
-    summary = json.loads(path.read_text())
-    return str(summary["champion"]["version"])
+    return json.loads(path.read_text())
+
+
+def _summary_champion(ws: Path, label: str) -> str:
+    return str(_summary(ws, label)["champion"]["version"])
+
+
+def _learn_args(captures: Path, label: str) -> list[str]:
+    return ["learn", "-l", label, "--captures", str(captures / "front"), "--captures-back",
+            str(captures / "back")]
 
 
 def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path, prefect_api_url):
+    """Two requests at once queue at the worker (the second says its place), then a rollback
+    made elsewhere is followed by the next request."""
     log = tmp_path / "worker.log"
     worker = _start_worker(trained, prefect_api_url, log)
     try:
         assert read_record(Workspace(trained))["pid"] == worker.pid
-        kiwi = make_captures(trained, tmp_path / "kiwi", "kiwi")
-        done = objreg("learn", "-l", "kiwi", "--captures", str(kiwi / "front"), "--captures-back",
-                      str(kiwi / "back"), cwd=trained)
-        assert done.returncode == 0, done.stderr
-        assert f"ran warm (worker pid {worker.pid})" in done.stdout
-        assert "objreg-detector v2 is champion" in done.stdout
+        kiwi, plum = (make_captures(trained, tmp_path / k, k, seed=s) for k, s in (("kiwi", 7), ("plum", 8)))
+        env = {**os.environ, "OBJREG_NO_PROGRESS": "1", "PYTHONPATH": str(REPO)}
+        env.pop("OBJREG_WORKSPACE", None)
+        first = subprocess.Popen([*OBJREG, *_learn_args(kiwi, "kiwi")], cwd=trained, env=env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 240
+        while not list((trained / ".objreg" / "runs").glob("learn-kiwi-*/train")):
+            assert first.poll() is None and time.monotonic() < deadline, first.communicate()
+            time.sleep(0.2)
+        second = objreg(*_learn_args(plum, "plum"), cwd=trained)  # sent while kiwi trains
+        done_stdout, done_stderr = first.communicate(timeout=300)
+        assert first.returncode == 0, done_stderr
+        assert f"ran warm (worker pid {worker.pid})" in done_stdout
+        assert "objreg-detector v2 is champion" in done_stdout
         assert "learn-kiwi" in log.read_text()  # the flow ran in the worker's process
         assert _summary_champion(trained, "kiwi") == "1"
+        assert second.returncode == 0, second.stderr
+        assert ("the warm worker is busy: queued behind the running registration (place 1 in the "
+                "queue)") in second.stderr
+        assert _summary_champion(trained, "plum") == "2"  # learned on top of kiwi's model
+        assert _summary(trained, "plum")["stages_s"]["queued"] > 0
 
-        # a rollback made elsewhere is followed: the next request grows v1 again, not v2
+        # a rollback made elsewhere is followed: the next request grows v1 again, not v3
         assert objreg("rollback", "--to", "1", cwd=trained).returncode == 0
-        plum = make_captures(trained, tmp_path / "plum", "plum", seed=8)
-        again = objreg("learn", "-l", "plum", "--captures", str(plum / "front"), "--captures-back",
-                       str(plum / "back"), cwd=trained)
+        pear = make_captures(trained, tmp_path / "pear", "pear", seed=9)
+        again = objreg(*_learn_args(pear, "pear"), cwd=trained)
         assert again.returncode == 0, again.stderr
-        assert _summary_champion(trained, "plum") == "1"
+        assert _summary_champion(trained, "pear") == "1"
 
         # a bad request is still refused here, in one line, before the worker sees it
         before = data_state(trained)
@@ -88,8 +110,7 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
     versions_before = data_state(trained)[0]
     worker = _start_worker(trained, prefect_api_url, tmp_path / "worker.log")
     kiwi = make_captures(trained, tmp_path / "kiwi", "kiwi")
-    args = ["learn", "-l", "kiwi", "--captures", str(kiwi / "front"), "--captures-back",
-            str(kiwi / "back")]
+    args = _learn_args(kiwi, "kiwi")
     env = {**os.environ, "OBJREG_NO_PROGRESS": "1", "PYTHONPATH": str(REPO)}
     env.pop("OBJREG_WORKSPACE", None)
     request = subprocess.Popen([*OBJREG, *args], cwd=trained, env=env, stdout=subprocess.PIPE,
