@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import importlib
 
-MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed", "learn_object",
-           "warm_learn", "refusal", "cells"]
+MODULES = ["detector_speed", "base_training", "labeling", "ingest", "export_speed", "int8_loss",
+           "learn_object", "warm_learn", "refusal", "cells"]
 # Not listed: ui_check, which needs Debian's Chromium and a workspace with a registration
 # (`make demo`), and measures nothing: `python -m benchmarks.ui_check`.
 
