@@ -36,11 +36,14 @@ class TimeBudget(HookBase):
     steps' wall time (hooks included; a median ignores the odd step that also evaluated). Training
     stops when that step plus every hook's ``end_reserve_s`` would pass the budget, so the run
     ends within about one step of it. Every ``refit_every`` steps (and after steps 1, 2, 3, 5)
-    the schedule's total is re-estimated as ``steps done + time left / mean step time since the
-    first step`` (evaluations amortised), capped by ``max_steps`` / ``max_epochs``.
+    the schedule's total is re-estimated as ``steps done + time left / step time``, capped by
+    ``max_steps`` / ``max_epochs``. The step time is the slower of the mean since the first step
+    (evaluations amortised) and the recent median: when the machine gets busier mid-run, the
+    cosine still ends with the budget instead of stopping half-way down (a loaded 2-core CI run
+    ended at 64 % of the peak LR with the mean alone and a refit every 10 steps).
     """
 
-    def __init__(self, budget_s: float, *, window: int = 5, refit_every: int = 10) -> None:
+    def __init__(self, budget_s: float, *, window: int = 5, refit_every: int = 1) -> None:
         self.budget_s = float(budget_s)
         self.window = window
         self.refit_every = refit_every
@@ -93,7 +96,8 @@ class TimeBudget(HookBase):
         t = self.trainer
         t_first, s_first = self._first_step_end
         steps_since = t.step - s_first
-        per_step = (now - t_first) / steps_since if steps_since > 0 else self._recent[-1]
+        mean = (now - t_first) / steps_since if steps_since > 0 else self._recent[-1]
+        per_step = max(mean, statistics.median(self._recent))
         left = max(0.0, self.budget_s - now)
         total = t.step + int(left / max(per_step, 1e-6))
         cap = self._cap()

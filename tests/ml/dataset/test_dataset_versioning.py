@@ -377,7 +377,8 @@ def test_an_unreachable_ssh_remote_fails_a_pull_or_a_change_and_leaves_the_data_
     repo.init()
     v1 = add_session(repo, tmp_path, image_factory, "s1", n=2)
     add_session(repo, tmp_path, image_factory, "s2", n=1, seed=9)
-    shutil.rmtree(ws.root / ".dvc" / "cache" / "files" / "md5" / v1[:2])  # v1's listing: on the remote only
+    # v1's listing on the remote only (the file alone: its folder may hold v2's objects too)
+    (ws.root / ".dvc" / "cache" / "files" / "md5" / v1[:2] / v1[2:]).unlink()
     before, version = hash_tree(ws.data_dir), repo.current_version()
     sftp.stop()
     with pytest.raises(DataChangeError, match=r"rolled back: .*`dvc fetch -q data.dvc` failed"):

@@ -71,6 +71,15 @@ def test_the_schedule_is_fitted_to_the_steps_the_budget_holds():
     assert budget.total_steps_estimate == 200 and trainer.scheduler.total_steps == 200
 
 
+def test_the_schedule_still_ends_with_the_budget_when_steps_slow_down_mid_run():
+    """Half-way through the budget another process takes the CPU and the steps take 4x as
+    long: the cosine is re-fitted to the slower pace, so training still ends near its end."""
+    trainer = ClockedTrainer([TimeBudget(30.0)])
+    trainer.run([0.5] * 30 + [2.0] * 100)
+    assert trainer.stop_reason == STOP_TIME_BUDGET and trainer.step == 37
+    assert trainer.scheduler.factor(trainer.step) < 0.05
+
+
 def test_a_step_cap_below_the_budget_wins():
     budget = TimeBudget(100.0)
     trainer = ClockedTrainer([budget], max_epochs=1, steps_per_epoch=40)
