@@ -49,6 +49,19 @@ def _learn_args(captures: Path, label: str) -> list[str]:
             str(captures / "back")]
 
 
+def _learn_until_it_trains(ws: Path, captures: Path, label: str) -> subprocess.Popen:
+    """``objreg learn`` of ``label`` in the background, returned once its training started."""
+    env = {**os.environ, "OBJREG_NO_PROGRESS": "1", "PYTHONPATH": str(REPO)}
+    env.pop("OBJREG_WORKSPACE", None)
+    request = subprocess.Popen([*OBJREG, *_learn_args(captures, label)], cwd=ws, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while not list((ws / ".objreg" / "runs").glob(f"learn-{label}-*/train")):
+        assert request.poll() is None and time.monotonic() < deadline, request.communicate()
+        time.sleep(0.2)
+    return request
+
+
 def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path, prefect_api_url):
     """Two requests at once queue at the worker (the second says its place), then a rollback
     made elsewhere is followed by the next request."""
@@ -57,14 +70,7 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
     try:
         assert read_record(Workspace(trained))["pid"] == worker.pid
         kiwi, plum = (make_captures(trained, tmp_path / k, k, seed=s) for k, s in (("kiwi", 7), ("plum", 8)))
-        env = {**os.environ, "OBJREG_NO_PROGRESS": "1", "PYTHONPATH": str(REPO)}
-        env.pop("OBJREG_WORKSPACE", None)
-        first = subprocess.Popen([*OBJREG, *_learn_args(kiwi, "kiwi")], cwd=trained, env=env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 240
-        while not list((trained / ".objreg" / "runs").glob("learn-kiwi-*/train")):
-            assert first.poll() is None and time.monotonic() < deadline, first.communicate()
-            time.sleep(0.2)
+        first = _learn_until_it_trains(trained, kiwi, "kiwi")
         second = objreg(*_learn_args(plum, "plum"), cwd=trained)  # sent while kiwi trains
         done_stdout, done_stderr = first.communicate(timeout=300)
         assert first.returncode == 0, done_stderr
@@ -110,16 +116,8 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
     versions_before = data_state(trained)[0]
     worker = _start_worker(trained, prefect_api_url, tmp_path / "worker.log")
     kiwi = make_captures(trained, tmp_path / "kiwi", "kiwi")
-    args = _learn_args(kiwi, "kiwi")
-    env = {**os.environ, "OBJREG_NO_PROGRESS": "1", "PYTHONPATH": str(REPO)}
-    env.pop("OBJREG_WORKSPACE", None)
-    request = subprocess.Popen([*OBJREG, *args], cwd=trained, env=env, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 240
-        while not list((trained / ".objreg" / "runs").glob("learn-kiwi-*/train")):
-            assert request.poll() is None and time.monotonic() < deadline, request.communicate()
-            time.sleep(0.2)
+        request = _learn_until_it_trains(trained, kiwi, "kiwi")
     finally:
         worker.kill()
         worker.wait(timeout=30)
@@ -133,7 +131,7 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
     if version != versions_before:
         assert "kiwi" in DataRepo(ws, params.workspace).classes().names
 
-    again = objreg(*args, cwd=trained)  # the worker's record is stale: this one runs cold
+    again = objreg(*_learn_args(kiwi, "kiwi"), cwd=trained)  # a stale record: this one runs cold
     assert again.returncode == 0, again.stderr
     assert "ran cold (no warm worker" in again.stdout
     assert "kiwi" in DataRepo(ws, params.workspace).classes().names
