@@ -43,15 +43,16 @@ def test_time_budget_is_respected_within_5_percent(small, tmp_path):
     # a 5% bound must be wider than a step: size the budget to the steps this machine takes now
     # (~0.2 s on two idle cores, 3-4x that beside another test process). 40 steps make it two
     # steps wide: with 25, a loaded fresh-clone CI run (2026-12-19) ended 1.4 s late, 1.8 steps.
+    # One thread: two threads on two cores that the other test worker also uses stall.
     probe = _StepClock()
     train_detector(build_detector(CLASSES, _tiny()), manifest, root,
-                   tiny_train_params(max_steps=3, time_budget_s=60.0, batch_size=2),
+                   tiny_train_params(max_steps=3, time_budget_s=60.0, batch_size=2, num_threads=1),
                    out_dir=tmp_path / "probe", hooks=[probe])
     budget = max(6.0, 40 * statistics.median(probe.times))
     model = build_detector(CLASSES, _tiny())
     clock = _StepClock()
     t0 = time.perf_counter()
-    params = tiny_train_params(time_budget_s=budget, batch_size=2)
+    params = tiny_train_params(time_budget_s=budget, batch_size=2, num_threads=1)
     result = train_detector(model, manifest, root, params, out_dir=tmp_path / "out", hooks=[clock])
     took = time.perf_counter() - t0
     assert result.stop_reason == "time_budget"
