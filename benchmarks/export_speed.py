@@ -18,7 +18,11 @@ images). Per image: wall time of torch eager and of the edge runtime (preprocess
 onnxruntime, numpy CPU part, whose share of the wall time is shown), one image at a time, median
 over the images; also the process CPU time (all threads), which a loaded machine disturbs less.
 Accuracy: mAP50 and per-class AP50 (``ml.evaluation.evaluate_predictions``) of each runtime, and
-the FP32 edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3). Prints a
+the FP32 edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3), and how
+often each edge runtime takes torch's unknown-object decision (||F(x)|| below the rule that base
+training would fit, ``evaluate.unknown_quantile`` of the training true positives; the same
+detection paired by label and IoU >= 0.5; those at the operating score
+``evaluate.score_threshold``; ``ml.export.verify.unknown_agreement``). Prints a
 table, writes ``benchmarks/results/export_speed.json`` and ``.md``.
 """
 
@@ -45,10 +49,11 @@ from ml.detector.model import Detector, build_detector
 from ml.edge import EdgeDetector, read_rgb
 from ml.engine.data import image_records
 from ml.engine.runner import train_detector
-from ml.evaluation import evaluate_predictions
+from ml.evaluation import evaluate_predictions, predict
 from ml.export import export_bundle
 from ml.export.calibration import calibration_images, torch_detections
-from ml.export.verify import match_report
+from ml.export.verify import match_report, unknown_agreement
+from ml.openset.rejection import fit_unknown_rejection
 from ml.sampling import evenly_spaced
 
 REPO = Path(__file__).resolve().parents[1]
@@ -82,6 +87,8 @@ def _source(name: str, manifest, data_root: Path, classes: list[str], params: Pa
             args: argparse.Namespace) -> dict[str, Any]:
     """A trained model, its test images and boxes, and its calibration images."""
     model = _trained(name, classes, manifest, data_root, params, args.train_s, args.retrain)
+    # the unknown-object rule as base training fits it, exported in the manifest
+    model.unknown_rejection = fit_unknown_rejection(model, manifest, data_root, params.evaluate)
     records = image_records(manifest[manifest["split"] == "test"], classes)
     records = evenly_spaced(records, args.images) if args.images > 0 else records
     return {"model": model, "files": [data_root / r.image for r in records],
@@ -129,7 +136,7 @@ def _time_edge(edge: EdgeDetector, images) -> tuple[list, list[float], list[floa
         secs.append(time.perf_counter() - t0)
         proc.append(time.process_time() - c0)
         cpu.append(d.cpu_s)
-        dets.append((d.boxes, d.labels, d.scores))
+        dets.append((d.boxes, d.labels, d.scores, d.feature_norms))
     return dets, secs, cpu, proc
 
 
@@ -143,7 +150,8 @@ def _scores(dets, targets, classes) -> dict[str, Any]:
                                        strict=True))}
 
 
-def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, threads: int) -> list[dict]:
+def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, threads: int,
+            score_threshold: float) -> list[dict]:
     """Export ``data``'s model into ``out``; time and score torch, FP32 and INT8 on its images."""
     model = data["model"]
     t0 = time.perf_counter()
@@ -152,20 +160,27 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
     export_s = time.perf_counter() - t0
     images = [read_rgb(p) for p in data["files"]]
     ref, torch_s, torch_proc = _time_torch(model, images)
+    rule = model.unknown_rejection
+    with_norms = predict(model, images, batch_size=1)  # the same detections, with ||F(x)||
     rows = [{"data": name, "runtime": "torch eager", "ms": 1000 * statistics.median(torch_s),
              "cpu_ms": 1000 * statistics.median(torch_proc), "cpu_share": None, "match": None,
-             **_scores(ref, data["targets"], model.classes)}]
+             "unknown": None, **_scores(ref, data["targets"], model.classes)}]
     for precision in ("fp32", "int8"):
         edge = EdgeDetector(out, precision, threads=threads)
         edge.detect(images[0])  # warm-up (session allocation)
-        dets, secs, cpu, proc = _time_edge(edge, images)
+        found, secs, cpu, proc = _time_edge(edge, images)
+        dets = [d[:3] for d in found]
         match = match_report(ref, dets) if precision == "fp32" else None
+        unknown = rule and unknown_agreement(
+            [(p["boxes"].numpy(), p["labels"].numpy(), p["scores"].numpy()) for p in with_norms],
+            [p["feature_norm"].numpy() for p in with_norms], dets, [d[3] for d in found],
+            rule["threshold"], min_score=score_threshold)
         rows.append({"data": name, "runtime": f"ONNX {precision.upper()}",
                      "ms": 1000 * statistics.median(secs), "cpu_ms": 1000 * statistics.median(proc),
                      "cpu_share": statistics.median(c / s for c, s in zip(cpu, secs, strict=True)),
                      "match": match and {k: match[k] for k in ("matched", "n_reference", "n_candidate",
                                                                "min_iou", "max_score_diff")},
-                     **_scores(dets, data["targets"], model.classes)})
+                     "unknown": unknown, **_scores(dets, data["targets"], model.classes)})
     for row in rows:
         row.update(images=len(images), export_s=round(export_s, 1), dpu_check=manifest["dpu_report"],
                    input=[manifest["input"]["height"], manifest["input"]["width"]],
@@ -175,19 +190,22 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
 
 def table(rows: list[dict]) -> str:
     lines = ["| data | runtime | wall ms/image | vs torch | CPU-time ms/image | vs torch | CPU-part share "
-             "| mAP50 | vs torch, points | worst class change | FP32 match |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| mAP50 | vs torch, points | worst class change | FP32 match | unknown decisions as torch |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     torch_rows = {r["data"]: r for r in rows if r["runtime"] == "torch eager"}
     for r in rows:
         base = torch_rows[r["data"]]
         share = "" if r["cpu_share"] is None else f"{100 * r['cpu_share']:.0f} %"
         match = "" if not r["match"] else f"{r['match']['matched']}/{r['match']['n_reference']}"
+        unknown = "" if not r.get("unknown") else (
+            f"{r['unknown']['agree']}/{r['unknown']['n_reference']} "
+            f"({r['unknown']['reference_unknown']} vs {r['unknown']['candidate_unknown']} unknown)")
         change = {c: 100 * (ap - base["per_class_ap50"][c]) for c, ap in r["per_class_ap50"].items()}
         worst = min(change, key=change.get)
         lines.append(f"| {r['data']} | {r['runtime']} | {r['ms']:.0f} | {base['ms'] / r['ms']:.2f}x | "
                      f"{r['cpu_ms']:.0f} | {base['cpu_ms'] / r['cpu_ms']:.2f}x | {share} | "
                      f"{r['map50']:.3f} | {100 * (r['map50'] - base['map50']):+.1f} | "
-                     f"{worst} {change[worst]:+.1f} | {match} |")
+                     f"{worst} {change[worst]:+.1f} | {match} | {unknown} |")
     return "\n".join(lines)
 
 
@@ -215,7 +233,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if data is None:
             skipped[name] = f"{ETH80} is missing"
             continue
-        rows += run_one(name, data, RESULTS / "export_bundles" / name, export, args.threads)
+        rows += run_one(name, data, RESULTS / "export_bundles" / name, export, args.threads,
+                        params.evaluate.score_threshold)
         print(table(rows), flush=True)
     report = {"args": vars(args), "backbone": params.model.backbone, "rows": rows, "skipped": skipped,
               "table": table(rows) if rows else ""}

@@ -118,7 +118,8 @@ def _forward_timed(
     return outputs, time.perf_counter() - t0
 
 
-def _to_prediction(output: Mapping[str, torch.Tensor], classes: Sequence[str], thr: float) -> Prediction:
+def _to_prediction(output: Mapping[str, torch.Tensor], classes: Sequence[str], thr: float,
+                   features: bool = False) -> Prediction:
     keep = output["scores"] >= thr
     labels = output["labels"][keep].cpu()
     prediction = {
@@ -130,6 +131,8 @@ def _to_prediction(output: Mapping[str, torch.Tensor], classes: Sequence[str], t
     if "features" in output:
         prediction["feature_norm"] = output["features"][keep].float().norm(dim=1).cpu()
         prediction["proposal_index"] = output["proposal_index"][keep].cpu()
+        if features:
+            prediction["features"] = output["features"][keep].float().cpu()
     return prediction
 
 

@@ -61,3 +61,40 @@ def match_report(reference: Sequence[Dets], candidate: Sequence[Dets], *, iou_mi
     return {"n_reference": n_ref, "n_candidate": sum(len(c[2]) for c in candidate), "matched": matched,
             "unmatched_scores": sorted(unmatched, reverse=True), "min_iou": min_iou,
             "max_score_diff": max_ds, "match_rate": matched / n_ref if n_ref else 1.0}
+
+
+def unknown_agreement(reference: Sequence[Dets], reference_norms: Sequence[np.ndarray],
+                      candidate: Sequence[Dets], candidate_norms: Sequence[np.ndarray],
+                      threshold: float, *, iou_min: float = 0.5, min_score: float = 0.0) -> dict:
+    """How often ``candidate`` takes the same unknown-object decision (||F|| < ``threshold``,
+    ``ml.openset.rejection``) as ``reference`` for the same detection.
+
+    Only reference detections scoring at least ``min_score`` count (``objreg detect`` writes
+    those at the operating score). Each is paired greedily (best score first) with the unused candidate
+    detection of its label that overlaps it most (IoU >= ``iou_min``); one without a partner
+    counts as a disagreement. Returns ``{"n_reference", "paired", "agree", "agree_rate",
+    "reference_unknown", "candidate_unknown"}`` (the last two: unknown decisions among the
+    paired detections).
+    """
+    paired = agree = ref_unknown = cand_unknown = 0
+    for (rb, rl, rs), rn, (cb, cl, _), cn in zip(reference, reference_norms, candidate,
+                                                 candidate_norms, strict=True):
+        used = np.zeros(len(cb), dtype=bool)
+        ious = iou_matrix(rb, cb) if len(rb) and len(cb) else np.zeros((len(rb), len(cb)))
+        for i in np.argsort(-rs, kind="stable"):
+            if rs[i] < min_score:
+                break
+            ok = (~used) & (cl == rl[i]) & (ious[i] >= iou_min)
+            if not ok.any():
+                continue
+            j = int(np.argmax(np.where(ok, ious[i], -1.0)))
+            used[j] = True
+            paired += 1
+            r_unknown, c_unknown = bool(rn[i] < threshold), bool(cn[j] < threshold)
+            agree += r_unknown == c_unknown
+            ref_unknown += r_unknown
+            cand_unknown += c_unknown
+    n_ref = sum(int((r[2] >= min_score).sum()) for r in reference)
+    return {"n_reference": n_ref, "paired": paired, "agree": agree,
+            "agree_rate": agree / n_ref if n_ref else 1.0,
+            "reference_unknown": ref_unknown, "candidate_unknown": cand_unknown}
