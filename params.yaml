@@ -142,11 +142,15 @@ evaluate:  # Evaluation and the operating point.
   batch_size: 4
   # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
   backend: auto
-  # The unknown-object rule that `objreg detect --unknown report|drop` applies: a detection
-  # whose feature norm ||F(x)|| is below this quantile of the known objects' (fitted by base
-  # training and by each registration) is not a known object. 0.01: on the standard loss it
-  # cost known mAP50 0-3.3 (sim) and 5.6-6.8 (ETH-80) points, 0.05 cost 1.6-7.3 and 10.9-21.9
-  # (2026-12-18, `objreg experiment open-set`, seeds 0 and 1; docs/openset.md).
+  # The unknown-object rule that `objreg detect --unknown report|drop` applies, fitted by base
+  # training and by each registration. body_mahalanobis: a detection whose body map (under its
+  # box) is far from its class's is not a known object: 0-0.03 fruit photos a picture called a
+  # known class at score >= 0.8, where the norm rule (||F(x)|| small) let 0.17-0.81 through
+  # and, on ETH-80, cost up to 31 points of known recall (2026-12-19,
+  # benchmarks.openset_rejection; docs/openset.md).
+  unknown_rule: body_mahalanobis
+  # Its threshold: the share of known objects held out from the fit it may call unknown. 0.01:
+  # no known recall lost on sim or ETH-80 (two seeds each); 0.05 lost 1-7 points.
   unknown_quantile: 0.01
 
 label:  # Automatic labelling of a new object's capture session (paper Sect. 5).

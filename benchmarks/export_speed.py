@@ -19,8 +19,8 @@ onnxruntime, numpy CPU part, whose share of the wall time is shown), one image a
 over the images; also the process CPU time (all threads), which a loaded machine disturbs less.
 Accuracy: mAP50 and per-class AP50 (``ml.evaluation.evaluate_predictions``) of each runtime, and
 the FP32 edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3), and how
-often each edge runtime takes torch's unknown-object decision (||F(x)|| below the rule that base
-training would fit, ``evaluate.unknown_quantile`` of the training true positives; the same
+often each edge runtime takes torch's unknown-object decision (under the rule that base training
+would fit, ``evaluate.unknown_rule``; the same
 detection paired by label and IoU >= 0.5; those at the operating score
 ``evaluate.score_threshold``; ``ml.export.verify.unknown_agreement``). Prints a
 table, writes ``benchmarks/results/export_speed.json`` and ``.md``.
@@ -53,7 +53,7 @@ from ml.evaluation import evaluate_predictions, predict
 from ml.export import export_bundle
 from ml.export.calibration import calibration_images, torch_detections
 from ml.export.verify import match_report, unknown_agreement
-from ml.openset.rejection import fit_unknown_rejection
+from ml.openset.rejection import edge_prediction, fit_unknown_rejection, unknown_mask
 from ml.sampling import evenly_spaced
 
 REPO = Path(__file__).resolve().parents[1]
@@ -136,7 +136,7 @@ def _time_edge(edge: EdgeDetector, images) -> tuple[list, list[float], list[floa
         secs.append(time.perf_counter() - t0)
         proc.append(time.process_time() - c0)
         cpu.append(d.cpu_s)
-        dets.append((d.boxes, d.labels, d.scores, d.feature_norms))
+        dets.append(d)
     return dets, secs, cpu, proc
 
 
@@ -161,7 +161,7 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
     images = [read_rgb(p) for p in data["files"]]
     ref, torch_s, torch_proc = _time_torch(model, images)
     rule = model.unknown_rejection
-    with_norms = predict(model, images, batch_size=1)  # the same detections, with ||F(x)||
+    with_norms = predict(model, images, batch_size=1)  # the same detections, with their features
     rows = [{"data": name, "runtime": "torch eager", "ms": 1000 * statistics.median(torch_s),
              "cpu_ms": 1000 * statistics.median(torch_proc), "cpu_share": None, "match": None,
              "unknown": None, **_scores(ref, data["targets"], model.classes)}]
@@ -169,12 +169,12 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
         edge = EdgeDetector(out, precision, threads=threads)
         edge.detect(images[0])  # warm-up (session allocation)
         found, secs, cpu, proc = _time_edge(edge, images)
-        dets = [d[:3] for d in found]
+        dets = [(d.boxes, d.labels, d.scores) for d in found]
         match = match_report(ref, dets) if precision == "fp32" else None
         unknown = rule and unknown_agreement(
             [(p["boxes"].numpy(), p["labels"].numpy(), p["scores"].numpy()) for p in with_norms],
-            [p["feature_norm"].numpy() for p in with_norms], dets, [d[3] for d in found],
-            rule["threshold"], min_score=score_threshold)
+            [unknown_mask(p, rule).numpy() for p in with_norms], dets,
+            [unknown_mask(edge_prediction(d), rule).numpy() for d in found], min_score=score_threshold)
         rows.append({"data": name, "runtime": f"ONNX {precision.upper()}",
                      "ms": 1000 * statistics.median(secs), "cpu_ms": 1000 * statistics.median(proc),
                      "cpu_share": statistics.median(c / s for c, s in zip(cpu, secs, strict=True)),

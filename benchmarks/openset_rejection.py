@@ -10,17 +10,20 @@ apple/tomato/lime with kiwi and ficus unseen; both with the fruit-detection phot
 the model never saw). One standard-loss model per data source and seed is trained (cached in
 ``benchmarks/results/cache/openset/``), then every rule is scored on the same detections:
 
-* ``norm``: ||F(x)|| below a threshold (the rule ``objreg detect`` applies today);
-* ``mahalanobis``: the squared Mahalanobis distance of F(x) to the mean of its predicted class,
-  one covariance shared by the classes (Ledoit-Wolf shrinkage, scikit-learn) above a threshold
-  (Lee et al. 2018's score on the detector's RoI features);
-* ``cosine``: one minus the cosine similarity of F(x) to its predicted class's mean.
+* ``norm of F``: ||F(x)|| below a threshold (``evaluate.unknown_rule: norm``, the paper's);
+* ``mahalanobis of F``: the squared Mahalanobis distance of F(x) to its predicted class's mean,
+  one covariance shared by the classes (Ledoit-Wolf; Lee et al. 2018's score);
+* ``mahalanobis of body``: the same on the body's coarsest map under the box
+  (``ml.detector.features.pool_body``): ``evaluate.unknown_rule: body_mahalanobis``, the default.
 
-Each rule is fitted on the true-positive detections of the training images (known classes,
-score >= 0.5) and its threshold set at the quantile ``q`` of those images' scores
-(``--quantiles``). Besides, the table gives each rule's best operating point on the test itself
-(the threshold that keeps the recall drop within 2 points): how separable the two are at all,
-not a figure a fitted rule can claim. Prints tables; writes
+The Mahalanobis rules are ``ml.openset.rejection``'s own code. Each rule is fitted on the
+true-positive detections of the training images (known classes, score >= 0.5); its threshold
+is the ``1 - q`` quantile (``--quantiles``; 0: the largest) of the *held-out* scores: each true
+positive scored by a rule fitted without its fold (four contiguous folds per class, i.e. the
+ETH-80 instances). The norm has nothing to fit, so its held-out scores are its training ones.
+The table also gives each rule's best operating point on the test itself (the lowest threshold
+that keeps the recall drop within 2 points): how separable the two are at all, not a figure a
+fitted rule can claim. Prints tables; writes
 ``benchmarks/results/openset_rejection.json``.
 """
 
@@ -37,15 +40,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import torch
-from sklearn.covariance import LedoitWolf
 from torchvision.ops import box_iou
 
 from benchmarks.common import RESULTS, write_result
 from ml.config import LossParams, ModelParams, SimParams, TrainParams
 from ml.detector.checkpoint import load_checkpoint
 from ml.engine.data import DetectionDataset, image_records
+from ml.evaluation import predict_dataset
 from ml.openset.data import ETH80_KNOWN, SIM_KNOWN, open_set_data
 from ml.openset.experiment import train_with_loss
+from ml.openset.rejection import BodyRule, held_out_distances
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -55,98 +59,55 @@ KNOWN_SCORE, UNKNOWN_SCORE, MAX_RECALL_DROP = 0.5, 0.8, 0.02
 
 # ---------------------------------------------------------------------------- the rules
 class NormRule:
-    """||F(x)||: small means unknown (the score is its negative)."""
+    """||F(x)||: small means unknown (the score is its negative). Nothing to fit."""
 
     name = "norm"
 
-    def fit(self, features: np.ndarray, labels: np.ndarray) -> NormRule:
+    def fit(self, features: np.ndarray, labels: np.ndarray, num_classes: int) -> NormRule:
         return self
 
     def score(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
         return -np.linalg.norm(features, axis=1)
 
+    @staticmethod
+    def held_out(features: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
+        return -np.linalg.norm(features, axis=1)
+
 
 class MahalanobisRule:
-    """Squared Mahalanobis distance to the predicted class's mean, one shared covariance
-    (Ledoit-Wolf shrinkage)."""
+    """The shipped body rule's distance (``ml.openset.rejection.BodyRule``), on any features."""
 
     name = "mahalanobis"
 
-    def fit(self, features: np.ndarray, labels: np.ndarray) -> MahalanobisRule:
-        self.means = {c: features[labels == c].mean(axis=0) for c in np.unique(labels)}
-        centred = features - np.stack([self.means[c] for c in labels])
-        self.precision = LedoitWolf().fit(centred).precision_
+    def fit(self, features: np.ndarray, labels: np.ndarray, num_classes: int) -> MahalanobisRule:
+        self.rule = BodyRule.fit(features, labels, num_classes)
         return self
 
     def score(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
-        out = np.full(len(features), np.inf)  # a class without training objects: unknown
-        for c, mean in self.means.items():
-            pick = labels == c
-            d = features[pick] - mean
-            out[pick] = np.einsum("nd,de,ne->n", d, self.precision, d)
-        return out
+        return np.nan_to_num(self.rule.distances(features, labels), nan=np.inf)
 
-
-class NearestRule:
-    """One minus the cosine similarity to the nearest training object of the predicted class."""
-
-    name = "nearest"
-
-    def fit(self, features: np.ndarray, labels: np.ndarray) -> NearestRule:
-        unit = _unit(features)
-        self.refs = {c: unit[labels == c] for c in np.unique(labels)}
-        return self
-
-    def score(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
-        out = np.full(len(features), 2.0)
-        unit = _unit(features)
-        for c, refs in self.refs.items():
-            pick = labels == c
-            if pick.any():
-                out[pick] = 1 - (unit[pick] @ refs.T).max(axis=1)
-        return out
-
-
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / (np.linalg.norm(x, axis=1, keepdims=True) + 1e-12)
+    @staticmethod
+    def held_out(features: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
+        return held_out_distances(features, labels, num_classes)
 
 
 # (what the rule sees, the rule): F(x) is the box head's feature (the paper's), "body" the
-# detector's stride-32 body map under the box (RoIAlign 7x7, averaged)
-RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule), ("body", NearestRule))
+# detector's coarsest body map under the box (ml.detector.features.pool_body). norm of F and
+# mahalanobis of body at q = 0.01 are what evaluate.unknown_rule norm / body_mahalanobis ship.
+RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule))
 
 
 # ---------------------------------------------------------------------------- detections
-@torch.inference_mode()
-def _detections(model, manifest: pd.DataFrame, root: Path, split: str, roles: Sequence[str],
-                batch_size: int = 4):
+def _detections(model, manifest: pd.DataFrame, root: Path, split: str, roles: Sequence[str]):
     """Predictions of ``split``'s images holding rows of ``roles``, each with ``F`` (F(x)) and
-    ``body`` (the body's last map under the box); their targets and image names."""
-    from torchvision.ops import roi_align
-
-    from ml.detector.features import compute_body_features
-    from ml.evaluation import _predicting, _to_prediction
-
+    ``body`` (``body_features``); their targets."""
     rows = manifest[(manifest["split"] == split) & manifest["role"].isin(roles)]
     records = image_records(rows, list(model.classes), other_known="unknown")
     dataset = DetectionDataset(records, root, include_unknown=True)
-    preds, targets = [], []
-    with _predicting(model):
-        for start in range(0, len(dataset), batch_size):
-            items = [dataset[i] for i in range(start, min(len(dataset), start + batch_size))]
-            maps = compute_body_features(model, [im for im, _ in items])
-            for item, out, (_, target) in zip(maps, model(maps), items, strict=True):
-                p = _to_prediction(out, model.classes, 0.0, features=True)
-                scale = torch.tensor([item.image_size[1] / item.original_size[1],
-                                      item.image_size[0] / item.original_size[0]] * 2)
-                last = item.maps[-1][None]
-                pooled = roi_align(last, [p["boxes"] * scale], 7, last.shape[-1] / item.padded_size[1],
-                                   sampling_ratio=2, aligned=True)
-                p["body"] = pooled.mean(dim=(2, 3))
-                p["F"] = p.pop("features")
-                preds.append(p)
-                targets.append(target)
-    return preds, targets, [r.image for r in records]
+    preds, targets, _ = predict_dataset(model, dataset, features=True)
+    for p in preds:
+        p["F"], p["body"] = p.pop("features"), p["body_features"]
+    return preds, targets
 
 
 def _matched(pred: dict, target: dict) -> torch.Tensor:
@@ -158,32 +119,14 @@ def _matched(pred: dict, target: dict) -> torch.Tensor:
     return ((box_iou(pred["boxes"], gt_boxes) >= 0.5) & same).any(dim=1)
 
 
-def true_positives(preds, targets, names, by_folder: bool) -> dict[str, np.ndarray]:
-    """Per true positive at score >= 0.5: ``F``, ``body``, ``labels`` and ``group`` (with
-    ``by_folder`` the image's folder, an ETH-80 instance; else the image)."""
-    out: dict[str, list] = {"F": [], "body": [], "labels": [], "group": []}
-    for p, t, name in zip(preds, targets, names, strict=True):
+def true_positives(preds, targets) -> dict[str, np.ndarray]:
+    """Per true positive at score >= 0.5, in the images' order: ``F``, ``body``, ``labels``."""
+    out: dict[str, list] = {"F": [], "body": [], "labels": []}
+    for p, t in zip(preds, targets, strict=True):
         tp = (p["scores"] >= KNOWN_SCORE) & _matched(p, t)
-        out["F"].append(p["F"][tp].numpy())
-        out["body"].append(p["body"][tp].numpy())
-        out["labels"].append(p["labels"][tp].numpy())
-        out["group"].append(np.full(int(tp.sum()), str(Path(name).parent) if by_folder else name))
+        for key, value in (("F", p["F"]), ("body", p["body"]), ("labels", p["labels"])):
+            out[key].append(value[tp].numpy())
     return {k: np.concatenate(v) for k, v in out.items()}
-
-
-def held_out_scores(rule_cls, space: str, tps: dict[str, np.ndarray], folds: int = 4) -> np.ndarray:
-    """Each training true positive's score under a rule fitted without its group's fold (ETH-80:
-    an instance of each class): what an object the rule never saw scores, the threshold's
-    calibration."""
-    groups = np.unique(tps["group"])
-    fold_of = {g: i % folds for i, g in enumerate(groups)}
-    fold = np.array([fold_of[g] for g in tps["group"]])
-    out = np.empty(len(fold))
-    for k in range(folds):
-        held = fold == k
-        rule = rule_cls().fit(tps[space][~held], tps["labels"][~held])
-        out[held] = rule.score(tps[space][held], tps["labels"][held])
-    return out
 
 
 def _keeps(pred: dict, space: str, rule, threshold: float, min_score: float) -> torch.Tensor:
@@ -238,19 +181,19 @@ def score_model(data: str, seed: int, max_steps: int, quantiles: Sequence[float]
     classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
     model = _model(data, seed, max_steps, manifest, root, classes)
     torch.set_num_threads(os.cpu_count() or 1)
-    tps = true_positives(*_detections(model, manifest, root, "train", ["known"]),
-                         by_folder=data == "eth80")
-    known_preds, known_targets, _ = _detections(model, manifest, root, "test", ["known"])
+    tps = true_positives(*_detections(model, manifest, root, "train", ["known"]))
+    known_preds, known_targets = _detections(model, manifest, root, "test", ["known"])
     sets = _unknown_sets(model, manifest, root)
     result: dict[str, Any] = {
         "data": data, "seed": seed, "steps": max_steps, "fit_true_positives": len(tps["labels"]),
-        "fit_groups": len(np.unique(tps["group"])),
         "unknown_images": {k: len(v) for k, v in sets.items()}, "rules": []}
     result["none"] = _row("none", "F", NormRule(), "", np.inf, known_preds, known_targets, sets, None)
     base = result["none"]["known_recall"]
+    k = len(classes)
     for space, rule_cls in RULES:
-        rule = rule_cls().fit(tps[space], tps["labels"])
-        held = held_out_scores(rule_cls, space, tps)
+        rule = rule_cls().fit(tps[space], tps["labels"], k)
+        held = rule_cls.held_out(tps[space], tps["labels"], k)
+        held = held[np.isfinite(held)]
         name = f"{rule.name} of {space}"
         for q in quantiles:
             thr = float(np.quantile(held, 1 - q)) if q > 0 else float(held.max())
@@ -296,8 +239,8 @@ def table(result: dict[str, Any]) -> str:
     head = ("| rule | threshold at | known recall (drop, points) | "
             + " | ".join(f"{s} ({result['unknown_images'][s]} img)" for s in sets) + " |")
     lines = [f"**{result['data']}, seed {result['seed']}** ({result['steps']} steps; "
-             f"{result['fit_true_positives']} training true positives in {result['fit_groups']} "
-             "groups fit the rules)", "", head, "|" + "---|" * (3 + len(sets))]
+             f"{result['fit_true_positives']} training true positives fit the rules)", "", head,
+             "|" + "---|" * (3 + len(sets))]
     for r in [result["none"], *result["rules"]]:
         lines.append(f"| {r['rule']} | {r['point']} | {r['known_recall']:.3f} "
                      f"({100 * r['recall_drop']:+.1f}) | "
@@ -309,7 +252,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.openset_rejection", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="eth80,sim")
-    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--max-steps", type=int, default=250)
     ap.add_argument("--quantiles", default="0,0.01,0.05",
                     help="of the held-out training scores; 0: their maximum")

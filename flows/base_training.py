@@ -20,6 +20,7 @@ from flows.reports import BaseTrainingSummary, base_training_line, publish_base_
 from ml.config import Params, with_overrides
 from ml.dataset.versioning import DataRepo
 from ml.gates import base_description, base_gate
+from ml.openset.rejection import rule_facts
 from ml.workspace import Workspace
 from tasks.evaluation import evaluate_checkpoint, fit_unknown_rule, publish_test_detections
 from tasks.labeling import register_labeler, train_labeler
@@ -116,7 +117,7 @@ def _train_register_prime(ws: Workspace, params: Params, resume: bool, started: 
         data_version=version, run_id=run_id, classes=classes, training=done["training"],
         evaluation=done["evaluation"], gate=gate.describe(), registered=registered,
         seconds=round(time.perf_counter() - started, 1), labeler=labeler,
-        unknown_rejection=done["unknown_rejection"])
+        unknown_rejection=rule_facts(done["unknown_rejection"]))
 
 
 @flow(name="base-training", flow_run_name="base-training", log_prints=True)

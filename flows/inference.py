@@ -12,7 +12,7 @@ from ml.config import Params
 from ml.dataset.ground_truth import read_ground_truth
 from ml.dataset.versioning import DataRepo
 from ml.evaluation import evaluate, predict, write_coco_detections
-from ml.openset.rejection import label_unknowns
+from ml.openset.rejection import BODY, BodyRule, describe_rule, edge_prediction, label_unknowns
 from ml.registry import load_model
 from ml.tracking import connect
 from ml.workspace import Workspace
@@ -40,35 +40,38 @@ def _model(ws: Workspace, params: Params, ref: str):
     return load_model(ref, ws, client, params.detector_model)
 
 
-def _unknown_summary(predictions: list[dict], rule: dict | None, mode: str) -> str:
-    """What the unknown-object rule did, for the one-line summary."""
+def _unknown_summary(predictions: list[dict], rule: dict | None, mode: str, note: str | None) -> str:
+    """What the unknown-object rule did, for the one-line summary (``note``: why it was not
+    applied)."""
     if mode == "off":
         return "unknown objects: off"
     if rule is None:
-        return "unknown objects: not checked (the model has no fitted ‖F‖ rule)"
+        return f"unknown objects: {note or 'not checked (the model has no fitted unknown-object rule)'}"
     if mode == "drop":
-        return f"unknown objects dropped (‖F‖ < {rule['threshold']:.3g})"
+        return f"unknown objects dropped ({describe_rule(rule)})"
     n = sum(int(p["unknown"].sum()) for p in predictions)
-    return f"{n} reported as unknown (‖F‖ < {rule['threshold']:.3g})"
+    return f"{n} reported as unknown ({describe_rule(rule)})"
 
 
 def _finish(predictions: list[dict], files: list[Path], classes: list[str], out_file: Path,
-            rule: dict | None, unknown: str, threshold: float, source: str) -> str:
+            rule: dict | None, unknown: str, threshold: float, source: str,
+            note: str | None = None) -> str:
     """Apply the unknown-object rule, write the COCO file, and say what was written."""
-    limit = rule["threshold"] if rule else None
-    predictions = [label_unknowns(p, limit, unknown) for p in predictions]
+    body = BodyRule.from_json(rule) if rule and rule.get("kind") == BODY else None
+    predictions = [label_unknowns(p, rule, unknown, body=body) for p in predictions]
     write_coco_detections(predictions, [str(f) for f in files], classes, out_file)
     n = sum(len(p["labels"]) for p in predictions)
     return (f"{n} detections in {len(files)} images (score >= {threshold}{source}; "
-            f"{_unknown_summary(predictions, rule, unknown)}) -> {out_file}")
+            f"{_unknown_summary(predictions, rule, unknown, note)}) -> {out_file}")
 
 
 def detect(ws: Workspace, params: Params, ref: str, images: list[Path], out_file: Path,
            score_threshold: float | None, unknown: str = "report") -> str:
     """Write COCO-format detections of ``images`` to ``out_file``; returns a one-line summary.
 
-    ``unknown``: ``report`` writes a detection whose ||F(x)|| is below the model's fitted
-    threshold as category ``unknown``, ``drop`` leaves it out, ``off`` ignores the rule."""
+    ``unknown``: ``report`` writes a detection the model's fitted unknown-object rule calls
+    unknown (``ml.openset.rejection``) as category ``unknown``, ``drop`` leaves it out, ``off``
+    ignores the rule."""
     files = collect_images(images)
     model = _model(ws, params, ref)
     threshold = params.evaluate.score_threshold if score_threshold is None else score_threshold
@@ -80,23 +83,15 @@ def detect(ws: Workspace, params: Params, ref: str, images: list[Path], out_file
 def detect_bundle(params: Params, bundle: Path, precision: str, images: list[Path], out_file: Path,
                   score_threshold: float | None, unknown: str = "report") -> str:
     """:func:`detect` with an FPGA export bundle run by the edge runtime (onnxruntime + numpy);
-    the rule's threshold comes from the bundle's manifest."""
-    import torch
-
+    the unknown-object rule comes from the bundle's manifest."""
     from ml.edge import EdgeDetector, read_rgb
 
     files = collect_images(images)
     edge = EdgeDetector(bundle, precision)
     threshold = params.evaluate.score_threshold if score_threshold is None else score_threshold
-    predictions = []
-    for f in files:
-        d = edge.detect(read_rgb(f))
-        keep = d.scores >= threshold
-        predictions.append({key: torch.from_numpy(value[keep]) for key, value in (
-            ("boxes", d.boxes), ("labels", d.labels), ("scores", d.scores),
-            ("feature_norm", d.feature_norms), ("proposal_index", d.roi_index))})
+    predictions = [edge_prediction(edge.detect(read_rgb(f)), threshold) for f in files]
     return _finish(predictions, files, edge.classes, out_file, edge.unknown_rejection, unknown,
-                   threshold, f", bundle {precision}")
+                   threshold, f", bundle {precision}", edge.unknown_note)
 
 
 def evaluate_model(ws: Workspace, params: Params, ref: str, data: str) -> str:

@@ -44,7 +44,7 @@ class LearnSummary(TypedDict, total=False):
     score_threshold: float
     open_set: dict[str, float]  # A-OSE, unknown FPs, WI on the gate images
     unknown_fp_s80: dict[str, int] | None  # champion, candidate, objects
-    unknown_rejection: dict[str, Any] | None  # the fitted ‖F‖ rule
+    unknown_rejection: dict[str, Any] | None  # the fitted unknown-object rule, without its arrays
     export: dict[str, Any] | None  # the FPGA bundle, when exported
     stages_s: dict[str, float]
     seconds: float
@@ -77,7 +77,8 @@ def _unknown_text(info: dict[str, Any]) -> str:
     fp, rule = info.get("unknown_fp_s80"), info.get("unknown_rejection")
     parts = [f"false positives at score >= 0.8 on {fp['objects']} unknown objects: champion "
              f"{fp['champion']}, candidate {fp['candidate']}" if fp else "no unknown-object images"]
-    parts.append(f"‖F‖ rule {rule['threshold']:.3g} ({rule['fitted_on']})" if rule else "no ‖F‖ rule")
+    parts.append(f"rule {rule.get('kind', 'norm')} at {rule['threshold']:.3g} ({rule['fitted_on']})"
+                 if rule else "no unknown-object rule")
     return "; ".join(parts)
 
 

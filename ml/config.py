@@ -225,8 +225,11 @@ class EvaluateParams(Section):
     batch_size: int = Field(default=4, ge=1)
     # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
     backend: Literal["auto", "pycocotools", "faster_coco_eval"] = "auto"
-    # The unknown-object rule's threshold: this quantile of ||F(x)|| over the known objects the
-    # model finds when it is fitted (ml.openset.rejection).
+    # The unknown-object rule (ml.openset.rejection): body_mahalanobis, the distance of the body's
+    # map under a detection to its class's; norm, ||F(x)|| (the paper's magnitude).
+    unknown_rule: Literal["body_mahalanobis", "norm"] = "body_mahalanobis"
+    # The share of known objects held out from the fit (body) or found when it is fitted (norm)
+    # that the rule may call unknown: its threshold.
     unknown_quantile: float = Field(default=0.01, ge=0.0, lt=1.0)
 
 

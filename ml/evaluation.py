@@ -44,7 +44,8 @@ from ml.openset.metrics import open_set_summary
 from ml.progress import ProgressFn
 
 # boxes [n, 4], labels [n], scores [n] (CPU tensors), class_names; with an objreg detector also
-# feature_norm [n] (||F(x)|| of each detection's RoI) and proposal_index [n]
+# feature_norm [n] (||F(x)|| of each detection's RoI), proposal_index [n] and, on an FPN backbone,
+# body_features [n, C] (ml.detector.features.pool_body)
 Prediction = dict[str, Any]
 ImageInput = torch.Tensor | np.ndarray | str | Path
 
@@ -133,6 +134,8 @@ def _to_prediction(output: Mapping[str, torch.Tensor], classes: Sequence[str], t
         prediction["proposal_index"] = output["proposal_index"][keep].cpu()
         if features:
             prediction["features"] = output["features"][keep].float().cpu()
+    if "body_features" in output:  # what the unknown-object rule compares (ml.openset.rejection)
+        prediction["body_features"] = output["body_features"][keep].float().cpu()
     return prediction
 
 
@@ -174,9 +177,11 @@ def predict_dataset(
     device: torch.device | str | None = None,
     max_images: int | None = None,
     progress: ProgressFn | None = None,
+    features: bool = False,
 ) -> tuple[list[Prediction], list[dict[str, torch.Tensor]], list[float]]:
     """``(predictions, targets, seconds_per_image)`` over ``dataset`` (no score threshold);
-    ``progress(done, total)`` after each batch."""
+    ``progress(done, total)`` after each batch. ``features``: each prediction also holds F(x)
+    of its detections, ``features`` ``[n, D]``."""
     device = torch.device(device) if device is not None else _device_of(model)
     classes = _class_names(model)
     n = len(dataset) if max_images is None else min(len(dataset), max_images)
@@ -187,7 +192,7 @@ def predict_dataset(
         for start in range(0, n, batch_size):
             items = [dataset[i] for i in range(start, min(n, start + batch_size))]
             outputs, took = _forward_timed(model, [im for im, _ in items], device)
-            predictions.extend(_to_prediction(o, classes, 0.0) for o in outputs)
+            predictions.extend(_to_prediction(o, classes, 0.0, features) for o in outputs)
             targets.extend(t for _, t in items)
             seconds.extend([took / len(items)] * len(items))
             if progress is not None:

@@ -24,6 +24,7 @@ import torch.nn.functional as nnf
 from torch import nn
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.transform import resize_boxes
+from torchvision.ops import roi_align
 
 
 @dataclass(frozen=True)
@@ -149,5 +150,27 @@ def forward_with_features(model: nn.Module, items: Sequence[torch.Tensor | BodyF
     detections, detector_losses = model.roi_heads(features, proposals, image_list.image_sizes, resized)
     if model.training:
         return {**detector_losses, **proposal_losses}
+    if getattr(model.roi_heads, "return_features", False):
+        for entry, detection in zip(entries, detections, strict=True):
+            detection["body_features"] = pool_body(entry, detection["boxes"])
     return model.transform.postprocess(detections, image_list.image_sizes,
                                        [e.original_size for e in entries])
+
+
+#: RoIAlign of a detection on the body's coarsest map: output size, sampling ratio, aligned (the
+#: edge runtime pools the same way, ``ml.edge.ops.roi_align``). Aligned: on a stride-32 map the
+#: half-cell shift of ``aligned=False`` is 16 pixels; with it the rule told the unseen pears and
+#: the fruit photos from the known objects less well (``benchmarks.openset_rejection``).
+BODY_POOL = (7, 2, True)
+
+
+def pool_body(item: BodyFeatures, boxes: torch.Tensor) -> torch.Tensor:
+    """``[n, C]``: the body's coarsest map under each of ``boxes`` (``[n, 4]``, the resized
+    image's pixels), RoI-aligned and averaged. What the unknown-object rule compares with the
+    known classes (``ml.openset.rejection``): the ImageNet-pretrained body tells a pear from an
+    apple better than the box head's F(x), which was only trained to tell the known apart."""
+    top = item.maps[-1]
+    scale = top.shape[-1] / item.padded_size[1]
+    size, ratio, aligned = BODY_POOL
+    pooled = roi_align(top[None].float(), [boxes.float()], size, scale, ratio, aligned=aligned)
+    return pooled.mean(dim=(2, 3))

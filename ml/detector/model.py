@@ -23,7 +23,7 @@ from torchvision.ops import MultiScaleRoIAlign
 
 from ml.config import ModelParams
 from ml.detector.backbones import build_backbone
-from ml.detector.features import BodyFeatures, forward_with_features
+from ml.detector.features import BodyFeatures, forward_with_features, supports_features
 from ml.detector.heads import ObjregRoIHeads, build_box_head, grouped_like
 
 # torchvision's Faster R-CNN defaults for what ModelParams does not expose.
@@ -151,8 +151,12 @@ class Detector(FasterRCNN):
 
     def forward(self, images, targets=None):
         """torchvision's forward; items that are :class:`~ml.detector.features.BodyFeatures`
-        (a frozen body's cached maps) skip the transform and the body."""
-        if any(isinstance(item, BodyFeatures) for item in images):
+        (a frozen body's cached maps) skip the transform and the body. An inference with
+        ``roi_heads.return_features`` also gives each detection's ``body_features``
+        (:func:`~ml.detector.features.pool_body`) on an FPN backbone."""
+        features_out = not self.training and self.roi_heads.return_features
+        if any(isinstance(item, BodyFeatures) for item in images) or (
+                features_out and supports_features(self)):
             return forward_with_features(self, images, targets)
         return super().forward(images, targets)
 

@@ -122,8 +122,9 @@ def _sample_axis(start: np.ndarray, size: np.ndarray, bins: int, grid: int, limi
 
 
 def roi_align(feature_hwc: np.ndarray, rois: np.ndarray, output_size: int, spatial_scale: float,
-              sampling_ratio: int) -> np.ndarray:
-    """``torchvision.ops.roi_align(aligned=False)`` of one map ``[H, W, C]`` -> ``[R, C, k, k]``.
+              sampling_ratio: int, aligned: bool = False) -> np.ndarray:
+    """``torchvision.ops.roi_align`` of one map ``[H, W, C]`` -> ``[R, C, k, k]`` (``aligned``:
+    pixel centres at half-integers, as torchvision's ``aligned=True``).
 
     ``sampling_ratio`` must be > 0 (the detector uses 2): a fixed grid per bin keeps this a few
     vectorised gathers instead of a loop over RoIs.
@@ -132,9 +133,10 @@ def roi_align(feature_hwc: np.ndarray, rois: np.ndarray, output_size: int, spati
         raise ValueError(f"roi_align: sampling_ratio must be > 0, got {sampling_ratio}")
     h, w, c = feature_hwc.shape
     r = rois.shape[0]
-    scaled = rois.astype(np.float32) * np.float32(spatial_scale)
-    roi_w = np.maximum(scaled[:, 2] - scaled[:, 0], 1.0)
-    roi_h = np.maximum(scaled[:, 3] - scaled[:, 1], 1.0)
+    scaled = rois.astype(np.float32) * np.float32(spatial_scale) - np.float32(0.5 if aligned else 0.0)
+    smallest = 0.0 if aligned else 1.0
+    roi_w = np.maximum(scaled[:, 2] - scaled[:, 0], smallest)
+    roi_h = np.maximum(scaled[:, 3] - scaled[:, 1], smallest)
     yl, yh, wyl, wyh = _sample_axis(scaled[:, 1], roi_h, output_size, sampling_ratio, h)
     xl, xh, wxl, wxh = _sample_axis(scaled[:, 0], roi_w, output_size, sampling_ratio, w)
     out = np.zeros((r, yl.shape[1], xl.shape[1], c), dtype=np.float32)

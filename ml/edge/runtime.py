@@ -31,6 +31,8 @@ import onnxruntime as ort
 
 from ml.edge import ops
 
+BODY_TOP = "body_top"  # the backbone part's output of the body's coarsest map (ml.export.parts)
+
 MANIFEST = "manifest.json"
 FORMAT = "objreg-edge-bundle"
 PRECISIONS = ("fp32", "int8")
@@ -45,14 +47,17 @@ class Detections:
     """One image's detections: ``boxes`` float32 ``[n, 4]`` (x1, y1, x2, y2 input pixels),
     ``labels`` int64 ``[n]`` (1-based into the manifest's classes), ``scores`` float32 ``[n]``,
     ``feature_norms`` float32 ``[n]`` (||F(x)|| of the detection's RoI; NaN for a bundle exported
-    before the box head gave F), ``roi_index`` int64 ``[n]`` (its RoI), and seconds spent in the
-    DPU parts and on the CPU part."""
+    before the box head gave F), ``roi_index`` int64 ``[n]`` (its RoI), ``body_features``
+    float32 ``[n, C]`` (the body's coarsest map under each box, RoI-aligned and averaged, as
+    ``ml.detector.features.pool_body`` does; None for a bundle without ``body_top``), and seconds
+    spent in the DPU parts and on the CPU part."""
 
     boxes: np.ndarray
     labels: np.ndarray
     scores: np.ndarray
     feature_norms: np.ndarray
     roi_index: np.ndarray
+    body_features: np.ndarray | None = None  # [n, C] (the body's map under each box), or None
     dpu_s: float = 0.0
     cpu_s: float = 0.0
     class_names: list[str] = field(default_factory=list)
@@ -123,7 +128,13 @@ class EdgeDetector:
         self.manifest = read_manifest(self.root)
         self.precision = precision
         self.classes: list[str] = list(self.manifest["classes"])
-        self.unknown_rejection: dict | None = self.manifest.get("unknown_rejection")
+        # The unknown-object rule was fitted on FP32 features. INT8's differ too much for it
+        # (the body features by 37-39 %, ||F|| correlates 0.36-0.72: benchmarks.export_speed
+        # found 55-83 % of torch's decisions at INT8), so INT8 does not apply it.
+        rule = self.manifest.get("unknown_rejection")
+        self.unknown_rejection: dict | None = rule if precision == "fp32" else None
+        self.unknown_note = ("not checked at INT8 (the model's rule was fitted on FP32 features)"
+                             if rule and precision != "fp32" else None)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -267,12 +278,30 @@ class EdgeDetector:
 
     # -- the whole pipeline ---------------------------------------------------------------
     def run_backbone(self, padded: np.ndarray) -> tuple[dict[str, np.ndarray], list, list]:
-        """DPU part 1: feature maps by name, objectness and deltas per RPN level."""
+        """DPU part 1: feature maps by name (with ``body_top`` when the part gives it),
+        objectness and deltas per RPN level."""
         spec = self.manifest["backbone"]
         outputs = dict(zip(spec["outputs"], self.backbone.run(None, {spec["input"]: padded}), strict=True))
         levels = range(len(spec["feature_names"]))
-        return ({n: outputs[f"feat_{n}"] for n in spec["feature_names"]},
-                [outputs[f"objectness_{i}"] for i in levels], [outputs[f"rpn_deltas_{i}"] for i in levels])
+        maps = {n: outputs[f"feat_{n}"] for n in spec["feature_names"]}
+        if BODY_TOP in outputs:
+            maps[BODY_TOP] = outputs[BODY_TOP]
+        return (maps, [outputs[f"objectness_{i}"] for i in levels],
+                [outputs[f"rpn_deltas_{i}"] for i in levels])
+
+    def body_features(self, features: dict[str, np.ndarray], boxes: np.ndarray,
+                      padded_width: int) -> np.ndarray | None:
+        """``[n, C]``: ``body_top`` under each box (resized-image pixels), RoI-aligned and
+        averaged; None when the bundle has no ``body_top``."""
+        top = features.get(BODY_TOP)
+        if top is None:
+            return None
+        spec = self.manifest["body_pool"]
+        if not len(boxes):
+            return np.zeros((0, top.shape[1]), dtype=np.float32)
+        pooled = ops.roi_align(top[0].transpose(1, 2, 0), boxes, spec["output_size"],
+                               top.shape[-1] / padded_width, spec["sampling_ratio"], spec["aligned"])
+        return pooled.mean(axis=(2, 3)).astype(np.float32)
 
     def pooled_rois(self, rgb: np.ndarray) -> np.ndarray:
         """Up to the box head's input (what INT8 calibration of part 2 needs): ``[n, C, k, k]``."""
@@ -293,9 +322,10 @@ class EdgeDetector:
         logits, box_deltas, norms = self.run_box_head(pooled)
         t4 = time.perf_counter()
         boxes, scores, labels, roi = self.postprocess(logits, box_deltas, rois, hw)
+        body = self.body_features(features, boxes, padded.shape[-1])
         ratio = np.asarray([rgb.shape[1] / hw[1], rgb.shape[0] / hw[0]] * 2, dtype=np.float32)
         boxes = (boxes * ratio).astype(np.float32)
         t5 = time.perf_counter()
-        return Detections(boxes, labels, scores, norms[roi], roi, dpu_s=(t2 - t1) + (t4 - t3),
+        return Detections(boxes, labels, scores, norms[roi], roi, body, dpu_s=(t2 - t1) + (t4 - t3),
                           cpu_s=(t1 - t0) + (t3 - t2) + (t5 - t4),
                           class_names=[self.classes[i - 1] for i in labels.tolist()])

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from ml.config import ExportParams
+from ml.detector.features import BODY_POOL, supports_features
 from ml.detector.model import Detector
 from ml.edge.runtime import FORMAT, MANIFEST, PRECISIONS, EdgeDetector, file_sha256
 from ml.export import dpu_check
@@ -71,7 +72,10 @@ def _manifest(model: Detector, hw: tuple[int, int], names: list[str], objectness
                   "pixel_scale": 1 / 255, "mean": list(t.image_mean), "std": list(t.image_std),
                   "min_size": int(t.min_size[-1]), "max_size": int(t.max_size)},
         "backbone": {"files": {p: FILES["backbone"].format(p) for p in ("fp32", "int8")},
-                     "input": "image", "outputs": backbone_output_names(names), "feature_names": names},
+                     "input": "image", "outputs": backbone_output_names(names, supports_features(model)),
+                     "feature_names": names},
+        # the unknown-object rule's body features: RoIAlign of each detection on body_top, averaged
+        "body_pool": dict(zip(("output_size", "sampling_ratio", "aligned"), BODY_POOL, strict=True)),
         "anchors": {"cell_anchors": [a.tolist() for a in rpn.anchor_generator.cell_anchors],
                     "grid_sizes": grids, "strides": [[hw[0] // g[0], hw[1] // g[1]] for g in grids]},
         "rpn": {"pre_nms_top_n": int(rpn._pre_nms_top_n["testing"]),
@@ -86,8 +90,8 @@ def _manifest(model: Detector, hw: tuple[int, int], names: list[str], objectness
         "detections": {"score_thresh": float(heads.score_thresh), "nms_thresh": float(heads.nms_thresh),
                        "detections_per_img": int(heads.detections_per_img), "min_size": 1e-2,
                        "box_coder_weights": list(heads.box_coder.weights)},
-        # A detection whose ||box_features|| is below its threshold is an unknown object
-        # (ml.openset.rejection); null: the model has no fitted rule.
+        # The unknown-object rule (ml.openset.rejection: ||box_features|| or the body distance);
+        # null: the model has no fitted rule.
         "unknown_rejection": dict(model.unknown_rejection) if model.unknown_rejection else None,
     }
 
@@ -101,7 +105,7 @@ def _export_fp32(model: Detector, out: Path, hw: tuple[int, int], params: Export
         outputs = part1(example)
     objectness_shapes = [tuple(o.shape) for o in outputs[len(names):2 * len(names)]]
     export_onnx(part1, example, out / FILES["backbone"].format("fp32"), opset=params.opset,
-                input_name="image", output_names=backbone_output_names(names))
+                input_name="image", output_names=backbone_output_names(names, supports_features(model)))
     pool = model.roi_heads.box_roi_pool
     channels = outputs[0].shape[1]
     pooled = torch.zeros(params.num_rois, channels, *pool.output_size)

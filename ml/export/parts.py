@@ -2,7 +2,8 @@
 
 * :class:`BackboneRPNPart`: normalised image ``[1, 3, H, W]`` (fixed H, W) -> every feature map
   ``feat_<name>`` ``[1, C, h, w]``, then the RPN head's ``objectness_<i>`` ``[1, A, h, w]`` and
-  ``rpn_deltas_<i>`` ``[1, 4A, h, w]`` per map.
+  ``rpn_deltas_<i>`` ``[1, 4A, h, w]`` per map, and on an FPN backbone ``body_top``, the body's
+  coarsest map (``[1, C, h, w]``: what the unknown-object rule pools).
 * :class:`BoxHeadPart`: pooled RoI features ``[R, C, k, k]`` (fixed R) -> ``class_logits``
   ``[R, K, 1, 1]``, ``box_deltas`` ``[R, 4K, 1, 1]`` and ``box_features`` ``[R, D, 1, 1]`` (F(x),
   the predictor's input, whose norm the unknown-object rule reads) (the ``mlp`` head gives
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import tempfile
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 
 import onnx
@@ -28,8 +30,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ml.detector.features import supports_features
 from ml.detector.heads import ConvBoxHead
 from ml.detector.model import Detector
+from ml.edge.runtime import BODY_TOP
 
 
 class BackboneRPNPart(nn.Module):
@@ -39,12 +43,20 @@ class BackboneRPNPart(nn.Module):
         super().__init__()
         self.backbone = detector.backbone
         self.rpn_head = detector.rpn.head
+        self.body_top = supports_features(detector)
 
     def forward(self, image: Tensor) -> tuple[Tensor, ...]:
-        features = self.backbone(image)
-        maps = list(features.values()) if isinstance(features, dict) else [features]
+        if not self.body_top:
+            features = self.backbone(image)
+            maps = list(features.values()) if isinstance(features, dict) else [features]
+            objectness, deltas = self.rpn_head(maps)
+            return (*maps, *objectness, *deltas)
+        body = self.backbone.body(image)
+        named = body if isinstance(body, dict) else OrderedDict((str(i), m) for i, m in enumerate(body))
+        maps = list(self.backbone.fpn(named).values())
         objectness, deltas = self.rpn_head(maps)
-        return (*maps, *objectness, *deltas)
+        # the body's coarsest map: what the unknown-object rule pools (ml.detector.features.pool_body)
+        return (*maps, *objectness, *deltas, list(named.values())[-1])
 
 
 class BoxHeadPart(nn.Module):
@@ -82,11 +94,13 @@ def feature_names(detector: Detector, image: Tensor) -> list[str]:
     return list(out.keys()) if isinstance(out, dict) else ["0"]
 
 
-def backbone_output_names(names: list[str]) -> list[str]:
-    """Output names of :class:`BackboneRPNPart` for feature maps ``names``."""
+def backbone_output_names(names: list[str], body_top: bool = False) -> list[str]:
+    """Output names of :class:`BackboneRPNPart` for feature maps ``names`` (``body_top``: the
+    part also gives the body's coarsest map, ``BODY_TOP``)."""
     levels = range(len(names))
     return ([f"feat_{n}" for n in names] + [f"objectness_{i}" for i in levels]
-            + [f"rpn_deltas_{i}" for i in levels])
+            + [f"rpn_deltas_{i}" for i in levels] + ([BODY_TOP] if body_top else []))
+
 
 
 def _optimise_basic(src: Path, dst: Path) -> None:

@@ -63,11 +63,12 @@ def match_report(reference: Sequence[Dets], candidate: Sequence[Dets], *, iou_mi
             "max_score_diff": max_ds, "match_rate": matched / n_ref if n_ref else 1.0}
 
 
-def unknown_agreement(reference: Sequence[Dets], reference_norms: Sequence[np.ndarray],
-                      candidate: Sequence[Dets], candidate_norms: Sequence[np.ndarray],
-                      threshold: float, *, iou_min: float = 0.5, min_score: float = 0.0) -> dict:
-    """How often ``candidate`` takes the same unknown-object decision (||F|| < ``threshold``,
-    ``ml.openset.rejection``) as ``reference`` for the same detection.
+def unknown_agreement(reference: Sequence[Dets], reference_unknown: Sequence[np.ndarray],
+                      candidate: Sequence[Dets], candidate_unknown: Sequence[np.ndarray],
+                      *, iou_min: float = 0.5, min_score: float = 0.0) -> dict:
+    """How often ``candidate`` takes the same unknown-object decision as ``reference`` for the
+    same detection (``*_unknown``: per image, ``[n]`` bool, what the rule called unknown;
+    ``ml.openset.rejection.unknown_mask``).
 
     Only reference detections scoring at least ``min_score`` count (``objreg detect`` writes
     those at the operating score). Each is paired greedily (best score first) with the unused candidate
@@ -77,8 +78,8 @@ def unknown_agreement(reference: Sequence[Dets], reference_norms: Sequence[np.nd
     paired detections).
     """
     paired = agree = ref_unknown = cand_unknown = 0
-    for (rb, rl, rs), rn, (cb, cl, _), cn in zip(reference, reference_norms, candidate,
-                                                 candidate_norms, strict=True):
+    for (rb, rl, rs), ru, (cb, cl, _), cu in zip(reference, reference_unknown, candidate,
+                                                 candidate_unknown, strict=True):
         used = np.zeros(len(cb), dtype=bool)
         ious = iou_matrix(rb, cb) if len(rb) and len(cb) else np.zeros((len(rb), len(cb)))
         for i in np.argsort(-rs, kind="stable"):
@@ -90,7 +91,7 @@ def unknown_agreement(reference: Sequence[Dets], reference_norms: Sequence[np.nd
             j = int(np.argmax(np.where(ok, ious[i], -1.0)))
             used[j] = True
             paired += 1
-            r_unknown, c_unknown = bool(rn[i] < threshold), bool(cn[j] < threshold)
+            r_unknown, c_unknown = bool(ru[i]), bool(cu[j])
             agree += r_unknown == c_unknown
             ref_unknown += r_unknown
             cand_unknown += c_unknown

@@ -21,7 +21,7 @@ from ml.gates import GateResult, forgetting_table, learn_gate
 from ml.learn.cached_features import sha_of
 from ml.learn.predictions import PredictionCache
 from ml.openset.metrics import open_set_summary
-from ml.openset.rejection import fit_rejection_rule
+from ml.openset.rejection import BODY, extend_body_rule, fit_rule, rule_facts
 from ml.progress import ProgressFn
 
 
@@ -61,7 +61,7 @@ class Judgement:
             "open_set": {k: v for k, v in self.candidate.summary.items() if k != "map50"},
             "unknown_fp_s80": (dict(zip(("champion", "candidate", "objects"), self.unknown_fp, strict=True))
                                if self.unknown_fp else None),
-            "unknown_rejection": self.unknown_rejection,
+            "unknown_rejection": rule_facts(self.unknown_rejection),
         }
 
 
@@ -141,13 +141,28 @@ def judge(
                              _column(cand_report, "n_gt"))
     unknown_fp = unknown_fp_counts(cand_records, cand_pred, champ_pred, len(candidate.classes),
                                    evaluate.iou_threshold)
-    rule = fit_rejection_rule([cand_pred[r.image] for r in cand_records], _targets(cand_records),
-                              f"{len(cand_records)} gate images", quantile=evaluate.unknown_quantile,
-                              score_threshold=evaluate.score_threshold,
-                              iou_threshold=evaluate.iou_threshold)
+    rule = candidate_rule(candidate, champion, [cand_pred[r.image] for r in cand_records],
+                          _targets(cand_records), f"{len(cand_records)} gate images", evaluate,
+                          same_body)
     return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp), cand_pred,
                      time.perf_counter() - started, ran, rule, unknown_fp,
                      dict(features.stats) if features is not None else None)
+
+
+def candidate_rule(candidate: Detector, champion: Detector, predictions: Sequence[dict],
+                   targets: Sequence[dict], fitted_on: str, evaluate: EvaluateParams,
+                   same_body: bool = False) -> dict | None:
+    """The candidate's unknown-object rule: the champion's body rule extended by the new classes'
+    means when the body is the champion's (fitted on far more images than the gate), else one
+    fitted on the gate's true positives (:func:`ml.openset.rejection.fit_rule`). ``same_body``:
+    already known to be the champion's (else the bodies' fingerprints are compared)."""
+    champion_rule = champion.unknown_rejection
+    if (champion_rule and champion_rule.get("kind") == BODY and evaluate.unknown_rule == BODY
+            and (same_body or body_fingerprint(champion) == body_fingerprint(candidate))):
+        return extend_body_rule(champion_rule, predictions, targets, len(candidate.classes), fitted_on,
+                                score_threshold=evaluate.score_threshold,
+                                iou_threshold=evaluate.iou_threshold)
+    return fit_rule(predictions, targets, len(candidate.classes), fitted_on, evaluate)
 
 
 def unknown_fp_counts(records: Sequence[ImageRecord], candidate: dict, champion: dict,

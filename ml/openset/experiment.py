@@ -168,9 +168,10 @@ def evaluate_open_set(
     features, true_names, pred_names, _ = object_embeddings(
         model, list(_object_items(manifest, data_root)), score_threshold=params.score_threshold)
     figure = tsne_figure(features, true_names, pred_names, title, seed=seed)
+    sheet = [label_unknowns(preds[i], {"threshold": threshold}, "report") for i in shown]
     return OpenSetEvaluation(report(preds), report(rejected), threshold, features, true_names,
                              pred_names, figure, by_set, [data_root / names[i] for i in shown],
-                             [label_unknowns(preds[i], threshold, "report") for i in shown], sweep)
+                             sheet, sweep)
 
 
 def _sheet_indices(manifest: pd.DataFrame, image_names: Sequence[str], per_group: int = 4) -> list[int]:

@@ -1,22 +1,34 @@
-"""Feature-magnitude rejection: drop a detection whose ||F(x)|| is below a threshold.
+"""Unknown objects: feature-magnitude rejection (the paper's) and the body-distance rule.
 
+**Feature magnitude** (``norm``): a detection whose ||F(x)|| is below a threshold is unknown.
 The objectosphere loss pulls background and unknown RoIs to ||F|| = 0 and known ones beyond
 xi, so a small magnitude says "not a known object" even when the softmax is confident. The
 threshold is fitted on *training* images only: the ``quantile`` (default 5 %) of ||F|| over the
 true-positive detections there (score >= ``score_threshold``, IoU >= 0.5 with a box of the
 same class), i.e. the rule keeps about 95 % of the known objects it detected in training.
 
-In service the fitted rule (:func:`rejection_rule`) is kept with the model: the base-training
-flow fits it on training images (:func:`fit_unknown_rejection`), the learn flow on the gate
-images its judge has already run the candidate on (no extra forward pass in the minute).
-``objreg detect`` then reports a detection below the threshold as ``unknown``
-(:func:`label_unknowns`).
+**Body distance** (``body_mahalanobis``, the service default): a detection is unknown when the
+body's map under its box (``body_features``, :func:`ml.detector.features.pool_body`) is far from
+its predicted class's: the squared Mahalanobis distance to that class's mean, with one covariance
+shared by the classes (Ledoit-Wolf, scikit-learn), above a threshold. The threshold is the
+``1 - quantile`` quantile of the distances of true positives *held out* from the fit (four
+contiguous folds per class: neighbouring views of one object fall in one fold), since a fitted
+object is always near its own mean. On standard models that detect it called 0-0.03 of the fruit
+photos per image a known class (the ||F|| rule: 0.17-0.72) and cost no known recall
+(``benchmarks.openset_rejection``, docs/openset.md).
+
+In service the fitted rule (:func:`fit_rule`) is kept with the model: the base-training flow fits
+it on training images (:func:`fit_unknown_rejection`), the learn flow on the gate images its
+judge has already run the candidate on (no extra forward pass in the minute). ``objreg detect``
+then reports what the rule calls unknown as ``unknown`` (:func:`label_unknowns`).
 """
 
 from __future__ import annotations
 
+import base64
 import logging
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -77,15 +89,8 @@ def true_positive_norms(
     class with IoU >= ``iou_threshold``."""
     norms: list[float] = []
     for p, t in zip(predictions, targets, strict=True):
-        keep = p["scores"] >= score_threshold
-        boxes, labels, fnorm = p["boxes"][keep], p["labels"][keep], p["feature_norm"][keep]
-        gt_boxes, gt_labels = t["boxes"].float().reshape(-1, 4), t["labels"].reshape(-1)
-        if len(boxes) == 0 or len(gt_boxes) == 0:
-            continue
-        iou = box_iou(boxes.float(), gt_boxes)
-        same = labels.view(-1, 1) == gt_labels.view(1, -1)
-        tp = ((iou >= iou_threshold) & same).any(dim=1)
-        norms.extend(fnorm[tp].tolist())
+        keep = (p["scores"] >= score_threshold) & _own_class(p, t, iou_threshold)
+        norms.extend(p["feature_norm"][keep].tolist())
     return norms
 
 
@@ -140,6 +145,225 @@ def fit_rejection_rule(
                           fitted_on)
 
 
+NORM, BODY = "norm", "body_mahalanobis"
+RULE_KINDS = (BODY, NORM)
+MIN_TRUE_POSITIVES = 8  # fewer: no body rule (its covariance and held-out threshold need more)
+
+
+def _encode(array: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(array, dtype="<f4").tobytes()).decode("ascii")
+
+
+def _decode(text: str, shape: Sequence[int]) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(text), dtype="<f4").reshape(shape).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class BodyRule:
+    """Squared Mahalanobis distance of ``body_features`` to the predicted class's mean."""
+
+    means: np.ndarray  # [K, C], row k-1 for label k; NaN for a class without true positives
+    precision: np.ndarray  # [C, C], the inverse of the shared covariance
+
+    @classmethod
+    def fit(cls, features: np.ndarray, labels: np.ndarray, num_classes: int) -> BodyRule:
+        from sklearn.covariance import LedoitWolf  # scikit-learn: only when a rule is fitted
+
+        means = np.full((num_classes, features.shape[1]), np.nan)
+        for label in np.unique(labels):
+            means[label - 1] = features[labels == label].mean(axis=0)
+        centred = features - means[labels - 1]
+        return cls(means, LedoitWolf().fit(centred).precision_)
+
+    def distances(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """``[n]`` squared distances; NaN where the label has no mean (not judged)."""
+        centred = np.asarray(features, np.float64) - self.means[np.asarray(labels) - 1]
+        return np.einsum("nd,de,ne->n", centred, self.precision, centred)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"channels": int(self.means.shape[1]), "classes": int(self.means.shape[0]),
+                "means": _encode(self.means), "precision": _encode(self.precision)}
+
+    @classmethod
+    def from_json(cls, rule: Mapping[str, Any]) -> BodyRule:
+        k, c = int(rule["classes"]), int(rule["channels"])
+        return cls(_decode(rule["means"], (k, c)), _decode(rule["precision"], (c, c)))
+
+
+def _folds(labels: np.ndarray, folds: int) -> np.ndarray:
+    """Fold of each item: per class, ``folds`` contiguous runs in the given order."""
+    out = np.zeros(len(labels), dtype=int)
+    for label in np.unique(labels):
+        idx = np.nonzero(labels == label)[0]
+        out[idx] = np.arange(len(idx)) * folds // len(idx)
+    return out
+
+
+def held_out_distances(features: np.ndarray, labels: np.ndarray, num_classes: int,
+                       folds: int = 4) -> np.ndarray:
+    """Each item's distance under a :class:`BodyRule` fitted on the other folds (NaN where its
+    class had no item there)."""
+    fold = _folds(labels, folds)
+    out = np.full(len(labels), np.nan)
+    for k in range(folds):
+        held = fold == k
+        if held.any() and (~held).sum() > 1:
+            rule = BodyRule.fit(features[~held], labels[~held], num_classes)
+            out[held] = rule.distances(features[held], labels[held])
+    return out
+
+
+def true_positives(
+    predictions: Sequence[Mapping[str, torch.Tensor]],
+    targets: Sequence[Mapping[str, torch.Tensor]],
+    *,
+    score_threshold: float = 0.5,
+    iou_threshold: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(body_features [m, C], labels [m])`` of the detections scoring at least
+    ``score_threshold`` that overlap a box of their own class, in the predictions' order."""
+    features, labels = [], []
+    for p, t in zip(predictions, targets, strict=True):
+        if "body_features" not in p:
+            continue
+        keep = (p["scores"] >= score_threshold) & _own_class(p, t, iou_threshold)
+        features.append(p["body_features"][keep].numpy())
+        labels.append(p["labels"][keep].numpy())
+    if not features:
+        return np.zeros((0, 0)), np.zeros(0, dtype=np.int64)
+    return np.concatenate(features).astype(np.float64), np.concatenate(labels).astype(np.int64)
+
+
+def _own_class(prediction: Mapping[str, torch.Tensor], target: Mapping[str, torch.Tensor],
+               iou_threshold: float) -> torch.Tensor:
+    boxes, labels = prediction["boxes"].float().reshape(-1, 4), prediction["labels"]
+    gt_boxes, gt_labels = target["boxes"].float().reshape(-1, 4), target["labels"].reshape(-1)
+    if len(boxes) == 0 or len(gt_boxes) == 0:
+        return torch.zeros(len(boxes), dtype=torch.bool)
+    same = labels.view(-1, 1) == gt_labels.view(1, -1)
+    return ((box_iou(boxes, gt_boxes) >= iou_threshold) & same).any(dim=1)
+
+
+def fit_body_rule(
+    predictions: Sequence[Mapping[str, torch.Tensor]],
+    targets: Sequence[Mapping[str, torch.Tensor]],
+    num_classes: int,
+    fitted_on: str,
+    *,
+    quantile: float = 0.01,
+    score_threshold: float = 0.5,
+    iou_threshold: float = 0.5,
+) -> dict[str, Any] | None:
+    """The body-distance rule (see the module doc) from the true positives among
+    ``predictions`` (which carry ``body_features``); None with fewer than
+    :data:`MIN_TRUE_POSITIVES` of them."""
+    features, labels = true_positives(predictions, targets, score_threshold=score_threshold,
+                                      iou_threshold=iou_threshold)
+    if len(labels) < MIN_TRUE_POSITIVES:
+        return None
+    held = held_out_distances(features, labels, num_classes)
+    held = held[np.isfinite(held)]
+    if not len(held):
+        return None
+    threshold = float(np.quantile(held, 1.0 - quantile))
+    return {"kind": BODY, **rejection_rule(threshold, quantile, len(labels), fitted_on),
+            **BodyRule.fit(features, labels, num_classes).to_json()}
+
+
+def fit_rule(
+    predictions: Sequence[Mapping[str, torch.Tensor]],
+    targets: Sequence[Mapping[str, torch.Tensor]],
+    num_classes: int,
+    fitted_on: str,
+    params: EvaluateParams,
+) -> dict[str, Any] | None:
+    """The rule ``params.unknown_rule`` names, at ``params.unknown_quantile``. A model without a
+    body split (no ``body_features``) or with too few true positives for the body rule gets the
+    ||F|| rule; None when it found no known object at all."""
+    kwargs = {"quantile": params.unknown_quantile, "score_threshold": params.score_threshold,
+              "iou_threshold": params.iou_threshold}
+    if params.unknown_rule == BODY:
+        rule = fit_body_rule(predictions, targets, num_classes, fitted_on, **kwargs)
+        if rule is not None:
+            return rule
+    return fit_rejection_rule(predictions, targets, fitted_on, **kwargs)
+
+
+def extend_body_rule(
+    rule: Mapping[str, Any],
+    predictions: Sequence[Mapping[str, torch.Tensor]],
+    targets: Sequence[Mapping[str, torch.Tensor]],
+    num_classes: int,
+    fitted_on: str,
+    *,
+    score_threshold: float = 0.5,
+    iou_threshold: float = 0.5,
+) -> dict[str, Any]:
+    """A champion's body rule for its candidate with the same body (a registration that kept the
+    body frozen): the old classes' means, the covariance and the threshold stay, since their body
+    maps are the same; each class the rule lacks gets the mean of its true positives among
+    ``predictions`` (the judge's, so no extra forward pass), NaN when there are none."""
+    body = BodyRule.from_json(rule)
+    features, labels = true_positives(predictions, targets, score_threshold=score_threshold,
+                                      iou_threshold=iou_threshold)
+    means = np.full((num_classes, body.means.shape[1]), np.nan)
+    means[: len(body.means)] = body.means
+    added = 0
+    for label in range(len(body.means) + 1, num_classes + 1):
+        own = labels == label
+        if own.any():
+            means[label - 1] = features[own].mean(axis=0)
+            added += int(own.sum())
+    return {**rule, **BodyRule(means, body.precision).to_json(),
+            "true_positives": int(rule["true_positives"]) + added,
+            "fitted_on": f"{rule['fitted_on']}; new classes: {added} true positives on {fitted_on}"}
+
+
+def unknown_mask(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None,
+                 body: BodyRule | None = None) -> torch.Tensor:
+    """``[n]`` bool: the detections ``rule`` calls unknown (none without a rule or the features
+    it needs). ``body``: the rule's decoded :class:`BodyRule`, to decode it once for many images."""
+    n = len(prediction["scores"])
+    if rule is None:
+        return torch.zeros(n, dtype=torch.bool)
+    if rule.get("kind", NORM) == NORM:
+        if "feature_norm" not in prediction:
+            return torch.zeros(n, dtype=torch.bool)
+        return prediction["feature_norm"] < rule["threshold"]
+    if "body_features" not in prediction or n == 0:
+        return torch.zeros(n, dtype=torch.bool)
+    body = body or BodyRule.from_json(rule)
+    labels = prediction["labels"].numpy()
+    known = (labels >= 1) & (labels <= len(body.means))
+    distance = np.full(n, np.nan)
+    if known.any():
+        distance[known] = body.distances(prediction["body_features"].numpy()[known], labels[known])
+    return torch.from_numpy(np.nan_to_num(distance, nan=-1.0) > rule["threshold"])
+
+
+def edge_prediction(detections: Any, min_score: float = 0.0) -> dict[str, torch.Tensor]:
+    """The edge runtime's ``Detections`` (``ml.edge.runtime``) scoring at least ``min_score``, as
+    a prediction of tensors that :func:`label_unknowns` and the COCO writer take."""
+    d = detections
+    keep = d.scores >= min_score
+    fields = (("boxes", d.boxes), ("labels", d.labels), ("scores", d.scores),
+              ("feature_norm", d.feature_norms), ("proposal_index", d.roi_index),
+              ("body_features", d.body_features))
+    return {key: torch.from_numpy(value[keep]) for key, value in fields if value is not None}
+
+
+def rule_facts(rule: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """``rule`` without its arrays (the body rule's means and precision), for summaries."""
+    return None if rule is None else {k: v for k, v in rule.items() if k not in ("means", "precision")}
+
+
+def describe_rule(rule: Mapping[str, Any]) -> str:
+    """The rule in a few words, for the console: which score, above or below what."""
+    if rule.get("kind", NORM) == NORM:
+        return f"‖F‖ < {rule['threshold']:.3g}"
+    return f"body distance > {rule['threshold']:.3g}"
+
+
 def fit_unknown_rejection(
     model: nn.Module,
     manifest: pd.DataFrame,
@@ -147,11 +371,12 @@ def fit_unknown_rejection(
     params: EvaluateParams,
     *,
     split: str = "train",
-    max_images: int = 40,
+    max_images: int = 600,
 ) -> dict[str, Any] | None:
-    """Fit the rule (at ``params.unknown_quantile``) on up to ``max_images`` images of ``split``
-    holding known objects (spread evenly over the manifest, so every class is seen); None when
-    the model finds none of them."""
+    """Fit the rule (:func:`fit_rule`) on up to ``max_images`` images of ``split`` holding known
+    objects (spread evenly over the manifest, so every class is seen); None when the model finds
+    none of them. 600: the body rule's 320-channel covariance from 120 images (123 true
+    positives) called 41 of 239 known ETH-80 detections unknown, from 600 one (its 1 %)."""
     classes = list(model.classes)
     rows = manifest[(manifest["split"] == split) & (manifest["role"] == "known")]
     records = image_records(rows, classes)
@@ -159,24 +384,22 @@ def fit_unknown_rejection(
         return None
     dataset = DetectionDataset(evenly_spaced(records, max_images), data_root)
     predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
-    return fit_rejection_rule(predictions, targets, f"{len(dataset)} {split} images",
-                              quantile=params.unknown_quantile, score_threshold=params.score_threshold,
-                              iou_threshold=params.iou_threshold)
+    return fit_rule(predictions, targets, len(classes), f"{len(dataset)} {split} images", params)
 
 
-def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode: str,
-                   *, iou_threshold: float = 0.5) -> dict[str, Any]:
-    """One image's detections under the rule: ``off`` (or no threshold) leaves them; ``drop``
-    removes those with ``feature_norm < threshold``; ``report`` keeps them, marked in
-    ``unknown`` ``[n]`` bool, after a class-agnostic NMS among them (``torchvision.ops.nms`` at
-    ``iou_threshold``): the class detections one unknown object gave are reported once, as
-    their highest-scoring one."""
+def label_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None, mode: str,
+                   *, iou_threshold: float = 0.5, body: BodyRule | None = None) -> dict[str, Any]:
+    """One image's detections under ``rule`` (a fitted rule; ``{"threshold": t}`` is the ||F||
+    rule at ``t``): ``off`` (or no rule) leaves them; ``drop`` removes what the rule calls
+    unknown (:func:`unknown_mask`); ``report`` keeps them, marked in ``unknown`` ``[n]`` bool,
+    after a class-agnostic NMS among them (``torchvision.ops.nms`` at ``iou_threshold``): the
+    class detections one unknown object gave are reported once, as their highest-scoring one."""
     if mode not in UNKNOWN_MODES:
         raise ValueError(f"unknown mode {mode!r}: one of {', '.join(UNKNOWN_MODES)}")
     n = len(prediction["scores"])
-    if mode == "off" or threshold is None or "feature_norm" not in prediction:
+    if mode == "off" or rule is None:
         return {**prediction, "unknown": torch.zeros(n, dtype=torch.bool)}
-    below = prediction["feature_norm"] < threshold
+    below = unknown_mask(prediction, rule, body)
     if mode == "drop":
         return {**_select(prediction, ~below), "unknown": torch.zeros(int((~below).sum()), dtype=torch.bool)}
     weak = torch.nonzero(below).flatten()
@@ -189,7 +412,7 @@ def label_unknowns(prediction: Mapping[str, Any], threshold: float | None, mode:
 def report_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None) -> dict[str, Any]:
     """:func:`label_unknowns` in ``report`` mode with a model's fitted ``rule`` (its
     ``unknown_rejection``; None: nothing is marked), as the detections sheets draw them."""
-    return label_unknowns(prediction, rule["threshold"] if rule else None, "report")
+    return label_unknowns(prediction, rule, "report")
 
 
 def predict_reporting_unknowns(model, paths: Sequence[Path], score_threshold: float) -> list[dict[str, Any]]:

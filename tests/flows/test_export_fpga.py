@@ -67,6 +67,7 @@ def test_export_attaches_the_bundle_and_detect_runs_it(workspace, tmp_path):
                   "--score-threshold", "0", cwd=workspace)
     assert done.returncode == 0, done.stderr
     assert "bundle int8" in done.stdout and isinstance(json.loads(out.read_text()), list)
+    assert "unknown objects: not checked at INT8" in done.stdout  # the rule is FP32's
     assert manifest["unknown_rejection"] == RULE
     # the rule calls every detection unknown, in torch and on the edge alike; drop leaves none
     # (both sources share the code that applies the mode: drop is run once)

@@ -45,6 +45,10 @@ def test_roi_align_matches_torchvision_inside_and_across_the_border():
     session = ort.InferenceSession(ops.roi_align_model(7, 1 / 8, 2), providers=["CPUExecutionProvider"])
     got = session.run(None, {"x": feature, "rois": rois, "batch": np.zeros(len(rois), np.int64)})[0]
     np.testing.assert_allclose(got, want.numpy(), atol=1e-5)
+    # aligned=True (the unknown-object rule's body pooling), small RoIs included
+    want = roi_align(torch.from_numpy(feature), [torch.from_numpy(rois)], 7, 1 / 32, 2, aligned=True)
+    got = ops.roi_align(feature[0].transpose(1, 2, 0), rois, 7, 1 / 32, 2, aligned=True)
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-5)
 
 
 def test_box_decoding_clipping_and_levels_match_torchvision():

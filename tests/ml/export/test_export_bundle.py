@@ -15,12 +15,20 @@ import torch
 from ml.config import ExportParams
 from ml.detector import build_detector
 from ml.edge import BundleError, EdgeDetector
+from ml.edge.runtime import BODY_TOP
 from ml.evaluation import predict
 from ml.export import check_model, describe, export_bundle
 from ml.export.parts import BoxHeadPart, export_onnx
 from ml.export.quantize import check_pow2
 from ml.export.verify import match_report
-from ml.openset.rejection import label_unknowns, rejection_rule
+from ml.openset.rejection import (
+    BODY,
+    BodyRule,
+    edge_prediction,
+    label_unknowns,
+    rejection_rule,
+    unknown_mask,
+)
 from tests.ml.detector.detector_params import tiny_params
 
 CLASSES = ["red", "green"]
@@ -112,7 +120,6 @@ def test_the_edge_runtime_reports_the_unknown_objects_torch_reports(bundle):
     assert json.loads((out / "manifest.json").read_text())["unknown_rejection"] == model.unknown_rejection
     edge = EdgeDetector(out, "fp32")
     assert edge.unknown_rejection == model.unknown_rejection
-    threshold = model.unknown_rejection["threshold"]
     images, _ = _scenes(6, seed=2)
     marked = 0
     for torch_pred, image in zip(predict(model, images), images, strict=True):
@@ -120,14 +127,46 @@ def test_the_edge_runtime_reports_the_unknown_objects_torch_reports(bundle):
         assert len(d.scores) == len(torch_pred["scores"])
         order = np.argsort(-d.scores, kind="stable")
         np.testing.assert_allclose(d.feature_norms[order], torch_pred["feature_norm"].numpy(), rtol=1e-4)
-        edge_pred = {"boxes": torch.from_numpy(d.boxes), "labels": torch.from_numpy(d.labels),
-                     "scores": torch.from_numpy(d.scores), "feature_norm": torch.from_numpy(d.feature_norms),
-                     "proposal_index": torch.from_numpy(d.roi_index)}
-        want = label_unknowns(torch_pred, threshold, "report")
-        got = label_unknowns(edge_pred, threshold, "report")
+        edge_pred = edge_prediction(d)
+        want = label_unknowns(torch_pred, model.unknown_rejection, "report")
+        got = label_unknowns(edge_pred, model.unknown_rejection, "report")
         assert sorted(got["scores"][got["unknown"]].tolist()) == pytest.approx(
             sorted(want["scores"][want["unknown"]].tolist()), abs=1e-4)
         marked += int(want["unknown"].sum())
+    assert marked > 0
+
+
+def _body_rule(predictions) -> dict:
+    """A body rule whose class means are the detections' own and whose threshold splits their
+    distances in two (identity precision): both marks get checked."""
+    features = torch.cat([p["body_features"] for p in predictions]).double().numpy()
+    labels = torch.cat([p["labels"] for p in predictions]).numpy()
+    means = np.stack([features[labels == k].mean(axis=0) if (labels == k).any()
+                      else np.zeros(features.shape[1]) for k in (1, 2)])
+    body = BodyRule(means, np.eye(features.shape[1]))
+    distances = np.sort(body.distances(features, labels))
+    middle = len(distances) // 2
+    return {"kind": BODY, "threshold": float(distances[middle - 1 : middle + 1].mean()), **body.to_json()}
+
+
+def test_the_edge_runtime_pools_the_body_features_torch_pools_for_the_body_rule(bundle):
+    out, manifest, model = bundle
+    assert BODY_TOP in manifest["backbone"]["outputs"] and manifest["body_pool"]["output_size"] == 7
+    edge = EdgeDetector(out, "fp32")
+    images, _ = _scenes(6, seed=2)
+    torch_preds = predict(model, images)
+    rule = _body_rule(torch_preds)
+    marked = 0
+    for torch_pred, image in zip(torch_preds, images, strict=True):
+        d = edge.detect(image)
+        order = np.argsort(-d.scores, kind="stable")
+        np.testing.assert_allclose(d.body_features[order], torch_pred["body_features"].numpy(),
+                                   rtol=1e-3, atol=1e-4)
+        edge_pred = edge_prediction(d)
+        want, got = unknown_mask(torch_pred, rule), unknown_mask(edge_pred, rule)
+        assert sorted(edge_pred["scores"][got].tolist()) == pytest.approx(
+            sorted(torch_pred["scores"][want].tolist()), abs=1e-4)
+        marked += int(want.sum())
     assert marked > 0
 
 

@@ -13,9 +13,9 @@ def _dets(boxes, labels, scores):
 
 def test_the_same_detection_with_a_norm_across_the_threshold_disagrees():
     ref = [_dets([[0, 0, 10, 10], [20, 20, 40, 40]], [1, 2], [0.9, 0.6])]
-    # the same two detections, a little moved; the second's norm crosses the threshold of 5
+    # the same two detections, a little moved; the rule calls the second unknown on one side only
     cand = [_dets([[0, 0, 10, 11], [20, 21, 40, 40]], [1, 2], [0.88, 0.61])]
-    out = unknown_agreement(ref, [np.array([9.0, 5.5])], cand, [np.array([8.0, 4.5])], 5.0)
+    out = unknown_agreement(ref, [np.array([False, False])], cand, [np.array([False, True])])
     assert out["paired"] == 2 and out["agree"] == 1 and out["agree_rate"] == 0.5
     assert out["reference_unknown"] == 0 and out["candidate_unknown"] == 1
 
@@ -23,14 +23,14 @@ def test_the_same_detection_with_a_norm_across_the_threshold_disagrees():
 def test_a_detection_the_candidate_lacks_or_names_otherwise_counts_against_it():
     ref = [_dets([[0, 0, 10, 10]], [1], [0.9]), _dets([[5, 5, 20, 20]], [1], [0.7])]
     cand = [_dets([[0, 0, 10, 10]], [2], [0.9]), _dets(np.zeros((0, 4)), [], [])]
-    out = unknown_agreement(ref, [np.array([1.0]), np.array([1.0])], cand,
-                            [np.array([1.0]), np.zeros(0)], 5.0)
+    out = unknown_agreement(ref, [np.array([True]), np.array([True])], cand,
+                            [np.array([True]), np.zeros(0, bool)])
     assert out["n_reference"] == 2 and out["paired"] == 0 and out["agree_rate"] == 0.0
 
 
 def test_equal_decisions_on_every_paired_detection_agree_fully():
     ref = [_dets([[0, 0, 10, 10], [0, 0, 9, 10]], [1, 1], [0.9, 0.5])]
-    out = unknown_agreement(ref, [np.array([2.0, 7.0])], ref, [np.array([2.1, 6.9])], 5.0)
+    out = unknown_agreement(ref, [np.array([True, False])], ref, [np.array([True, False])])
     assert out == {"n_reference": 2, "paired": 2, "agree": 2, "agree_rate": 1.0,
                    "reference_unknown": 1, "candidate_unknown": 1}
 
@@ -38,5 +38,5 @@ def test_equal_decisions_on_every_paired_detection_agree_fully():
 def test_only_detections_at_the_operating_score_count():
     ref = [_dets([[0, 0, 10, 10], [30, 30, 40, 40]], [1, 1], [0.9, 0.2])]
     cand = [_dets([[0, 0, 10, 10]], [1], [0.9])]  # the weak one is gone
-    out = unknown_agreement(ref, [np.array([9.0, 1.0])], cand, [np.array([9.0])], 5.0, min_score=0.5)
+    out = unknown_agreement(ref, [np.array([False, True])], cand, [np.array([False])], min_score=0.5)
     assert out["n_reference"] == 1 and out["agree_rate"] == 1.0

@@ -1,4 +1,5 @@
-"""Magnitude threshold fitting and rejection; the t-SNE embedding and figure."""
+"""Unknown-object rules (magnitude, body distance): fitting and rejection; the t-SNE embedding
+and figure."""
 
 from __future__ import annotations
 
@@ -7,13 +8,20 @@ import numpy as np
 import pytest
 import torch
 
-from ml.config import LossParams
+from ml.config import EvaluateParams, LossParams
 from ml.openset.heads import build_open_set_detector
 from ml.openset.rejection import (
+    BODY,
+    NORM,
+    BodyRule,
     fit_magnitude_threshold,
     fit_rejection_rule,
+    fit_rule,
+    held_out_distances,
     label_unknowns,
     reject_by_magnitude,
+    rule_facts,
+    unknown_mask,
 )
 from ml.openset.tsne import NONE, object_embeddings, tsne_figure
 
@@ -53,15 +61,68 @@ def test_unknowns_are_reported_once_per_object_dropped_or_left_alone():
     near = [12.0, 11.0, 50.0, 52.0]  # the second class's box on the same object (IoU > 0.5)
     pred = {**_pred([BOX, near, OTHER], [1, 2, 1], [0.6, 0.9, 0.8], [2.0, 2.0, 9.0]),
             "class_names": ["a", "b", "a"]}
-    report = label_unknowns(pred, 5.0, "report")
+    rule = {"threshold": 5.0}  # the ||F|| rule (no kind)
+    report = label_unknowns(pred, rule, "report")
     assert report["scores"].tolist() == pytest.approx([0.9, 0.8])  # the object once, its best score
     assert report["unknown"].tolist() == [True, False] and report["class_names"] == ["b", "a"]
-    drop = label_unknowns(pred, 5.0, "drop")
+    drop = label_unknowns(pred, rule, "drop")
     assert drop["scores"].tolist() == pytest.approx([0.8]) and drop["unknown"].tolist() == [False]
-    for off in (label_unknowns(pred, 5.0, "off"), label_unknowns(pred, None, "report")):
+    for off in (label_unknowns(pred, rule, "off"), label_unknowns(pred, None, "report")):
         assert len(off["scores"]) == 3 and not off["unknown"].any()
     with pytest.raises(ValueError, match="unknown mode"):
-        label_unknowns(pred, 5.0, "hide")
+        label_unknowns(pred, rule, "hide")
+
+
+def _body_data(n_per_class=12, channels=6, seed=0):
+    """Two classes' true positives: body features around two means, one per image."""
+    rng = np.random.default_rng(seed)
+    means = {1: np.full(channels, 2.0), 2: np.full(channels, -2.0)}
+    preds, targets = [], []
+    for label in (1, 2):
+        for _ in range(n_per_class):
+            feature = means[label] + rng.normal(0, 0.3, channels)
+            preds.append({**_pred([BOX], [label], [0.9], [10.0]),
+                          "body_features": torch.tensor(feature[None], dtype=torch.float32)})
+            targets.append({"boxes": torch.tensor([BOX]), "labels": torch.tensor([label])})
+    return preds, targets, means
+
+
+def test_the_body_rule_is_fitted_on_held_out_distances_and_travels_as_json():
+    preds, targets, means = _body_data()
+    rule = fit_rule(preds, targets, 2, "24 images", EvaluateParams(unknown_quantile=0.1))
+    assert rule["kind"] == BODY and rule["true_positives"] == 24 and rule["fitted_on"] == "24 images"
+    body = BodyRule.from_json(rule)
+    np.testing.assert_allclose(body.means, np.stack([means[1], means[2]]), atol=0.3)
+    features = np.concatenate([p["body_features"].numpy() for p in preds]).astype(np.float64)
+    labels = np.array([int(p["labels"]) for p in preds])
+    held = held_out_distances(features, labels, 2)
+    # a fitted item is nearer its own mean than an item the fit did not see
+    assert np.median(held) > np.median(body.distances(features, labels))
+    assert rule["threshold"] == pytest.approx(np.quantile(held, 0.9), rel=1e-6)
+    facts = rule_facts(rule)
+    assert "precision" not in facts and "means" not in facts and facts["threshold"] == rule["threshold"]
+
+
+def test_the_body_rule_calls_a_far_object_unknown_and_a_near_one_known():
+    preds, targets, means = _body_data()
+    rule = fit_rule(preds, targets, 2, "x", EvaluateParams())
+    near, far = means[1] + 0.1, -means[1]  # far: class 2's look, scored as class 1
+    pred = {**_pred([BOX, OTHER], [1, 1], [0.9, 0.9], [10.0, 10.0]),
+            "body_features": torch.tensor(np.stack([near, far]), dtype=torch.float32)}
+    assert unknown_mask(pred, rule).tolist() == [False, True]
+    assert unknown_mask({**pred, "labels": torch.tensor([1, 3])}, rule).tolist() == [False, False]  # no mean
+    no_body = {k: v for k, v in pred.items() if k != "body_features"}
+    assert not unknown_mask(no_body, rule).any()  # nothing to judge by
+
+
+def test_too_few_true_positives_or_no_body_features_give_the_norm_rule():
+    preds, targets, _ = _body_data(n_per_class=3)
+    rule = fit_rule(preds, targets, 2, "x", EvaluateParams())
+    assert rule.get("kind", NORM) == NORM and rule["true_positives"] == 6
+    preds, targets, _ = _body_data()
+    plain = [{k: v for k, v in p.items() if k != "body_features"} for p in preds]
+    assert "kind" not in fit_rule(plain, targets, 2, "x", EvaluateParams())
+    assert "kind" not in fit_rule(preds, targets, 2, "x", EvaluateParams(unknown_rule="norm"))
 
 
 def test_rejection_drops_small_magnitudes_only():
