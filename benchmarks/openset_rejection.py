@@ -23,8 +23,9 @@ positive scored by a rule fitted without its fold (four contiguous folds per cla
 ETH-80 instances). The norm has nothing to fit, so its held-out scores are its training ones.
 The table also gives each rule's best operating point on the test itself (the lowest threshold
 that keeps the recall drop within 2 points): how separable the two are at all, not a figure a
-fitted rule can claim. Prints tables; writes
-``benchmarks/results/openset_rejection.json``.
+fitted rule can claim. Prints tables; writes ``benchmarks/results/openset_rejection.json`` and,
+per data source and seed, a detections sheet (``openset_rejection_<data>_seed<S>.jpg``: known
+test objects, then each unknown set, with the shipped rule; unknowns in black) at score >= 0.8.
 """
 
 from __future__ import annotations
@@ -46,10 +47,10 @@ from benchmarks.common import RESULTS, write_result
 from ml.config import LossParams, ModelParams, SimParams, TrainParams
 from ml.detector.checkpoint import load_checkpoint
 from ml.engine.data import DetectionDataset, image_records
-from ml.evaluation import predict_dataset
+from ml.evaluation import detections_sheet, predict_dataset
 from ml.openset.data import ETH80_KNOWN, SIM_KNOWN, open_set_data
 from ml.openset.experiment import train_with_loss
-from ml.openset.rejection import BodyRule, held_out_distances
+from ml.openset.rejection import BodyRule, fit_body_rule, held_out_distances, label_unknowns
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -100,13 +101,13 @@ RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule))
 # ---------------------------------------------------------------------------- detections
 def _detections(model, manifest: pd.DataFrame, root: Path, split: str, roles: Sequence[str]):
     """Predictions of ``split``'s images holding rows of ``roles``, each with ``F`` (F(x)) and
-    ``body`` (``body_features``); their targets."""
+    ``body`` (``body_features``), and ``path``; their targets."""
     rows = manifest[(manifest["split"] == split) & manifest["role"].isin(roles)]
     records = image_records(rows, list(model.classes), other_known="unknown")
     dataset = DetectionDataset(records, root, include_unknown=True)
     preds, targets, _ = predict_dataset(model, dataset, features=True)
-    for p in preds:
-        p["F"], p["body"] = p.pop("features"), p["body_features"]
+    for p, record in zip(preds, records, strict=True):
+        p["F"], p["body"], p["path"] = p.pop("features"), p["body_features"], root / record.image
     return preds, targets
 
 
@@ -181,9 +182,12 @@ def score_model(data: str, seed: int, max_steps: int, quantiles: Sequence[float]
     classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
     model = _model(data, seed, max_steps, manifest, root, classes)
     torch.set_num_threads(os.cpu_count() or 1)
-    tps = true_positives(*_detections(model, manifest, root, "train", ["known"]))
+    fit_preds, fit_targets = _detections(model, manifest, root, "train", ["known"])
+    tps = true_positives(fit_preds, fit_targets)
     known_preds, known_targets = _detections(model, manifest, root, "test", ["known"])
     sets = _unknown_sets(model, manifest, root)
+    _sheet(f"{data} seed {seed}", model, fit_body_rule(fit_preds, fit_targets, len(classes), "train"),
+           [known_preds, *sets.values()], RESULTS / f"openset_rejection_{data}_seed{seed}.jpg")
     result: dict[str, Any] = {
         "data": data, "seed": seed, "steps": max_steps, "fit_true_positives": len(tps["labels"]),
         "unknown_images": {k: len(v) for k, v in sets.items()}, "rules": []}
@@ -201,6 +205,16 @@ def score_model(data: str, seed: int, max_steps: int, quantiles: Sequence[float]
                                         known_targets, sets, base))
         result["rules"].append(_best_row(name, space, rule, known_preds, known_targets, sets, base))
     return result
+
+
+def _sheet(title: str, model, rule: dict | None, groups: Sequence[Sequence[dict]], out: Path) -> None:
+    """Four pictures of each group (known test objects, then each unknown set) with the shipped
+    rule (``fit_body_rule`` at q = 0.01) applied: what it reports as unknown is drawn in black."""
+    shown = [p for group in groups for p in group[:4]]
+    marked = [label_unknowns({k: v for k, v in p.items() if k != "path"}, rule, "report")
+              for p in shown]
+    detections_sheet([p["path"] for p in shown], marked, model.classes, out, UNKNOWN_SCORE)
+    print(f"{title}: detections sheet {out}", flush=True)
 
 
 def _unknown_sets(model, manifest: pd.DataFrame, root: Path) -> dict[str, list]:

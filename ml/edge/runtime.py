@@ -128,9 +128,10 @@ class EdgeDetector:
         self.manifest = read_manifest(self.root)
         self.precision = precision
         self.classes: list[str] = list(self.manifest["classes"])
-        # The unknown-object rule was fitted on FP32 features. INT8's differ too much for it
-        # (the body features by 37-39 %, ||F|| correlates 0.36-0.72: benchmarks.export_speed
-        # found 55-83 % of torch's decisions at INT8), so INT8 does not apply it.
+        # The unknown-object rule was fitted on FP32 features. INT8's differ too much for it (the
+        # body features by 37-39 % of their size): applied to INT8 features the body rule took
+        # torch's decision on 35 % (sim) and 91 % (ETH-80) of the detections, the ||F|| rule on
+        # 83-86 % (benchmarks.export_speed, 2026-12-19). So INT8 does not apply it.
         rule = self.manifest.get("unknown_rejection")
         self.unknown_rejection: dict | None = rule if precision == "fp32" else None
         self.unknown_note = ("not checked at INT8 (the model's rule was fitted on FP32 features)"
