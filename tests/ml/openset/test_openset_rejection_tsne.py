@@ -14,6 +14,7 @@ from ml.openset.rejection import (
     BODY,
     NORM,
     BodyRule,
+    extend_body_rule,
     fit_magnitude_threshold,
     fit_rejection_rule,
     fit_rule,
@@ -144,3 +145,25 @@ def test_object_embeddings_and_figure(tiny_params):
     plt.close(fig)
     with pytest.raises(ValueError, match="at least 5 points"):
         tsne_figure(features[:3], true[:3], pred[:3], "too few")
+
+
+def test_a_champions_body_rule_is_extended_by_the_new_class_mean():
+    preds, targets, means = _body_data()
+    rule = fit_rule(preds, targets, 2, "24 train images", EvaluateParams())
+    new_view = np.full(6, 5.0)
+
+    def seen(label, feature):
+        return {**_pred([BOX], [label], [0.9], [10.0]),
+                "body_features": torch.tensor(feature[None], dtype=torch.float32)}
+
+    gate = [seen(3, new_view), seen(1, means[1] + 9)]  # an old class's view adds nothing
+    gate_targets = [{"boxes": torch.tensor([BOX]), "labels": torch.tensor([3])},
+                    {"boxes": torch.tensor([BOX]), "labels": torch.tensor([1])}]
+    grown = extend_body_rule(rule, gate, gate_targets, 3, "2 gate images")
+    old, new = BodyRule.from_json(rule), BodyRule.from_json(grown)
+    np.testing.assert_array_equal(new.means[:2], old.means)  # the old classes' maps did not change
+    np.testing.assert_allclose(new.means[2], new_view, rtol=1e-6)
+    np.testing.assert_array_equal(new.precision, old.precision)
+    assert grown["threshold"] == rule["threshold"] and grown["true_positives"] == rule["true_positives"] + 1
+    assert "new classes: 1 true positives on 2 gate images" in grown["fitted_on"]
+    assert not unknown_mask(gate[0], grown).any()  # the new class at its own mean is known
