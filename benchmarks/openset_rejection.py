@@ -14,7 +14,9 @@ the model never saw). One standard-loss model per data source and seed is traine
 * ``mahalanobis of F``: the squared Mahalanobis distance of F(x) to its predicted class's mean,
   one covariance shared by the classes (Ledoit-Wolf; Lee et al. 2018's score);
 * ``mahalanobis of body``: the same on the body's coarsest map under the box
-  (``ml.detector.features.pool_body``): ``evaluate.unknown_rule: body_mahalanobis``, the default.
+  (``ml.detector.features.pool_body``): ``evaluate.unknown_rule: body_mahalanobis``, the default;
+* ``per-class mahalanobis`` of the body (not shipped): each class its own covariance, pure
+  (alpha 0) or half the shared one (alpha 0.5).
 
 The Mahalanobis rules are ``ml.openset.rejection``'s own code. Each rule is fitted on the
 true-positive detections of the training images (known classes, score >= 0.5); its threshold
@@ -92,10 +94,58 @@ class MahalanobisRule:
         return held_out_distances(features, labels, num_classes)
 
 
+class PerClassRule:
+    """Not shipped (a candidate): each class its own covariance, ``(1 - alpha) * own + alpha *
+    shared`` (both Ledoit-Wolf), a regularised quadratic discriminant's distance."""
+
+    alpha = 0.0
+
+    @property
+    def name(self) -> str:
+        return f"per-class mahalanobis (alpha {self.alpha:g})"
+
+    def fit(self, features: np.ndarray, labels: np.ndarray, num_classes: int) -> PerClassRule:
+        from sklearn.covariance import LedoitWolf
+
+        self.means = {c: features[labels == c].mean(axis=0) for c in np.unique(labels)}
+        shared = LedoitWolf().fit(features - np.stack([self.means[c] for c in labels])).covariance_
+        self.precisions = {}
+        for c, mean in self.means.items():
+            own = LedoitWolf().fit(features[labels == c] - mean).covariance_
+            self.precisions[c] = np.linalg.pinv((1 - self.alpha) * own + self.alpha * shared)
+        return self
+
+    def score(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        out = np.full(len(features), np.inf)
+        for c, mean in self.means.items():
+            pick = labels == c
+            d = features[pick] - mean
+            out[pick] = np.einsum("nd,de,ne->n", d, self.precisions[c], d)
+        return out
+
+    @classmethod
+    def held_out(cls, features: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
+        fold = np.zeros(len(labels), dtype=int)  # four contiguous folds per class, as shipped
+        for c in np.unique(labels):
+            idx = np.nonzero(labels == c)[0]
+            fold[idx] = np.arange(len(idx)) * 4 // len(idx)
+        out = np.full(len(labels), np.nan)
+        for k in range(4):
+            held = fold == k
+            out[held] = cls().fit(features[~held], labels[~held], num_classes).score(
+                features[held], labels[held])
+        return out
+
+
+class HalfSharedRule(PerClassRule):
+    alpha = 0.5
+
+
 # (what the rule sees, the rule): F(x) is the box head's feature (the paper's), "body" the
 # detector's coarsest body map under the box (ml.detector.features.pool_body). norm of F and
 # mahalanobis of body at q = 0.01 are what evaluate.unknown_rule norm / body_mahalanobis ship.
-RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule))
+RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule), ("body", PerClassRule),
+         ("body", HalfSharedRule))
 
 
 # ---------------------------------------------------------------------------- detections
