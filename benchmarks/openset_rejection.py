@@ -52,7 +52,13 @@ from ml.engine.data import DetectionDataset, image_records
 from ml.evaluation import detections_sheet, predict_dataset
 from ml.openset.data import ETH80_KNOWN, SIM_KNOWN, open_set_data
 from ml.openset.experiment import train_with_loss
-from ml.openset.rejection import BodyRule, fit_body_rule, held_out_distances, label_unknowns
+from ml.openset.rejection import (
+    BodyRule,
+    contiguous_folds,
+    fit_body_rule,
+    held_out_distances,
+    label_unknowns,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -125,10 +131,7 @@ class PerClassRule:
 
     @classmethod
     def held_out(cls, features: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
-        fold = np.zeros(len(labels), dtype=int)  # four contiguous folds per class, as shipped
-        for c in np.unique(labels):
-            idx = np.nonzero(labels == c)[0]
-            fold[idx] = np.arange(len(idx)) * 4 // len(idx)
+        fold = contiguous_folds(labels)  # as the shipped rule's
         out = np.full(len(labels), np.nan)
         for k in range(4):
             held = fold == k

@@ -190,7 +190,7 @@ class BodyRule:
         return cls(_decode(rule["means"], (k, c)), _decode(rule["precision"], (c, c)))
 
 
-def _folds(labels: np.ndarray, folds: int) -> np.ndarray:
+def contiguous_folds(labels: np.ndarray, folds: int = 4) -> np.ndarray:
     """Fold of each item: per class, ``folds`` contiguous runs in the given order."""
     out = np.zeros(len(labels), dtype=int)
     for label in np.unique(labels):
@@ -203,7 +203,7 @@ def held_out_distances(features: np.ndarray, labels: np.ndarray, num_classes: in
                        folds: int = 4) -> np.ndarray:
     """Each item's distance under a :class:`BodyRule` fitted on the other folds (NaN where its
     class had no item there)."""
-    fold = _folds(labels, folds)
+    fold = contiguous_folds(labels, folds)
     out = np.full(len(labels), np.nan)
     for k in range(folds):
         held = fold == k
