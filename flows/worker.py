@@ -33,6 +33,9 @@ from ml.learn.request import LearnRequest
 from ml.workspace import Workspace, process_alive
 
 POLL_S = 0.2  # how often ``objreg learn`` asks for the task run's state
+# How long the worker's Prefect server may keep failing the polls (a 503 while its SQLite
+# database is busy under load, seen in CI) before ``objreg learn`` gives up waiting.
+SERVER_PATIENCE_S = 60.0
 REQUEST_TASK = "learn-object-request"
 
 # epoch seconds when this worker last became free: a request sent before it waited in the
@@ -183,21 +186,24 @@ def submit_and_wait(record: dict[str, Any], request: LearnRequest, on_wait=None,
 
 
 def _wait(record: dict[str, Any], task_run_id, on_wait, on_place) -> None:
+    import httpx
     from prefect.client.orchestration import get_client
 
     started = time.perf_counter()
-    place = 0
+    place, failing_since, state = 0, None, None
     with get_client(sync_client=True) as client:
         while True:
-            run = client.read_task_run(task_run_id)
-            state = run.state
+            try:
+                state, place = _poll(client, task_run_id, record, place, on_place)
+                failing_since = None
+            except httpx.HTTPError as error:  # the worker's server is busy: ask again
+                failing_since = failing_since or time.perf_counter()
+                if time.perf_counter() - failing_since > SERVER_PATIENCE_S:
+                    raise WorkerGone(f"the warm worker's Prefect server did not answer for "
+                                     f"{SERVER_PATIENCE_S:.0f} s ({error}); rerun objreg learn "
+                                     "with --resume") from error
             if state is not None and state.is_final():
                 break
-            if on_place is not None and state is not None and not state.is_running():
-                now = queue_place(client, run, float(record.get("started_at") or 0.0))
-                if now != place and now > 0:
-                    on_place(now)
-                place = now
             if not process_alive(int(record["pid"])):
                 raise WorkerGone(f"the warm worker (pid {record['pid']}) stopped during the "
                                  "registration; rerun objreg learn with --resume")
@@ -209,6 +215,19 @@ def _wait(record: dict[str, Any], task_run_id, on_wait, on_place) -> None:
         if isinstance(error, BaseException):
             raise error
         raise RuntimeError(f"the registration ended {state.name}: {state.message}")
+
+
+def _poll(client, task_run_id, record: dict[str, Any], place: int, on_place) -> tuple[Any, int]:
+    """One look at the request: its task run's state, and its place in the queue while it waits
+    (``on_place(place)`` when that changed)."""
+    run = client.read_task_run(task_run_id)
+    state = run.state
+    if on_place is not None and state is not None and not state.is_final() and not state.is_running():
+        now = queue_place(client, run, float(record.get("started_at") or 0.0))
+        if now != place and now > 0:
+            on_place(now)
+        place = now
+    return state, place
 
 
 def queue_place(client, run, worker_started_at: float) -> int:

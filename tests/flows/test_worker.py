@@ -161,3 +161,42 @@ def test_a_waiting_request_knows_its_place_in_the_worker_queue(prefect_api):
         assert places() == [1, 2]
         client.set_task_run_state(first, Completed(), force=True)
         assert places() == [0, 1]
+
+
+class _BusyServer:
+    """A Prefect client whose server answers 503 ``busy`` times, then reports the run done (a
+    server busy under load cannot be made to fail on demand)."""
+
+    def __init__(self, busy: int) -> None:
+        self.busy = busy
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def read_task_run(self, task_run_id):
+        import httpx
+        from prefect.states import Completed
+
+        if self.busy > 0:
+            self.busy -= 1
+            request = httpx.Request("GET", "http://127.0.0.1/api/task_runs/")
+            raise httpx.HTTPStatusError("503 Service Unavailable", request=request,
+                                        response=httpx.Response(503, request=request))
+        return type("Run", (), {"state": Completed()})()
+
+
+def test_a_busy_worker_server_is_waited_for_then_given_up_on(monkeypatch):
+    import prefect.client.orchestration as orchestration
+
+    from flows import worker
+
+    record = {"pid": os.getpid(), "started_at": 0.0}
+    monkeypatch.setattr(orchestration, "get_client", lambda **_: _BusyServer(busy=2))
+    worker._wait(record, "run-id", None, None)  # two 503s, then done: no error
+    monkeypatch.setattr(orchestration, "get_client", lambda **_: _BusyServer(busy=10**6))
+    monkeypatch.setattr(worker, "SERVER_PATIENCE_S", -1.0)
+    with pytest.raises(worker.WorkerGone, match="Prefect server did not answer"):
+        worker._wait(record, "run-id", None, None)
