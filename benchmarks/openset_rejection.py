@@ -58,6 +58,7 @@ from ml.openset.rejection import (
     fit_body_rule,
     held_out_distances,
     label_unknowns,
+    own_class_matches,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -164,20 +165,11 @@ def _detections(model, manifest: pd.DataFrame, root: Path, split: str, roles: Se
     return preds, targets
 
 
-def _matched(pred: dict, target: dict) -> torch.Tensor:
-    """Per detection: does it overlap (IoU >= 0.5) a box of its own class."""
-    gt_boxes, gt_labels = target["boxes"].float().reshape(-1, 4), target["labels"].reshape(-1)
-    if len(pred["boxes"]) == 0 or len(gt_boxes) == 0:
-        return torch.zeros(len(pred["boxes"]), dtype=torch.bool)
-    same = pred["labels"].view(-1, 1) == gt_labels.view(1, -1)
-    return ((box_iou(pred["boxes"], gt_boxes) >= 0.5) & same).any(dim=1)
-
-
 def true_positives(preds, targets) -> dict[str, np.ndarray]:
     """Per true positive at score >= 0.5, in the images' order: ``F``, ``body``, ``labels``."""
     out: dict[str, list] = {"F": [], "body": [], "labels": []}
     for p, t in zip(preds, targets, strict=True):
-        tp = (p["scores"] >= KNOWN_SCORE) & _matched(p, t)
+        tp = (p["scores"] >= KNOWN_SCORE) & own_class_matches(p, t)
         for key, value in (("F", p["F"]), ("body", p["body"]), ("labels", p["labels"])):
             out[key].append(value[tp].numpy())
     return {k: np.concatenate(v) for k, v in out.items()}

@@ -12,7 +12,7 @@ from ml.config import Params
 from ml.dataset.ground_truth import read_ground_truth
 from ml.dataset.versioning import DataRepo
 from ml.evaluation import evaluate, predict, write_coco_detections
-from ml.openset.rejection import BODY, BodyRule, describe_rule, edge_prediction, label_unknowns
+from ml.openset.rejection import describe_rule, edge_prediction, label_unknowns
 from ml.registry import load_model
 from ml.tracking import connect
 from ml.workspace import Workspace
@@ -57,8 +57,7 @@ def _finish(predictions: list[dict], files: list[Path], classes: list[str], out_
             rule: dict | None, unknown: str, threshold: float, source: str,
             note: str | None = None) -> str:
     """Apply the unknown-object rule, write the COCO file, and say what was written."""
-    body = BodyRule.from_json(rule) if rule and rule.get("kind") == BODY else None
-    predictions = [label_unknowns(p, rule, unknown, body=body) for p in predictions]
+    predictions = [label_unknowns(p, rule, unknown) for p in predictions]
     write_coco_detections(predictions, [str(f) for f in files], classes, out_file)
     n = sum(len(p["labels"]) for p in predictions)
     return (f"{n} detections in {len(files)} images (score >= {threshold}{source}; "

@@ -213,4 +213,12 @@ def _sidecar_rejection(meta: dict[str, Any], path: Path) -> dict[str, Any] | Non
         threshold = float(rule["threshold"])
     except (TypeError, KeyError, ValueError):
         raise CheckpointError(f"{sidecar_path(path)}: unknown_rejection lacks a numeric threshold") from None
+    if rule.get("kind") == "body_mahalanobis":
+        from ml.openset.rejection import BodyRule  # the rule's own decoding
+
+        try:
+            BodyRule.from_json(rule)
+        except (TypeError, KeyError, ValueError) as err:
+            raise CheckpointError(f"{sidecar_path(path)}: unknown_rejection's body arrays do not "
+                                  f"decode ({err})") from None
     return {**rule, "threshold": threshold}

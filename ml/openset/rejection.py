@@ -26,6 +26,7 @@ then reports what the rule calls unknown as ``unknown`` (:func:`label_unknowns`)
 from __future__ import annotations
 
 import base64
+import functools
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -89,7 +90,7 @@ def true_positive_norms(
     class with IoU >= ``iou_threshold``."""
     norms: list[float] = []
     for p, t in zip(predictions, targets, strict=True):
-        keep = (p["scores"] >= score_threshold) & _own_class(p, t, iou_threshold)
+        keep = (p["scores"] >= score_threshold) & own_class_matches(p, t, iou_threshold)
         norms.extend(p["feature_norm"][keep].tolist())
     return norms
 
@@ -146,7 +147,6 @@ def fit_rejection_rule(
 
 
 NORM, BODY = "norm", "body_mahalanobis"
-RULE_KINDS = (BODY, NORM)
 MIN_TRUE_POSITIVES = 8  # fewer: no body rule (its covariance and held-out threshold need more)
 
 
@@ -186,8 +186,14 @@ class BodyRule:
 
     @classmethod
     def from_json(cls, rule: Mapping[str, Any]) -> BodyRule:
-        k, c = int(rule["classes"]), int(rule["channels"])
-        return cls(_decode(rule["means"], (k, c)), _decode(rule["precision"], (c, c)))
+        """The rule's arrays, decoded once per rule (``objreg detect`` asks for every image);
+        ValueError when they do not decode to their stated shapes."""
+        return _decoded(int(rule["classes"]), int(rule["channels"]), rule["means"], rule["precision"])
+
+
+@functools.lru_cache(maxsize=8)
+def _decoded(classes: int, channels: int, means: str, precision: str) -> BodyRule:
+    return BodyRule(_decode(means, (classes, channels)), _decode(precision, (channels, channels)))
 
 
 def contiguous_folds(labels: np.ndarray, folds: int = 4) -> np.ndarray:
@@ -226,7 +232,7 @@ def true_positives(
     for p, t in zip(predictions, targets, strict=True):
         if "body_features" not in p:
             continue
-        keep = (p["scores"] >= score_threshold) & _own_class(p, t, iou_threshold)
+        keep = (p["scores"] >= score_threshold) & own_class_matches(p, t, iou_threshold)
         features.append(p["body_features"][keep].numpy())
         labels.append(p["labels"][keep].numpy())
     if not features:
@@ -234,8 +240,9 @@ def true_positives(
     return np.concatenate(features).astype(np.float64), np.concatenate(labels).astype(np.int64)
 
 
-def _own_class(prediction: Mapping[str, torch.Tensor], target: Mapping[str, torch.Tensor],
-               iou_threshold: float) -> torch.Tensor:
+def own_class_matches(prediction: Mapping[str, torch.Tensor], target: Mapping[str, torch.Tensor],
+                      iou_threshold: float = 0.5) -> torch.Tensor:
+    """``[n]`` bool per detection: does it overlap (IoU >= ``iou_threshold``) a box of its class."""
     boxes, labels = prediction["boxes"].float().reshape(-1, 4), prediction["labels"]
     gt_boxes, gt_labels = target["boxes"].float().reshape(-1, 4), target["labels"].reshape(-1)
     if len(boxes) == 0 or len(gt_boxes) == 0:
@@ -319,10 +326,9 @@ def extend_body_rule(
             "fitted_on": f"{rule['fitted_on']}; new classes: {added} true positives on {fitted_on}"}
 
 
-def unknown_mask(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None,
-                 body: BodyRule | None = None) -> torch.Tensor:
+def unknown_mask(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None) -> torch.Tensor:
     """``[n]`` bool: the detections ``rule`` calls unknown (none without a rule or the features
-    it needs). ``body``: the rule's decoded :class:`BodyRule`, to decode it once for many images."""
+    it needs)."""
     n = len(prediction["scores"])
     if rule is None:
         return torch.zeros(n, dtype=torch.bool)
@@ -332,7 +338,7 @@ def unknown_mask(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None,
         return prediction["feature_norm"] < rule["threshold"]
     if "body_features" not in prediction or n == 0:
         return torch.zeros(n, dtype=torch.bool)
-    body = body or BodyRule.from_json(rule)
+    body = BodyRule.from_json(rule)
     labels = prediction["labels"].numpy()
     known = (labels >= 1) & (labels <= len(body.means))
     distance = np.full(n, np.nan)
@@ -388,7 +394,7 @@ def fit_unknown_rejection(
 
 
 def label_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None, mode: str,
-                   *, iou_threshold: float = 0.5, body: BodyRule | None = None) -> dict[str, Any]:
+                   *, iou_threshold: float = 0.5) -> dict[str, Any]:
     """One image's detections under ``rule`` (a fitted rule; ``{"threshold": t}`` is the ||F||
     rule at ``t``): ``off`` (or no rule) leaves them; ``drop`` removes what the rule calls
     unknown (:func:`unknown_mask`); ``report`` keeps them, marked in ``unknown`` ``[n]`` bool,
@@ -399,7 +405,7 @@ def label_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None
     n = len(prediction["scores"])
     if mode == "off" or rule is None:
         return {**prediction, "unknown": torch.zeros(n, dtype=torch.bool)}
-    below = unknown_mask(prediction, rule, body)
+    below = unknown_mask(prediction, rule)
     if mode == "drop":
         return {**_select(prediction, ~below), "unknown": torch.zeros(int((~below).sum()), dtype=torch.bool)}
     weak = torch.nonzero(below).flatten()

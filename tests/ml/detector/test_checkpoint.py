@@ -126,3 +126,24 @@ def test_the_unknown_object_rule_travels_with_the_weights(tmp_path):
     sidecar_path(path).write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="unknown_rejection lacks a numeric threshold"):
         load_checkpoint(path)
+
+
+def test_a_body_rule_travels_with_the_weights_and_a_truncated_one_is_refused(tmp_path):
+    import numpy as np
+
+    from ml.openset.rejection import BODY, BodyRule
+
+    model = build_detector(["apple", "lime"], tiny_params())
+    body = BodyRule(np.arange(8.0).reshape(2, 4), np.eye(4))
+    model.unknown_rejection = {"kind": BODY, "threshold": 30.0, "quantile": 0.01,
+                               "true_positives": 20, "fitted_on": "test", **body.to_json()}
+    path = tmp_path / "model.pt"
+    save_checkpoint(model, path)
+    loaded = BodyRule.from_json(load_checkpoint(path).unknown_rejection)
+    np.testing.assert_array_equal(loaded.means, body.means)
+    np.testing.assert_array_equal(loaded.precision, body.precision)
+    meta = read_sidecar(path)
+    meta["unknown_rejection"]["precision"] = meta["unknown_rejection"]["precision"][:-8]
+    sidecar_path(path).write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="body arrays do not decode"):
+        load_checkpoint(path)
