@@ -317,6 +317,11 @@ export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, 
   # onnxruntime calibration before the scales become powers of two (percentile: INT8 - FP32
   # mAP50 -2.9 / -2.5 points on sim / ETH-80 in benchmarks.export_speed; minmax -3.6 / -2.9)
   calibration_method: percentile
+  # Quantization-aware fine-tuning of the INT8 parts' backbone (ml.export.qat): steps that a
+  # copy of the model learns weights on the DPU's power-of-two int8 grid; 0 quantizes the
+  # model's own weights. (see docs/fpga.md for what it gives)
+  int8_fine_tune_steps: 100
+  int8_fine_tune_lr: 0.0001
 
 registry:  # MLflow registry names and the gates that decide whether ``champion`` moves.
   detector_model_name: objreg-detector

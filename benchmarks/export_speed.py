@@ -2,7 +2,8 @@
 runtime in ONNX FP32 and INT8.
 
     python -m benchmarks.export_speed [--train-s 150] [--fold 5] [--images 0] [--calibration 32]
-                                      [--threads 2] [--method percentile] [--retrain]
+                                      [--threads 2] [--method percentile] [--fine-tune-steps N]
+                                      [--compare-plain] [--retrain]
 
 Two detectors with the default ``params.yaml`` (since 2026-12-18 the ImageNet-pretrained
 EfficientNet-Lite0 body) are trained for ``--train-s`` seconds each and kept in
@@ -14,14 +15,16 @@ same; ``--retrain`` trains anew):
   ``benchmarks.real_folds``), judged on the fifth instance's views, which no model saw.
 
 Each is exported (``ml.export.export_bundle``, INT8 calibrated on ``--calibration`` training
-images). Per image: wall time of torch eager and of the edge runtime (preprocess, DPU parts in
-onnxruntime, numpy CPU part, whose share of the wall time is shown), one image at a time, median
-over the images; also the process CPU time (all threads), which a loaded machine disturbs less.
-Accuracy: mAP50 and per-class AP50 (``ml.evaluation.evaluate_predictions``) of each runtime, and
-the FP32 edge runtime's match to torch (same label, IoU >= 0.99, score within 1e-3), and how
-often each edge runtime takes torch's unknown-object decision (under the rule that base training
-would fit, ``evaluate.unknown_rule``; the same
-detection paired by label and IoU >= 0.5; those at the operating score
+images, its INT8 parts from the quantization-aware fine-tune of ``export.int8_fine_tune_steps``
+or ``--fine-tune-steps``). ``--compare-plain`` also exports without the fine-tune and adds its
+INT8 row, in the same run. Per image: wall time of torch eager and of the edge runtime
+(preprocess, DPU parts in onnxruntime, numpy CPU part, whose share of the wall time is shown),
+one image at a time, median over the images; also the process CPU time (all threads), which a
+loaded machine disturbs less. Accuracy: mAP50 and per-class AP50
+(``ml.evaluation.evaluate_predictions``) of each runtime, the FP32 edge runtime's match to torch
+(same label, IoU >= 0.99, score within 1e-3), and how often each edge runtime takes torch's
+unknown-object decision (under the rule that base training would fit, ``evaluate.unknown_rule``;
+the same detection paired by label and IoU >= 0.5; those at the operating score
 ``evaluate.score_threshold``; ``ml.export.verify.unknown_agreement``). Prints a
 table, writes ``benchmarks/results/export_speed.json`` and ``.md``.
 """
@@ -150,14 +153,25 @@ def _scores(dets, targets, classes) -> dict[str, Any]:
                                        strict=True))}
 
 
-def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, threads: int,
-            score_threshold: float) -> list[dict]:
-    """Export ``data``'s model into ``out``; time and score torch, FP32 and INT8 on its images."""
-    model = data["model"]
+def _export(model, out: Path, params: ExportParams, calibration, name: str) -> tuple[dict, float]:
     t0 = time.perf_counter()
-    manifest = export_bundle(model, out, params, data["calibration"], data_version=None,
+    manifest = export_bundle(model, out, params, calibration, data_version=None,
                              model_info={"benchmark": name})
-    export_s = time.perf_counter() - t0
+    return manifest, time.perf_counter() - t0
+
+
+def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, threads: int,
+            score_threshold: float, compare_plain: bool = False) -> list[dict]:
+    """Export ``data``'s model into ``out``; time and score torch, FP32 and INT8 on its images
+    (``compare_plain``: also the INT8 parts of an export without the fine-tune, in ``out``-plain)."""
+    model = data["model"]
+    manifest, export_s = _export(model, out, params, data["calibration"], name)
+    runtimes = [("fp32", out, "ONNX FP32"), ("int8", out, "ONNX INT8")]
+    if compare_plain and params.int8_fine_tune_steps:
+        plain = out.with_name(out.name + "-plain")
+        untuned = params.model_copy(update={"int8_fine_tune_steps": 0})
+        _export(model, plain, untuned, data["calibration"], name)
+        runtimes.append(("int8", plain, "ONNX INT8, no fine-tune"))
     images = [read_rgb(p) for p in data["files"]]
     ref, torch_s, torch_proc = _time_torch(model, images)
     rule = model.unknown_rejection
@@ -165,8 +179,8 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
     rows = [{"data": name, "runtime": "torch eager", "ms": 1000 * statistics.median(torch_s),
              "cpu_ms": 1000 * statistics.median(torch_proc), "cpu_share": None, "match": None,
              "unknown": None, **_scores(ref, data["targets"], model.classes)}]
-    for precision in ("fp32", "int8"):
-        edge = EdgeDetector(out, precision, threads=threads)
+    for precision, bundle, label in runtimes:
+        edge = EdgeDetector(bundle, precision, threads=threads)
         edge.detect(images[0])  # warm-up (session allocation)
         found, secs, cpu, proc = _time_edge(edge, images)
         dets = [(d.boxes, d.labels, d.scores) for d in found]
@@ -175,7 +189,7 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
             [(p["boxes"].numpy(), p["labels"].numpy(), p["scores"].numpy()) for p in with_norms],
             [unknown_mask(p, rule).numpy() for p in with_norms], dets,
             [unknown_mask(edge_prediction(d), rule).numpy() for d in found], min_score=score_threshold)
-        rows.append({"data": name, "runtime": f"ONNX {precision.upper()}",
+        rows.append({"data": name, "runtime": label,
                      "ms": 1000 * statistics.median(secs), "cpu_ms": 1000 * statistics.median(proc),
                      "cpu_share": statistics.median(c / s for c, s in zip(cpu, secs, strict=True)),
                      "match": match and {k: match[k] for k in ("matched", "n_reference", "n_candidate",
@@ -184,7 +198,8 @@ def run_one(name: str, data: dict[str, Any], out: Path, params: ExportParams, th
     for row in rows:
         row.update(images=len(images), export_s=round(export_s, 1), dpu_check=manifest["dpu_report"],
                    input=[manifest["input"]["height"], manifest["input"]["width"]],
-                   calibration=manifest["quantization"]["calibration_method"])
+                   calibration=manifest["quantization"]["calibration_method"],
+                   fine_tune=manifest["quantization"]["fine_tune"])
     return rows
 
 
@@ -219,13 +234,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--threads", type=int, default=2, help="torch and onnxruntime threads")
     ap.add_argument("--method", default=ExportParams().calibration_method,
                     choices=["minmax", "percentile", "entropy"], help="INT8 calibration before pow2 rounding")
+    ap.add_argument("--fine-tune-steps", type=int, default=None,
+                    help="INT8 quantization-aware fine-tune steps (default: export.int8_fine_tune_steps)")
+    ap.add_argument("--compare-plain", action="store_true",
+                    help="also export without the fine-tune and score its INT8 parts")
     ap.add_argument("--data", default="sim,eth80", help="which sources, comma-separated")
     ap.add_argument("--retrain", action="store_true", help="train the models even when cached")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     params = load_params(REPO / "params.yaml")
+    steps = params.export.int8_fine_tune_steps if args.fine_tune_steps is None else args.fine_tune_steps
     export = params.export.model_copy(update={"calibration_images": args.calibration,
-                                              "calibration_method": args.method})
+                                              "calibration_method": args.method,
+                                              "int8_fine_tune_steps": steps})
     rows: list[dict] = []
     skipped = {}
     for name in args.data.split(","):
@@ -234,7 +255,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             skipped[name] = f"{ETH80} is missing"
             continue
         rows += run_one(name, data, RESULTS / "export_bundles" / name, export, args.threads,
-                        params.evaluate.score_threshold)
+                        params.evaluate.score_threshold, args.compare_plain)
         print(table(rows), flush=True)
     report = {"args": vars(args), "backbone": params.model.backbone, "rows": rows, "skipped": skipped,
               "table": table(rows) if rows else ""}

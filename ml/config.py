@@ -415,6 +415,11 @@ class ExportParams(Section):
     # onnxruntime calibration before the scales become powers of two (percentile: INT8 - FP32
     # mAP50 -2.9 / -2.5 points on sim / ETH-80 in benchmarks.export_speed; minmax -3.6 / -2.9)
     calibration_method: Literal["minmax", "percentile", "entropy"] = "percentile"
+    # Quantization-aware fine-tuning of the INT8 parts' backbone (ml.export.qat): steps that a
+    # copy of the model learns weights on the DPU's power-of-two int8 grid; 0 quantizes the
+    # model's own weights. (see docs/fpga.md for what it gives)
+    int8_fine_tune_steps: int = Field(default=100, ge=0)
+    int8_fine_tune_lr: float = Field(default=1e-4, gt=0.0)
 
 
 class RegistryParams(Section):

@@ -5,6 +5,9 @@ Public API::
 
     export_bundle(model, out_dir, export_params, calibration_images, data_version=, model_info=)
     check_model(onnx_path) -> report dict; describe(report) -> str
+
+The INT8 parts come from a copy of the model fine-tuned onto the DPU's int8 weight grid
+(:mod:`ml.export.qat`, ``export.int8_fine_tune_steps``).
 """
 
 from ml.export.bundle import ExportError, export_bundle, input_size

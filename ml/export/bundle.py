@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -39,6 +40,7 @@ from ml.export.parts import (
     export_onnx,
     feature_names,
 )
+from ml.export.qat import fine_tune_for_int8
 from ml.export.quantize import check_pow2, quantize_pow2, scales_of
 from ml.progress import ProgressFn
 
@@ -134,12 +136,15 @@ def _box_head_batches(edge: EdgeDetector, images: Sequence[np.ndarray], num_rois
         yield batch
 
 
-def _quantize(out: Path, manifest: dict, images: Sequence[np.ndarray], params: ExportParams) -> dict:
-    edge = EdgeDetector(out, "fp32")
+def _quantize(source: Path, out: Path, manifest: dict, images: Sequence[np.ndarray],
+              params: ExportParams) -> dict:
+    """Calibrate and quantize the FP32 parts in ``source`` (a folder with a manifest, run by the
+    edge runtime) into ``out``'s INT8 part files."""
+    edge = EdgeDetector(source, "fp32")
     files = {part: manifest[part]["files"] for part in ("backbone", "box_head")}
     inputs = {"backbone": ("image", (edge.preprocess(im)[0] for im in images)),
               "box_head": ("pooled", _box_head_batches(edge, images, params.num_rois))}
-    methods = {part: quantize_pow2(out / files[part]["fp32"], out / files[part]["int8"], name, batches,
+    methods = {part: quantize_pow2(source / files[part]["fp32"], out / files[part]["int8"], name, batches,
                                    method=params.calibration_method)
                for part, (name, batches) in inputs.items()}
     problems = [p for part in files.values() for p in check_pow2(out / part["int8"])]
@@ -152,11 +157,33 @@ def _quantize(out: Path, manifest: dict, images: Sequence[np.ndarray], params: E
             "fix_pos": {part: scales_of(out / f["int8"]) for part, f in files.items()}}
 
 
+def _quantize_fine_tuned(model: Detector, out: Path, hw: tuple[int, int], image_hw: tuple[int, int],
+                         images: Sequence[np.ndarray], params: ExportParams,
+                         progress: ProgressFn | None) -> dict:
+    """INT8 parts from a copy of ``model`` fine-tuned onto the int8 grid (:mod:`ml.export.qat`);
+    its FP32 parts live only in a temporary folder."""
+    tuned, facts = fine_tune_for_int8(model, images, steps=params.int8_fine_tune_steps,
+                                      lr=params.int8_fine_tune_lr, progress=progress)
+    with tempfile.TemporaryDirectory() as tmp:
+        source = Path(tmp)
+        manifest = _export_fp32(tuned, source, hw, params, image_hw)
+        manifest["sha256"] = _part_hashes(source, manifest, ["fp32"])
+        _write_manifest(source, manifest)
+        quantization = _quantize(source, out, manifest, images, params)
+    return {**quantization, "fine_tune": facts}
+
+
 def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
                   calibration_images: Sequence[np.ndarray], *, data_version: str | None,
                   model_info: dict | None, progress: ProgressFn | None = None) -> dict:
     """Write the bundle for ``model`` into ``out_dir``; returns the manifest. ``progress(done,
-    3)`` after each stage: FP32 parts, INT8 calibration, DPU check.
+    total)`` as it goes: FP32 parts (1), the INT8 fine-tune's steps (``int8_fine_tune_steps``),
+    INT8 calibration (1), DPU check (1).
+
+    The FP32 parts are ``model``'s own. With ``params.int8_fine_tune_steps`` > 0 the INT8 parts
+    come from a copy fine-tuned so that its backbone weights lie on the DPU's int8 grid
+    (:func:`ml.export.qat.fine_tune_for_int8`; the manifest's ``quantization.fine_tune`` says
+    how it went); with 0, from ``model`` itself.
 
     Args:
         model: the detector (eval mode is set).
@@ -177,16 +204,24 @@ def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
                     int(model.transform.size_divisible))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    tune_steps = params.int8_fine_tune_steps
+    total = 3 + tune_steps
     step = progress or (lambda done, total: None)
-    step(0, 3)
+    step(0, total)
     manifest = _export_fp32(model, out, hw, params, image_hw)
-    step(1, 3)
+    step(1, total)
     # the FP32 parts are hashed now: calibration runs them through the (checking) edge runtime
     manifest.update(data_version=data_version, model=model_info or {},
                     sha256=_part_hashes(out, manifest, ["fp32"]))
     _write_manifest(out, manifest)
-    manifest["quantization"] = _quantize(out, manifest, calibration_images, params)
-    step(2, 3)
+    if tune_steps:
+        manifest["quantization"] = _quantize_fine_tuned(
+            model, out, hw, image_hw, calibration_images, params,
+            progress=lambda done, _: step(1 + done, total))
+    else:
+        manifest["quantization"] = {**_quantize(out, out, manifest, calibration_images, params),
+                                    "fine_tune": None}
+    step(2 + tune_steps, total)
     reports = [dpu_check.check_model(out / f) for part in ("backbone", "box_head")
                for f in manifest[part]["files"].values()]
     report = {"target": dpu_check.TARGET, "passed": all(r["passed"] for r in reports), "parts": reports}
@@ -195,5 +230,5 @@ def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
                               "violations": sum(len(r["violations"]) for r in reports)}
     manifest["sha256"] = _part_hashes(out, manifest, PRECISIONS)
     _write_manifest(out, manifest)
-    step(3, 3)
+    step(total, total)
     return manifest

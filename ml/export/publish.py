@@ -50,7 +50,7 @@ def export_version(client: MlflowClient, model_name: str, version: str | None, o
     info = {"name": model_name, "version": registered.version if registered else None,
             "run_id": registered.run_id if registered else None, "checkpoint_sha256": sha}
     out_dir = Path(out_dir)
-    with progress_bar("export (FP32, INT8, DPU check)") as progress:
+    with progress_bar("export (FP32, INT8 fine-tune, INT8, DPU check)") as progress:
         bundle = export_bundle(model, out_dir, export_params, images, data_version=data_version,
                                model_info=info, progress=progress)
     report = json.loads((out_dir / bundle["dpu_report"]["file"]).read_text(encoding="utf-8"))
