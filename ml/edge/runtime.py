@@ -128,14 +128,17 @@ class EdgeDetector:
         self.manifest = read_manifest(self.root)
         self.precision = precision
         self.classes: list[str] = list(self.manifest["classes"])
-        # The unknown-object rule was fitted on FP32 features. INT8's differ too much for it (the
-        # body features by 37-39 % of their size): applied to INT8 features the body rule took
-        # torch's decision on 35 % (sim) and 91 % (ETH-80) of the detections, the ||F|| rule on
-        # 83-86 % (benchmarks.export_speed, 2026-12-19). So INT8 does not apply it.
+        # The unknown-object rule was fitted on FP32 features. Plain INT8's differ too much for
+        # it (the body features by 37-39 % of their size: the body rule took torch's decision on
+        # 35 % and 91 % of the detections, sim and ETH-80, benchmarks.export_speed 2026-12-19).
+        # INT8 parts fine-tuned onto the int8 grid (ml.export.qat) reproduce the FP32 body maps,
+        # and INT8 then takes torch's decision on 99 % and more of the detections it shares.
         rule = self.manifest.get("unknown_rejection")
-        self.unknown_rejection: dict | None = rule if precision == "fp32" else None
-        self.unknown_note = ("not checked at INT8 (the model's rule was fitted on FP32 features)"
-                             if rule and precision != "fp32" else None)
+        fine_tuned = bool((self.manifest.get("quantization") or {}).get("fine_tune"))
+        self.unknown_rejection: dict | None = rule if precision == "fp32" or fine_tuned else None
+        self.unknown_note = ("not checked at INT8 (the bundle's INT8 parts were not fine-tuned; "
+                             "the model's rule was fitted on FP32 features)"
+                             if rule and self.unknown_rejection is None else None)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1

@@ -12,8 +12,9 @@ weights must fit the grid instead:
   exported ONNX convolution holds) to the int8 grid of the power-of-two scale that
   :func:`ml.export.quantize.pow2_weight_scale` would choose, with a straight-through gradient
   (``torch.fake_quantize_per_tensor_affine``);
-* a copy of the detector learns to reproduce the original's FPN maps (a distillation: no
-  labels, the original is the teacher) on calibration images and their mirror images;
+* a copy of the detector learns to reproduce the original's FPN maps and the body's coarsest
+  map, which the unknown-object rule reads (a distillation: no labels, the original is the
+  teacher), on calibration images and their mirror images;
 * the parametrizations are then removed, leaving plain weights that lie on the grid. The
   export's own scale choice finds them again and its weight quantization is lossless.
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 
 import numpy as np
@@ -33,6 +35,7 @@ from torch import Tensor, nn
 from torch.nn.utils import parametrize
 
 from ml.detector.model import Detector
+from ml.edge.runtime import BODY_TOP
 from ml.export.quantize import INT8_RANGE, pow2_weight_scale
 from ml.progress import ProgressFn
 
@@ -111,8 +114,19 @@ def _batches(model: Detector, images: Sequence[np.ndarray], batch_size: int, gen
             yield pool[order[start:start + batch_size]]
 
 
+def _maps(backbone: nn.Module, x: Tensor) -> dict[str, Tensor]:
+    """The backbone's FPN maps and, where it has the body + FPN split, the body's coarsest map
+    (``body_top``: what the unknown-object rule pools, see :class:`ml.export.parts.BackboneRPNPart`)."""
+    if not (hasattr(backbone, "body") and hasattr(backbone, "fpn")):
+        out = backbone(x)
+        return out if isinstance(out, dict) else {"0": out}
+    body = backbone.body(x)
+    named = body if isinstance(body, dict) else OrderedDict((str(i), m) for i, m in enumerate(body))
+    return {**backbone.fpn(named), BODY_TOP: list(named.values())[-1]}
+
+
 def _map_loss(student: dict[str, Tensor], teacher: dict[str, Tensor]) -> Tensor:
-    """Mean over the FPN levels of the squared error relative to the teacher's energy."""
+    """Mean over the maps of the squared error relative to the teacher's energy."""
     return torch.stack([((student[k] - t) ** 2).mean() / (t ** 2).mean().clamp_min(1e-8)
                         for k, t in teacher.items()]).mean()
 
@@ -121,7 +135,7 @@ def fine_tune_for_int8(model: Detector, images: Sequence[np.ndarray], *, steps: 
                        lr: float = 1e-4, batch_size: int = 4, seed: int = 0,
                        progress: ProgressFn | None = None) -> tuple[Detector, dict]:
     """A copy of ``model`` whose body and FPN weights lie on the DPU's int8 grid, trained for
-    ``steps`` steps to reproduce ``model``'s FPN maps on ``images``.
+    ``steps`` steps to reproduce ``model``'s FPN and top body maps on ``images``.
 
     Args:
         model: the detector (left unchanged).
@@ -149,8 +163,8 @@ def fine_tune_for_int8(model: Detector, images: Sequence[np.ndarray], *, steps: 
     for i in range(steps):
         x = next(batches)
         with torch.no_grad():
-            target = teacher.backbone(x)
-        loss = _map_loss(student.backbone(x), target)
+            target = _maps(teacher.backbone, x)
+        loss = _map_loss(_maps(student.backbone, x), target)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()

@@ -41,7 +41,7 @@ def _register_untrained(ws: Workspace) -> str:
 
 def test_export_attaches_the_bundle_and_detect_runs_it(workspace, tmp_path):
     raw = yaml.safe_load((workspace / "params.yaml").read_text())
-    raw["export"] = {"num_rois": 25, "calibration_images": 2}
+    raw["export"] = {"num_rois": 25, "calibration_images": 2, "int8_fine_tune_steps": 2}
     (workspace / "params.yaml").write_text(yaml.safe_dump(raw))
     ws = Workspace(workspace)
     version = _register_untrained(ws)
@@ -66,8 +66,8 @@ def test_export_attaches_the_bundle_and_detect_runs_it(workspace, tmp_path):
     done = objreg("detect", str(ws.data_dir / "images"), "--bundle", str(bundle), "--out", str(out),
                   "--score-threshold", "0", cwd=workspace)
     assert done.returncode == 0, done.stderr
-    assert "bundle int8" in done.stdout and isinstance(json.loads(out.read_text()), list)
-    assert "unknown objects: not checked at INT8" in done.stdout  # the rule is FP32's
+    assert "bundle int8" in done.stdout and "not checked at INT8" not in done.stdout
+    assert {d["category_name"] for d in json.loads(out.read_text())} == {"unknown"}  # fine-tuned INT8
     assert manifest["unknown_rejection"] == RULE
     # the rule calls every detection unknown, in torch and on the edge alike; drop leaves none
     # (both sources share the code that applies the mode: drop is run once)

@@ -3,6 +3,8 @@ quantizes them without loss, and the model it started from is left alone."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import onnx
 import pytest
@@ -13,6 +15,7 @@ from torch import nn
 from ml.config import ExportParams
 from ml.detector import build_detector
 from ml.detector.backbones import build_backbone
+from ml.edge import EdgeDetector
 from ml.export import export_bundle
 from ml.export.qat import conv_norm_pairs, fine_tune_for_int8, grid_scale, norm_scale
 from ml.export.quantize import INT8_RANGE
@@ -95,6 +98,8 @@ def _weight_error_in_grid_steps(path, skip: str) -> dict[str, float]:
 
 def test_the_bundles_int8_body_and_fpn_weights_quantize_without_loss(model, tmp_path):
     calibration = _images(3, seed=3)
+    model = copy.deepcopy(model)
+    model.unknown_rejection = {"threshold": 1e9, "quantile": 0.05, "true_positives": 1, "fitted_on": "test"}
     manifest = export_bundle(model, tmp_path / "tuned", ExportParams(num_rois=8, int8_fine_tune_steps=3),
                              calibration, data_version=None, model_info=None)
     assert manifest["quantization"]["fine_tune"]["convolutions"] > 0
@@ -106,3 +111,7 @@ def test_the_bundles_int8_body_and_fpn_weights_quantize_without_loss(model, tmp_
     assert plain["quantization"]["fine_tune"] is None
     plain_errors = _weight_error_in_grid_steps(tmp_path / "plain" / "backbone_rpn.int8.onnx", "rpn_head")
     assert max(plain_errors.values()) > 0.1
+    # the unknown-object rule runs at INT8 on fine-tuned parts only
+    assert EdgeDetector(tmp_path / "tuned", "int8").unknown_rejection == model.unknown_rejection
+    plain_int8 = EdgeDetector(tmp_path / "plain", "int8")
+    assert plain_int8.unknown_rejection is None and "not fine-tuned" in plain_int8.unknown_note
