@@ -16,7 +16,9 @@ the model never saw). One standard-loss model per data source and seed is traine
 * ``mahalanobis of body``: the same on the body's coarsest map under the box
   (``ml.detector.features.pool_body``): ``evaluate.unknown_rule: body_mahalanobis``, the default;
 * ``per-class mahalanobis`` of the body (not shipped): each class its own covariance, pure
-  (alpha 0) or half the shared one (alpha 0.5).
+  (alpha 0) or half the shared one (alpha 0.5);
+* ``class-scaled mahalanobis`` of the body (not shipped): the shipped distance over its class's
+  median held-out distance, a threshold per class.
 
 The Mahalanobis rules are ``ml.openset.rejection``'s own code. Each rule is fitted on the
 true-positive detections of the training images (known classes, score >= 0.5); its threshold
@@ -145,11 +147,37 @@ class HalfSharedRule(PerClassRule):
     alpha = 0.5
 
 
+class ClassScaledRule(MahalanobisRule):
+    """Not shipped (a candidate): the shipped distance divided by its class's median held-out
+    distance, so that one threshold is a threshold per class, scaled to the class's spread."""
+
+    name = "class-scaled mahalanobis"
+
+    def fit(self, features: np.ndarray, labels: np.ndarray, num_classes: int) -> ClassScaledRule:
+        super().fit(features, labels, num_classes)
+        self.scales = self._medians(held_out_distances(features, labels, num_classes), labels)
+        return self
+
+    @staticmethod
+    def _medians(distances: np.ndarray, labels: np.ndarray) -> dict[int, float]:
+        return {int(c): float(np.nanmedian(distances[labels == c])) for c in np.unique(labels)}
+
+    def score(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        scale = np.array([self.scales.get(int(c), np.inf) for c in labels])
+        return super().score(features, labels) / scale
+
+    @classmethod
+    def held_out(cls, features: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
+        held = held_out_distances(features, labels, num_classes)
+        scales = cls._medians(held, labels)
+        return held / np.array([scales[int(c)] for c in labels])
+
+
 # (what the rule sees, the rule): F(x) is the box head's feature (the paper's), "body" the
 # detector's coarsest body map under the box (ml.detector.features.pool_body). norm of F and
 # mahalanobis of body at q = 0.01 are what evaluate.unknown_rule norm / body_mahalanobis ship.
 RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule), ("body", PerClassRule),
-         ("body", HalfSharedRule))
+         ("body", HalfSharedRule), ("body", ClassScaledRule))
 
 
 # ---------------------------------------------------------------------------- detections
