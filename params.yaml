@@ -152,6 +152,9 @@ evaluate:  # Evaluation and the operating point.
   # Its threshold: the share of known objects held out from the fit it may call unknown. 0.01:
   # no known recall lost on sim or ETH-80 (two seeds each); 0.05 lost 1-7 points.
   unknown_quantile: 0.01
+  # body_mahalanobis: each class's distances over its median held-out distance before that
+  # threshold, a threshold per class scaled to the class's spread (docs/openset.md).
+  unknown_per_class_threshold: true
 
 label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   # classical: grey/colour threshold + morphology (the paper's first try); background:

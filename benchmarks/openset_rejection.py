@@ -14,11 +14,12 @@ the model never saw). One standard-loss model per data source and seed is traine
 * ``mahalanobis of F``: the squared Mahalanobis distance of F(x) to its predicted class's mean,
   one covariance shared by the classes (Ledoit-Wolf; Lee et al. 2018's score);
 * ``mahalanobis of body``: the same on the body's coarsest map under the box
-  (``ml.detector.features.pool_body``): ``evaluate.unknown_rule: body_mahalanobis``, the default;
+  (``ml.detector.features.pool_body``): ``evaluate.unknown_rule: body_mahalanobis`` with
+  ``unknown_per_class_threshold: false`` (the default until 2026-12-20);
 * ``per-class mahalanobis`` of the body (not shipped): each class its own covariance, pure
   (alpha 0) or half the shared one (alpha 0.5);
-* ``class-scaled mahalanobis`` of the body (not shipped): the shipped distance over its class's
-  median held-out distance, a threshold per class.
+* ``class-scaled mahalanobis`` of the body: that distance over its class's median held-out
+  distance, a threshold per class (the default since 2026-12-20).
 
 The Mahalanobis rules are ``ml.openset.rejection``'s own code. Each rule is fitted on the
 true-positive detections of the training images (known classes, score >= 0.5); its threshold
@@ -56,6 +57,7 @@ from ml.openset.data import ETH80_KNOWN, SIM_KNOWN, open_set_data
 from ml.openset.experiment import train_with_loss
 from ml.openset.rejection import (
     BodyRule,
+    class_scales,
     contiguous_folds,
     fit_body_rule,
     held_out_distances,
@@ -148,34 +150,27 @@ class HalfSharedRule(PerClassRule):
 
 
 class ClassScaledRule(MahalanobisRule):
-    """Not shipped (a candidate): the shipped distance divided by its class's median held-out
-    distance, so that one threshold is a threshold per class, scaled to the class's spread."""
+    """The shipped body rule (since 2026-12-20): the distance over its class's median held-out
+    distance (``ml.openset.rejection.class_scales``), a threshold per class."""
 
     name = "class-scaled mahalanobis"
 
     def fit(self, features: np.ndarray, labels: np.ndarray, num_classes: int) -> ClassScaledRule:
-        super().fit(features, labels, num_classes)
-        self.scales = self._medians(held_out_distances(features, labels, num_classes), labels)
+        fitted = BodyRule.fit(features, labels, num_classes)
+        scales = class_scales(held_out_distances(features, labels, num_classes), labels, num_classes)
+        self.rule = BodyRule(fitted.means, fitted.precision, scales)
         return self
-
-    @staticmethod
-    def _medians(distances: np.ndarray, labels: np.ndarray) -> dict[int, float]:
-        return {int(c): float(np.nanmedian(distances[labels == c])) for c in np.unique(labels)}
-
-    def score(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
-        scale = np.array([self.scales.get(int(c), np.inf) for c in labels])
-        return super().score(features, labels) / scale
 
     @classmethod
     def held_out(cls, features: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
         held = held_out_distances(features, labels, num_classes)
-        scales = cls._medians(held, labels)
-        return held / np.array([scales[int(c)] for c in labels])
+        return held / class_scales(held, labels, num_classes)[labels - 1]
 
 
 # (what the rule sees, the rule): F(x) is the box head's feature (the paper's), "body" the
 # detector's coarsest body map under the box (ml.detector.features.pool_body). norm of F and
-# mahalanobis of body at q = 0.01 are what evaluate.unknown_rule norm / body_mahalanobis ship.
+# class-scaled mahalanobis of body at q = 0.01 are what evaluate.unknown_rule norm / body_mahalanobis
+# ship (mahalanobis of body: with unknown_per_class_threshold false, the default until 2026-12-20).
 RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule), ("body", PerClassRule),
          ("body", HalfSharedRule), ("body", ClassScaledRule))
 

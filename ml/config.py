@@ -231,6 +231,9 @@ class EvaluateParams(Section):
     # The share of known objects held out from the fit (body) or found when it is fitted (norm)
     # that the rule may call unknown: its threshold.
     unknown_quantile: float = Field(default=0.01, ge=0.0, lt=1.0)
+    # body_mahalanobis: each class's distances over its median held-out distance before that
+    # threshold, a threshold per class scaled to the class's spread (docs/openset.md).
+    unknown_per_class_threshold: bool = True
 
 
 class LabelParams(Section):

@@ -13,9 +13,11 @@ its predicted class's: the squared Mahalanobis distance to that class's mean, wi
 shared by the classes (Ledoit-Wolf, scikit-learn), above a threshold. The threshold is the
 ``1 - quantile`` quantile of the distances of true positives *held out* from the fit (four
 contiguous folds per class: neighbouring views of one object fall in one fold), since a fitted
-object is always near its own mean. On standard models that detect it called 0-0.03 of the fruit
-photos per image a known class (the ||F|| rule: 0.17-0.72) and cost no known recall
-(``benchmarks.openset_rejection``, docs/openset.md).
+object is always near its own mean. With ``per_class`` (the default since 2026-12-20) each class's
+distances are first divided by its median held-out distance (``scales``), a threshold per class:
+on eight standard models that detect it called no fruit photo and no unseen ETH-80 pear a known
+class (one threshold: up to 0.22 and 0.80 per image; the ||F|| rule: 0.17-0.72 photos), at a
+cost of one known box in one run (``benchmarks.openset_rejection``, docs/openset.md).
 
 In service the fitted rule (:func:`fit_rule`) is kept with the model: the base-training flow fits
 it on training images (:func:`fit_unknown_rejection`), the learn flow on the gate images its
@@ -160,10 +162,13 @@ def _decode(text: str, shape: Sequence[int]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class BodyRule:
-    """Squared Mahalanobis distance of ``body_features`` to the predicted class's mean."""
+    """Squared Mahalanobis distance of ``body_features`` to the predicted class's mean, divided
+    by that class's scale when the rule has scales (a threshold per class)."""
 
     means: np.ndarray  # [K, C], row k-1 for label k; NaN for a class without true positives
     precision: np.ndarray  # [C, C], the inverse of the shared covariance
+    # [K]: each class's median held-out distance (its spread), or None: one threshold for all
+    scales: np.ndarray | None = None
 
     @classmethod
     def fit(cls, features: np.ndarray, labels: np.ndarray, num_classes: int) -> BodyRule:
@@ -176,24 +181,41 @@ class BodyRule:
         return cls(means, LedoitWolf().fit(centred).precision_)
 
     def distances(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
-        """``[n]`` squared distances; NaN where the label has no mean (not judged)."""
-        centred = np.asarray(features, np.float64) - self.means[np.asarray(labels) - 1]
-        return np.einsum("nd,de,ne->n", centred, self.precision, centred)
+        """``[n]`` squared distances (over the class's scale); NaN where the label has no mean."""
+        labels = np.asarray(labels)
+        centred = np.asarray(features, np.float64) - self.means[labels - 1]
+        distance = np.einsum("nd,de,ne->n", centred, self.precision, centred)
+        return distance if self.scales is None else distance / self.scales[labels - 1]
 
     def to_json(self) -> dict[str, Any]:
-        return {"channels": int(self.means.shape[1]), "classes": int(self.means.shape[0]),
-                "means": _encode(self.means), "precision": _encode(self.precision)}
+        out = {"channels": int(self.means.shape[1]), "classes": int(self.means.shape[0]),
+               "means": _encode(self.means), "precision": _encode(self.precision)}
+        return out if self.scales is None else {**out, "scales": _encode(self.scales)}
 
     @classmethod
     def from_json(cls, rule: Mapping[str, Any]) -> BodyRule:
         """The rule's arrays, decoded once per rule (``objreg detect`` asks for every image);
-        ValueError when they do not decode to their stated shapes."""
-        return _decoded(int(rule["classes"]), int(rule["channels"]), rule["means"], rule["precision"])
+        ValueError when they do not decode to their stated shapes. A rule without ``scales``
+        (fitted before 2026-12-20) has one threshold for all classes."""
+        return _decoded(int(rule["classes"]), int(rule["channels"]), rule["means"], rule["precision"],
+                        rule.get("scales"))
 
 
 @functools.lru_cache(maxsize=8)
-def _decoded(classes: int, channels: int, means: str, precision: str) -> BodyRule:
-    return BodyRule(_decode(means, (classes, channels)), _decode(precision, (channels, channels)))
+def _decoded(classes: int, channels: int, means: str, precision: str, scales: str | None) -> BodyRule:
+    return BodyRule(_decode(means, (classes, channels)), _decode(precision, (channels, channels)),
+                    None if scales is None else _decode(scales, (classes,)))
+
+
+def class_scales(distances: np.ndarray, labels: np.ndarray, num_classes: int) -> np.ndarray:
+    """``[K]``: each class's median of ``distances`` (held-out ones; NaN ignored), NaN for a
+    class without any."""
+    scales = np.full(num_classes, np.nan)
+    for label in np.unique(labels):
+        own = distances[(labels == label) & np.isfinite(distances)]
+        if len(own):
+            scales[label - 1] = float(np.median(own))
+    return scales
 
 
 def contiguous_folds(labels: np.ndarray, folds: int = 4) -> np.ndarray:
@@ -260,21 +282,27 @@ def fit_body_rule(
     quantile: float = 0.01,
     score_threshold: float = 0.5,
     iou_threshold: float = 0.5,
+    per_class: bool = True,
 ) -> dict[str, Any] | None:
     """The body-distance rule (see the module doc) from the true positives among
     ``predictions`` (which carry ``body_features``); None with fewer than
-    :data:`MIN_TRUE_POSITIVES` of them."""
+    :data:`MIN_TRUE_POSITIVES` of them. ``per_class``: each class's distances are divided by
+    its median held-out distance before the one threshold, a threshold per class."""
     features, labels = true_positives(predictions, targets, score_threshold=score_threshold,
                                       iou_threshold=iou_threshold)
     if len(labels) < MIN_TRUE_POSITIVES:
         return None
     held = held_out_distances(features, labels, num_classes)
+    scales = class_scales(held, labels, num_classes) if per_class else None
+    if scales is not None:
+        held = held / scales[labels - 1]
     held = held[np.isfinite(held)]
     if not len(held):
         return None
     threshold = float(np.quantile(held, 1.0 - quantile))
+    fitted = BodyRule.fit(features, labels, num_classes)
     return {"kind": BODY, **rejection_rule(threshold, quantile, len(labels), fitted_on),
-            **BodyRule.fit(features, labels, num_classes).to_json()}
+            **BodyRule(fitted.means, fitted.precision, scales).to_json()}
 
 
 def fit_rule(
@@ -290,7 +318,8 @@ def fit_rule(
     kwargs = {"quantile": params.unknown_quantile, "score_threshold": params.score_threshold,
               "iou_threshold": params.iou_threshold}
     if params.unknown_rule == BODY:
-        rule = fit_body_rule(predictions, targets, num_classes, fitted_on, **kwargs)
+        rule = fit_body_rule(predictions, targets, num_classes, fitted_on, **kwargs,
+                             per_class=params.unknown_per_class_threshold)
         if rule is not None:
             return rule
     return fit_rejection_rule(predictions, targets, fitted_on, **kwargs)
@@ -307,23 +336,45 @@ def extend_body_rule(
     iou_threshold: float = 0.5,
 ) -> dict[str, Any]:
     """A champion's body rule for its candidate with the same body (a registration that kept the
-    body frozen): the old classes' means, the covariance and the threshold stay, since their body
-    maps are the same; each class the rule lacks gets the mean of its true positives among
-    ``predictions`` (the judge's, so no extra forward pass), NaN when there are none."""
+    body frozen): the old classes' means, scales, the covariance and the threshold stay, since
+    their body maps are the same; each class the rule lacks gets the mean of its true positives
+    among ``predictions`` (the judge's, so no extra forward pass), NaN when there are none, and
+    (a rule with scales) the median of their held-out distances as its scale, or the old
+    classes' median scale with fewer than :data:`MIN_TRUE_POSITIVES` of them."""
     body = BodyRule.from_json(rule)
     features, labels = true_positives(predictions, targets, score_threshold=score_threshold,
                                       iou_threshold=iou_threshold)
     means = np.full((num_classes, body.means.shape[1]), np.nan)
     means[: len(body.means)] = body.means
+    scales = None if body.scales is None else np.full(num_classes, np.nan)
+    if scales is not None:
+        scales[: len(body.scales)] = body.scales
     added = 0
     for label in range(len(body.means) + 1, num_classes + 1):
         own = labels == label
         if own.any():
             means[label - 1] = features[own].mean(axis=0)
             added += int(own.sum())
-    return {**rule, **BodyRule(means, body.precision).to_json(),
+        if scales is not None:
+            scales[label - 1] = _new_class_scale(features[own], body)
+    return {**rule, **BodyRule(means, body.precision, scales).to_json(),
             "true_positives": int(rule["true_positives"]) + added,
             "fitted_on": f"{rule['fitted_on']}; new classes: {added} true positives on {fitted_on}"}
+
+
+def _new_class_scale(features: np.ndarray, body: BodyRule) -> float:
+    """A new class's scale: the median distance of its true positives, each to the mean of the
+    other folds (under the champion's covariance); the old classes' median scale when it has
+    too few of them."""
+    if len(features) < MIN_TRUE_POSITIVES:
+        return float(np.nanmedian(body.scales))
+    one_class = np.ones(len(features), dtype=np.int64)
+    fold = contiguous_folds(one_class)
+    held = np.full(len(features), np.nan)
+    for k in np.unique(fold):
+        rest = BodyRule(features[fold != k].mean(axis=0, keepdims=True), body.precision)
+        held[fold == k] = rest.distances(features[fold == k], one_class[fold == k])
+    return float(np.median(held))
 
 
 def unknown_mask(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None) -> torch.Tensor:
@@ -360,13 +411,16 @@ def edge_prediction(detections: Any, min_score: float = 0.0) -> dict[str, torch.
 
 def rule_facts(rule: Mapping[str, Any] | None) -> dict[str, Any] | None:
     """``rule`` without its arrays (the body rule's means and precision), for summaries."""
-    return None if rule is None else {k: v for k, v in rule.items() if k not in ("means", "precision")}
+    return None if rule is None else {k: v for k, v in rule.items()
+                                      if k not in ("means", "precision", "scales")}
 
 
 def describe_rule(rule: Mapping[str, Any]) -> str:
     """The rule in a few words, for the console: which score, above or below what."""
     if rule.get("kind", NORM) == NORM:
         return f"‖F‖ < {rule['threshold']:.3g}"
+    if "scales" in rule:
+        return f"body distance > {rule['threshold']:.3g} × its class's median"
     return f"body distance > {rule['threshold']:.3g}"
 
 

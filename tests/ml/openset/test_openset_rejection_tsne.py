@@ -14,6 +14,7 @@ from ml.openset.rejection import (
     BODY,
     NORM,
     BodyRule,
+    class_scales,
     extend_body_rule,
     fit_magnitude_threshold,
     fit_rejection_rule,
@@ -98,10 +99,16 @@ def test_the_body_rule_is_fitted_on_held_out_distances_and_travels_as_json():
     labels = np.array([int(p["labels"]) for p in preds])
     held = held_out_distances(features, labels, 2)
     # a fitted item is nearer its own mean than an item the fit did not see
-    assert np.median(held) > np.median(body.distances(features, labels))
-    assert rule["threshold"] == pytest.approx(np.quantile(held, 0.9), rel=1e-6)
+    assert np.median(held) > np.median(BodyRule(body.means, body.precision).distances(features, labels))
+    # a threshold per class: each class's held-out distances over their median
+    scales = class_scales(held, labels, 2)
+    np.testing.assert_allclose(body.scales, [np.median(held[labels == c]) for c in (1, 2)], rtol=1e-6)
+    assert rule["threshold"] == pytest.approx(np.quantile(held / scales[labels - 1], 0.9), rel=1e-6)
+    one = fit_rule(preds, targets, 2, "24 images", EvaluateParams(unknown_quantile=0.1,
+                                                                    unknown_per_class_threshold=False))
+    assert "scales" not in one and one["threshold"] == pytest.approx(np.quantile(held, 0.9), rel=1e-6)
     facts = rule_facts(rule)
-    assert "precision" not in facts and "means" not in facts and facts["threshold"] == rule["threshold"]
+    assert not {"precision", "means", "scales"} & set(facts) and facts["threshold"] == rule["threshold"]
 
 
 def test_the_body_rule_calls_a_far_object_unknown_and_a_near_one_known():
@@ -114,6 +121,28 @@ def test_the_body_rule_calls_a_far_object_unknown_and_a_near_one_known():
     assert unknown_mask({**pred, "labels": torch.tensor([1, 3])}, rule).tolist() == [False, False]  # no mean
     no_body = {k: v for k, v in pred.items() if k != "body_features"}
     assert not unknown_mask(no_body, rule).any()  # nothing to judge by
+
+
+def test_the_threshold_is_per_class_scaled_to_each_classs_spread():
+    rng = np.random.default_rng(1)
+    preds, targets = [], []
+    for label, spread, centre in ((1, 0.2, 2.0), (2, 1.0, -2.0)):  # class 1 tight, class 2 wide
+        for _ in range(40):
+            feature = np.full(6, centre) + rng.normal(0, spread, 6)
+            preds.append({**_pred([BOX], [label], [0.9], [10.0]),
+                          "body_features": torch.tensor(feature[None], dtype=torch.float32)})
+            targets.append({"boxes": torch.tensor([BOX]), "labels": torch.tensor([label])})
+    rule = fit_rule(preds, targets, 2, "x", EvaluateParams())
+    body = BodyRule.from_json(rule)
+    assert body.scales[0] < body.scales[1] / 5
+    # the same offset from each class's mean: too far for the tight class, usual for the wide one
+    offset = np.array([0.8, -0.8, 0.8, -0.8, 0.8, -0.8])
+    pred = {**_pred([BOX, OTHER], [1, 2], [0.9, 0.9], [10.0, 10.0]),
+            "body_features": torch.tensor(np.stack([body.means[0] + offset, body.means[1] + offset]),
+                                          dtype=torch.float32)}
+    assert unknown_mask(pred, rule).tolist() == [True, False]
+    one = fit_rule(preds, targets, 2, "x", EvaluateParams(unknown_per_class_threshold=False))
+    assert unknown_mask(pred, one)[0] == unknown_mask(pred, one)[1]  # one threshold: alike
 
 
 def test_too_few_true_positives_or_no_body_features_give_the_norm_rule():
@@ -167,3 +196,12 @@ def test_a_champions_body_rule_is_extended_by_the_new_class_mean():
     assert grown["threshold"] == rule["threshold"] and grown["true_positives"] == rule["true_positives"] + 1
     assert "new classes: 1 true positives on 2 gate images" in grown["fitted_on"]
     assert not unknown_mask(gate[0], grown).any()  # the new class at its own mean is known
+    # one true positive is too few for its own scale: the old classes' median
+    np.testing.assert_array_equal(new.scales[:2], old.scales)
+    assert new.scales[2] == pytest.approx(np.median(old.scales), rel=1e-6)
+    # with enough views the new class's scale is its own held-out median distance
+    rng = np.random.default_rng(3)
+    views = [seen(3, new_view + rng.normal(0, 2.0, 6)) for _ in range(12)]
+    view_targets = [{"boxes": torch.tensor([BOX]), "labels": torch.tensor([3])}] * 12
+    wide = BodyRule.from_json(extend_body_rule(rule, views, view_targets, 3, "12 gate images"))
+    assert wide.scales[2] > 10 * np.median(old.scales)  # spread 2.0 against the old classes' 0.3
