@@ -187,7 +187,7 @@ def export_bundle(model: Detector, out_dir: str | Path, params: ExportParams,
 
     Args:
         model: the detector (eval mode is set).
-        params: the ``export`` section (opset, num_rois, calibration method).
+        params: the ``export`` section (opset, num_rois, calibration method, INT8 fine-tune).
         calibration_images: RGB ``uint8 [H, W, 3]`` training images, all of the camera's size
             (which fixes the DPU input size); at least one.
         data_version: the data version the calibration images came from.

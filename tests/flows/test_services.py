@@ -28,6 +28,7 @@ pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
 CONSOLE: list[str] = []  # every command's output, searched for the password at the end
 CELLS: list[Path] = []  # every cell workspace made here, searched likewise
+WORKER_LOGS: list[Path] = []  # every process worker's console, searched likewise
 
 
 def _objreg(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -64,7 +65,7 @@ def services(tmp_path_factory) -> tuple[Path, dict]:
 
 
 def _cell(initialised_template: Path, root: Path, cell: str, record: dict, own_model: bool,
-          dvc_remote: Path | None = None) -> Path:
+          dvc_remote: Path | None = None, model: str = "objreg-detector") -> Path:
     shutil.copytree(initialised_template, root, symlinks=True)
     address = urls(record)
     remote = {"dvc_remote": str(dvc_remote)} if dvc_remote else {}
@@ -72,7 +73,8 @@ def _cell(initialised_template: Path, root: Path, cell: str, record: dict, own_m
                       "workspace": {"cell": cell, "mlflow_tracking_uri": address["MLFLOW_TRACKING_URI"],
                                     "prefect_api_url": address["PREFECT_API_URL"], "service_retries": 4,
                                     **remote},
-                      "registry": {**OPEN_GATES["registry"], "model_per_cell": own_model}})
+                      "registry": {**OPEN_GATES["registry"], "model_per_cell": own_model,
+                                   "detector_model_name": model}})
     CELLS.append(root)
     return root
 
@@ -182,6 +184,62 @@ def test_a_cell_worker_killed_mid_registration_loses_nothing_and_a_rerun_finishe
     assert get_version(client, "objreg-detector-a", CHAMPION).version == "1"
 
 
+def test_two_cell_workers_register_into_one_model_at_once_and_a_killed_one_loses_nothing(
+        services, initialised_template, tmp_path):
+    """Two cells of one shared model, each with its own process worker, are sent a request at the
+    same moment. Cell f's worker is killed once f holds the model's slot and has committed its
+    views; cell e's registration still lands (after the slot's lease runs out, if f held it
+    first), and f's rerun from the terminal finishes f's."""
+    _, record = services
+    api = urls(record)["PREFECT_API_URL"]
+    model = "objreg-plant"  # a model of its own: the other tests' versions do not move
+    remote = tmp_path / "plant-dvc-remote"
+    cells = {name: _cell(initialised_template, tmp_path / name, name, record, own_model=False,
+                         dvc_remote=remote, model=model) for name in ("e", "f")}
+    for ws in cells.values():
+        done = _objreg("init", str(ws))
+        assert done.returncode == 0, done.stdout[-2000:]
+        deployed = _objreg("deploy", "--pool", "cells", "-w", str(ws))
+        assert deployed.returncode == 0, deployed.stdout[-2000:] + deployed.stderr[-2000:]
+    base = _objreg("train-base", "--time-budget", "3", "-w", str(cells["e"]))  # the plant's base: v1
+    assert base.returncode == 0, base.stdout[-2000:]
+    kinds = {"e": "kiwi", "f": "plum"}
+    views = {name: make_captures(ws, tmp_path / f"{kinds[name]}-views", kinds[name])
+             for name, ws in cells.items()}
+    workers = {name: _worker(api, tmp_path / f"worker-{name}.log", queue=name) for name in cells}
+    runs = {name: _flow_run(api, f"learn-object/learn-object-{name}",
+                            {"label": kinds[name], "captures": str(views[name] / "front"),
+                             "captures_back": str(views[name] / "back")}) for name in cells}
+    try:
+        _wait(lambda: _last_commit(cells["f"]).startswith("data: learn plum"), 300,
+              "cell f's views to be committed")
+        _kill_with_children(workers["f"])  # a power cut on cell f, holding the model's slot
+        _wait(lambda: _state(api, runs["e"]) in ("COMPLETED", "FAILED", "CRASHED"), 300,
+              "cell e's registration")
+    finally:
+        for worker in workers.values():
+            if worker.poll() is None:
+                _kill_with_children(worker)
+    assert _state(api, runs["e"]) == "COMPLETED", (tmp_path / "worker-e.log").read_text()[-3000:]
+    assert _state(api, runs["f"]) != "COMPLETED"
+    for ws in cells.values():  # f's data is whole: its commit, or none
+        assert _objreg("data", "status", "-w", str(ws)).returncode == 0
+
+    again = _objreg("learn", "--label", "plum", "--captures", str(views["f"] / "front"), "--captures-back",
+                    str(views["f"] / "back"), "-w", str(cells["f"]))
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
+    # f's views stay in its data when e registered before f took the slot; when e registered
+    # after, f first checks out e's data (which lacks them) and adds them again
+    assert ("already in the data: continuing its registration" in again.stdout
+            or "checking it out" in again.stdout), again.stdout[-2000:]
+    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
+    champion = get_version(client, model, CHAMPION)
+    assert sorted(champion.tags["classes"].split(",")) == ["apple", "kiwi", "lime", "plum"]
+    assert sorted(v.tags[CELL_TAG] for v in list_versions(client, model)) == ["e", "e", "f"]
+    assert _objreg("data", "status", "-w", str(cells["f"])).stdout.startswith(
+        f"clean at {champion.tags['data_version']}")
+
+
 def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
     folder, record = services
     password = ServicesFolder(folder).pgpass.read_text().strip().rsplit(":", 1)[1]
@@ -191,9 +249,10 @@ def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
     holders = [path for path in folder.rglob("*") if path.is_file() and secret not in path.parents
                and password.encode() in path.read_bytes()]
     assert holders == []
-    assert len(CELLS) == 4
+    assert len(CELLS) == 6 and len(WORKER_LOGS) == 3
     holders = [path for cell in CELLS for path in cell.rglob("*") if path.is_file() and not path.is_symlink()
                and password.encode() in path.read_bytes()]
+    holders += [log for log in WORKER_LOGS if password in log.read_text()]
     assert holders == []  # the cells' workspaces: params, logs, Prefect and DVC state
     client = connect(urls(record)["MLFLOW_TRACKING_URI"])
     experiments = [e.experiment_id for e in client.search_experiments()]
@@ -249,12 +308,14 @@ def _state(api_url: str, flow_run_id: str) -> str:
         return json.loads(reply.read())["state_type"]
 
 
-def _worker(api_url: str, log: Path) -> subprocess.Popen:
-    """``prefect worker start`` for cell a's queue, in a process group of its own."""
+def _worker(api_url: str, log: Path, queue: str = "a") -> subprocess.Popen:
+    """``prefect worker start`` for a cell's queue (cell a's by default), in a process group of
+    its own."""
     env = {**_clean_env(), "PREFECT_API_URL": api_url}
+    WORKER_LOGS.append(log)
     with log.open("w") as out:
         return subprocess.Popen([str(Path(sys.executable).with_name("prefect")), "worker", "start",
-                                 "--pool", "cells", "--work-queue", "a", "--prefetch-seconds", "5"],
+                                 "--pool", "cells", "--work-queue", queue, "--prefetch-seconds", "5"],
                                 stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
 
