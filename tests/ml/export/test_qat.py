@@ -115,3 +115,14 @@ def test_the_bundles_int8_body_and_fpn_weights_quantize_without_loss(model, tmp_
     assert EdgeDetector(tmp_path / "tuned", "int8").unknown_rejection == model.unknown_rejection
     plain_int8 = EdgeDetector(tmp_path / "plain", "int8")
     assert plain_int8.unknown_rejection is None and "not fine-tuned" in plain_int8.unknown_note
+
+
+def test_a_body_with_trainable_batchnorm_folds_onto_the_grid_too(tmp_path):
+    """mobilenet_v3 from scratch: torch BatchNorm2d (eval mode) instead of the frozen kind."""
+    torch.manual_seed(0)
+    model = build_detector(CLASSES, tiny_params(backbone="mobilenet_v3_large_fpn")).eval()
+    manifest = export_bundle(model, tmp_path / "b", ExportParams(num_rois=8, int8_fine_tune_steps=2),
+                             _images(3, seed=4), data_version=None, model_info=None)
+    errors = _weight_error_in_grid_steps(tmp_path / "b" / "backbone_rpn.int8.onnx", "rpn_head")
+    assert len(errors) == manifest["quantization"]["fine_tune"]["convolutions"] > 50
+    assert max(errors.values()) < 1e-3
