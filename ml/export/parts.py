@@ -51,12 +51,18 @@ class BackboneRPNPart(nn.Module):
             maps = list(features.values()) if isinstance(features, dict) else [features]
             objectness, deltas = self.rpn_head(maps)
             return (*maps, *objectness, *deltas)
-        body = self.backbone.body(image)
-        named = body if isinstance(body, dict) else OrderedDict((str(i), m) for i, m in enumerate(body))
-        maps = list(self.backbone.fpn(named).values())
+        fpn, body_top = fpn_and_body_top(self.backbone, image)
+        maps = list(fpn.values())
         objectness, deltas = self.rpn_head(maps)
-        # the body's coarsest map: what the unknown-object rule pools (ml.detector.features.pool_body)
-        return (*maps, *objectness, *deltas, list(named.values())[-1])
+        return (*maps, *objectness, *deltas, body_top)
+
+
+def fpn_and_body_top(backbone: nn.Module, image: Tensor) -> tuple[OrderedDict[str, Tensor], Tensor]:
+    """A body + FPN backbone's FPN maps and its body's coarsest map, which the unknown-object rule
+    pools (``ml.detector.features.pool_body``)."""
+    body = backbone.body(image)
+    named = body if isinstance(body, dict) else OrderedDict((str(i), m) for i, m in enumerate(body))
+    return backbone.fpn(named), list(named.values())[-1]
 
 
 class BoxHeadPart(nn.Module):

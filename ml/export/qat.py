@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import copy
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 
 import numpy as np
@@ -36,6 +35,7 @@ from torch.nn.utils import parametrize
 
 from ml.detector.model import Detector
 from ml.edge.runtime import BODY_TOP
+from ml.export.parts import fpn_and_body_top
 from ml.export.quantize import INT8_RANGE, pow2_weight_scale
 from ml.progress import ProgressFn
 
@@ -120,9 +120,8 @@ def _maps(backbone: nn.Module, x: Tensor) -> dict[str, Tensor]:
     if not (hasattr(backbone, "body") and hasattr(backbone, "fpn")):
         out = backbone(x)
         return out if isinstance(out, dict) else {"0": out}
-    body = backbone.body(x)
-    named = body if isinstance(body, dict) else OrderedDict((str(i), m) for i, m in enumerate(body))
-    return {**backbone.fpn(named), BODY_TOP: list(named.values())[-1]}
+    fpn, body_top = fpn_and_body_top(backbone, x)
+    return {**fpn, BODY_TOP: body_top}
 
 
 def _map_loss(student: dict[str, Tensor], teacher: dict[str, Tensor]) -> Tensor:
