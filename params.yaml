@@ -24,6 +24,12 @@ workspace:  # Where the workspace's state lives. Relative paths are relative to 
   # This robot cell's name (letters, digits, - and _; empty: one cell alone). Tagged objreg.cell
   # on every MLflow run and model version (docs/cells.md).
   cell: ''
+  # A trainer's name (``objreg deploy --trainer <name>`` on the trainer): registrations then
+  # train, judge and register there, the views travelling through the DVC remote; empty:
+  # here. Needs the Prefect server and a remote both reach (docs/cells.md).
+  trainer: ''
+  # A trainer run that no worker has started by then is cancelled, and the registration fails.
+  trainer_pickup_s: 120.0
 
 seed:  # The seed dataset ``objreg init`` generates (deterministic for ``seed``).
   seed: 0

@@ -44,11 +44,21 @@ def slot_name(model_name: str) -> str:
 
 
 def require_prefect_server(params: Params) -> None:
-    """Raises :class:`CellsError` when this workspace shares a model but no Prefect server is set
-    (a temporary one would be this process's alone, and hold no other cell back)."""
-    if shares_model(params) and not os.environ.get("PREFECT_API_URL"):
+    """Raises :class:`CellsError` when this workspace shares a model or trains on a trainer, but
+    no Prefect server is set (a temporary one would be this process's alone: it would hold no
+    other cell back, and no trainer's worker polls it), or trains on a trainer without a DVC
+    remote (the trainer gets the views from there)."""
+    server = bool(os.environ.get("PREFECT_API_URL"))
+    if shares_model(params) and not server:
         raise CellsError(f"cell {params.workspace.cell!r} shares model {params.detector_model!r}: "
                          "that needs the Prefect server all cells use (workspace.prefect_api_url)")
+    trainer = params.workspace.trainer
+    if trainer and not server:
+        raise CellsError(f"training on trainer {trainer!r} needs the Prefect server its worker "
+                         "polls (workspace.prefect_api_url)")
+    if trainer and not params.workspace.dvc_remote.strip():
+        raise CellsError(f"training on trainer {trainer!r} needs a DVC remote that both reach "
+                         "(workspace.dvc_remote)")
 
 
 @contextmanager
@@ -64,12 +74,10 @@ def model_slot(params: Params, timeout_s: float, say=print) -> Iterator[float]:
         yield 0.0
         return
     require_prefect_server(params)
-    from prefect.client.orchestration import get_client
     from prefect.concurrency.sync import concurrency
 
     name = slot_name(params.detector_model)
-    with get_client(sync_client=True) as client:
-        _ensure_limit(client, name)
+    ensure_limit(name)
     started = time.monotonic()
     say(f"cell {params.workspace.cell}: taking the slot of shared model {params.detector_model}")
     with concurrency(name, occupy=1, timeout_seconds=timeout_s, lease_duration=LEASE_S, strict=True):
@@ -79,19 +87,22 @@ def model_slot(params: Params, timeout_s: float, say=print) -> Iterator[float]:
         yield waited
 
 
-def _ensure_limit(client, name: str) -> None:
-    """A limit of one slot named ``name`` (two cells creating it at once: one wins, both use it)."""
+def ensure_limit(name: str) -> None:
+    """A global concurrency limit of one slot named ``name`` on the Prefect server (two machines
+    creating it at once: one wins, both use it)."""
+    from prefect.client.orchestration import get_client
     from prefect.exceptions import ObjectAlreadyExists, ObjectNotFound
 
-    try:
-        client.read_global_concurrency_limit_by_name(name)
-    except ObjectNotFound:
-        from prefect.client.schemas.actions import GlobalConcurrencyLimitCreate
-
+    with get_client(sync_client=True) as client:
         try:
-            client.create_global_concurrency_limit(GlobalConcurrencyLimitCreate(name=name, limit=1))
-        except ObjectAlreadyExists:
-            pass
+            client.read_global_concurrency_limit_by_name(name)
+        except ObjectNotFound:
+            from prefect.client.schemas.actions import GlobalConcurrencyLimitCreate
+
+            try:
+                client.create_global_concurrency_limit(GlobalConcurrencyLimitCreate(name=name, limit=1))
+            except ObjectAlreadyExists:
+                pass
 
 
 def follow_champion_data(ws: Workspace, params: Params, repo: DataRepo, say=print) -> str | None:

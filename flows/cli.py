@@ -399,17 +399,39 @@ def serve(workspace: WorkspaceOpt = None) -> None:
 def deploy(
     pool: Annotated[str, typer.Option(help="Process work pool to put the deployments on (made when "
                                       "missing).")] = "objreg",
-    queue: Annotated[str | None, typer.Option(help="Its work queue (default: the cell's name).")] = None,
+    queue: Annotated[str | None, typer.Option(help="Its work queue (default: the cell's name, or the "
+                                              "trainer's).")] = None,
+    trainer: Annotated[str | None, typer.Option(
+        help="Make this workspace the trainer of this name: deploy train-registration/train-NAME "
+             "instead (docs/cells.md).")] = None,
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Put learn-object and base-retrain on a Prefect work pool: `prefect worker start` runs them."""
     ws, params = activate(workspace)
-    from flows.deployments import deploy_to_pool
+    if trainer is not None:
+        from flows.deployments import deploy_trainer
 
-    names = deploy_to_pool(ws, params, pool, queue)
-    queue = queue or params.workspace.cell
-    out.print(f"deployed {', '.join(names)} to work pool {pool!r}; on this cell, run:")
+        names = [deploy_trainer(ws, params, _trainer_name(trainer), pool, queue)]
+        queue = queue or trainer
+        where = f"on trainer {trainer}"
+    else:
+        from flows.deployments import deploy_to_pool
+
+        names = deploy_to_pool(ws, params, pool, queue)
+        queue = queue or params.workspace.cell
+        where = "on this cell"
+    out.print(f"deployed {', '.join(names)} to work pool {pool!r}; {where}, run:")
     out.print(f"  prefect worker start --pool {pool}" + (f" --work-queue {queue}" if queue else ""))
+
+
+def _trainer_name(name: str) -> str:
+    """``name`` when it is a valid ``workspace.trainer`` value, else a one-line error."""
+    from ml.config import WorkspaceParams
+
+    try:
+        return WorkspaceParams(trainer=name).trainer
+    except ValueError:
+        raise typer.BadParameter(f"{name!r}: a trainer's name is letters, digits, - and _") from None
 
 
 # ---------------------------------------------------------------------------- services

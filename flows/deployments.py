@@ -122,6 +122,34 @@ def deploy_to_pool(ws: Workspace, params: Params, pool: str, queue: str | None =
     return [f"{d.flow_name}/{d.name}" for d in deployments]
 
 
+def deploy_trainer(ws: Workspace, params: Params, name: str, pool: str, queue: str | None = None) -> str:
+    """Make this workspace trainer ``name``: put ``train-registration/train-<name>`` on process work
+    pool ``pool`` (created when missing), in work queue ``queue`` (default: ``name``). Cells with
+    ``workspace.trainer: <name>`` then hand their training to the workers of that queue. Returns
+    the deployment's full name.
+
+    Raises:
+        RuntimeError: no Prefect server is configured.
+    """
+    from flows.trainer import train_registration
+
+    if not os.environ.get("PREFECT_API_URL"):
+        raise RuntimeError("deploying a trainer needs a Prefect server: set workspace.prefect_api_url "
+                           "(or PREFECT_API_URL)")
+    _ensure_process_pool(pool)
+    environment = {k: v for k, v in runtime_environment(ws, params).items() if k != "PREFECT_API_URL"}
+    # no concurrency limit: a second cell's run starts and waits in the trainer's registration
+    # queue (saying its place), rather than looking to its cell like a trainer nobody runs
+    trainer = train_registration.to_deployment(
+        name=f"train-{name}", parameters={"workspace": str(ws.root)}, tags=["objreg", "trainer"],
+        description=f"Train, judge and register cells' new objects on trainer {name}.",
+        work_pool_name=pool, work_queue_name=queue or name, job_variables={"env": environment},
+        entrypoint_type=EntrypointType.MODULE_PATH)
+    deploy(trainer, work_pool_name=pool, build=False, push=False, print_next_steps_message=False,
+           ignore_warnings=True)
+    return f"{trainer.flow_name}/{trainer.name}"
+
+
 def _ensure_process_pool(pool: str) -> None:
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.actions import WorkPoolCreate

@@ -157,7 +157,7 @@ def learn_object(
         clock.started += waited  # the budget counts from when this registration may start
         clock.stages["queued"] = round(clock.stages.get("queued", 0.0) + waited, 2)
         info = _register(ws, params, clock, repo, label, front, back, update, review, resume)
-    publish_learning(info)
+    publish_learning(info, detections="trainer" not in info)  # a trainer published its sheet
     print(learn_line(info))
     return info
 
@@ -198,22 +198,49 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
         print(f"session {session} is already in the data: continuing its registration")
         info["data_version"] = prior
     version = info["data_version"]
-    resume_from = _resume_from(work / "train") if resume and resuming else None
     try:
-        info.update(_train_judge_register(ws, params, clock, repo, label, session, version,
-                                          champion_path, champion, work, resume_from))
+        if params.workspace.trainer:  # stages 5-8 on the trainer, export included
+            info.update(_on_trainer(ws, params, clock, label, session, version, resume and resuming))
+        else:
+            resume_from = _resume_from(work / "train") if resume and resuming else None
+            info.update(train_judge_register(ws, params, clock, repo, label, session, version,
+                                             champion_path, champion, work, resume_from))
+    except RegisteredElsewhere:
+        raise
     except BaseException:
         if not resuming and version != prior and prior:
             print(f"registration failed: restoring data version {prior[:8]}")
             checkout_data(ws, params.workspace, prior)
         raise
-    with clock("export"):  # after registration: a failure here leaves data and model as they are
-        info["export"] = _maybe_export(ws, params, info["registered"], version)
+    if not params.workspace.trainer:
+        with clock("export"):  # after registration: a failure here leaves data and model as they are
+            info["export"] = maybe_export(ws, params, info["registered"], version)
     info.update(stages_s=dict(clock.stages), seconds=round(clock.elapsed, 1))
     work.mkdir(parents=True, exist_ok=True)
     atomic_write_text(work / SUMMARY_FILE, json.dumps(info, indent=1, default=str))
     shutil.rmtree(ws.staging_dir / session, ignore_errors=True)  # the views are in data/ now
     return info
+
+
+def _on_trainer(ws: Workspace, params: Params, clock: StageClock, label: str, session: str,
+                version: str, resume: bool) -> dict[str, Any]:
+    """Stages 5-8 on ``workspace.trainer`` (:mod:`flows.trainer`). A run that failed after it
+    registered raises :class:`RegisteredElsewhere`: the data then stays as the version knows it."""
+    from flows.trainer import hand_over, registered_in_run
+
+    uri = ws.mlflow_tracking_uri(params)
+    try:
+        return hand_over(params, uri, clock, label, session, version, resume)
+    except Exception as err:
+        registered = registered_in_run(uri, params.detector_model, session, version)
+        if registered is None:
+            raise
+        raise RegisteredElsewhere(f"{err} (after registering {params.detector_model} v{registered}; "
+                                  f"the data keeps version {version[:8]})") from None
+
+
+class RegisteredElsewhere(LearnError):
+    """The trainer registered the candidate, then failed."""
 
 
 def _add_views(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, label: str,
@@ -297,7 +324,7 @@ def _keep_labelled(results, review: bool):
     return sorted(accepted, key=lambda r: order[r.image]), flagged
 
 
-def _train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo,
+def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo,
                           label: str, session: str, version: str, champion_path: Path,
                           champion: dict[str, str], work: Path,
                           resume_from: Path | None = None) -> dict[str, Any]:
@@ -414,7 +441,7 @@ def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Pa
                                 "loss": params.loss.model_dump()})
 
 
-def _maybe_export(ws: Workspace, params: Params, registered: dict[str, str], version: str) -> dict | None:
+def maybe_export(ws: Workspace, params: Params, registered: dict[str, str], version: str) -> dict | None:
     """Stage 8: the FPGA bundle of a newly promoted model, when ``export.enabled``."""
     if not params.export.enabled or registered["alias"] != "champion":
         return None

@@ -46,6 +46,7 @@ class LearnSummary(TypedDict, total=False):
     unknown_fp_s80: dict[str, int] | None  # champion, candidate, objects
     unknown_rejection: dict[str, Any] | None  # the fitted unknown-object rule, without its arrays
     export: dict[str, Any] | None  # the FPGA bundle, when exported
+    trainer: dict[str, str]  # where stages 5-8 ran, when not here: name, flow_run, flow_run_id
     stages_s: dict[str, float]
     seconds: float
 
@@ -217,17 +218,26 @@ def publish_base_training(info: BaseTrainingSummary) -> None:
                              description="Base training summary")
 
 
-def publish_learning(info: LearnSummary) -> None:
-    """The registration's Prefect artifacts: the forgetting table, a markdown summary and the
-    candidate's detections sheet."""
+def publish_learning(info: LearnSummary, detections: bool = True) -> None:
+    """The registration's Prefect artifacts: the forgetting table, a markdown summary and, with
+    ``detections``, the candidate's detections sheet (a trainer publishes its own: the sheet is
+    on its disk)."""
     from prefect.artifacts import create_markdown_artifact, create_table_artifact
-
-    from tasks.artifacts import detections_markdown
 
     create_table_artifact(key="learn-forgetting", table=info["table"],
                           description=f"learn {info['label']}: new and old classes, champion vs candidate")
     create_markdown_artifact(key="learn-object", markdown=summary_markdown(info),
                              description=f"learn {info['label']}")
+    if detections:
+        publish_detections(info)
+
+
+def publish_detections(info: LearnSummary) -> None:
+    """The registration's detections-sheet artifact (the picture inline)."""
+    from prefect.artifacts import create_markdown_artifact
+
+    from tasks.artifacts import detections_markdown
+
     title = f"learn {info['label']}: the candidate on its held-out views and on gate images"
     sheet = info["detections_sheet"]
     create_markdown_artifact(detections_markdown(Path(sheet["path"]), title, sheet["images"],

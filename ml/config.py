@@ -53,6 +53,12 @@ class WorkspaceParams(Section):
     # This robot cell's name (letters, digits, - and _; empty: a single cell). Tagged
     # ``objreg.cell`` on every MLflow run and model version the workspace makes.
     cell: str = Field(default="", pattern=r"^([A-Za-z0-9][A-Za-z0-9_-]{0,63})?$")
+    # A trainer's name (``objreg deploy --trainer <name>`` on the trainer): registrations then
+    # train, judge and register there, the views travelling through the DVC remote; empty:
+    # here. Needs the Prefect server and a remote both reach (docs/cells.md).
+    trainer: str = Field(default="", pattern=r"^([A-Za-z0-9][A-Za-z0-9_-]{0,63})?$")
+    # A trainer run that no worker has started by then is cancelled, and the registration fails.
+    trainer_pickup_s: float = Field(default=120.0, gt=0)
 
 
 class SeedParams(Section):

@@ -389,7 +389,7 @@ class DataRepo:
                     raise DataRepoError(f"unknown data version {target}: not in the DVC cache "
                                         "and no remote is set")
                 atomic_write_text(self.ws.data_dvc, text)
-                self._dvc("fetch", "-q", "data.dvc")
+                self._dvc("fetch", "data.dvc")
                 if not self._in_cache(target):
                     raise DataRepoError(f"unknown data version {target}: neither in the DVC "
                                         f"cache nor on remote {self.params.dvc_remote_name!r}")
@@ -489,7 +489,7 @@ class DataRepo:
         retries = self.params.service_retries
         for attempt in range(retries + 1):
             try:
-                self._dvc("push", "-q", "data.dvc")
+                self._dvc("push", "data.dvc")
                 return
             except DataRepoError as err:
                 if attempt == retries:
@@ -555,7 +555,7 @@ class DataRepo:
         """``dvc checkout --force`` of ``data.dvc`` -- only once the cache holds the version,
         since DVC empties ``data/`` when a checkout finds nothing to restore."""
         if not self._in_cache(version) and self.remote_url():
-            self._dvc("fetch", "-q", "data.dvc")
+            self._dvc("fetch", "data.dvc")
         if not self._in_cache(version):
             raise DataRepoError(f"cannot restore data version {version}: not in the DVC cache "
                                 "nor on the remote")

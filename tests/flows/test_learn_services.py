@@ -132,7 +132,7 @@ def test_dvc_remote_unwritable_rolls_the_data_back(trained, tmp_path):
     remote.write_text("a file where the remote folder should be")
     cap = make_captures(trained, tmp_path / "kiwi")
     before = data_state(trained)
-    with pytest.raises(DataChangeError, match=r"rolled back: `dvc push -q data.dvc` failed.*tried 2 times"):
+    with pytest.raises(DataChangeError, match=r"rolled back: `dvc push data.dvc` failed.*tried 2 times"):
         learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
     assert data_state(trained) == before and _champion(trained) == "1"
     ws = Workspace(trained)

@@ -240,6 +240,72 @@ def test_two_cell_workers_register_into_one_model_at_once_and_a_killed_one_loses
         f"clean at {champion.tags['data_version']}")
 
 
+def test_a_cell_hands_its_training_to_a_trainer_that_pulls_the_views_from_the_dvc_remote(
+        services, initialised_template, tmp_path):
+    """Cell g ingests, labels and commits its views; trainer t1, a workspace of its own on another
+    work pool, checks that data version out of the shared DVC remote, trains, judges and
+    registers. The first time, the trainer cannot reach the remote: nothing is trained, the
+    champion stays, and the cell's data goes back to the version before."""
+    _, record = services
+    api = urls(record)["PREFECT_API_URL"]
+    remote = tmp_path / "plant-dvc-remote"
+    cell = _cell(initialised_template, tmp_path / "g", "g", record, own_model=True, dvc_remote=remote)
+    trainer = _cell(initialised_template, tmp_path / "trainer", "", record, own_model=False,
+                    dvc_remote=remote)
+    for ws in (cell, trainer):
+        done = _objreg("init", str(ws))
+        assert done.returncode == 0, done.stdout[-2000:]
+    assert _objreg("train-base", "--time-budget", "3", "-w", str(cell)).returncode == 0  # g's v1
+    deployed = _objreg("deploy", "--trainer", "t1", "--pool", "trainers", "-w", str(trainer))
+    assert deployed.returncode == 0, deployed.stdout[-2000:] + deployed.stderr[-2000:]
+    assert "prefect worker start --pool trainers --work-queue t1" in deployed.stdout
+    set_params(cell, {"workspace": {"trainer": "t1"}})
+    before = _objreg("data", "status", "-w", str(cell)).stdout
+    views = make_captures(cell, tmp_path / "plum-views", "plum")
+    learn = ["learn", "--label", "plum", "--captures", str(views / "front"), "--captures-back",
+             str(views / "back"), "-w", str(cell)]
+    unplugged = tmp_path / "unplugged"  # the trainer's mount of the remote, gone: a plain file
+    unplugged.write_text("")
+    remote_on_trainer = [str(Path(sys.executable).with_name("dvc")), "remote", "modify", "--local", "local"]
+    subprocess.run([*remote_on_trainer, "url", str(unplugged)], cwd=trainer, check=True)
+    worker = _worker(api, tmp_path / "trainer-worker.log", queue="t1", pool="trainers")
+    client = connect(urls(record)["MLFLOW_TRACKING_URI"])
+    try:
+        failed = _objreg(*learn)
+        assert failed.returncode == 1, failed.stdout[-2000:] + failed.stderr[-2000:]
+        said = failed.stdout + failed.stderr  # the flow's prints go to its log, on stderr
+        assert "handing over to trainer t1" in said and "restoring data version" in said, said[-2000:]
+        error = said.strip().splitlines()[-1]
+        assert error.startswith("error: trainer t1, run ") and "could not be fetched" in error, error
+        assert "Not a directory" in error  # DVC's own reason
+        assert get_version(client, "objreg-detector-g", CHAMPION).version == "1"
+        assert _objreg("data", "status", "-w", str(cell)).stdout.splitlines()[0] == before.splitlines()[0]
+
+        subprocess.run([*remote_on_trainer, "--unset", "url"], cwd=trainer, check=True)  # plugged in again
+        again = _objreg(*learn)
+        assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
+        assert "trainer t1 registered objreg-detector-g v2" in again.stdout + again.stderr
+        champion = get_version(client, "objreg-detector-g", CHAMPION)
+        trained = _flow_run_record(api, client.get_run(champion.run_id).data.tags["prefect.flow_run_id"])
+
+        # the same request reaches the trainer a second time (a cell's retry): it is not trained twice
+        duplicate = _flow_run(api, "train-registration/train-t1", trained["parameters"])
+        _wait(lambda: _state(api, duplicate) in ("COMPLETED", "FAILED", "CRASHED"), 120, "the duplicate run")
+        assert _state(api, duplicate) == "COMPLETED", (tmp_path / "trainer-worker.log").read_text()[-3000:]
+    finally:
+        _kill_with_children(worker)
+    assert "is already registered as objreg-detector-g v2: not training it again" in (
+        tmp_path / "trainer-worker.log").read_text()
+    assert [v.version for v in list_versions(client, "objreg-detector-g")] == ["2", "1"]
+    assert champion.version == "2" and champion.tags[CELL_TAG] == "g"
+    assert champion.tags["classes"].split(",") == ["apple", "lime", "plum"]
+    with urllib.request.urlopen(f"{api}/deployments/{trained['deployment_id']}", timeout=10) as reply:
+        assert json.loads(reply.read())["name"] == "train-t1"  # trained by the trainer's worker
+    for ws in (cell, trainer):  # both on the champion's data: pushed by g, pulled by t1
+        assert _objreg("data", "status", "-w", str(ws)).stdout.startswith(
+            f"clean at {champion.tags['data_version']}")
+
+
 def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
     folder, record = services
     password = ServicesFolder(folder).pgpass.read_text().strip().rsplit(":", 1)[1]
@@ -303,19 +369,23 @@ def _flow_run(api_url: str, deployment: str, parameters: dict) -> str:
         return json.loads(reply.read())["id"]
 
 
-def _state(api_url: str, flow_run_id: str) -> str:
+def _flow_run_record(api_url: str, flow_run_id: str) -> dict:
     with urllib.request.urlopen(f"{api_url}/flow_runs/{flow_run_id}", timeout=10) as reply:
-        return json.loads(reply.read())["state_type"]
+        return json.loads(reply.read())
 
 
-def _worker(api_url: str, log: Path, queue: str = "a") -> subprocess.Popen:
+def _state(api_url: str, flow_run_id: str) -> str:
+    return _flow_run_record(api_url, flow_run_id)["state_type"]
+
+
+def _worker(api_url: str, log: Path, queue: str = "a", pool: str = "cells") -> subprocess.Popen:
     """``prefect worker start`` for a cell's queue (cell a's by default), in a process group of
     its own."""
     env = {**_clean_env(), "PREFECT_API_URL": api_url}
     WORKER_LOGS.append(log)
     with log.open("w") as out:
         return subprocess.Popen([str(Path(sys.executable).with_name("prefect")), "worker", "start",
-                                 "--pool", "cells", "--work-queue", queue, "--prefetch-seconds", "5"],
+                                 "--pool", pool, "--work-queue", queue, "--prefetch-seconds", "5"],
                                 stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
 
@@ -359,3 +429,25 @@ def test_deploy_without_a_prefect_server_is_refused_in_one_line(workspace):
     assert done.stderr.strip().splitlines() == [
         "error: deploying to a work pool needs a Prefect server: set workspace.prefect_api_url "
         "(or PREFECT_API_URL)"]
+
+
+def test_a_cell_training_on_a_trainer_needs_a_prefect_server_and_a_dvc_remote(workspace, tmp_path):
+    views = make_captures(workspace, tmp_path / "kiwi-views")
+    learn = ["learn", "--label", "kiwi", "--captures", str(views / "front"), "-w", str(workspace)]
+    set_params(workspace, {"workspace": {"trainer": "t1"}})
+    done = _objreg(*learn)
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        "error: training on trainer 't1' needs the Prefect server its worker polls "
+        "(workspace.prefect_api_url)"]
+    set_params(workspace, {"workspace": {"prefect_api_url": "http://127.0.0.1:9/api", "dvc_remote": ""}})
+    done = _objreg(*learn)
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        "error: training on trainer 't1' needs a DVC remote that both reach (workspace.dvc_remote)"]
+
+
+def test_deploy_of_a_trainer_with_a_bad_name_is_refused_in_one_line(workspace):
+    done = _objreg("deploy", "--trainer", "no such", "-w", str(workspace))
+    assert done.returncode != 0
+    assert "'no such': a trainer's name is letters, digits, - and _" in done.stderr

@@ -160,7 +160,7 @@ def test_failure_after_dvc_add_rolls_back(workspace, repo, tmp_path, image_facto
     src = labelme_source(tmp_path / "src", image_factory, 2)
     t0 = time.perf_counter()
     with pytest.raises(DataChangeError,
-                       match=r"rolled back: `dvc push -q data.dvc` failed .*\(tried 2 times\)"):
+                       match=r"rolled back: `dvc push data.dvc` failed .*\(tried 2 times\)"):
         repo.commit_change("import s1", import_labelme(src, "s1").change())
     assert time.perf_counter() - t0 >= 1.0  # it waited before the retry
     assert hash_tree(workspace.data_dir) == before
@@ -381,10 +381,10 @@ def test_an_unreachable_ssh_remote_fails_a_pull_or_a_change_and_leaves_the_data_
     (ws.root / ".dvc" / "cache" / "files" / "md5" / v1[:2] / v1[2:]).unlink()
     before, version = hash_tree(ws.data_dir), repo.current_version()
     sftp.stop()
-    with pytest.raises(DataChangeError, match=r"rolled back: .*`dvc fetch -q data.dvc` failed"):
+    with pytest.raises(DataChangeError, match=r"rolled back: .*`dvc fetch data.dvc` failed"):
         repo.checkout(v1)  # what a cell sharing a model does to get the champion's data
     assert hash_tree(ws.data_dir) == before and repo.current_version() == version
-    with pytest.raises(DataChangeError, match="rolled back: `dvc push -q data.dvc` failed"):
+    with pytest.raises(DataChangeError, match="rolled back: `dvc push data.dvc` failed"):
         add_session(repo, tmp_path, image_factory, "s3", n=2, seed=20)
     assert hash_tree(ws.data_dir) == before and repo.current_version() == version
     assert repo.status().clean
