@@ -310,6 +310,9 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   confused_replay_repeats: 3
   confusion_views: 8
   confusion_min_share: 0.25
+  # The new class's predictor rows: random (small, zero-mean), or imprinted from the box
+  # head's features at 16 of its training views' boxes (ml/learn/imprint.py).
+  new_class_init: random
   # While the body is frozen, its maps of an image never change: they are cached
   # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a step
   # or a judgement runs only the FPN and the heads on them. old: the replayed old-class, unknown

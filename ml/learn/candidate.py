@@ -20,6 +20,7 @@ from ml.learn.cached_features import feature_store, training_source
 from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
 from ml.learn.distill import BoxDistillation
 from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
+from ml.learn.imprint import box_features, imprint_new_class
 from ml.learn.merge import balance_repeats, training_manifest
 from ml.learn.scene_scale import (
     object_crops,
@@ -32,6 +33,7 @@ from ml.sampling import evenly_spaced
 from ml.tracking import connect
 
 COLOUR_VIEWS = 8  # new views whose frame gives the zoom-out's fill colour
+IMPRINT_VIEWS = 16  # new views whose box features start the new class's rows (new_class_init)
 
 
 def grow_to(champion: Detector, classes: Sequence[str], seed: int = 0) -> tuple[Detector, list[str]]:
@@ -89,9 +91,10 @@ def train_candidate(
     n_other = frame["image"].nunique() - n_new
     old = [c for c in classes if c not in added]
     started = time.perf_counter()
+    imprinted = imprint(model, frame, added, Path(data_root)) if learn.new_class_init == "imprint" else None
     mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
                                           learn, params.evaluate)
-    train_s = max(1.0, train_s - (time.perf_counter() - started))  # its look comes out of the budget
+    train_s = max(1.0, train_s - (time.perf_counter() - started))  # these looks come out of the budget
     repeats = {name: balance_repeats(n_new, n_other + extra, learn.new_share) for name in added} \
         if n_other else {}
     repeats = {**focus, **repeats}
@@ -117,8 +120,19 @@ def train_candidate(
             "repeats": repeats, "final_losses": result.final_losses, "mistaken_for": mistaken,
             "scene_zoom": [round(z, 2) for z in zoom] if zoom and learn.scene_zoom_p else None,
             "pasted_into": sorted(g for g in group_transforms if g not in added),
-            "resumed_from": str(resume_from) if resume_from else None,
+            "resumed_from": str(resume_from) if resume_from else None, "imprinted": imprinted,
             "feature_cache": dict(store.stats) if store is not None else None}
+
+
+def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: Path) -> dict[str, dict]:
+    """Each added class's rows imprinted from :data:`IMPRINT_VIEWS` of its training views
+    (:mod:`ml.learn.imprint`); class -> what was set."""
+    records = image_records(frame, model.classes, other_known="unknown")
+    done = {}
+    for name in added:
+        views = evenly_spaced([r for r in records if r.group == name], IMPRINT_VIEWS)
+        done[name] = imprint_new_class(model, name, box_features(model, views, data_root))
+    return done
 
 
 def replay_focus(champion: Detector, frame: pd.DataFrame, classes: list[str], added: list[str],

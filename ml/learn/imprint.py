@@ -1,0 +1,79 @@
+"""The new class's predictor rows started from its own views instead of at random: weight
+imprinting (Qi, Brown and Lowe, "Low-Shot Learning with Imprinted Weights", CVPR 2018), adapted to
+a detector's softmax over the old classes and the background.
+
+A registration's budget leaves a few dozen steps, and :func:`ml.detector.model.add_class` starts
+the new logit row near zero: the first steps are spent finding the direction that the new
+object's RoI features already point in. Imprinting sets it at once, from the box head's features
+at the boxes of a few of the new object's training views (their labelled boxes, no proposals):
+
+* the logit row: the mean feature's direction, with the old classes' median row length;
+* its bias: so that on those views the new logit is ``margin`` above the highest of the old
+  ones (background included), on average;
+* the box-delta rows: the old classes' mean (a class-agnostic start).
+
+The old rows are not touched, so the old classes' logits and deltas stay bit-identical before
+training (:mod:`ml.detector.heads` keeps the new rows in a group of their own).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from ml.detector.model import Detector
+from ml.engine.data import ImageRecord, read_image
+
+
+@torch.no_grad()
+def box_features(model: Detector, records: Sequence[ImageRecord], data_root: Path,
+                 batch_size: int = 4) -> torch.Tensor:
+    """The box head's features ``[n, D]`` at every labelled box of ``records`` (images under
+    ``data_root``), at the model's inference resolution."""
+    was_training = model.training
+    model.eval()
+    out = []
+    try:
+        for start in range(0, len(records), batch_size):
+            chunk = [r for r in records[start:start + batch_size] if len(r.boxes)]
+            if not chunk:
+                continue
+            images = [read_image(data_root / r.image) for r in chunk]
+            targets = [{"boxes": torch.as_tensor(r.boxes, dtype=torch.float32),
+                        "labels": torch.as_tensor(r.labels)} for r in chunk]
+            batch, targets = model.transform(images, targets)
+            maps = model.backbone(batch.tensors)
+            pooled = model.roi_heads.box_roi_pool(maps, [t["boxes"] for t in targets], batch.image_sizes)
+            out.append(model.roi_heads.box_head(pooled).flatten(1))
+    finally:
+        model.train(was_training)
+    if not out:
+        raise ValueError("no labelled box in the views to imprint from")
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def imprint_new_class(model: Detector, name: str, features: torch.Tensor,
+                      margin: float = 1.0) -> dict[str, float]:
+    """Set class ``name``'s rows (the last row group of the predictor, as :func:`add_class` made
+    them) from ``features`` ``[n, D]`` of its boxes; returns what was set (for the summary)."""
+    label = model.label_of(name)
+    predictor = model.roi_heads.box_predictor
+    cls, box = predictor.cls_score, predictor.bbox_pred
+    weight = cls.weight.view(cls.weight.shape[0], -1)
+    old = [i for i in range(1, weight.shape[0]) if i != label]
+    scale = weight[old].norm(dim=1).median()
+    direction = features.mean(dim=0)
+    row = direction / direction.norm().clamp_min(1e-12) * scale
+    others = features @ weight[[0, *old]].T + cls.bias[[0, *old]]
+    competitor = others.max(dim=1).values.mean()
+    bias = competitor + margin - (features @ row).mean()
+    weight[label] = row
+    cls.bias[label] = bias
+    deltas = box.weight.view(box.weight.shape[0] // 4, 4, -1)
+    deltas[label] = deltas[old].mean(dim=0)
+    box.bias.view(-1, 4)[label] = box.bias.view(-1, 4)[old].mean(dim=0)
+    return {"boxes": int(features.shape[0]), "row_norm": round(float(scale), 3),
+            "bias": round(float(bias), 3)}

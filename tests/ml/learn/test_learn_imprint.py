@@ -1,0 +1,45 @@
+"""The new class's rows imprinted from its views' box features (ml/learn/imprint.py)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ml.detector import build_detector
+from ml.detector.model import add_class
+from ml.engine.data import image_records
+from ml.learn.imprint import box_features, imprint_new_class
+from tests.ml.engine.engine_shapes import CLASSES, make_shapes, tiny_model_params
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("shapes")
+    return root, make_shapes(root, per_class=6)
+
+
+@torch.no_grad()
+def _box_logits(model, records, root):
+    features = box_features(model, records, root)
+    return model.roi_heads.box_predictor(features[:, :, None, None])[0]
+
+
+def test_imprinting_makes_the_new_class_win_on_its_own_boxes_and_keeps_the_old_rows(shapes):
+    root, manifest = shapes
+    old = [c for c in CLASSES if c != "disc"]
+    champion = build_detector(old, tiny_model_params()).eval()
+    grown = add_class(champion, "disc")
+    discs = [r for r in image_records(manifest, [*old, "disc"]) if r.group == "disc"]
+    before = _box_logits(grown, discs, root)
+    assert (before.argmax(dim=1) != grown.label_of("disc")).any()  # a random row does not win yet
+
+    facts = imprint_new_class(grown, "disc", box_features(grown, discs[:4], root), margin=1.0)
+    after = _box_logits(grown, discs, root)
+    disc = grown.label_of("disc")
+    assert facts["boxes"] == len(discs[:4])
+    seen = after[: len(discs[:4])]  # the imprinted views: one logit above the best other, on average
+    others = torch.cat([seen[:, :disc], seen[:, disc + 1:]], dim=1).max(dim=1).values
+    assert float((seen[:, disc] - others).mean()) == pytest.approx(1.0, abs=1e-3)
+    assert torch.equal(after[:, :disc], before[:, :disc])  # the old logits are untouched
+    deltas = grown.roi_heads.box_predictor.bbox_pred.weight.view(disc + 1, 4, -1)
+    assert torch.allclose(deltas[disc], deltas[1:disc].mean(dim=0))  # a class-agnostic box start
