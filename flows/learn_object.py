@@ -13,6 +13,9 @@ Stages (paper Sect. 2, 3.2, 5), each timed:
 7. **register** a new model version: ``champion`` if the gates pass, else ``challenger``;
 8. **export** for the FPGA when ``export.enabled`` (after a promotion).
 
+With ``workspace.trainer`` set, stages 5-8 run on that trainer (:mod:`flows.trainer`): the cell
+hands over the data version it committed and waits.
+
 One registration holds the workspace at a time (a file lock, so CLI runs and deployment runs
 queue alike); the second learns on top of the first. A failure after the data commit restores
 the previous data version; the champion alias only moves in stage 7.
@@ -325,9 +328,9 @@ def _keep_labelled(results, review: bool):
 
 
 def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo,
-                          label: str, session: str, version: str, champion_path: Path,
-                          champion: dict[str, str], work: Path,
-                          resume_from: Path | None = None) -> dict[str, Any]:
+                         label: str, session: str, version: str, champion_path: Path,
+                         champion: dict[str, str], work: Path,
+                         resume_from: Path | None = None) -> dict[str, Any]:
     """Stages 5-7 in one MLflow run, then the registered version's leftovers (its gate
     detections kept for the next registration, the detections sheet)."""
     manifest, classes = repo.manifest(), repo.classes().names

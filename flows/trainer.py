@@ -42,6 +42,7 @@ TRAIN_REGISTRATION = "train-registration"
 SUMMARY_ARTIFACT = "learn/summary.json"  # in the trainer's MLflow run: what the cell reads back
 _WAITING = ("SCHEDULED", "PENDING")  # a run no worker has started yet
 _ENDED = ("COMPLETED", "FAILED", "CRASHED", "CANCELLED")
+RUN_GRACE_S = 300.0  # what a trainer run may take past the registration's budget (a slow first look)
 
 
 def deployment_name(trainer: str) -> str:
@@ -196,7 +197,10 @@ def hand_over(params: Params, tracking_uri: str, clock: StageClock, label: str, 
     except ObjectNotFound:
         raise LearnError(f"no trainer {trainer} on the Prefect server: run `objreg deploy --trainer "
                          f"{trainer}` in the trainer's workspace") from None
-    state = _wait_for(run.id, trainer, params.workspace.trainer_pickup_s)
+    # past its budget and a grace, a run is taken for lost (its machine died: Prefect keeps it
+    # Running) and cancelled, so that it cannot register behind the cell's back later
+    run_s = max(0.0, params.learn.time_budget_s - clock.elapsed) + RUN_GRACE_S
+    state = _wait_for(run.id, trainer, params.workspace.trainer_pickup_s, run_s)
     if state.type.value != "COMPLETED":
         raise LearnError(f"trainer {trainer}, run {run.name}, {state.name.lower()}: {_reason(state.message)}")
     info = _summary_of(tracking_uri, params.registry.experiment_learn, str(run.id))
@@ -214,24 +218,34 @@ def _reason(message: str | None) -> str:
     return (rest if sep and head.isidentifier() and head.endswith("Error") else text)[:400]
 
 
-def _wait_for(flow_run_id, trainer: str, pickup_s: float):
-    """The run's final state; LearnError when no worker starts it within ``pickup_s`` (the run
-    is then cancelled, so that a worker started later does not train it behind the cell's back)."""
+def _wait_for(flow_run_id, trainer: str, pickup_s: float, run_s: float):
+    """The run's final state. LearnError when no worker starts it within ``pickup_s``, or when it
+    runs ``run_s`` past its start; the run is then cancelled, so that a worker started later (or
+    a trainer that was only slow) does not train or register it behind the cell's back."""
     from prefect.client.orchestration import get_client
     from prefect.states import Cancelled
 
-    deadline = time.monotonic() + pickup_s
+    created = time.monotonic()
+    started = None
     with get_client(sync_client=True) as client:
         while True:
             state = client.read_flow_run(flow_run_id).state
             if state.type.value in _ENDED:
                 return state
-            if state.type.value in _WAITING and time.monotonic() > deadline:
-                client.set_flow_run_state(flow_run_id, Cancelled(message="no trainer worker took it"),
-                                          force=True)
-                raise LearnError(f"no worker of trainer {trainer} started the run within "
-                                 f"{pickup_s:g} s (workspace.trainer_pickup_s): is `prefect worker "
-                                 f"start --pool <pool> --work-queue {trainer}` running?")
+            now = time.monotonic()
+            if state.type.value not in _WAITING:
+                started = started or now
+            problem = None
+            if started is None and now - created > pickup_s:
+                problem = (f"no worker of trainer {trainer} started the run within {pickup_s:g} s "
+                           f"(workspace.trainer_pickup_s): is `prefect worker start --pool <pool> "
+                           f"--work-queue {trainer}` running?")
+            elif started is not None and now - started > run_s:
+                problem = (f"trainer {trainer}'s run was still running {run_s:.0f} s after it started "
+                           "(learn.time_budget_s and a grace): taken for lost and cancelled")
+            if problem:
+                client.set_flow_run_state(flow_run_id, Cancelled(message=problem), force=True)
+                raise LearnError(problem)
             time.sleep(0.5)
 
 
@@ -245,9 +259,13 @@ def _summary_of(tracking_uri: str, experiment_name: str, flow_run_id: str) -> di
                               f"tags.`prefect.flow_run_id` = '{flow_run_id}'", max_results=1)
     if not runs:
         raise LearnError(f"the trainer's run {flow_run_id} completed but left no MLflow run")
+    return _run_summary(client, runs[0].info.run_id)
+
+
+def _run_summary(client, run_id: str) -> dict[str, Any]:
+    """The summary a trainer logged to MLflow run ``run_id``."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = client.download_artifacts(runs[0].info.run_id, SUMMARY_ARTIFACT, tmp)
-        return json.loads(Path(path).read_text(encoding="utf-8"))
+        return json.loads(Path(client.download_artifacts(run_id, SUMMARY_ARTIFACT, tmp)).read_text())
 
 
 def _summary_of_version(tracking_uri: str, model: str, version: str) -> dict[str, Any]:
@@ -255,9 +273,7 @@ def _summary_of_version(tracking_uri: str, model: str, version: str) -> dict[str
     from ml.tracking import connect, get_version
 
     client = connect(tracking_uri)
-    run_id = get_version(client, model, version).run_id
-    with tempfile.TemporaryDirectory() as tmp:
-        return json.loads(Path(client.download_artifacts(run_id, SUMMARY_ARTIFACT, tmp)).read_text())
+    return _run_summary(client, get_version(client, model, version).run_id)
 
 
 def registered_in_run(tracking_uri: str, model: str, session: str, data_version: str) -> str | None:
