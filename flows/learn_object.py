@@ -235,9 +235,12 @@ def _on_trainer(ws: Workspace, params: Params, clock: StageClock, label: str, se
     try:
         return hand_over(params, uri, clock, label, session, version, resume)
     except Exception as err:
-        registered = registered_in_run(uri, params.detector_model, session, version)
+        try:
+            registered = registered_in_run(uri, params.detector_model, session, version)
+        except Exception:  # noqa: BLE001 - the registry is down too: the trainer could not register
+            registered = None
         if registered is None:
-            raise
+            raise err from None
         raise RegisteredElsewhere(f"{err} (after registering {params.detector_model} v{registered}; "
                                   f"the data keeps version {version[:8]})") from None
 

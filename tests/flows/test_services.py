@@ -315,7 +315,7 @@ def test_the_database_password_reaches_no_log_console_file_or_mlflow(services):
     holders = [path for path in folder.rglob("*") if path.is_file() and secret not in path.parents
                and password.encode() in path.read_bytes()]
     assert holders == []
-    assert len(CELLS) == 6 and len(WORKER_LOGS) == 3
+    assert len(CELLS) == 8 and len(WORKER_LOGS) == 4  # every workspace and worker made above
     holders = [path for cell in CELLS for path in cell.rglob("*") if path.is_file() and not path.is_symlink()
                and password.encode() in path.read_bytes()]
     holders += [log for log in WORKER_LOGS if password in log.read_text()]
