@@ -203,7 +203,11 @@ def hand_over(params: Params, tracking_uri: str, clock: StageClock, label: str, 
     state = _wait_for(run.id, trainer, params.workspace.trainer_pickup_s, run_s)
     if state.type.value != "COMPLETED":
         raise LearnError(f"trainer {trainer}, run {run.name}, {state.name.lower()}: {_reason(state.message)}")
-    info = _summary_of(tracking_uri, params.registry.experiment_learn, str(run.id))
+    # the version it registered (the first run's, when this one found the request trained)
+    version = registered_in_run(tracking_uri, params.detector_model, session, data_version)
+    if version is None:
+        raise LearnError(f"trainer {trainer}, run {run.name}, completed but registered no version")
+    info = _summary_of_version(tracking_uri, params.detector_model, version)
     clock.stages.update(info.get("stages_s", {}))
     print(f"[{clock.elapsed:5.1f} s] trainer {trainer} registered "
           f"{info['registered']['model']} v{info['registered']['version']}")
@@ -247,19 +251,6 @@ def _wait_for(flow_run_id, trainer: str, pickup_s: float, run_s: float):
                 client.set_flow_run_state(flow_run_id, Cancelled(message=problem), force=True)
                 raise LearnError(problem)
             time.sleep(0.5)
-
-
-def _summary_of(tracking_uri: str, experiment_name: str, flow_run_id: str) -> dict[str, Any]:
-    """The trainer run's summary, from the MLflow run that the flow run made."""
-    from ml.tracking import connect
-
-    client = connect(tracking_uri)
-    experiment = client.get_experiment_by_name(experiment_name)
-    runs = client.search_runs([experiment.experiment_id] if experiment else [],
-                              f"tags.`prefect.flow_run_id` = '{flow_run_id}'", max_results=1)
-    if not runs:
-        raise LearnError(f"the trainer's run {flow_run_id} completed but left no MLflow run")
-    return _run_summary(client, runs[0].info.run_id)
 
 
 def _run_summary(client, run_id: str) -> dict[str, Any]:

@@ -431,23 +431,11 @@ def test_deploy_without_a_prefect_server_is_refused_in_one_line(workspace):
         "(or PREFECT_API_URL)"]
 
 
-def test_a_cell_training_on_a_trainer_needs_a_prefect_server_and_a_dvc_remote(workspace, tmp_path):
+def test_a_cell_training_on_a_trainer_without_a_prefect_server_is_refused_in_one_line(workspace, tmp_path):
     views = make_captures(workspace, tmp_path / "kiwi-views")
-    learn = ["learn", "--label", "kiwi", "--captures", str(views / "front"), "-w", str(workspace)]
     set_params(workspace, {"workspace": {"trainer": "t1"}})
-    done = _objreg(*learn)
+    done = _objreg("learn", "--label", "kiwi", "--captures", str(views / "front"), "-w", str(workspace))
     assert done.returncode == 1
     assert done.stderr.strip().splitlines() == [
         "error: training on trainer 't1' needs the Prefect server its worker polls "
         "(workspace.prefect_api_url)"]
-    set_params(workspace, {"workspace": {"prefect_api_url": "http://127.0.0.1:9/api", "dvc_remote": ""}})
-    done = _objreg(*learn)
-    assert done.returncode == 1
-    assert done.stderr.strip().splitlines() == [
-        "error: training on trainer 't1' needs a DVC remote that both reach (workspace.dvc_remote)"]
-
-
-def test_deploy_of_a_trainer_with_a_bad_name_is_refused_in_one_line(workspace):
-    done = _objreg("deploy", "--trainer", "no such", "-w", str(workspace))
-    assert done.returncode != 0
-    assert "'no such': a trainer's name is letters, digits, - and _" in done.stderr

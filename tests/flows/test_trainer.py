@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import time
 
+import pytest
+
+from flows.cells import CellsError, require_prefect_server
 from flows.trainer import _handed_over_clock, _reason, deployment_name, trainer_params
 from ml.config import Params, with_overrides
 
@@ -42,3 +45,22 @@ def test_a_failed_trainer_runs_message_loses_prefects_preamble():
     assert _reason("Flow run was cancelled: no trainer worker took it") == (
         "Flow run was cancelled: no trainer worker took it")
     assert _reason(None) == "no reason given"
+
+
+def test_a_cell_training_on_a_trainer_needs_a_dvc_remote_both_reach(monkeypatch):
+    monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:9/api")  # a server is set: the remote is next
+    cell = with_overrides(Params(), {"workspace": {"trainer": "t1", "dvc_remote": ""}})
+    with pytest.raises(CellsError, match=r"^training on trainer 't1' needs a DVC remote that both reach "
+                                         r"\(workspace.dvc_remote\)$"):
+        require_prefect_server(cell)
+    require_prefect_server(with_overrides(cell, {"workspace": {"dvc_remote": "/mnt/plant-remote"}}))
+
+
+def test_deploy_refuses_a_trainer_name_that_is_not_one():
+    import typer
+
+    from flows.cli import _trainer_name
+
+    assert _trainer_name("t1") == "t1"
+    with pytest.raises(typer.BadParameter, match="'no such': a trainer's name is letters, digits, - and _"):
+        _trainer_name("no such")
