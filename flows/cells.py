@@ -74,17 +74,28 @@ def model_slot(params: Params, timeout_s: float, say=print) -> Iterator[float]:
         yield 0.0
         return
     require_prefect_server(params)
-    from prefect.concurrency.sync import concurrency
-
-    name = slot_name(params.detector_model)
-    ensure_limit(name)
-    started = time.monotonic()
     say(f"cell {params.workspace.cell}: taking the slot of shared model {params.detector_model}")
-    with concurrency(name, occupy=1, timeout_seconds=timeout_s, lease_duration=LEASE_S, strict=True):
-        waited = time.monotonic() - started
+    with held_slot(slot_name(params.detector_model), timeout_s) as waited:
         if waited >= 1:
             say(f"cell {params.workspace.cell}: another cell held {params.detector_model} for {waited:.0f} s")
         yield waited
+
+
+@contextmanager
+def held_slot(name: str, timeout_s: float) -> Iterator[float]:
+    """Hold the one slot of Prefect global concurrency limit ``name`` (made when missing) for the
+    block, as a lease renewed while held (a holder killed frees it within :data:`LEASE_S`);
+    yields the seconds spent waiting for it.
+
+    Raises:
+        TimeoutError: another holder kept it for ``timeout_s``.
+    """
+    from prefect.concurrency.sync import concurrency
+
+    ensure_limit(name)
+    started = time.monotonic()
+    with concurrency(name, occupy=1, timeout_seconds=timeout_s, lease_duration=LEASE_S, strict=True):
+        yield time.monotonic() - started
 
 
 def ensure_limit(name: str) -> None:

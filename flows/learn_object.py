@@ -205,7 +205,7 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
         if params.workspace.trainer:  # stages 5-8 on the trainer, export included
             info.update(_on_trainer(ws, params, clock, label, session, version, resume and resuming))
         else:
-            resume_from = _resume_from(work / "train") if resume and resuming else None
+            resume_from = resume_point(work / "train") if resume and resuming else None
             info.update(train_judge_register(ws, params, clock, repo, label, session, version,
                                              champion_path, champion, work, resume_from))
     except RegisteredElsewhere:
@@ -299,7 +299,7 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
     return results, summary
 
 
-def _resume_from(train_dir: Path) -> Path | None:
+def resume_point(train_dir: Path) -> Path | None:
     """``train_dir`` when an interrupted training left its state there, else None (said)."""
     if (train_dir / "last.state.pt").is_file() and (train_dir / "last.pt").is_file():
         print(f"resuming the interrupted training from {train_dir / 'last.pt'}")

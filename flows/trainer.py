@@ -22,14 +22,13 @@ from __future__ import annotations
 import json
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger
 
-from flows.learn_object import LOCK_WAIT_S, StageClock, maybe_export, train_judge_register
+from flows.cells import held_slot
+from flows.learn_object import LOCK_WAIT_S, StageClock, maybe_export, resume_point, train_judge_register
 from flows.learn_request import LearnError, find_champion
 from flows.reports import LearnSummary, publish_detections
 from ml.config import Params
@@ -43,6 +42,12 @@ SUMMARY_ARTIFACT = "learn/summary.json"  # in the trainer's MLflow run: what the
 _WAITING = ("SCHEDULED", "PENDING")  # a run no worker has started yet
 _ENDED = ("COMPLETED", "FAILED", "CRASHED", "CANCELLED")
 RUN_GRACE_S = 300.0  # what a trainer run may take past the registration's budget (a slow first look)
+
+
+def training_slot_name(model: str) -> str:
+    """The Prefect global concurrency limit a trainer run holds while it trains ``model``: two
+    trainers given the same request train it once, the second finding the first's version."""
+    return f"objreg-train-{model}"
 
 
 def deployment_name(trainer: str) -> str:
@@ -93,7 +98,7 @@ def train_registration(
 
     uri = ws.mlflow_tracking_uri(params)
     with registration_lock(ws.state_dir / "learn.lock", LOCK_WAIT_S, label, say_place) as waited, \
-            training_slot(params.detector_model, LOCK_WAIT_S) as waited_for_trainers:
+            held_slot(training_slot_name(params.detector_model), LOCK_WAIT_S) as waited_for_trainers:
         waited += waited_for_trainers
         clock.started += waited  # the budget counts from when the trainer may start
         clock.stages["queued"] = round(clock.stages.get("queued", 0.0) + waited, 2)
@@ -105,23 +110,6 @@ def train_registration(
         info = _train_here(ws, params, clock, label, session, data_version, resume)
     publish_detections({"label": label, **info})  # the sheet is on this machine; the cell publishes the rest
     return info
-
-
-@contextmanager
-def training_slot(model: str, timeout_s: float) -> Iterator[float]:
-    """Hold the slot for training ``model`` on the Prefect server (a global concurrency limit of
-    1) for the block, so that two trainers given the same request train it once, one after the
-    other checking for the first's version; yields the seconds spent waiting. A lease: a trainer
-    killed while holding it frees it within :data:`flows.cells.LEASE_S`."""
-    from prefect.concurrency.sync import concurrency
-
-    from flows.cells import LEASE_S, ensure_limit
-
-    name = f"objreg-train-{model}"
-    ensure_limit(name)
-    started = time.monotonic()
-    with concurrency(name, occupy=1, timeout_seconds=timeout_s, lease_duration=LEASE_S, strict=True):
-        yield time.monotonic() - started
 
 
 def _handed_over_clock(triggered_at: float, cell_stages: dict[str, float]) -> StageClock:
@@ -152,10 +140,7 @@ def _train_here(ws: Workspace, params: Params, clock: StageClock, label: str, se
                              "nothing was trained") from None
     champion_path, champion = find_champion(ws, params)
     work = ws.runs_dir / f"learn-{session}"
-    resume_from = None
-    if resume and (work / "train" / "last.state.pt").is_file():
-        print(f"resuming the interrupted training from {work / 'train' / 'last.pt'}")
-        resume_from = work / "train"
+    resume_from = resume_point(work / "train") if resume else None
     info = train_judge_register(ws, params, clock, repo, label, session, data_version, champion_path,
                                 champion, work, resume_from)
     with clock("export"):
