@@ -19,7 +19,8 @@ the model never saw). One standard-loss model per data source and seed is traine
 * ``per-class mahalanobis`` of the body (not shipped): each class its own covariance, pure
   (alpha 0) or half the shared one (alpha 0.5);
 * ``class-scaled mahalanobis`` of the body: that distance over its class's median held-out
-  distance, a threshold per class (the default since 2026-12-20).
+  distance, a threshold per class (the default since 2026-12-20). "body" is the RoIAlign cells
+  averaged and maxed (the default since 2026-12-20), "body mean" the averaged half alone.
 
 The Mahalanobis rules are ``ml.openset.rejection``'s own code. Each rule is fitted on the
 true-positive detections of the training images (known classes, score >= 0.5); its threshold
@@ -171,8 +172,11 @@ class ClassScaledRule(MahalanobisRule):
 # detector's coarsest body map under the box (ml.detector.features.pool_body). norm of F and
 # class-scaled mahalanobis of body at q = 0.01 are what evaluate.unknown_rule norm / body_mahalanobis
 # ship (mahalanobis of body: with unknown_per_class_threshold false, the default until 2026-12-20).
+# "body" is the shipped features (mean and max over the box's cells since 2026-12-20); "body mean"
+# their first half, the averaged map alone, as the rule was fitted until then.
 RULES = (("F", NormRule), ("F", MahalanobisRule), ("body", MahalanobisRule), ("body", PerClassRule),
-         ("body", HalfSharedRule), ("body", ClassScaledRule))
+         ("body", HalfSharedRule), ("body mean", ClassScaledRule), ("body", ClassScaledRule))
+SPACES = ("F", "body", "body mean")
 
 
 # ---------------------------------------------------------------------------- detections
@@ -185,16 +189,17 @@ def _detections(model, manifest: pd.DataFrame, root: Path, split: str, roles: Se
     preds, targets, _ = predict_dataset(model, dataset, features=True)
     for p, record in zip(preds, records, strict=True):
         p["F"], p["body"], p["path"] = p.pop("features"), p["body_features"], root / record.image
+        p["body mean"] = p["body"][:, : p["body"].shape[1] // 2]
     return preds, targets
 
 
 def true_positives(preds, targets) -> dict[str, np.ndarray]:
-    """Per true positive at score >= 0.5, in the images' order: ``F``, ``body``, ``labels``."""
-    out: dict[str, list] = {"F": [], "body": [], "labels": []}
+    """Per true positive at score >= 0.5, in the images' order: each of :data:`SPACES`, ``labels``."""
+    out: dict[str, list] = {key: [] for key in (*SPACES, "labels")}
     for p, t in zip(preds, targets, strict=True):
         tp = (p["scores"] >= KNOWN_SCORE) & own_class_matches(p, t)
-        for key, value in (("F", p["F"]), ("body", p["body"]), ("labels", p["labels"])):
-            out[key].append(value[tp].numpy())
+        for key in out:
+            out[key].append(p[key][tp].numpy())
     return {k: np.concatenate(v) for k, v in out.items()}
 
 

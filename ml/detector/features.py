@@ -162,15 +162,21 @@ def forward_with_features(model: nn.Module, items: Sequence[torch.Tensor | BodyF
 #: half-cell shift of ``aligned=False`` is 16 pixels; with it the rule told the unseen pears and
 #: the fruit photos from the known objects less well (``benchmarks.openset_rejection``).
 BODY_POOL = (7, 2, True)
+#: How the 7x7 cells are reduced, concatenated in this order: the mean says what the box holds
+#: on the whole, the max its strongest part. With the max beside the mean the rule kept every
+#: known box of 8 ETH-80 models that the mean alone partly lost (docs/openset.md).
+BODY_REDUCE = ("mean", "max")
 
 
 def pool_body(item: BodyFeatures, boxes: torch.Tensor) -> torch.Tensor:
-    """``[n, C]``: the body's coarsest map under each of ``boxes`` (``[n, 4]``, the resized
-    image's pixels), RoI-aligned and averaged. What the unknown-object rule compares with the
-    known classes (``ml.openset.rejection``): the ImageNet-pretrained body tells a pear from an
-    apple better than the box head's F(x), which was only trained to tell the known apart."""
+    """``[n, 2C]``: the body's coarsest map (``C`` channels) under each of ``boxes`` (``[n, 4]``,
+    the resized image's pixels), RoI-aligned, then averaged (the first ``C``) and maxed (the
+    last ``C``) over the cells (:data:`BODY_REDUCE`). What the unknown-object rule compares
+    with the known classes (``ml.openset.rejection``): the ImageNet-pretrained body tells a pear
+    from an apple better than the box head's F(x), which was only trained to tell the known
+    apart."""
     top = item.maps[-1]
     scale = top.shape[-1] / item.padded_size[1]
     size, ratio, aligned = BODY_POOL
     pooled = roi_align(top[None].float(), [boxes.float()], size, scale, ratio, aligned=aligned)
-    return pooled.mean(dim=(2, 3))
+    return torch.cat([pooled.mean(dim=(2, 3)), pooled.amax(dim=(2, 3))], dim=1)

@@ -295,17 +295,20 @@ class EdgeDetector:
 
     def body_features(self, features: dict[str, np.ndarray], boxes: np.ndarray,
                       padded_width: int) -> np.ndarray | None:
-        """``[n, C]``: ``body_top`` under each box (resized-image pixels), RoI-aligned and
-        averaged; None when the bundle has no ``body_top``."""
+        """``[n, kC]``: ``body_top`` under each box (resized-image pixels), RoI-aligned, then
+        each of the manifest's reductions (``mean``, ``max``) over the cells, concatenated; None
+        when the bundle has no ``body_top``. A bundle without ``reduce`` averaged only."""
         top = features.get(BODY_TOP)
         if top is None:
             return None
         spec = self.manifest["body_pool"]
+        reduce = spec.get("reduce", ["mean"])
         if not len(boxes):
-            return np.zeros((0, top.shape[1]), dtype=np.float32)
+            return np.zeros((0, top.shape[1] * len(reduce)), dtype=np.float32)
         pooled = ops.roi_align(top[0].transpose(1, 2, 0), boxes, spec["output_size"],
                                top.shape[-1] / padded_width, spec["sampling_ratio"], spec["aligned"])
-        return pooled.mean(axis=(2, 3)).astype(np.float32)
+        reducers = {"mean": np.mean, "max": np.max}
+        return np.concatenate([reducers[r](pooled, axis=(2, 3)) for r in reduce], axis=1).astype(np.float32)
 
     def pooled_rois(self, rgb: np.ndarray) -> np.ndarray:
         """Up to the box head's input (what INT8 calibration of part 2 needs): ``[n, C, k, k]``."""

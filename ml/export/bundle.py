@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ml.config import ExportParams
-from ml.detector.features import BODY_POOL, supports_features
+from ml.detector.features import BODY_POOL, BODY_REDUCE, supports_features
 from ml.detector.model import Detector
 from ml.edge.runtime import FORMAT, MANIFEST, PRECISIONS, EdgeDetector, file_sha256
 from ml.export import dpu_check
@@ -76,8 +76,10 @@ def _manifest(model: Detector, hw: tuple[int, int], names: list[str], objectness
         "backbone": {"files": {p: FILES["backbone"].format(p) for p in ("fp32", "int8")},
                      "input": "image", "outputs": backbone_output_names(names, supports_features(model)),
                      "feature_names": names},
-        # the unknown-object rule's body features: RoIAlign of each detection on body_top, averaged
-        "body_pool": dict(zip(("output_size", "sampling_ratio", "aligned"), BODY_POOL, strict=True)),
+        # the unknown-object rule's body features: RoIAlign of each detection on body_top, then
+        # each reduction over the cells, concatenated in this order
+        "body_pool": {**dict(zip(("output_size", "sampling_ratio", "aligned"), BODY_POOL, strict=True)),
+                      "reduce": list(BODY_REDUCE)},
         "anchors": {"cell_anchors": [a.tolist() for a in rpn.anchor_generator.cell_anchors],
                     "grid_sizes": grids, "strides": [[hw[0] // g[0], hw[1] // g[1]] for g in grids]},
         "rpn": {"pre_nms_top_n": int(rpn._pre_nms_top_n["testing"]),

@@ -180,10 +180,17 @@ class BodyRule:
         centred = features - means[labels - 1]
         return cls(means, LedoitWolf().fit(centred).precision_)
 
+    def comparable(self, features: np.ndarray) -> np.ndarray:
+        """``features`` as the rule was fitted: a rule of ``C`` channels given ``2C`` (fitted
+        before 2026-12-20, on the averaged map alone) compares their first half, the mean."""
+        features = np.asarray(features, np.float64)
+        channels = self.means.shape[1]
+        return features[:, :channels] if features.shape[1] == 2 * channels else features
+
     def distances(self, features: np.ndarray, labels: np.ndarray) -> np.ndarray:
         """``[n]`` squared distances (over the class's scale); NaN where the label has no mean."""
         labels = np.asarray(labels)
-        centred = np.asarray(features, np.float64) - self.means[labels - 1]
+        centred = self.comparable(features) - self.means[labels - 1]
         distance = np.einsum("nd,de,ne->n", centred, self.precision, centred)
         return distance if self.scales is None else distance / self.scales[labels - 1]
 
@@ -344,6 +351,7 @@ def extend_body_rule(
     body = BodyRule.from_json(rule)
     features, labels = true_positives(predictions, targets, score_threshold=score_threshold,
                                       iou_threshold=iou_threshold)
+    features = body.comparable(features) if len(features) else features
     means = np.full((num_classes, body.means.shape[1]), np.nan)
     means[: len(body.means)] = body.means
     scales = None if body.scales is None else np.full(num_classes, np.nan)

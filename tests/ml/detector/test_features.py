@@ -105,3 +105,21 @@ def test_every_fpn_backbone_supports_maps_and_a_plain_body_does_not():
     assert not supports_features(torch.nn.Linear(2, 2))
     assert isinstance(compute_body_features(build_detector(["a"], tiny_params()).eval(),
                                             [torch.rand(3, 64, 64)])[0], BodyFeatures)
+
+
+def test_the_body_pool_is_the_mean_then_the_max_of_the_boxs_cells(model, images):
+    from torchvision.ops import roi_align
+
+    from ml.detector.features import BODY_POOL, pool_body
+
+    (item,) = compute_body_features(model, images[:1])
+    boxes = torch.tensor([[0.0, 0.0, 40.0, 30.0], [10.0, 5.0, 60.0, 60.0]])
+    pooled = pool_body(item, boxes)
+    top = item.maps[-1]
+    cells = roi_align(top[None], [boxes], BODY_POOL[0], top.shape[-1] / item.padded_size[1], BODY_POOL[1],
+                      aligned=BODY_POOL[2])
+    channels = top.shape[0]
+    assert pooled.shape == (2, 2 * channels)
+    torch.testing.assert_close(pooled[:, :channels], cells.mean(dim=(2, 3)))
+    torch.testing.assert_close(pooled[:, channels:], cells.amax(dim=(2, 3)))
+    assert (pooled[:, channels:] >= pooled[:, :channels]).all()

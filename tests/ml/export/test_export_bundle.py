@@ -168,6 +168,13 @@ def test_the_edge_runtime_pools_the_body_features_torch_pools_for_the_body_rule(
             sorted(torch_pred["scores"][want].tolist()), abs=1e-4)
         marked += int(want.sum())
     assert marked > 0
+    # a bundle exported before the max joined the mean pools the mean alone
+    assert manifest["body_pool"]["reduce"] == ["mean", "max"]
+    edge.manifest["body_pool"] = {k: v for k, v in manifest["body_pool"].items() if k != "reduce"}
+    d, torch_pred = edge.detect(images[0]), torch_preds[0]
+    half = torch_pred["body_features"].shape[1] // 2
+    np.testing.assert_allclose(d.body_features[np.argsort(-d.scores, kind="stable")],
+                               torch_pred["body_features"][:, :half].numpy(), rtol=1e-3, atol=1e-4)
 
 
 def test_int8_scales_are_symmetric_powers_of_two(bundle):

@@ -123,6 +123,22 @@ def test_the_body_rule_calls_a_far_object_unknown_and_a_near_one_known():
     assert not unknown_mask(no_body, rule).any()  # nothing to judge by
 
 
+def test_a_rule_fitted_on_the_averaged_map_alone_reads_the_mean_half_of_todays_features():
+    preds, targets, means = _body_data()
+    rule = fit_rule(preds, targets, 2, "x", EvaluateParams())  # 6 channels: an averaged-map rule
+    near, far = means[1] + 0.1, -means[1]
+    maxed = np.full(6, 100.0)  # today's second half (the max): not what this rule was fitted on
+    pred = {**_pred([BOX, OTHER], [1, 1], [0.9, 0.9], [10.0, 10.0]),
+            "body_features": torch.tensor(np.stack([np.r_[near, maxed], np.r_[far, maxed]]),
+                                          dtype=torch.float32)}
+    assert unknown_mask(pred, rule).tolist() == [False, True]
+    new_class = {**_pred([BOX], [3], [0.9], [10.0]),
+                 "body_features": torch.tensor(np.r_[near, maxed][None], dtype=torch.float32)}
+    target = {"boxes": torch.tensor([BOX]), "labels": torch.tensor([3])}
+    extended = extend_body_rule(rule, [new_class], [target], 3, "gate")
+    np.testing.assert_allclose(BodyRule.from_json(extended).means[2], near, rtol=1e-6)
+
+
 def test_the_threshold_is_per_class_scaled_to_each_classs_spread():
     rng = np.random.default_rng(1)
     preds, targets = [], []
