@@ -311,7 +311,8 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   confusion_views: 8
   confusion_min_share: 0.25
   # The new class's predictor rows: random (small, zero-mean), or imprinted from the box
-  # head's features at 16 of its training views' boxes (ml/learn/imprint.py). Imprinted:
+  # head's features at 16 of its training views' boxes (ml/learn/imprint.py), or contrast: by
+  # a logistic regression against the old objects' boxes in 16 replayed pictures. Imprinted:
   # sim fresh scenes 0.807 -> 0.876 (medians of 3 seeds, 13 s), ETH-80 cow -33.5 in one seed.
   new_class_init: random
   # While the body is frozen, its maps of an image never change: they are cached

@@ -152,6 +152,7 @@ FORGETTING_VARIANTS = [  # --variant-set forgetting: the knobs against the new c
      None),
     ("classes mistaken for the new one replayed 2x", {**_B, "confused_replay_repeats": 2}, None),
     ("new class's rows imprinted from its views", {**_B, "new_class_init": "imprint"}, None),
+    ("imprinted against the old objects' boxes", {**_B, "new_class_init": "contrast"}, None),
 ]
 CACHE_VARIANTS = [  # --variant-set cache: the frozen body's maps computed every step or cached
     ("body maps not cached", {**_B, "feature_cache": "off"}, None),

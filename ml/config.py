@@ -411,9 +411,10 @@ class LearnParams(Section):
     confusion_views: int = Field(default=8, ge=1)
     confusion_min_share: float = Field(default=0.25, gt=0.0, le=1.0)
     # The new class's predictor rows: random (small, zero-mean), or imprinted from the box
-    # head's features at 16 of its training views' boxes (ml/learn/imprint.py). Imprinted:
+    # head's features at 16 of its training views' boxes (ml/learn/imprint.py), or contrast: by
+    # a logistic regression against the old objects' boxes in 16 replayed pictures. Imprinted:
     # sim fresh scenes 0.807 -> 0.876 (medians of 3 seeds, 13 s), ETH-80 cow -33.5 in one seed.
-    new_class_init: Literal["random", "imprint"] = "random"
+    new_class_init: Literal["random", "imprint", "contrast"] = "random"
     feature_cache: Literal["off", "old", "all"] = "old"
     feature_cache_mb: float = Field(default=1024.0, gt=0)  # the folder's bound (least recently used go first)
 

@@ -91,7 +91,8 @@ def train_candidate(
     n_other = frame["image"].nunique() - n_new
     old = [c for c in classes if c not in added]
     started = time.perf_counter()
-    imprinted = imprint(model, frame, added, Path(data_root)) if learn.new_class_init == "imprint" else None
+    imprinted = imprint(model, frame, added, Path(data_root), learn.new_class_init == "contrast") \
+        if learn.new_class_init != "random" else None
     mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
                                           learn, params.evaluate)
     train_s = max(1.0, train_s - (time.perf_counter() - started))  # these looks come out of the budget
@@ -124,14 +125,20 @@ def train_candidate(
             "feature_cache": dict(store.stats) if store is not None else None}
 
 
-def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: Path) -> dict[str, dict]:
+def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: Path,
+            contrast: bool = False) -> dict[str, dict]:
     """Each added class's rows imprinted from :data:`IMPRINT_VIEWS` of its training views
-    (:mod:`ml.learn.imprint`); class -> what was set."""
+    (:mod:`ml.learn.imprint`), with ``contrast`` against the old objects' boxes in as many
+    replayed pictures; class -> what was set."""
     records = image_records(frame, model.classes, other_known="unknown")
+    olds = [r for r in records if r.group not in added and len(r.boxes)]
+    negatives = box_features(model, evenly_spaced(olds, IMPRINT_VIEWS), data_root) \
+        if contrast and olds else None
     done = {}
     for name in added:
         views = evenly_spaced([r for r in records if r.group == name], IMPRINT_VIEWS)
-        done[name] = imprint_new_class(model, name, box_features(model, views, data_root))
+        done[name] = imprint_new_class(model, name, box_features(model, views, data_root),
+                                       negatives=negatives)
     return done
 
 

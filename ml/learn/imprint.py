@@ -12,6 +12,13 @@ at the boxes of a few of the new object's training views (their labelled boxes, 
   ones (background included), on average;
 * the box-delta rows: the old classes' mean (a class-agnostic start).
 
+The box head's features come after a ReLU, so any two classes' mean features point nearly the
+same way: a row imprinted from the new object's mean alone also fires on the old objects (on
+ETH-80 it took a third of the cows' detections). Given the old objects' features too
+(``negatives``, ``new_class_init: contrast``), the row's direction is instead a logistic
+regression's between the new boxes and the old ones (scikit-learn), and the bias is lowered,
+where the two disagree, towards keeping the new logit ``margin`` below the old objects' best.
+
 The old rows are not touched, so the old classes' logits and deltas stay bit-identical before
 training (:mod:`ml.detector.heads` keeps the new rows in a group of their own).
 """
@@ -55,21 +62,27 @@ def box_features(model: Detector, records: Sequence[ImageRecord], data_root: Pat
 
 
 @torch.no_grad()
-def imprint_new_class(model: Detector, name: str, features: torch.Tensor,
-                      margin: float = 1.0) -> dict[str, float]:
+def imprint_new_class(model: Detector, name: str, features: torch.Tensor, margin: float = 1.0,
+                      negatives: torch.Tensor | None = None) -> dict[str, float]:
     """Set class ``name``'s rows (the last row group of the predictor, as :func:`add_class` made
-    them) from ``features`` ``[n, D]`` of its boxes; returns what was set (for the summary)."""
+    them) from ``features`` ``[n, D]`` of its boxes, and with ``negatives`` ``[m, D]`` (the old
+    objects' boxes) discriminatively; returns what was set (for the summary)."""
     label = model.label_of(name)
     predictor = model.roi_heads.box_predictor
     cls, box = predictor.cls_score, predictor.bbox_pred
     weight = cls.weight.view(cls.weight.shape[0], -1)
     old = [i for i in range(1, weight.shape[0]) if i != label]
     scale = weight[old].norm(dim=1).median()
-    direction = features.mean(dim=0)
+    direction = features.mean(dim=0) if negatives is None else _contrast(features, negatives)
     row = direction / direction.norm().clamp_min(1e-12) * scale
-    others = features @ weight[[0, *old]].T + cls.bias[[0, *old]]
-    competitor = others.max(dim=1).values.mean()
-    bias = competitor + margin - (features @ row).mean()
+
+    def best_old(f: torch.Tensor) -> torch.Tensor:
+        return (f @ weight[[0, *old]].T + cls.bias[[0, *old]]).max(dim=1).values.mean()
+
+    bias = best_old(features) + margin - (features @ row).mean()
+    if negatives is not None:  # where they disagree, halfway to the new logit below the old
+        below = best_old(negatives) - margin - (negatives @ row).mean()
+        bias = torch.minimum(bias, (bias + below) / 2)
     weight[label] = row
     cls.bias[label] = bias
     deltas = box.weight.view(box.weight.shape[0] // 4, 4, -1)
@@ -77,3 +90,14 @@ def imprint_new_class(model: Detector, name: str, features: torch.Tensor,
     box.bias.view(-1, 4)[label] = box.bias.view(-1, 4)[old].mean(dim=0)
     return {"boxes": int(features.shape[0]), "row_norm": round(float(scale), 3),
             "bias": round(float(bias), 3)}
+
+
+def _contrast(features: torch.Tensor, negatives: torch.Tensor) -> torch.Tensor:
+    """The direction ``[D]`` that tells ``features`` from ``negatives``: an L2-regularised
+    logistic regression's weights (the two sides weighted alike)."""
+    from sklearn.linear_model import LogisticRegression  # only when a class is imprinted
+
+    x = torch.cat([features, negatives]).double().numpy()
+    y = [1] * len(features) + [0] * len(negatives)
+    fit = LogisticRegression(C=1.0, class_weight="balanced", max_iter=1000).fit(x, y)
+    return torch.from_numpy(fit.coef_[0]).to(features.dtype)

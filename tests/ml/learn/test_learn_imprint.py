@@ -43,3 +43,23 @@ def test_imprinting_makes_the_new_class_win_on_its_own_boxes_and_keeps_the_old_r
     assert torch.equal(after[:, :disc], before[:, :disc])  # the old logits are untouched
     deltas = grown.roi_heads.box_predictor.bbox_pred.weight.view(disc + 1, 4, -1)
     assert torch.allclose(deltas[disc], deltas[1:disc].mean(dim=0))  # a class-agnostic box start
+
+
+def test_imprinting_against_the_old_objects_keeps_the_new_logit_off_them(shapes):
+    root, manifest = shapes
+    old = [c for c in CLASSES if c != "disc"]
+    champion = build_detector(old, tiny_model_params()).eval()
+    records = image_records(manifest, [*old, "disc"])
+    discs = [r for r in records if r.group == "disc"]
+    olds = [r for r in records if r.group != "disc"]
+    wins = {}
+    for how in ("mean", "contrast"):
+        grown = add_class(champion, "disc")
+        negatives = box_features(grown, olds[::2], root) if how == "contrast" else None
+        imprint_new_class(grown, "disc", box_features(grown, discs[:4], root), negatives=negatives)
+        disc = grown.label_of("disc")
+        on_discs, on_olds = _box_logits(grown, discs[:4], root), _box_logits(grown, olds, root)
+        best_other = torch.cat([on_discs[:, :disc], on_discs[:, disc + 1:]], dim=1).max(dim=1).values
+        assert float((on_discs[:, disc] - best_other).mean()) > 0  # still wins on its own boxes
+        wins[how] = float((on_olds.argmax(dim=1) == disc).float().mean())
+    assert wins["contrast"] < wins["mean"]  # the mean's row fires on every old box of this tiny model
