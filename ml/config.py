@@ -410,11 +410,13 @@ class LearnParams(Section):
     confused_replay_repeats: int = Field(default=3, ge=1, le=10)
     confusion_views: int = Field(default=8, ge=1)
     confusion_min_share: float = Field(default=0.25, gt=0.0, le=1.0)
-    # The new class's predictor rows: random (small, zero-mean), or imprinted from the box
-    # head's features at 16 of its training views' boxes (ml/learn/imprint.py), or contrast: by
-    # a logistic regression against the old objects' boxes in 16 replayed pictures. Imprinted:
-    # sim fresh scenes 0.807 -> 0.876 (medians of 3 seeds, 13 s), ETH-80 cow -33.5 in one seed.
-    new_class_init: Literal["random", "imprint", "contrast"] = "random"
+    # The new class's predictor rows: random (small, zero-mean), imprint (from the box head's
+    # features at 16 of its training views' boxes, ml/learn/imprint.py), or contrast (the row a
+    # logistic regression finds between those boxes and the old objects' in 16 replayed pictures).
+    # contrast against random, 3 paired seeds each, ETH-80 worst old drop on unseen views: 13 s
+    # 0 / 1.0 / 0 against 6.2 / 9.7 / 15.3, 30 s 0.8 / 2.6 / 7.0 against 3.4 / 11.9 / 9.1; sim
+    # fresh scenes at 30 s 0.929 against 0.899 (medians); imprint: cow -32.9 (docs/learning.md).
+    new_class_init: Literal["random", "imprint", "contrast"] = "contrast"
     feature_cache: Literal["off", "old", "all"] = "old"
     feature_cache_mb: float = Field(default=1024.0, gt=0)  # the folder's bound (least recently used go first)
 

@@ -108,7 +108,7 @@ def _resized_targets(items: Sequence[BodyFeatures], targets: Sequence[dict]) -> 
     return resized
 
 
-def _stacked(items: Sequence[BodyFeatures]) -> tuple[OrderedDict[str, torch.Tensor], tuple[int, int]]:
+def stacked_maps(items: Sequence[BodyFeatures]) -> tuple[OrderedDict[str, torch.Tensor], tuple[int, int]]:
     """Each level's maps as one batch, zero-padded at the bottom and right to the largest."""
     levels = OrderedDict()
     for level, name in enumerate(items[0].names):
@@ -140,7 +140,7 @@ def forward_with_features(model: nn.Module, items: Sequence[torch.Tensor | BodyF
             entries[i] = computed
     if len({e.names for e in entries}) != 1:
         raise ValueError("the body features come from different bodies")
-    levels, padded = _stacked(entries)
+    levels, padded = stacked_maps(entries)
     features = model.backbone.fpn(levels)
     first = next(iter(levels.values()))
     image_list = ImageList(first.new_zeros(()).expand(len(entries), 3, *padded),

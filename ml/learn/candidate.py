@@ -12,11 +12,12 @@ import pandas as pd
 
 from ml.config import EvaluateParams, LearnParams, LossParams, Params, TrainParams
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
+from ml.detector.feature_cache import FeatureStore
 from ml.detector.model import Detector, add_class
 from ml.engine.data import image_records
 from ml.engine.presets import PasteObject, scene_zoom_out
 from ml.engine.runner import TrainResult, train_detector
-from ml.learn.cached_features import feature_store, training_source
+from ml.learn.cached_features import feature_store, sha_of, training_source
 from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
 from ml.learn.distill import BoxDistillation
 from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
@@ -90,8 +91,9 @@ def train_candidate(
     n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
     n_other = frame["image"].nunique() - n_new
     old = [c for c in classes if c not in added]
+    store = feature_store(model, learn, feature_cache_dir)
     started = time.perf_counter()
-    imprinted = imprint(model, frame, added, Path(data_root), learn.new_class_init == "contrast") \
+    imprinted = imprint(model, frame, added, Path(data_root), learn.new_class_init == "contrast", store) \
         if learn.new_class_init != "random" else None
     mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
                                           learn, params.evaluate)
@@ -104,7 +106,6 @@ def train_candidate(
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
     group_transforms |= new_object_paste(frame, added, old, model.classes, Path(data_root),
                                          learn.scene_paste_p)
-    store = feature_store(model, learn, feature_cache_dir)
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
@@ -126,17 +127,24 @@ def train_candidate(
 
 
 def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: Path,
-            contrast: bool = False) -> dict[str, dict]:
+            contrast: bool = False, store: FeatureStore | None = None) -> dict[str, dict]:
     """Each added class's rows imprinted from :data:`IMPRINT_VIEWS` of its training views
     (:mod:`ml.learn.imprint`), with ``contrast`` against the old objects' boxes in as many
-    replayed pictures; class -> what was set."""
+    replayed pictures (their body maps from ``store`` when it has them); class -> what was set,
+    or why nothing was (the rows then stay random)."""
     records = image_records(frame, model.classes, other_known="unknown")
     olds = [r for r in records if r.group not in added and len(r.boxes)]
-    negatives = box_features(model, evenly_spaced(olds, IMPRINT_VIEWS), data_root) \
-        if contrast and olds else None
-    done = {}
+    negatives = None
+    if contrast and olds:
+        sha = sha_of(frame)
+        maps = None if store is None else (lambda r: store.get(sha[r.image], data_root / r.image))
+        negatives = box_features(model, evenly_spaced(olds, IMPRINT_VIEWS), data_root, maps=maps)
+    done: dict[str, dict] = {}
     for name in added:
-        views = evenly_spaced([r for r in records if r.group == name], IMPRINT_VIEWS)
+        views = evenly_spaced([r for r in records if r.group == name and len(r.boxes)], IMPRINT_VIEWS)
+        if not views:
+            done[name] = {"skipped": "no labelled box in its training views"}
+            continue
         done[name] = imprint_new_class(model, name, box_features(model, views, data_root),
                                        negatives=negatives)
     return done

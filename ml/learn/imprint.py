@@ -25,40 +25,55 @@ training (:mod:`ml.detector.heads` keeps the new rows in a group of their own).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
+from torchvision.models.detection.transform import resize_boxes
 
+from ml.detector.features import BodyFeatures, stacked_maps
 from ml.detector.model import Detector
 from ml.engine.data import ImageRecord, read_image
 
 
 @torch.no_grad()
-def box_features(model: Detector, records: Sequence[ImageRecord], data_root: Path,
-                 batch_size: int = 4) -> torch.Tensor:
+def box_features(model: Detector, records: Sequence[ImageRecord], data_root: Path, batch_size: int = 4,
+                 maps: Callable[[ImageRecord], BodyFeatures] | None = None) -> torch.Tensor:
     """The box head's features ``[n, D]`` at every labelled box of ``records`` (images under
-    ``data_root``), at the model's inference resolution."""
+    ``data_root``), at the model's inference resolution. ``maps``: a record's cached body maps
+    (a frozen body's, :class:`ml.detector.feature_cache.FeatureStore`), so that only the FPN
+    and the box head run on it."""
     was_training = model.training
     model.eval()
     out = []
     try:
         for start in range(0, len(records), batch_size):
             chunk = [r for r in records[start:start + batch_size] if len(r.boxes)]
-            if not chunk:
-                continue
-            images = [read_image(data_root / r.image) for r in chunk]
-            targets = [{"boxes": torch.as_tensor(r.boxes, dtype=torch.float32),
-                        "labels": torch.as_tensor(r.labels)} for r in chunk]
-            batch, targets = model.transform(images, targets)
-            maps = model.backbone(batch.tensors)
-            pooled = model.roi_heads.box_roi_pool(maps, [t["boxes"] for t in targets], batch.image_sizes)
-            out.append(model.roi_heads.box_head(pooled).flatten(1))
+            if chunk:
+                out.append(_chunk_features(model, chunk, data_root, maps))
     finally:
         model.train(was_training)
     if not out:
         raise ValueError("no labelled box in the views to imprint from")
     return torch.cat(out)
+
+
+def _chunk_features(model: Detector, chunk: Sequence[ImageRecord], data_root: Path,
+                    maps: Callable[[ImageRecord], BodyFeatures] | None) -> torch.Tensor:
+    boxes = [torch.as_tensor(r.boxes, dtype=torch.float32) for r in chunk]
+    if maps is None:
+        images = [read_image(data_root / r.image) for r in chunk]
+        batch, targets = model.transform(images, [{"boxes": b} for b in boxes])
+        levels, sizes = model.backbone(batch.tensors), batch.image_sizes
+        resized = [t["boxes"] for t in targets]
+    else:
+        entries = [maps(r) for r in chunk]
+        levels = model.backbone.fpn(stacked_maps(entries)[0])
+        sizes = [e.image_size for e in entries]
+        resized = [resize_boxes(b, e.original_size, e.image_size)
+                   for b, e in zip(boxes, entries, strict=True)]
+    pooled = model.roi_heads.box_roi_pool(levels, resized, sizes)
+    return model.roi_heads.box_head(pooled).flatten(1)
 
 
 @torch.no_grad()

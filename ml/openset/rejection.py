@@ -17,7 +17,8 @@ object is always near its own mean. With ``per_class`` (the default since 2026-1
 distances are first divided by its median held-out distance (``scales``), a threshold per class:
 on eight standard models that detect it called no fruit photo and no unseen ETH-80 pear a known
 class (one threshold: up to 0.22 and 0.80 per image; the ||F|| rule: 0.17-0.72 photos), at a
-cost of one known box in one run (``benchmarks.openset_rejection``, docs/openset.md).
+cost of one known box in one run; with the box's cells pooled by mean and max (since 2026-12-20)
+twelve models lost no known box (``benchmarks.openset_rejection``, docs/openset.md).
 
 In service the fitted rule (:func:`fit_rule`) is kept with the model: the base-training flow fits
 it on training images (:func:`fit_unknown_rejection`), the learn flow on the gate images its

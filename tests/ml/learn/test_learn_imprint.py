@@ -63,3 +63,17 @@ def test_imprinting_against_the_old_objects_keeps_the_new_logit_off_them(shapes)
         assert float((on_discs[:, disc] - best_other).mean()) > 0  # still wins on its own boxes
         wins[how] = float((on_olds.argmax(dim=1) == disc).float().mean())
     assert wins["contrast"] < wins["mean"]  # the mean's row fires on every old box of this tiny model
+
+
+def test_box_features_from_cached_body_maps_are_those_from_the_pixels(shapes):
+    from ml.detector.feature_cache import FeatureStore
+    from ml.detector.features import supports_features
+
+    root, manifest = shapes
+    model = build_detector(CLASSES, tiny_model_params()).eval()
+    assert supports_features(model)
+    records = image_records(manifest, CLASSES)[:6]
+    store = FeatureStore(model, None)
+    from_maps = box_features(model, records, root, maps=lambda r: store.get(r.image, root / r.image))
+    assert store.stats["computed"] == len(records)
+    torch.testing.assert_close(from_maps, box_features(model, records, root), rtol=1e-4, atol=1e-5)
