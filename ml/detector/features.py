@@ -163,8 +163,8 @@ def forward_with_features(model: nn.Module, items: Sequence[torch.Tensor | BodyF
 #: the fruit photos from the known objects less well (``benchmarks.openset_rejection``).
 BODY_POOL = (7, 2, True)
 #: How the 7x7 cells are reduced, concatenated in this order: the mean says what the box holds
-#: on the whole, the max its strongest part. With the max beside the mean the rule kept every
-#: known box of 8 ETH-80 models that the mean alone partly lost (docs/openset.md).
+#: on the whole, the max its strongest part. With the max beside the mean the rule lost no known
+#: box on 12 models (6 ETH-80, 6 sim), where the mean alone lost some on two (docs/openset.md).
 BODY_REDUCE = ("mean", "max")
 
 
