@@ -352,7 +352,7 @@ def extend_body_rule(
     body = BodyRule.from_json(rule)
     features, labels = true_positives(predictions, targets, score_threshold=score_threshold,
                                       iou_threshold=iou_threshold)
-    features = body.comparable(features) if len(features) else features
+    features = body.comparable(features)
     means = np.full((num_classes, body.means.shape[1]), np.nan)
     means[: len(body.means)] = body.means
     scales = None if body.scales is None else np.full(num_classes, np.nan)
