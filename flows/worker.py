@@ -124,6 +124,7 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, _interrupt)
     started = time.perf_counter()
+    import sklearn.linear_model  # noqa: F401 - the new class's row (learn.new_class_init: contrast)
     import torchmetrics.detection  # noqa: F401 - the judge's metric, 1.5-5 s to import (scipy)
 
     import flows.learn_object  # noqa: F401 - the point of a warm worker: torch & co. imported now

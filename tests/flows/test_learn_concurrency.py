@@ -27,7 +27,8 @@ from tests.flows.learning import make_captures, set_params
 
 pytestmark = pytest.mark.slow
 OBJREG = str(Path(sys.executable).with_name("objreg"))
-QUICK = {"learn": {"max_train_s": 0.5},  # a step or two: these tests are about the queue
+# a step or two, the new rows left random (no imprinting's looks): these tests are about the queue
+QUICK = {"learn": {"max_train_s": 0.5, "new_class_init": "random"},
          # Two registrations at once on the shared test server, beside another xdist worker:
          # its sqlite can answer 503 for a few seconds, which the template's one retry (2 s)
          # did not outlast on a fresh-clone CI run (2026-12-18). Four retries wait up to 30 s.
