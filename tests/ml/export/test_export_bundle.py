@@ -95,8 +95,9 @@ def bundle(tmp_path_factory):
     model.unknown_rejection = rejection_rule(_norm_median(model, _scenes(6, seed=2)[0]), 0.05, 9, "test")
     calibration, _ = _scenes(4, seed=1)
     out = tmp_path_factory.mktemp("bundle")
-    manifest = export_bundle(model, out, ExportParams(num_rois=8), calibration, data_version="abc",
-                             model_info={"name": "tiny", "version": "1"})
+    # a few fine-tune steps: the path runs; what they buy is measured in tests/ml/export/test_qat.py
+    manifest = export_bundle(model, out, ExportParams(num_rois=8, int8_fine_tune_steps=5), calibration,
+                             data_version="abc", model_info={"name": "tiny", "version": "1"})
     return out, manifest, model
 
 
