@@ -77,3 +77,15 @@ def test_box_features_from_cached_body_maps_are_those_from_the_pixels(shapes):
     from_maps = box_features(model, records, root, maps=lambda r: store.get(r.image, root / r.image))
     assert store.stats["computed"] == len(records)
     torch.testing.assert_close(from_maps, box_features(model, records, root), rtol=1e-4, atol=1e-5)
+
+
+def test_a_new_class_without_labelled_views_keeps_its_random_rows(shapes):
+    from ml.learn.candidate import imprint
+
+    root, manifest = shapes
+    old = [c for c in CLASSES if c != "disc"]
+    grown = add_class(build_detector(old, tiny_model_params()).eval(), "disc")
+    before = grown.roi_heads.box_predictor.cls_score.weight.clone()
+    done = imprint(grown, manifest[manifest["class_name"] != "disc"], ["disc"], root, contrast=True)
+    assert done == {"disc": {"skipped": "no labelled box in its training views"}}
+    assert torch.equal(grown.roi_heads.box_predictor.cls_score.weight, before)
