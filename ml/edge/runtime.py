@@ -38,6 +38,9 @@ FORMAT = "objreg-edge-bundle"
 PRECISIONS = ("fp32", "int8")
 
 
+_REDUCERS = {"mean": np.mean, "max": np.max}  # the manifest's body_pool.reduce, by name
+
+
 class BundleError(ValueError):
     """A bundle folder that is missing, incomplete or of another format."""
 
@@ -307,8 +310,7 @@ class EdgeDetector:
             return np.zeros((0, top.shape[1] * len(reduce)), dtype=np.float32)
         pooled = ops.roi_align(top[0].transpose(1, 2, 0), boxes, spec["output_size"],
                                top.shape[-1] / padded_width, spec["sampling_ratio"], spec["aligned"])
-        reducers = {"mean": np.mean, "max": np.max}
-        return np.concatenate([reducers[r](pooled, axis=(2, 3)) for r in reduce], axis=1).astype(np.float32)
+        return np.concatenate([_REDUCERS[r](pooled, axis=(2, 3)) for r in reduce], axis=1).astype(np.float32)
 
     def pooled_rois(self, rgb: np.ndarray) -> np.ndarray:
         """Up to the box head's input (what INT8 calibration of part 2 needs): ``[n, C, k, k]``."""

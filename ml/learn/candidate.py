@@ -136,9 +136,8 @@ def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: P
     olds = [r for r in records if r.group not in added and len(r.boxes)]
     negatives = None
     if contrast and olds:
-        sha = sha_of(frame)
-        maps = None if store is None else (lambda r: store.get(sha[r.image], data_root / r.image))
-        negatives = box_features(model, evenly_spaced(olds, IMPRINT_VIEWS), data_root, maps=maps)
+        negatives = box_features(model, evenly_spaced(olds, IMPRINT_VIEWS), data_root,
+                                 maps=_stored_maps(store, frame, data_root))
     done: dict[str, dict] = {}
     for name in added:
         views = evenly_spaced([r for r in records if r.group == name and len(r.boxes)], IMPRINT_VIEWS)
@@ -148,6 +147,14 @@ def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: P
         done[name] = imprint_new_class(model, name, box_features(model, views, data_root),
                                        negatives=negatives)
     return done
+
+
+def _stored_maps(store: FeatureStore | None, frame: pd.DataFrame, data_root: Path):
+    """A record -> its body maps from ``store`` (computed and kept on a miss), or None."""
+    if store is None:
+        return None
+    sha = sha_of(frame)
+    return lambda record: store.get(sha[record.image], data_root / record.image)
 
 
 def replay_focus(champion: Detector, frame: pd.DataFrame, classes: list[str], added: list[str],
