@@ -225,8 +225,9 @@ def learn(
     label: Annotated[str, typer.Option("--label", "-l", help="The new object's class name.")],
     captures: Annotated[Path | None, typer.Option(help="Folder of the views (front side).")] = None,
     captures_back: Annotated[Path | None, typer.Option(help="Folder of the views after the flip.")] = None,
-    time_budget: Annotated[float | None, typer.Option("--time-budget", help="Seconds for the whole "
-                                                      "registration (default: learn.time_budget_s).")] = None,
+    time_budget: Annotated[float | None, typer.Option(
+        "--time-budget", help="Seconds for the whole registration (default: learn.time_budget_s; "
+        "through objreg worker: learn.warm_time_budget_s).")] = None,
     update: Annotated[bool, typer.Option(help="Add views to an existing class.")] = False,
     review: Annotated[bool, typer.Option(help="Pause for the operator to accept flagged labels "
                                          "(Prefect UI).")] = False,
@@ -241,7 +242,8 @@ def learn(
                                          "training from the last checkpoint.")] = False,
     workspace: WorkspaceOpt = None,
 ) -> None:
-    """Learn a new object from its capture session and register the model (about a minute)."""
+    """Learn a new object from its capture session and register the model, within
+    learn.time_budget_s (through a running `objreg worker`: learn.warm_time_budget_s)."""
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
     from flows.runtime import exit_skipping_prefect_teardown, learn_cold, process_started_at

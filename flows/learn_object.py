@@ -355,7 +355,8 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
         sheet = _after_registration(run, registered, verdict, images, training["added"], work)
     return {"run_id": run_id, "classes": classes, "training": training,
             "train_budget_s": round(train_s, 1), "gate_images": len(images), **verdict.summary(),
-            "registered": registered, "registered_at_s": registered_at, "detections_sheet": sheet,
+            "registered": registered, "registered_at_s": registered_at,
+            "time_budget_s": params.learn.time_budget_s, "detections_sheet": sheet,
             "score_threshold": params.evaluate.score_threshold}
 
 

@@ -40,6 +40,7 @@ class LearnSummary(TypedDict, total=False):
     promoted: bool
     registered: dict[str, str]  # model, version, alias
     registered_at_s: float  # seconds from the operator's ask
+    time_budget_s: float  # the registration's budget for that
     detections_sheet: dict[str, Any]  # path, images
     score_threshold: float
     open_set: dict[str, float]  # A-OSE, unknown FPs, WI on the gate images
@@ -123,7 +124,8 @@ def summary_markdown(info: LearnSummary) -> str:
 | | |
 |---|---|
 | session | `{info['session']}` |
-| registered | `{reg['model']}` v{reg['version']} as **{reg['alias']}** after {info['registered_at_s']} s |
+| registered | `{reg['model']}` v{reg['version']} as **{reg['alias']}** after {info['registered_at_s']} s\
+{_of_budget(info)} |
 | gates | {table_cell(info['gate'])} |
 | data version | `{info['data_version_before'][:8]}` -> `{info['data_version'][:8]}` |
 | views | {ingest.get('accepted', '-')} accepted, {ingest.get('quarantined', '-')} quarantined, \
@@ -144,6 +146,12 @@ Quarantined:
 """
 
 
+def _of_budget(info: LearnSummary) -> str:
+    """' of a 45 s budget', or nothing for a summary written before the budget was recorded."""
+    budget = info.get("time_budget_s")
+    return f" of a {budget:g} s budget" if budget else ""
+
+
 def result_table(info: LearnSummary):
     """A rich table of the registration for the terminal: classes, stage times, the verdict."""
     from rich.console import Group
@@ -162,7 +170,7 @@ def result_table(info: LearnSummary):
     stages.add_row(*(f"{v:.1f}" for v in info["stages_s"].values()))
     reg = info["registered"]
     verdict = (f"{reg['model']} v{reg['version']} is [bold]{reg['alias']}[/bold], registered "
-               f"{info['registered_at_s']} s after the start ({info['gate']})\n"
+               f"{info['registered_at_s']} s after the start{_of_budget(info)} ({info['gate']})\n"
                f"open set on the gate images: {_open_set_text(info.get('open_set', {}))}\n"
                f"unknown objects: {_unknown_text(info)}\n"
                f"the champion took {info['label']} for: {_mistaken_text(info)}")

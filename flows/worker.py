@@ -1,6 +1,6 @@
 """``objreg worker``: a warm registration worker, so that ``objreg learn`` skips the start-up.
 
-A cold ``objreg learn`` spends 15-22 s of its minute before the flow starts: importing torch,
+A cold ``objreg learn`` spends 10-22 s of its budget before the flow starts: importing torch,
 torchvision, timm, MLflow and Prefect, and starting a temporary Prefect server. The worker is
 one long-lived process that has done all of that once. It is a Prefect task worker
 (``prefect.task_worker.serve``) for :func:`learn_request`; ``objreg learn`` submits the request
@@ -23,6 +23,7 @@ import os
 import signal
 import socket
 import time
+from pathlib import Path
 from typing import Any
 
 from prefect import task
@@ -56,12 +57,15 @@ def learn_request(workspace: str, label: str, captures: str | None, captures_bac
     """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process. Its
     arguments are :meth:`ml.learn.request.LearnRequest.arguments` (a task's parameters travel as
     JSON) and ``submitted_at``, the epoch seconds when the client sent it: the time it then
-    waited for the request before it adds to the flow's stage ``queued``, outside the budget."""
+    waited for the request before it adds to the flow's stage ``queued``, outside the budget.
+    Without a budget of its own the request gets ``learn.warm_time_budget_s``."""
     global _free_since
     from flows.learn_object import learn_object
 
     if submitted_at:
         queued_s += max(0.0, _free_since - submitted_at)
+    if time_budget_s is None:
+        time_budget_s = Workspace(Path(workspace)).load_params().learn.warm_time_budget_s
     try:
         return learn_object(workspace, label, captures, captures_back, time_budget_s, update,
                             review, camera, replay, freeze, export, resume=resume,
@@ -132,8 +136,10 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
     try:
         with temporary_settings({PREFECT_API_URL: url}):
             _write_record(ws, url)
+            budget = ws.load_params().learn.warm_time_budget_s
             on_ready(f"warm worker for {ws.root}: pid {os.getpid()}, Prefect API {url} "
-                     f"(imports {time.perf_counter() - started:.1f} s); Ctrl-C stops it")
+                     f"(imports {time.perf_counter() - started:.1f} s); a request gets "
+                     f"{budget:g} s (learn.warm_time_budget_s); Ctrl-C stops it")
             serve(learn_request, limit=1)
     finally:
         _remove_record(ws)

@@ -349,7 +349,15 @@ class IngestParams(Section):
 class LearnParams(Section):
     """The learn-object flow: one new object, from its captures to a registered model."""
 
-    time_budget_s: float = Field(default=60.0, gt=0, le=3600)  # the whole registration
+    # The whole registration, from the command's start to the registered, judged model. 45:
+    # registered at 40-45 s, and every accuracy goal met in 3 of 3 runs on the sim and on ETH-80
+    # (benchmarks.warm_learn --repeats 3, docs/learning.md "The half minute, three times").
+    time_budget_s: float = Field(default=45.0, gt=0, le=3600)
+    # The same when ``objreg worker`` runs it (a request without --time-budget): no process or
+    # Prefect server to start, so 38 trains as long as a cold 45 (registered at ~35 s). At 30
+    # (registered at 25-30 s) the training is 40 % shorter: the sim pear 0.71-0.77 in fresh
+    # scenes (goal 0.80), ETH-80 car -1.1 and -2.4 points (goal: at most 1).
+    warm_time_budget_s: float = Field(default=38.0, gt=0, le=3600)
     holdout_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)  # new views kept for evaluation
     # Old data replayed against forgetting: all, memory (replay_per_class chosen by
     # replay_selection), or none (naive fine-tuning; shows the forgetting).

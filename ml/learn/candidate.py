@@ -95,9 +95,11 @@ def train_candidate(
     started = time.perf_counter()
     imprinted = imprint(model, frame, added, Path(data_root), learn.new_class_init == "contrast", store) \
         if learn.new_class_init != "random" else None
+    imprinted_at = time.perf_counter()
     mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
                                           learn, params.evaluate)
-    train_s = max(1.0, train_s - (time.perf_counter() - started))  # these looks come out of the budget
+    looked_s = time.perf_counter() - started
+    train_s = max(1.0, train_s - looked_s)  # these looks come out of the budget
     repeats = {name: balance_repeats(n_new, n_other + extra, learn.new_share) for name in added} \
         if n_other else {}
     repeats = {**focus, **repeats}
@@ -123,6 +125,8 @@ def train_candidate(
             "scene_zoom": [round(z, 2) for z in zoom] if zoom and learn.scene_zoom_p else None,
             "pasted_into": sorted(g for g in group_transforms if g not in added),
             "resumed_from": str(resume_from) if resume_from else None, "imprinted": imprinted,
+            "before_training_s": {"imprint": round(imprinted_at - started, 2),
+                                  "confusion": round(started + looked_s - imprinted_at, 2)},
             "feature_cache": dict(store.stats) if store is not None else None}
 
 

@@ -12,7 +12,8 @@ from ml.sim import capture_session
 from ml.workspace import Workspace
 
 # a registration small enough for a test: a few seconds of training, a handful of gate images
-LEARN = {"learn": {"time_budget_s": 600.0, "max_train_s": 4.0, "reserve_s": 1.0,
+LEARN = {"learn": {"time_budget_s": 600.0, "warm_time_budget_s": 600.0, "max_train_s": 4.0,
+                   "reserve_s": 1.0,
                    "old_eval_max_images": 8},
          "ingest": {"min_images": 8}}
 OPEN_GATES = {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0}}

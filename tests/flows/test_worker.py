@@ -15,7 +15,7 @@ from flows.worker import learn_request, queue_place, read_record
 from ml.dataset.versioning import DataRepo
 from ml.learn.request import LearnRequest
 from ml.workspace import Workspace
-from tests.flows.learning import data_state, make_captures
+from tests.flows.learning import data_state, make_captures, set_params
 from tests.flows.test_cli import OBJREG, REPO, _error_line, objreg
 
 pytestmark = pytest.mark.slow
@@ -66,6 +66,7 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
     """Two requests at once queue at the worker (the second says its place), then a rollback
     made elsewhere is followed by the next request."""
     log = tmp_path / "worker.log"
+    set_params(trained, {"learn": {"warm_time_budget_s": 500.0}})  # the cold budget stays 600
     worker = _start_worker(trained, prefect_api_url, log)
     try:
         assert read_record(Workspace(trained))["pid"] == worker.pid
@@ -78,6 +79,7 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
         assert "objreg-detector v2 is champion" in done_stdout
         assert "learn-kiwi" in log.read_text()  # the flow ran in the worker's process
         assert _summary_champion(trained, "kiwi") == "1"
+        assert _summary(trained, "kiwi")["time_budget_s"] == 500.0  # the warm budget
         assert second.returncode == 0, second.stderr
         assert ("the warm worker is busy: queued behind the running registration (place 1 in the "
                 "queue)") in second.stderr
