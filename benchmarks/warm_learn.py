@@ -20,7 +20,8 @@ same base champion and the same captures.
 5. ``--repeats N`` runs cold then warm N times, each from its own fresh copy (``--modes warm``:
    the warm ones alone).
 
-Prints a table; writes ``benchmarks/results/warm_learn.json``.
+Prints a table (and with repeats each mode's medians); writes ``benchmarks/results/warm_learn.json``
+(``warm_learn_eth80.json`` with ``--data eth80``).
 """
 
 from __future__ import annotations
