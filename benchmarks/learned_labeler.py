@@ -2,6 +2,7 @@
 ImageNet-pretrained body with the default ``params.yaml`` recipe, on views like the captures.
 
     python -m benchmarks.learned_labeler [--data eth80,sim] [--train-s 150] [--sim-train mixed]
+                                         [--sizes 256,352] [--thresholds 0.3,0.6]
 
 ``benchmarks.labeling``'s learned labelers start from the simulated cell's base detector and train
 its RoI heads on base *scenes* (small objects) relabelled "object"; on unseen ETH-80 instances they
@@ -17,8 +18,9 @@ the body's top stages, FPN, RPN and heads) from the ImageNet body, on close-up v
 
 Each labeler is scored as ``benchmarks.labeling`` scores (mean IoU after the labeler's merge and
 of its best raw box, CorLoc, images/s) beside the default ``background`` labeler on the same
-pictures. Models are cached in ``benchmarks/results/cache/learned-labeler/``. Prints a table and
-writes ``benchmarks/results/learned_labeler.json``.
+pictures; ``--sizes`` and ``--thresholds`` score the learned labelers at other inference sizes
+and score thresholds too. Models are cached in ``benchmarks/results/cache/learned-labeler/``.
+Prints a table and writes ``benchmarks/results/learned_labeler.json``.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from benchmarks.labeling import (
     score,
     sim_sessions,
 )
-from ml.config import LabelParams, Params, SimParams, load_params, with_overrides
+from ml.config import Params, SimParams, load_params, with_overrides
 from ml.detector import build_detector
 from ml.engine.runner import train_detector
 from ml.labeling import BackgroundLabeler
@@ -87,20 +89,34 @@ def _sim_training(mode: str) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _learned(name: str, checkpoint: Path, args: argparse.Namespace, params: Params):
+    """(row name, labeler) for each inference size x score threshold asked for; the trained size
+    and the params' threshold keep the plain name."""
+    for size in args.sizes or [params.model.min_size]:
+        for thresh in args.thresholds or [params.label.learned_score_thresh]:
+            labeler = LearnedLabeler(params.label.model_copy(update={"learned_score_thresh": thresh}),
+                                     checkpoint)
+            labeler.model.transform.min_size = (size,)
+            labeler.model.transform.max_size = round(size * params.model.max_size / params.model.min_size)
+            tags = [f"{size} px"] * (size != params.model.min_size)
+            tags += [f"score >= {thresh:g}"] * (thresh != params.label.learned_score_thresh)
+            yield (f"{name}, {', '.join(tags)}" if tags else name), labeler
+
+
 def _row(data: str, labeler: str, scored: dict[str, Any], **extra) -> dict[str, Any]:
     return {"data": data, "labeler": labeler, **{k: round(v, 4) for k, v in scored.items()}, **extra}
 
 
 def run(args: argparse.Namespace) -> list[dict[str, Any]]:
     params = load_params(REPO / "params.yaml")
-    label = LabelParams()
+    label = params.label
     rows = []
     if "eth80" in args.data:
         frame = eth80_frame()
         train = relabel_as_object(eth80_manifest(frame[frame["rank"].isin(ETH_TRAIN)]))
         checkpoint, steps = _train("eth80", train, ETH80, params, args.train_s)
         test = frame[frame["rank"].isin(ETH_TEST)]
-        for name, labeler in (("learned (ImageNet body, ETH-80 1-3)", LearnedLabeler(label, checkpoint)),
+        for name, labeler in (*_learned("learned (ImageNet body, ETH-80 1-3)", checkpoint, args, params),
                               ("background", BackgroundLabeler(label))):
             rows.append(_row("eth80 held-out", name, score(*run_eth80(labeler, test)),
                              steps=steps if "learned" in name else None))
@@ -111,7 +127,7 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
         for tag, sim in (("sim", SimParams()), ("sim-hard-shadows", SimParams(**HARD_SHADOWS))):
             sessions = sim_sessions(tag, sim, 30, NEW_KINDS)
             learned = f"learned (ImageNet body, the other 28 kinds, {args.sim_train} lamp)"
-            for name, labeler in ((learned, LearnedLabeler(label, checkpoint)),
+            for name, labeler in (*_learned(learned, checkpoint, args, params),
                                   ("background", BackgroundLabeler(label))):
                 rows.append(_row(tag, name, score(*run_sessions(labeler, sessions)),
                                  steps=steps if "learned" in name else None))
@@ -135,6 +151,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--data", default="eth80,sim")
     ap.add_argument("--train-s", type=float, default=150.0, help="training seconds of each labeler")
     ap.add_argument("--sim-train", choices=["default", "mixed"], default="mixed")
+    ap.add_argument("--sizes", type=lambda v: [int(x) for x in v.split(",")], default=None,
+                    help="the learned labelers' inference short sides, e.g. 256,352 (default: "
+                         "model.min_size, which they train at)")
+    ap.add_argument("--thresholds", type=lambda v: [float(x) for x in v.split(",")], default=None,
+                    help="their score thresholds, e.g. 0.3,0.6 (default: label.learned_score_thresh)")
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     started = time.perf_counter()

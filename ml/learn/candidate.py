@@ -98,8 +98,8 @@ def train_candidate(
     imprinted_at = time.perf_counter()
     mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
                                           learn, params.evaluate)
-    looked_s = time.perf_counter() - started
-    train_s = max(1.0, train_s - looked_s)  # these looks come out of the budget
+    looked_at = time.perf_counter()
+    train_s = max(1.0, train_s - (looked_at - started))  # these looks come out of the budget
     repeats = {name: balance_repeats(n_new, n_other + extra, learn.new_share) for name in added} \
         if n_other else {}
     repeats = {**focus, **repeats}
@@ -126,7 +126,7 @@ def train_candidate(
             "pasted_into": sorted(g for g in group_transforms if g not in added),
             "resumed_from": str(resume_from) if resume_from else None, "imprinted": imprinted,
             "before_training_s": {"imprint": round(imprinted_at - started, 2),
-                                  "confusion": round(started + looked_s - imprinted_at, 2)},
+                                  "confusion": round(looked_at - imprinted_at, 2)},
             "feature_cache": dict(store.stats) if store is not None else None}
 
 
