@@ -54,7 +54,11 @@ from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
 from ml.gates import learn_description
 from ml.learn import registration_gate_images, sheet_images, training_seconds
-from ml.learn.budget import judge_seconds_per_image, save_judge_seconds_per_image
+from ml.learn.budget import (
+    forward_seconds_per_image,
+    judge_seconds_per_image,
+    save_judge_seconds_per_image,
+)
 from ml.learn.lock import describe_place, registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.openset.rejection import report_unknowns
@@ -348,7 +352,7 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
                                       manifest, images, params.evaluate, params.registry,
                                       training["added"], params.learn)
         _log_judgement(uri, run_id, verdict, clock, params)
-        save_judge_seconds_per_image(ws.state_dir, verdict.seconds / max(len(images), 1))
+        _save_judge_speed(ws, clock.stages["judge"], len(images), verdict.feature_cache)
         registered = _register_candidate(run, session, Path(training["checkpoint"]), verdict)
     registered_at = round(clock.elapsed, 1)
     with clock("after"):
@@ -388,7 +392,9 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
-                               judge_seconds_per_image(ws.state_dir), params.learn.reserve_s)
+                               judge_seconds_per_image(ws.state_dir), params.learn.reserve_s,
+                               uncached_images=_uncached(run, images),
+                               forward_s_per_image=forward_seconds_per_image(ws.state_dir))
     train_s = min(train_s, params.learn.max_train_s or train_s)
     with clock("train"):
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
@@ -396,6 +402,24 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
                                    {"data_version": run.version, "run_id": run.run_id,
                                     "label": run.label}, resume_from, ws.feature_cache_dir)
     return training, images, train_s
+
+
+def _uncached(run: _Run, images: list[str]) -> int:
+    """Gate images whose body maps the judge will have to compute: the new object's held-out
+    views (none cached yet), when the judge uses cached maps at all."""
+    learn = run.params.learn
+    if learn.feature_cache == "off" or learn.freeze == "none":
+        return 0
+    new = set(run.manifest.loc[run.manifest["class_name"] == run.label, "image"])
+    return sum(image in new for image in images)
+
+
+def _save_judge_speed(ws: Workspace, judge_s: float, images: int, cache: dict | None) -> None:
+    """The judge stage's seconds per gate image for the next registration's budget, less the
+    body passes on the images whose maps it had to compute (those are budgeted apart)."""
+    computed = cache["computed"] if cache else 0
+    body_s = computed * forward_seconds_per_image(ws.state_dir)
+    save_judge_seconds_per_image(ws.state_dir, max(judge_s - body_s, 0.0) / max(images, 1))
 
 
 def _register_candidate(run: _Run, session: str, checkpoint: Path, verdict) -> dict[str, str]:
@@ -431,7 +455,7 @@ def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Pa
 
     client = connect(uri)
     metrics = {f"gate/{k}": float(v) for k, v in verdict.candidate.summary.items()
-               if isinstance(v, (int, float))}
+               if isinstance(v, (int, float)) and v == v}  # NaN: not measured (AP50:95)
     if verdict.unknown_fp is not None:
         metrics.update(dict(zip(("gate/unknown_fp_s80_champion", "gate/unknown_fp_s80_candidate",
                                  "gate/unknown_objects"), map(float, verdict.unknown_fp), strict=True)))

@@ -133,18 +133,42 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
 
     import flows.learn_object  # noqa: F401 - the point of a warm worker: torch & co. imported now
 
+    imported = time.perf_counter() - started
+    warmed = warm_up(ws)
     try:
         with temporary_settings({PREFECT_API_URL: url}):
             _write_record(ws, url)
             budget = ws.load_params().learn.warm_time_budget_s
             on_ready(f"warm worker for {ws.root}: pid {os.getpid()}, Prefect API {url} "
-                     f"(imports {time.perf_counter() - started:.1f} s); a request gets "
+                     f"(imports {imported:.1f} s, {warmed}); a request gets "
                      f"{budget:g} s (learn.warm_time_budget_s); Ctrl-C stops it")
             serve(learn_request, limit=1)
     finally:
         _remove_record(ws)
         if server is not None:
             server.stop()
+
+
+def warm_up(ws: Workspace) -> str:
+    """Pay a registration's first-call costs now, not in the first request's budget: MLflow's
+    store opened and the champion found (1.5 s the first time in a process, then 0.01 s), its
+    checkpoint loaded once (1.5 s, then 0.3 s: the model code's lazy imports) and DVC opened
+    (0.7 s, then 0.1 s). Nothing is changed. Returns what it did, for the ready message; a
+    workspace without a champion yet is warmed when its first request comes."""
+    from flows.learn_request import find_champion
+    from ml.dataset.versioning import DataRepo
+    from ml.detector.checkpoint import load_checkpoint
+
+    started = time.perf_counter()
+    params = ws.load_params()
+    try:
+        DataRepo(ws, params.workspace).status()  # read-only
+        path, champion = find_champion(ws, params)
+        load_checkpoint(path)
+    except Exception as err:  # noqa: BLE001 - the first request meets (and reports) the problem
+        return f"not warmed up: {' '.join(str(err).split())[:120]}"
+    return (f"warmed up on {champion['model']} v{champion['version']} in "
+            f"{time.perf_counter() - started:.1f} s")
 
 
 def _interrupt(signum, frame) -> None:

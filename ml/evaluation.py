@@ -265,11 +265,14 @@ def evaluate_predictions(
     backend: str = "auto",
     image_names: Sequence[str] | None = None,
     seconds_per_image: Sequence[float] | None = None,
+    ap50_95: bool = True,
 ) -> EvaluationReport:
     """Score ``predictions`` against ``targets`` (both lists of dicts, one per image).
 
     Predictions hold ``boxes``, ``labels`` (1-based into ``classes``) and ``scores``; targets
-    hold ``boxes`` and ``labels`` and optionally ``unknown_boxes``.
+    hold ``boxes`` and ``labels`` and optionally ``unknown_boxes``. ``ap50_95=False`` skips the
+    COCO pass over ten IoU thresholds (AP50:95 then NaN): a registration's gate judges by AP50,
+    and that pass cost it about 0.5 s a model on 168 gate images.
     """
     if len(predictions) != len(targets):
         raise ValueError(f"{len(predictions)} predictions for {len(targets)} targets")
@@ -289,8 +292,8 @@ def evaluate_predictions(
         {"boxes": t["boxes"].float().cpu().reshape(-1, 4), "labels": t["labels"].long().cpu().reshape(-1)}
         for t in targets
     ]
-    ap50_95, overall = _per_class_ap(preds, gts, backend, None)
-    ap50, _ = _per_class_ap(preds, gts, backend, [0.5])
+    ap50_95, overall = _per_class_ap(preds, gts, backend, None) if ap50_95 else ({}, {})
+    ap50, overall50 = _per_class_ap(preds, gts, backend, [0.5])
 
     k = len(classes)
     tp, fp, n_gt, n_det = (np.zeros(k + 1, int) for _ in range(4))
@@ -368,7 +371,7 @@ def evaluate_predictions(
     )
     ms = [1000.0 * s for s in seconds_per_image] if seconds_per_image is not None else []
     summary = {
-        "map50": overall.get("map_50", math.nan),
+        "map50": overall50.get("map", math.nan),  # the AP50 pass's mAP: COCO's map_50
         "map50_95": overall.get("map", math.nan),
         "precision": ratio(tp.sum(), tp.sum() + fp.sum()),
         "recall": ratio(tp.sum(), n_gt.sum()),

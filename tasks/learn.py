@@ -5,6 +5,7 @@ None is cached: each reads or changes live workspace state (data, registry, file
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -67,7 +68,9 @@ def prime_learning(ws: Workspace, manifest: pd.DataFrame, classes: list[str], le
     """After a base model is promoted: its replay memory and :func:`ml.learn.prime.prime_caches`,
     so the first registration spends its minute on learning."""
     memory = update_replay_memory.fn(ws, manifest, classes, learn, checkpoint, registered["version"], seed)
+    started = time.perf_counter()
     model = load_checkpoint(checkpoint)
     return prime_caches(model, manifest, memory, learn, evaluate, ws.data_dir, ws.state_dir,
                         prediction_cache(ws, registered["model"], registered["version"]),
-                        feature_store(model, learn, ws.feature_cache_dir), hflip)
+                        feature_store(model, learn, ws.feature_cache_dir), hflip,
+                        load_s=time.perf_counter() - started)

@@ -13,8 +13,11 @@ Versions: the data version id is ``outs[0].md5`` of ``data.dvc`` exactly as DVC 
 e.g. ``"3f2a...9c.dir"`` (the ``.dir`` suffix included, so it equals what anyone reading
 ``data.dvc`` sees). Functions taking a version accept it with or without ``.dir``.
 
-All git/DVC work is done by subprocess (``dvc --wait-for-lock ...`` from this interpreter's
-venv, else ``dvc`` on PATH), with output captured and turned into one-line errors.
+Git and most DVC work is done by subprocess (``dvc --wait-for-lock ...`` from this interpreter's
+venv, else ``dvc`` on PATH), with output captured and turned into one-line errors. The DVC steps
+every registration takes, ``dvc status``, ``dvc add data`` and ``dvc push``, go through DVC's
+Python API in this process instead: each CLI start-up costs 1.4-1.8 s on a 2-core CPU, and a
+long-lived process (the warm registration worker) imports DVC only once (then 0.1-0.3 s a step).
 """
 
 from __future__ import annotations
@@ -197,6 +200,22 @@ class DataRepo:
     def _dvc(self, *args: str) -> str:
         return self._run([_dvc_executable(), "--wait-for-lock", *args], "dvc " + " ".join(args))
 
+    def _dvc_api(self, what: str, step: Callable[[Any], Any]) -> Any:
+        """``step(repo)`` on a :class:`dvc.repo.Repo` of the workspace, quiet and waiting for
+        DVC's lock like ``dvc --wait-for-lock -q``, and what it returns; any failure becomes a
+        one-line :class:`DataRepoError` naming ``what`` (the equivalent command line)."""
+        import logging
+
+        from dvc.logger import set_loggers_level
+        from dvc.repo import Repo
+
+        try:
+            with set_loggers_level(logging.CRITICAL), Repo(str(self.root), _wait_for_lock=True) as repo:
+                return step(repo)
+        except Exception as err:  # noqa: BLE001 - DVC's errors, and the filesystem's under it
+            raise DataRepoError(f"`{redact(what)}` failed ({type(err).__name__}): "
+                                f"{redact(_one_line(str(err)))}") from None
+
     def _git(self, *args: str) -> str:
         return self._run(["git", *args], "git " + " ".join(args))
 
@@ -304,8 +323,10 @@ class DataRepo:
         if version is None:
             return DataStatus(False, None, {"data.dvc": "missing"}, pending_journal=pending)
         changes: dict[str, str] = {}
-        for entry in json.loads(self._dvc("status", "--json", "data.dvc") or "{}").get(
-                "data.dvc", []):
+        target = [str(self.ws.data_dvc)]
+        local = self._dvc_api("dvc status data.dvc", lambda repo: repo.status(targets=target))
+        # one entry, keyed by data.dvc's path relative to this process's working directory
+        for entry in [e for entries in local.values() for e in entries]:
             if isinstance(entry, dict):
                 for kind, items in entry.items():
                     if isinstance(items, dict):
@@ -316,16 +337,16 @@ class DataRepo:
                 changes[str(entry)] = "changed"
         remote: dict[str, str] = {}
         if cloud and self.remote_url():
-            remote = {k: str(v) for k, v in json.loads(
-                self._dvc("status", "-c", "--json", "data.dvc") or "{}").items()}
+            remote = {k: str(v) for k, v in self._dvc_api(
+                "dvc status -c data.dvc", lambda repo: repo.status(targets=target, cloud=True)).items()}
         uncommitted = bool(self._git("status", "--porcelain", "--", "data.dvc").strip())
         clean = not changes and not remote and not uncommitted and not pending
         return DataStatus(clean, version, changes, remote, uncommitted, pending)
 
     def require_untouched(self) -> None:
         """Raise :class:`DataRepoError` unless ``data/`` is exactly its recorded version
-        (``dvc status``, about a second): a file edited, added or deleted behind objreg's back
-        would otherwise be trained on, or versioned by the next change, unnoticed."""
+        (``dvc status``, 0.1 s once DVC is imported): a file edited, added or deleted behind
+        objreg's back would otherwise be trained on, or versioned by the next change, unnoticed."""
         status = self.status()
         if not status.clean:
             version = status.version or "none"
@@ -370,7 +391,7 @@ class DataRepo:
             stage(self.ws.data_dir)
             failpoint("data-write")
             check_data_dir(self.ws.data_dir)
-            self._dvc("add", "-q", "data")
+            self._dvc_api("dvc add data", lambda repo: repo.add(str(self.root / "data")))
             version = self._finish(f"data: {reason}")
         return version
 
@@ -489,7 +510,8 @@ class DataRepo:
         retries = self.params.service_retries
         for attempt in range(retries + 1):
             try:
-                self._dvc("push", "data.dvc")
+                self._dvc_api("dvc push data.dvc",
+                              lambda repo: repo.push(targets=[str(self.root / "data.dvc")]))
                 return
             except DataRepoError as err:
                 if attempt == retries:

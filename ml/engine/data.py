@@ -86,25 +86,26 @@ def image_records(
     label_of = {name: i + 1 for i, name in enumerate(classes)}
     records: list[ImageRecord] = []
     skipped_boxes = dropped_images = 0
-    for image, rows in manifest.groupby("image", sort=False):
-        boxes, labels, unknown = [], [], []
-        drop = False
-        for row in rows.itertuples(index=False):
-            box = _box(row)
-            if row.role == "known" and row.class_name in label_of:
-                if box is None:
-                    skipped_boxes += 1
-                    continue
-                boxes.append(box)
-                labels.append(label_of[row.class_name])
-            elif row.role == "known" and other_known == "drop":
-                drop = True
-            elif row.role in ("known", "unknown"):
-                if box is not None:
-                    unknown.append(box)
-            elif row.role != "background":
-                raise ManifestError(f"{image}: unknown role '{row.role}'")
-        if drop:
+    # one pass over the rows (a groupby with a pass per image took 0.5 s for 200 images)
+    by_image: dict[str, tuple[list, list, list, list[bool]]] = {}
+    for row in manifest[["image", "role", "class_name", *BOX_COLUMNS]].itertuples(index=False):
+        boxes, labels, unknown, drop = by_image.setdefault(row.image, ([], [], [], [False]))
+        box = _box(row)
+        if row.role == "known" and row.class_name in label_of:
+            if box is None:
+                skipped_boxes += 1
+                continue
+            boxes.append(box)
+            labels.append(label_of[row.class_name])
+        elif row.role == "known" and other_known == "drop":
+            drop[0] = True
+        elif row.role in ("known", "unknown"):
+            if box is not None:
+                unknown.append(box)
+        elif row.role != "background":
+            raise ManifestError(f"{row.image}: unknown role '{row.role}'")
+    for image, (boxes, labels, unknown, drop) in by_image.items():
+        if drop[0]:
             dropped_images += 1
             continue
         if labels:

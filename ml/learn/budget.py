@@ -2,7 +2,9 @@
 
 The operator waits for the whole registration, not for the training alone. So the training
 gets what is left of ``learn.time_budget_s`` once ingest, labelling and the data commit are done,
-minus what evaluation and registration will take (estimated from the measured inference time).
+minus what evaluation and registration will take. The judging is estimated from two measured
+speeds: seconds per gate image whose body maps are cached (only the heads run), and seconds of a
+whole forward pass, which the new object's held-out views need (no map of them is cached yet).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from ml.dataset.fsutil import atomic_write_text
 
 JUDGE_SPEED_FILE = "learn-timing.json"  # in the workspace's state folder
 GUESSED_JUDGE_S_PER_IMAGE = 0.2  # before any measurement: a full forward pass on this CPU
+GUESSED_FORWARD_S_PER_IMAGE = GUESSED_JUDGE_S_PER_IMAGE  # the body included, before measuring one
 
 
 class BudgetError(ValueError):
@@ -27,6 +30,8 @@ def training_seconds(
     seconds_per_image: float,
     reserve_s: float,
     min_train_s: float = 5.0,
+    uncached_images: int = 0,
+    forward_s_per_image: float = 0.0,
 ) -> float:
     """Seconds the training may use.
 
@@ -34,32 +39,55 @@ def training_seconds(
         budget_s: the whole registration's budget.
         elapsed_s: spent so far (ingest, labelling, data commit, model load).
         eval_images: images the candidate will be evaluated on.
-        seconds_per_image: measured inference time per image.
+        seconds_per_image: measured judging time per image (whole judge stage).
         reserve_s: registration and summary (MLflow writes, artifacts).
         min_train_s: below this the registration cannot train: an error.
+        uncached_images: of ``eval_images``, those the judge must run the body on too.
+        forward_s_per_image: the measured seconds of that body pass, per image.
     Raises:
         BudgetError: less than ``min_train_s`` would be left.
     """
-    left = budget_s - elapsed_s - eval_images * seconds_per_image - reserve_s
+    after = eval_images * seconds_per_image + uncached_images * forward_s_per_image + reserve_s
+    left = budget_s - elapsed_s - after
     if left < min_train_s:
         raise BudgetError(
             f"time budget {budget_s:.0f} s leaves {max(left, 0):.1f} s to train (needs >= "
             f"{min_train_s:.0f} s; {elapsed_s:.1f} s spent before training, about "
-            f"{eval_images * seconds_per_image + reserve_s:.1f} s needed after it): raise "
-            f"--time-budget")
+            f"{after:.1f} s needed after it): raise --time-budget")
     return left
 
 
-def judge_seconds_per_image(state_dir: Path) -> float:
-    """Judging seconds per gate image, as the last judgement measured it (base training's
-    priming or the last registration); a CPU guess before any."""
+def _saved(state_dir: Path) -> dict:
     try:
         saved = json.loads((Path(state_dir) / JUDGE_SPEED_FILE).read_text(encoding="utf-8"))
-        return float(saved["judge_s_per_image"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return GUESSED_JUDGE_S_PER_IMAGE
+    except (OSError, ValueError):
+        return {}
+    return saved if isinstance(saved, dict) else {}
 
 
-def save_judge_seconds_per_image(state_dir: Path, seconds: float) -> None:
-    atomic_write_text(Path(state_dir) / JUDGE_SPEED_FILE,
-                      json.dumps({"judge_s_per_image": round(seconds, 4)}))
+def _number(saved: dict, key: str, guess: float) -> float:
+    try:
+        return float(saved[key])
+    except (KeyError, TypeError, ValueError):
+        return guess
+
+
+def judge_seconds_per_image(state_dir: Path) -> float:
+    """Judging seconds per gate image with cached body maps, as the last judgement measured it
+    (base training's priming or the last registration); a CPU guess before any."""
+    return _number(_saved(state_dir), "judge_s_per_image", GUESSED_JUDGE_S_PER_IMAGE)
+
+
+def forward_seconds_per_image(state_dir: Path) -> float:
+    """Seconds of a whole forward pass (body included) per image, as base training's priming
+    measured it on the gate images; a CPU guess before."""
+    return _number(_saved(state_dir), "forward_s_per_image", GUESSED_FORWARD_S_PER_IMAGE)
+
+
+def save_judge_seconds_per_image(state_dir: Path, seconds: float, forward_s: float | None = None) -> None:
+    """Save the judging speed (and the forward pass's, when measured; else the saved one stays)."""
+    saved = {"judge_s_per_image": round(seconds, 4)}
+    forward = forward_s if forward_s is not None else _saved(state_dir).get("forward_s_per_image")
+    if forward is not None:
+        saved["forward_s_per_image"] = round(float(forward), 4)
+    atomic_write_text(Path(state_dir) / JUDGE_SPEED_FILE, json.dumps(saved))

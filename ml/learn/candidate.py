@@ -76,7 +76,10 @@ def train_candidate(
     """Grow the champion by the classes it lacks and train it on the merged data for
     ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
     that was; ``feature_cache_dir``: where the frozen body's maps are cached, see
-    ``learn.feature_cache``); returns the checkpoint and what the training did."""
+    ``learn.feature_cache``); returns the checkpoint and what the training did. ``train_s``
+    counts from the call: the set-up (the champion loaded and grown, the data, the two looks
+    before training) comes out of it, so that the stage ends within the registration's budget."""
+    entered = time.perf_counter()
     learn = params.learn
     champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
@@ -99,15 +102,15 @@ def train_candidate(
     mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
                                           learn, params.evaluate)
     looked_at = time.perf_counter()
-    train_s = max(1.0, train_s - (looked_at - started))  # these looks come out of the budget
     repeats = {name: balance_repeats(n_new, n_other + extra, learn.new_share) for name in added} \
         if n_other else {}
     repeats = {**focus, **repeats}
-    train = learn_train_params(params.train, learn, train_s)
     zoom = scene_zoom_range(frame, added, old)
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
     group_transforms |= new_object_paste(frame, added, old, model.classes, Path(data_root),
                                          learn.scene_paste_p)
+    ready_at = time.perf_counter()
+    train = learn_train_params(params.train, learn, max(1.0, train_s - (ready_at - entered)))
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
@@ -126,7 +129,8 @@ def train_candidate(
             "pasted_into": sorted(g for g in group_transforms if g not in added),
             "resumed_from": str(resume_from) if resume_from else None, "imprinted": imprinted,
             "before_training_s": {"imprint": round(imprinted_at - started, 2),
-                                  "confusion": round(looked_at - imprinted_at, 2)},
+                                  "confusion": round(looked_at - imprinted_at, 2),
+                                  "setup": round(ready_at - entered - (looked_at - started), 2)},
             "feature_cache": dict(store.stats) if store is not None else None}
 
 

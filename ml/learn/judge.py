@@ -97,7 +97,7 @@ def _report(model: Detector, records: Sequence[ImageRecord], predictions: dict, 
         [predictions[r.image] for r in records], _targets(records), model.classes,
         score_threshold=params.score_threshold, iou_threshold=params.iou_threshold,
         backend=params.backend, image_names=[r.image for r in records],
-        seconds_per_image=[seconds_per_image] * len(records),
+        seconds_per_image=[seconds_per_image] * len(records), ap50_95=False,
     )
 
 

@@ -5,6 +5,7 @@ refreshes the replay memory of the classes it lacks."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -47,19 +48,26 @@ def refresh_replay_memory(memory_file: Path, manifest: pd.DataFrame, classes: li
 
 def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list[str]],
                  learn: LearnParams, evaluate: EvaluateParams, data_root: Path, state_dir: Path,
-                 cache: PredictionCache, store: FeatureStore | None, hflip: float = 0.0) -> dict[str, Any]:
+                 cache: PredictionCache, store: FeatureStore | None, hflip: float = 0.0,
+                 load_s: float = 0.0) -> dict[str, Any]:
     """Fill ``cache`` with ``model``'s detections on the gate images and ``store`` (None: no
     feature cache) with its body's maps of the gate images and of ``memory``'s images, in both
     orientations when training flips (``hflip``); then rehearse a judgement (the model against
-    itself) and save its seconds per gate image in ``state_dir`` for the first registration's
-    budget. Returns counts and the rehearsal's seconds."""
+    itself) and save, in ``state_dir`` for the first registration's budget, its seconds per
+    gate image (with ``load_s``, the seconds of loading a model, twice: a registration loads the
+    candidate and the champion) and those of the first pass's whole forward. Returns counts and
+    the rehearsal's seconds."""
     classes = list(memory)
     images = registration_gate_images(manifest, classes, learn.old_eval_max_images,
                                       learn.unknown_eval_max_images)
     source = FeatureSource(store, sha_of(manifest, images)) if store is not None else None
+    started = time.perf_counter()
     with progress_bar("gate images") as progress:
         predictions, ran = predictions_on(model, records_for(manifest, images, model.classes),
                                           data_root, evaluate.batch_size, cache, progress, source)
+    # a whole forward pass's seconds, where this pass computed the body (a fresh base's store)
+    bodies = store.stats["computed"] if store is not None else ran
+    forward_s = (time.perf_counter() - started) / bodies if bodies else None
     cache.store(model.classes, predictions)
     if store is not None:  # the replay memory's maps, as training flips them
         replay = sha_of(manifest, [i for name in classes for i in memory[name]])
@@ -69,7 +77,8 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
         store.trim()
     rehearsal = judge(model, model, manifest, images, data_root, evaluate, RegistryParams(), [],
                       cache, features=store)
-    save_judge_seconds_per_image(state_dir, rehearsal.seconds / max(len(images), 1))
+    save_judge_seconds_per_image(state_dir, (rehearsal.seconds + 2 * load_s) / max(len(images), 1),
+                                 forward_s)
     return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
             "body_maps_computed": store.stats["computed"] if store is not None else 0,
             "judge_s": round(rehearsal.seconds, 2)}

@@ -32,8 +32,10 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert info["data_version"] == repo.current_version() != before
     assert "kiwi" in repo.classes().names
     assert info["time_budget_s"] == params.learn.time_budget_s  # not the warm worker's
-    looks = info["training"]["before_training_s"]  # the row's start and the confusion look
-    assert set(looks) == {"imprint", "confusion"} and min(looks.values()) >= 0
+    looks = info["training"]["before_training_s"]  # the row's start, the confusion look, set-up
+    assert set(looks) == {"imprint", "confusion", "setup"} and min(looks.values()) >= 0
+    # the set-up and the looks come out of the training's seconds: the stage keeps to them
+    assert info["stages_s"]["train"] <= info["train_budget_s"] + 1.5
     rows = repo.manifest()
     session = rows[rows["session"] == info["session"]]
     assert set(session["split"]) == {"train", "test"} and set(session["class_name"]) == {"kiwi"}

@@ -78,6 +78,8 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
         assert f"ran warm (worker pid {worker.pid})" in done_stdout
         assert "objreg-detector v2 is champion" in done_stdout
         assert "learn-kiwi" in log.read_text()  # the flow ran in the worker's process
+        # the first-call costs (MLflow's store, the champion's checkpoint, DVC) paid at its start
+        assert "warmed up on objreg-detector v1" in log.read_text()
         assert _summary_champion(trained, "kiwi") == "1"
         assert _summary(trained, "kiwi")["time_budget_s"] == 500.0  # the warm budget
         assert second.returncode == 0, second.stderr

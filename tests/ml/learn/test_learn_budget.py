@@ -5,9 +5,11 @@ from __future__ import annotations
 import pytest
 
 from ml.learn.budget import (
+    GUESSED_FORWARD_S_PER_IMAGE,
     GUESSED_JUDGE_S_PER_IMAGE,
     JUDGE_SPEED_FILE,
     BudgetError,
+    forward_seconds_per_image,
     judge_seconds_per_image,
     save_judge_seconds_per_image,
     training_seconds,
@@ -44,3 +46,16 @@ def test_training_seconds_leaves_room_for_judging():
                             reserve_s=10) == pytest.approx(30)
     with pytest.raises(BudgetError, match="raise --time-budget"):
         training_seconds(20, elapsed_s=10, eval_images=50, seconds_per_image=0.2, reserve_s=5)
+
+
+def test_the_new_views_body_passes_are_budgeted_apart():
+    # 100 gate images at 0.05 s with cached maps, 8 of them new views needing a 0.1 s forward
+    assert training_seconds(40.0, 10.0, 100, 0.05, 3.0, uncached_images=8,
+                            forward_s_per_image=0.1) == pytest.approx(40 - 10 - 5 - 0.8 - 3)
+
+
+def test_a_registration_keeps_the_forward_speed_priming_measured(tmp_path):
+    assert forward_seconds_per_image(tmp_path) == GUESSED_FORWARD_S_PER_IMAGE
+    save_judge_seconds_per_image(tmp_path, 0.06, forward_s=0.09)  # priming: both
+    save_judge_seconds_per_image(tmp_path, 0.05)  # a registration: the judging speed alone
+    assert (judge_seconds_per_image(tmp_path), forward_seconds_per_image(tmp_path)) == (0.05, 0.09)
