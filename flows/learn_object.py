@@ -417,7 +417,7 @@ def _uncached(run: _Run, images: list[str]) -> int:
 def _save_judge_speed(ws: Workspace, judge_s: float, images: int, cache: dict | None) -> None:
     """The judge stage's seconds per gate image for the next registration's budget, less the
     body passes on the images whose maps it had to compute (those are budgeted apart)."""
-    computed = cache["computed"] if cache else 0
+    computed = cache.get("computed", 0) if cache else 0
     body_s = computed * forward_seconds_per_image(ws.state_dir)
     save_judge_seconds_per_image(ws.state_dir, max(judge_s - body_s, 0.0) / max(images, 1))
 

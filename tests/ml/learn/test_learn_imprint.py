@@ -7,7 +7,7 @@ import torch
 
 from ml.detector import build_detector
 from ml.detector.model import add_class
-from ml.engine.data import image_records
+from ml.engine.data import DetectionDataset, image_records
 from ml.learn.imprint import box_features, imprint_new_class
 from tests.ml.engine.engine_shapes import CLASSES, make_shapes, tiny_model_params
 
@@ -45,11 +45,25 @@ def test_imprinting_makes_the_new_class_win_on_its_own_boxes_and_keeps_the_old_r
     assert torch.allclose(deltas[disc], deltas[1:disc].mean(dim=0))  # a class-agnostic box start
 
 
+@torch.no_grad()
+def _with_data_statistics(model, records, root):
+    """``model`` (in eval mode) with its BatchNorm statistics taken from ``records``' images:
+    through a random mobilenet's 16 blocks with the initial statistics the activations shrink
+    to about 1e-8, and every box would have the same features."""
+    for norm in (m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)):
+        norm.reset_running_stats()
+        norm.momentum = None  # a plain average over the batches
+    model.train()
+    images, _ = model.transform([DetectionDataset(records, root)[i][0] for i in range(len(records))])
+    model.backbone(images.tensors)
+    return model.eval()
+
+
 def test_imprinting_against_the_old_objects_keeps_the_new_logit_off_them(shapes):
     root, manifest = shapes
     old = [c for c in CLASSES if c != "disc"]
-    champion = build_detector(old, tiny_model_params()).eval()
     records = image_records(manifest, [*old, "disc"])
+    champion = _with_data_statistics(build_detector(old, tiny_model_params()), records, root)
     discs = [r for r in records if r.group == "disc"]
     olds = [r for r in records if r.group != "disc"]
     wins = {}
