@@ -415,11 +415,12 @@ def _uncached(run: _Run, images: list[str]) -> int:
 
 
 def _save_judge_speed(ws: Workspace, judge_s: float, images: int, cache: dict | None) -> None:
-    """The judge stage's seconds per gate image for the next registration's budget, less the
-    body passes on the images whose maps it had to compute (those are budgeted apart)."""
+    """The judge stage's seconds per gate image for the next registration's budget, as
+    :func:`ml.learn.budget.training_seconds` counts them: the images whose maps it had to
+    compute cost a whole forward (budgeted apart) and a second heads pass (the champion's)."""
     computed = cache.get("computed", 0) if cache else 0
     body_s = computed * forward_seconds_per_image(ws.state_dir)
-    save_judge_seconds_per_image(ws.state_dir, max(judge_s - body_s, 0.0) / max(images, 1))
+    save_judge_seconds_per_image(ws.state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1))
 
 
 def _register_candidate(run: _Run, session: str, checkpoint: Path, verdict) -> dict[str, str]:

@@ -42,12 +42,15 @@ def training_seconds(
         seconds_per_image: measured judging time per image (whole judge stage).
         reserve_s: registration and summary (MLflow writes, artifacts).
         min_train_s: below this the registration cannot train: an error.
-        uncached_images: of ``eval_images``, those the judge must run the body on too.
-        forward_s_per_image: the measured seconds of that body pass, per image.
+        uncached_images: of ``eval_images``, those whose body maps are not cached: the judge
+            runs the candidate's whole forward on them, then the champion's heads (the
+            champion's detections on them are not cached either).
+        forward_s_per_image: the measured seconds of that whole forward, per image.
     Raises:
         BudgetError: less than ``min_train_s`` would be left.
     """
-    after = eval_images * seconds_per_image + uncached_images * forward_s_per_image + reserve_s
+    judging = eval_images * seconds_per_image + uncached_images * (forward_s_per_image + seconds_per_image)
+    after = judging + reserve_s
     left = budget_s - elapsed_s - after
     if left < min_train_s:
         raise BudgetError(

@@ -50,8 +50,9 @@ def test_training_seconds_leaves_room_for_judging():
 
 def test_the_new_views_body_passes_are_budgeted_apart():
     # 100 gate images at 0.05 s with cached maps, 8 of them new views needing a 0.1 s forward
+    # (the candidate's) and a second heads pass (the champion's)
     assert training_seconds(40.0, 10.0, 100, 0.05, 3.0, uncached_images=8,
-                            forward_s_per_image=0.1) == pytest.approx(40 - 10 - 5 - 0.8 - 3)
+                            forward_s_per_image=0.1) == pytest.approx(40 - 10 - 5 - 8 * 0.15 - 3)
 
 
 def test_a_registration_keeps_the_forward_speed_priming_measured(tmp_path):
