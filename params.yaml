@@ -297,10 +297,12 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # Images showing only unknown objects (role unknown) the judge runs both models on, to count
   # the candidate's unknown false positives (registry.max_unknown_fp_increase); 0: not judged.
   unknown_eval_max_images: 20
-  # Kept from the budget after training, besides the judging time (measured per gate image by
-  # the last registration): loading the candidate, MLflow writes, registering. These took
-  # 1.5-2.5 s; 12 s left ~10 s of the minute unused.
-  reserve_s: 6.0
+  # Kept from the budget after training, besides the judging time (estimated from measured
+  # speeds, see ml/learn/budget.py): the MLflow writes and registering (0.8-1.0 s) and the
+  # estimate's error. With 3 s, 5 of 5 warm 30 s requests registered within their budget,
+  # 0.8-2.7 s early (2026-12-21, benchmarks.warm_learn --set learn.reserve_s=3); 6 s left
+  # 3-7 s of a 38 s budget unused.
+  reserve_s: 3.0
   max_train_s: null  # cap on the training's share (None: all)
   # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
   # after a crash instead of starting the training over.

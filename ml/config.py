@@ -392,10 +392,12 @@ class LearnParams(Section):
     # simulated seed has 78 test images (36-44 boxes a class): all of them.
     old_eval_max_images: int = Field(default=200, ge=1)
     unknown_eval_max_images: int = Field(default=20, ge=0)  # unknown-object images judged
-    # Kept from the budget after training, besides the judging time (measured per gate image by
-    # the last registration): loading the candidate, MLflow writes, registering. These took
-    # 1.5-2.5 s; 12 s left ~10 s of the minute unused.
-    reserve_s: float = Field(default=6.0, ge=0.0)
+    # Kept from the budget after training, besides the judging time (estimated from measured
+    # speeds, see ml/learn/budget.py): the MLflow writes and registering (0.8-1.0 s) and the
+    # estimate's error. With 3 s, 5 of 5 warm 30 s requests registered within their budget,
+    # 0.8-2.7 s early (2026-12-21, benchmarks.warm_learn --set learn.reserve_s=3); 6 s left
+    # 3-7 s of a 38 s budget unused.
+    reserve_s: float = Field(default=3.0, ge=0.0)
     max_train_s: float | None = Field(default=None, gt=0)  # cap on the training's share (None: all)
     # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
     # after a crash instead of starting the training over.
