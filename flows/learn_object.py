@@ -57,8 +57,9 @@ from ml.learn import registration_gate_images, sheet_images, training_seconds
 from ml.learn.budget import (
     forward_seconds_per_image,
     judge_seconds_per_image,
-    save_judge_seconds_per_image,
+    save_registration_judge_speed,
 )
+from ml.learn.cached_features import caches_body_maps
 from ml.learn.lock import describe_place, registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.openset.rejection import report_unknowns
@@ -352,7 +353,8 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
                                       manifest, images, params.evaluate, params.registry,
                                       training["added"], params.learn)
         _log_judgement(uri, run_id, verdict, clock, params)
-        _save_judge_speed(ws, clock.stages["judge"], len(images), verdict.feature_cache)
+        save_registration_judge_speed(ws.state_dir, clock.stages["judge"], len(images),
+                                      (verdict.feature_cache or {}).get("computed", 0))
         registered = _register_candidate(run, session, Path(training["checkpoint"]), verdict)
     registered_at = round(clock.elapsed, 1)
     with clock("after"):
@@ -407,20 +409,10 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
 def _uncached(run: _Run, images: list[str]) -> int:
     """Gate images whose body maps the judge will have to compute: the new object's held-out
     views (none cached yet), when the judge uses cached maps at all."""
-    learn = run.params.learn
-    if learn.feature_cache == "off" or learn.freeze == "none":
+    if not caches_body_maps(run.params.learn):
         return 0
     new = set(run.manifest.loc[run.manifest["class_name"] == run.label, "image"])
     return sum(image in new for image in images)
-
-
-def _save_judge_speed(ws: Workspace, judge_s: float, images: int, cache: dict | None) -> None:
-    """The judge stage's seconds per gate image for the next registration's budget, as
-    :func:`ml.learn.budget.training_seconds` counts them: the images whose maps it had to
-    compute cost a whole forward (budgeted apart) and a second heads pass (the champion's)."""
-    computed = cache.get("computed", 0) if cache else 0
-    body_s = computed * forward_seconds_per_image(ws.state_dir)
-    save_judge_seconds_per_image(ws.state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1))
 
 
 def _register_candidate(run: _Run, session: str, checkpoint: Path, verdict) -> dict[str, str]:

@@ -94,3 +94,11 @@ def save_judge_seconds_per_image(state_dir: Path, seconds: float, forward_s: flo
     if forward is not None:
         saved["forward_s_per_image"] = round(float(forward), 4)
     atomic_write_text(Path(state_dir) / JUDGE_SPEED_FILE, json.dumps(saved))
+
+
+def save_registration_judge_speed(state_dir: Path, judge_s: float, images: int, computed: int) -> None:
+    """A registration's judge stage (``judge_s`` over ``images`` gate images, of which it
+    computed the body maps of ``computed``) as the per-image speed :func:`training_seconds`
+    counts with: those images cost a whole forward (saved apart) and a second heads pass."""
+    body_s = computed * forward_seconds_per_image(state_dir)
+    save_judge_seconds_per_image(state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1))

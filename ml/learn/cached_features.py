@@ -18,10 +18,15 @@ from ml.detector.feature_cache import FeatureSource, FeatureStore
 from ml.detector.features import supports_features
 
 
+def caches_body_maps(learn: LearnParams) -> bool:
+    """Whether ``learn`` keeps the frozen body's maps (the feature cache on, the body frozen)."""
+    return learn.feature_cache != "off" and learn.freeze != "none"
+
+
 def feature_store(model: nn.Module, learn: LearnParams, folder: Path | None) -> FeatureStore | None:
     """The store of ``model``'s body maps in ``folder``, or None when ``learn`` caches none
     (``feature_cache`` off, the body trains, no folder, or a backbone without an FPN split)."""
-    if learn.feature_cache == "off" or learn.freeze == "none" or folder is None:
+    if not caches_body_maps(learn) or folder is None:
         return None
     if not supports_features(model):
         return None

@@ -12,6 +12,7 @@ from ml.learn.budget import (
     forward_seconds_per_image,
     judge_seconds_per_image,
     save_judge_seconds_per_image,
+    save_registration_judge_speed,
     training_seconds,
 )
 
@@ -60,3 +61,13 @@ def test_a_registration_keeps_the_forward_speed_priming_measured(tmp_path):
     save_judge_seconds_per_image(tmp_path, 0.06, forward_s=0.09)  # priming: both
     save_judge_seconds_per_image(tmp_path, 0.05)  # a registration: the judging speed alone
     assert (judge_seconds_per_image(tmp_path), forward_seconds_per_image(tmp_path)) == (0.05, 0.09)
+
+
+def test_a_registrations_judge_stage_is_saved_as_the_budget_counts_it(tmp_path):
+    save_judge_seconds_per_image(tmp_path, 0.06, forward_s=0.1)
+    # 10 s for 100 gate images, 10 of them with body maps computed: 1 s of forwards, and
+    # 110 heads passes (the champion's on those 10) in the other 9 s
+    save_registration_judge_speed(tmp_path, 10.0, 100, 10)
+    assert judge_seconds_per_image(tmp_path) == round(9.0 / 110, 4)
+    assert training_seconds(40.0, 10.0, 100, judge_seconds_per_image(tmp_path), 0.0, uncached_images=10,
+                            forward_s_per_image=0.1) == pytest.approx(40 - 10 - 10, abs=0.01)
