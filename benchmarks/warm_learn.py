@@ -95,7 +95,7 @@ def _learn(ws: Path, kind: str, folders: list[Path]) -> float:
 
 
 def _start_worker(ws: Path, log: Path, timeout: float = 300) -> subprocess.Popen:
-    from flows.worker import read_record
+    from flows.worker_client import read_record
     from ml.workspace import Workspace
 
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "OBJREG_WORKSPACE")}

@@ -246,20 +246,31 @@ def learn(
     learn.time_budget_s (through a running `objreg worker`: learn.warm_time_budget_s)."""
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
-    from flows.runtime import exit_skipping_prefect_teardown, learn_cold, process_started_at
+    from flows.runtime import (
+        exit_skipping_prefect_teardown,
+        learn_cold,
+        process_started_at,
+        quiet_console_tracebacks,
+    )
     from ml.learn.request import LearnRequest
 
     triggered_at = process_started_at()  # the budget covers the whole command
-    ws, _ = activate(workspace)
+    ws, _ = activate(workspace, runs_flows=False)  # Prefect only when it runs cold (1.5 s)
     request = LearnRequest(str(ws.root), label, str(captures) if captures else None,
                            str(captures_back) if captures_back else None, time_budget, update,
                            review, camera, replay, freeze, export, resume, triggered_at)
     from flows.learn_request import read_worker_record
+    from flows.worker_client import WorkerUnreachable
 
     warm = read_worker_record(ws)
     if warm is not None:
-        _learn_warm(warm, request)
-        return
+        try:
+            _learn_warm(warm, request)
+            return
+        except WorkerUnreachable as gone:  # a record left by a worker that did not stop cleanly
+            err.print(f"the warm worker's record is stale: {gone}; running cold", style="yellow",
+                      markup=False, highlight=False)
+    quiet_console_tracebacks()
     outcome = learn_cold(request)
     from flows.reports import result_table
 
@@ -274,20 +285,24 @@ def learn(
 
 
 def _learn_warm(record: dict, request: LearnRequest) -> None:
-    """``objreg learn`` through the workspace's warm worker, with a spinner while it works."""
+    """``objreg learn`` through the workspace's warm worker: its stage lines as they come, and a
+    spinner while it works."""
     from flows.reports import result_table
-    from flows.worker import learn_warm
+    from flows.worker_client import learn_warm
     from ml.learn.lock import describe_place
 
     what = f"registering {request.label} on the warm worker (pid {record['pid']})"
 
-    def say_place(place: int) -> None:  # a line that stays: the spinner's text does not
-        err.print(f"the warm worker is busy: {describe_place(place)}", style="yellow", markup=False,
-                  highlight=False)
+    def show(event: dict) -> None:  # lines that stay: the spinner's text does not
+        if event.get("event") == "place":
+            err.print(f"the warm worker is busy: {describe_place(int(event['place']))}",
+                      style="yellow", markup=False, highlight=False)
+        elif event.get("event") == "line":
+            err.print(str(event.get("text", "")), style="dim", markup=False, highlight=False)
 
     with err.status(what) as status:
-        info = learn_warm(record, request, on_wait=lambda s: status.update(f"{what}: {s:.0f} s"),
-                          on_place=say_place)
+        info = learn_warm(record, request, on_event=show,
+                          on_tick=lambda s: status.update(f"{what}: {s:.0f} s"))
     out.print(result_table(info))
     out.print(f"ran warm (worker pid {record['pid']})", style="dim", markup=False,
               highlight=False)

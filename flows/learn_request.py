@@ -126,7 +126,7 @@ def read_worker_record(ws: Workspace) -> dict[str, Any] | None:
     """The workspace's live warm worker (``objreg worker``), or None; without importing Prefect."""
     if not ws.worker_file.is_file():
         return None
-    from flows.worker import read_record
+    from flows.worker_client import read_record
 
     return read_record(ws)
 

@@ -3,49 +3,57 @@
 A cold ``objreg learn`` spends 10-22 s of its budget before the flow starts: importing torch,
 torchvision, timm, MLflow and Prefect, and starting a temporary Prefect server. The worker is
 one long-lived process that has done all of that once. It is a Prefect task worker
-(``prefect.task_worker.serve``) for :func:`learn_request`; ``objreg learn`` submits the request
-with ``.delay()`` and waits for its task run. The registration itself is the same
-``learn-object`` flow (its lock, checks, resume and gates), run inside the worker; the champion
-is resolved from the registry at every request, so a promotion or a rollback made by anyone is
-followed.
+(``prefect.task_worker.serve``) for :func:`learn_request`, one request at a time; the
+registration itself is the same ``learn-object`` flow (its lock, checks, resume and gates), run
+inside the worker; the champion is resolved from the registry at every request, so a
+promotion or a rollback made by anyone is followed.
 
-The worker records itself in ``.objreg/worker.json`` (pid, host, API URL). Without
-``PREFECT_API_URL`` it starts a Prefect server of its own on loopback for its lifetime.
+``objreg learn`` reaches it through a loopback socket (:mod:`flows.worker_client`, the
+standard library only): the worker's door (:class:`RequestDoor`) submits the request as the
+task's run (``.delay()``), tells the client its place in the queue, forwards the
+registration's log lines and its outcome. Anyone with Prefect can submit ``learn_request``
+with ``.delay()`` too; both meet in the same queue.
 
-Importing this module is cheap (Prefect, no torch): the CLI imports it on the warm path.
+The worker records itself in ``.objreg/worker.json`` (pid, host, port, token, API URL; only its
+user can read it). Without ``PREFECT_API_URL`` it starts a Prefect server of its own on
+loopback for its lifetime.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
 import logging
 import os
+import secrets
 import signal
-import socket
+import socketserver
+import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from flows.worker_client import WorkerGone, read_record, worker_record_text
 from ml.dataset.fsutil import atomic_write_text
-from ml.learn.request import LearnRequest
 from ml.workspace import Workspace, process_alive
 
-POLL_S = 0.2  # how often ``objreg learn`` asks for the task run's state
+POLL_S = 0.2  # how often the door asks for a request's task run state
 # How long the worker's Prefect server may keep failing the polls (a 503 while its SQLite
-# database is busy under load, seen in CI) before ``objreg learn`` gives up waiting.
+# database is busy under load, seen in CI) before the request is given up on.
 SERVER_PATIENCE_S = 60.0
 REQUEST_TASK = "learn-object-request"
+MAX_MESSAGE = 1 << 20  # bytes: a request is a few hundred
 
 # epoch seconds when this worker last became free: a request sent before it waited in the
 # queue until then (the worker runs one request at a time)
 _free_since = 0.0
-
-
-class WorkerGone(RuntimeError):
-    """The warm worker stopped while it held a request."""
+# the task run id of the request running now: whose log lines the door forwards
+_running_request: str | None = None
 
 
 @task(name=REQUEST_TASK, cache_policy=NO_CACHE, persist_result=True)
@@ -59,9 +67,12 @@ def learn_request(workspace: str, label: str, captures: str | None, captures_bac
     JSON) and ``submitted_at``, the epoch seconds when the client sent it: the time it then
     waited for the request before it adds to the flow's stage ``queued``, outside the budget.
     Without a budget of its own the request gets ``learn.warm_time_budget_s``."""
-    global _free_since
+    global _free_since, _running_request
+    from prefect.runtime import task_run
+
     from flows.learn_object import learn_object
 
+    _running_request = str(task_run.id)
     if submitted_at:
         queued_s += max(0.0, _free_since - submitted_at)
     if time_budget_s is None:
@@ -72,27 +83,14 @@ def learn_request(workspace: str, label: str, captures: str | None, captures_bac
                             triggered_at=triggered_at, queued_s=queued_s)
     finally:
         _free_since = time.time()
+        _running_request = None
 
 
 # -------------------------------------------------------------------------- the record
-def read_record(ws: Workspace) -> dict[str, Any] | None:
-    """The worker recorded for ``ws`` when it is alive on this host, else None (a stale record
-    of a killed worker is ignored)."""
-    try:
-        record = json.loads(ws.worker_file.read_text(encoding="utf-8"))
-        pid, host, url = int(record["pid"]), record["host"], record["api_url"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    if host != socket.gethostname() or not process_alive(pid) or not url:
-        return None
-    return record
-
-
-def _write_record(ws: Workspace, api_url: str) -> None:
+def _write_record(ws: Workspace, api_url: str, port: int, token: str) -> None:
     ws.state_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(ws.worker_file, json.dumps({
-        "pid": os.getpid(), "host": socket.gethostname(), "api_url": api_url,
-        "started_at": time.time(), "workspace": str(ws.root)}, indent=1))
+    # atomic_write_text's temporary file is created 0600, and the rename keeps that
+    atomic_write_text(ws.worker_file, worker_record_text(os.getpid(), port, token, api_url, str(ws.root)))
 
 
 def _remove_record(ws: Workspace) -> None:
@@ -128,6 +126,10 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, _interrupt)
     started = time.perf_counter()
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401 - the training's learning curve, 0.65 s the first time
     import sklearn.linear_model  # noqa: F401 - the new class's row (learn.new_class_init: contrast)
     import torchmetrics.detection  # noqa: F401 - the judge's metric, 1.5-5 s to import (scipy)
 
@@ -135,16 +137,20 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
 
     imported = time.perf_counter() - started
     warmed = warm_up(ws)
+    door = RequestDoor(url, float(time.time()))
+    threading.Thread(target=door.serve_forever, name="request-door", daemon=True).start()
     try:
         with temporary_settings({PREFECT_API_URL: url}):
-            _write_record(ws, url)
+            _write_record(ws, url, door.port, door.token)
             budget = ws.load_params().learn.warm_time_budget_s
-            on_ready(f"warm worker for {ws.root}: pid {os.getpid()}, Prefect API {url} "
-                     f"(imports {imported:.1f} s, {warmed}); a request gets "
-                     f"{budget:g} s (learn.warm_time_budget_s); Ctrl-C stops it")
+            on_ready(f"warm worker for {ws.root}: pid {os.getpid()}, Prefect API {url}, requests "
+                     f"on 127.0.0.1:{door.port} (imports {imported:.1f} s, {warmed}); a request "
+                     f"gets {budget:g} s (learn.warm_time_budget_s); Ctrl-C stops it")
             serve(learn_request, limit=1)
     finally:
         _remove_record(ws)
+        door.shutdown()
+        door.server_close()
         if server is not None:
             server.stop()
 
@@ -175,45 +181,111 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-# -------------------------------------------------------------------------- the client
-def learn_warm(record: dict[str, Any], request: LearnRequest, on_wait=None,
-               on_place=None) -> dict[str, Any]:
-    """One registration through the worker in ``record``: the request's cheap checks here (a
-    bad one is refused without bothering the worker; the champion lookup is left to it), the
-    flow there; returns the registration's summary. ``on_wait`` and ``on_place``: see
-    :func:`submit_and_wait`."""
-    from flows.learn_request import check_request, completed_registration
+# -------------------------------------------------------------------------- the door
+class RequestDoor(socketserver.ThreadingTCPServer):
+    """The worker's loopback socket for ``objreg learn`` (:mod:`flows.worker_client`): each
+    connection, in a thread of its own, is one request, submitted as :func:`learn_request`'s
+    run and followed to its end."""
 
-    stored = check_request(request, champion=False)
-    started = time.time()
-    submit_and_wait(record, request, on_wait, on_place)
-    info = completed_registration(request, stored, started)
-    if info is None:
-        raise RuntimeError("the warm worker finished, but the registration left no summary")
-    return info
+    daemon_threads = True  # a client that hangs up leaves nothing to join at shutdown
+    allow_reuse_address = True
+
+    def __init__(self, api_url: str, started_at: float) -> None:
+        super().__init__(("127.0.0.1", 0), _RequestHandler)
+        self.api_url = api_url
+        self.token = secrets.token_hex(16)
+        self.me = {"pid": os.getpid(), "started_at": started_at}  # what :func:`_wait` needs
+
+    @property
+    def port(self) -> int:
+        return int(self.server_address[1])
 
 
-def submit_and_wait(record: dict[str, Any], request: LearnRequest, on_wait=None,
-                    on_place=None) -> None:
-    """Submit ``request`` to the worker in ``record`` and wait for its task run to end; raises
-    the registration's error when it failed, :class:`WorkerGone` when the worker died
-    meanwhile. ``on_wait(seconds)`` is called at every poll; ``on_place(place)`` whenever the
-    request's place in the worker's queue changes while it waits (1 = next, after the running
-    one; see :func:`ml.learn.lock.describe_place`). The registration's summary is then on disk
-    (``summary.json``)."""
-    from prefect.settings import PREFECT_API_URL, temporary_settings
+class _RequestHandler(socketserver.BaseRequestHandler):
+    """One connection: read the request, answer with its events (see the client's module)."""
 
-    # Prefect is already imported (the CLI configures its logging): its settings must be
-    # pointed at the worker's API explicitly, the environment alone comes too late
-    tasks_logger = logging.getLogger("prefect.tasks")  # "Created task run ...": not for operators
-    level = tasks_logger.level
-    with temporary_settings({PREFECT_API_URL: record["api_url"]}):
-        tasks_logger.setLevel(logging.WARNING)
+    def handle(self) -> None:
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
+        from flows.runtime import one_line
+
+        door: RequestDoor = self.server  # type: ignore[assignment]
+        send = _Sender(self.request)
+        arguments, submitted_at = self._read(door.token)
+        if arguments is None:
+            send(event="refused", error="the warm worker refused the request (wrong token or "
+                 "an unreadable message)")
+            return
+        with temporary_settings({PREFECT_API_URL: door.api_url}):  # settings are per thread
+            try:
+                future = learn_request.delay(**arguments, submitted_at=submitted_at)
+                with _forwarded_lines(str(future.task_run_id), send):
+                    _wait(door.me, future.task_run_id, None,
+                          lambda place: send(event="place", place=place))
+            except Exception as err:  # noqa: BLE001 - the client gets the one line
+                send(event="failed", error=one_line(err))
+                return
+        send(event="done")
+
+    def _read(self, token: str) -> tuple[dict[str, Any] | None, float | None]:
+        """The request's arguments and sending time, or (None, None) when it is not one."""
+        with self.request.makefile("rb") as stream:
+            line = stream.readline(MAX_MESSAGE)
         try:
-            future = learn_request.delay(**request.arguments(), submitted_at=time.time())
-        finally:
-            tasks_logger.setLevel(level)
-        _wait(record, future.task_run_id, on_wait, on_place)
+            message = json.loads(line)
+            arguments = dict(message["request"])
+            submitted_at = float(message.get("submitted_at") or 0.0) or None
+            trusted = hmac.compare_digest(str(message.get("token", "")), token)
+        except (ValueError, KeyError, TypeError):
+            return None, None
+        return (arguments, submitted_at) if trusted else (None, None)
+
+
+class _Sender:
+    """Writes events to one client from any thread; a client that hung up is no longer written
+    to (its registration goes on: the operator's Ctrl-C does not cancel a registration)."""
+
+    def __init__(self, conn) -> None:
+        self.conn = conn
+        self.lock = threading.Lock()
+        self.open = True
+
+    def __call__(self, **event: Any) -> None:
+        data = json.dumps(event, default=str).encode() + b"\n"
+        with self.lock:
+            if not self.open:
+                return
+            try:
+                self.conn.sendall(data)
+            except OSError:
+                self.open = False
+
+
+@contextmanager
+def _forwarded_lines(task_run_id: str, send: Callable[..., None]) -> Iterator[None]:
+    """While in the block, the lines the learn-object flow logs (its stages as they go, its
+    warnings, the flow run's page) are sent as ``line`` events, when they come from request
+    ``task_run_id``. A flow run inside a task logs its prints through the task's logger."""
+    handler = _LineForwarder(task_run_id, send)
+    loggers = [logging.getLogger(name) for name in ("prefect.flow_runs", "prefect.task_runs")]
+    for logger in loggers:
+        logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
+
+
+class _LineForwarder(logging.Handler):
+    def __init__(self, task_run_id: str, send: Callable[..., None]) -> None:
+        super().__init__(logging.INFO)
+        self.task_run_id, self.send = task_run_id, send
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if _running_request != self.task_run_id or record.module == "task_engine":
+            return  # another request's, or a task's "Finished in state Completed()"
+        self.send(event="line", text=record.getMessage(), level=record.levelname)
 
 
 def _wait(record: dict[str, Any], task_run_id, on_wait, on_place) -> None:

@@ -139,6 +139,7 @@ def train_detector(
     lr_factors: Mapping[str, float] | None = None,
     group_transforms: Mapping[str, Callable] | None = None,
     features: FeatureSource | None = None,
+    sample_images: int = _SAMPLE_IMAGES,
 ) -> TrainResult:
     """Train ``model`` in place on the manifest's train split under ``train``'s limits.
 
@@ -165,6 +166,8 @@ def train_detector(
             that group's images (e.g. :func:`~ml.engine.presets.scene_zoom_out` for new views).
         features: training images served as a frozen body's cached maps (the caller keeps the
             body frozen, see :mod:`ml.detector.feature_cache`).
+        sample_images: how many held-out images the MLflow run gets drawn with the trained
+            model's detections (``samples/<i>.png``, after training: ~0.2 s an image on a CPU).
     """
     started = time.perf_counter()
     if (mlflow_client is None) != (run_id is None):
@@ -235,7 +238,7 @@ def train_detector(
     mlflow_hook = None
     if mlflow_client is not None:
         source = val_dataset if val_dataset is not None else DetectionDataset(train_records, data_root)
-        samples = [source[i][0] for i in range(min(_SAMPLE_IMAGES, len(source)))]
+        samples = [source[i][0] for i in range(min(sample_images, len(source)))]
         mlflow_hook = MlflowLogger(
             mlflow_client,
             run_id,

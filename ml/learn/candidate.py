@@ -12,7 +12,8 @@ import pandas as pd
 
 from ml.config import EvaluateParams, LearnParams, LossParams, Params, TrainParams
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
-from ml.detector.feature_cache import FeatureStore
+from ml.detector.feature_cache import FeatureSource, FeatureStore
+from ml.detector.features import body_fingerprint
 from ml.detector.model import Detector, add_class
 from ml.engine.data import image_records
 from ml.engine.presets import PasteObject, scene_zoom_out
@@ -100,7 +101,7 @@ def train_candidate(
         if learn.new_class_init != "random" else None
     imprinted_at = time.perf_counter()
     mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
-                                          learn, params.evaluate)
+                                          learn, params.evaluate, store)
     looked_at = time.perf_counter()
     repeats = {name: balance_repeats(n_new, n_other + extra, learn.new_share) for name in added} \
         if n_other else {}
@@ -117,6 +118,9 @@ def train_candidate(
         repeat_groups=repeats, hooks=hooks, lr_factors={"backbone.": learn.backbone_lr_factor},
         log_params={}, resume_from=resume_from, group_transforms=group_transforms,
         features=training_source(store, frame, added, learn, params.train.hflip),
+        # none drawn into the run: the flow's detections sheet of the gate images comes after
+        # registering, where these 0.8-1 s (4 images, sim) would have come out of the training
+        sample_images=0,
     )
     if store is not None:
         store.trim()
@@ -138,21 +142,23 @@ def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: P
             contrast: bool = False, store: FeatureStore | None = None) -> dict[str, dict]:
     """Each added class's rows imprinted from :data:`IMPRINT_VIEWS` of its training views
     (:mod:`ml.learn.imprint`), with ``contrast`` against the old objects' boxes in as many
-    replayed pictures (their body maps from ``store`` when it has them); class -> what was set,
-    or why nothing was (the rows then stay random)."""
+    replayed pictures; class -> what was set, or why nothing was (the rows then stay random).
+    With a ``store``, the body maps of both come from it, and the new views' stay there for
+    the confusion look (:func:`replay_focus`), which then runs only the champion's FPN and heads
+    on the views the two share (0.4-1 s a registration)."""
     records = image_records(frame, model.classes, other_known="unknown")
     olds = [r for r in records if r.group not in added and len(r.boxes)]
+    maps = _stored_maps(store, frame, data_root)
     negatives = None
     if contrast and olds:
-        negatives = box_features(model, evenly_spaced(olds, IMPRINT_VIEWS), data_root,
-                                 maps=_stored_maps(store, frame, data_root))
+        negatives = box_features(model, evenly_spaced(olds, IMPRINT_VIEWS), data_root, maps=maps)
     done: dict[str, dict] = {}
     for name in added:
         views = evenly_spaced([r for r in records if r.group == name and len(r.boxes)], IMPRINT_VIEWS)
         if not views:
             done[name] = {"skipped": "no labelled box in its training views"}
             continue
-        done[name] = imprint_new_class(model, name, box_features(model, views, data_root),
+        done[name] = imprint_new_class(model, name, box_features(model, views, data_root, maps=maps),
                                        negatives=negatives)
     return done
 
@@ -166,17 +172,22 @@ def _stored_maps(store: FeatureStore | None, frame: pd.DataFrame, data_root: Pat
 
 
 def replay_focus(champion: Detector, frame: pd.DataFrame, classes: list[str], added: list[str],
-                 old: list[str], data_root: Path, learn: LearnParams,
-                 evaluate: EvaluateParams) -> tuple[dict[str, float] | None, dict[str, int], int]:
+                 old: list[str], data_root: Path, learn: LearnParams, evaluate: EvaluateParams,
+                 store: FeatureStore | None = None) -> tuple[dict[str, float] | None, dict[str, int], int]:
     """``(mistaken_for, repeat groups, extra images listed)``: the old classes the champion
     detects on the new object's training views (:mod:`ml.learn.confusion`) and, with
     ``learn.confused_replay_repeats`` > 1, their replayed images repeated; ``(None, {}, 0)``
-    when off (or nothing is old)."""
+    when off (or nothing is old). ``store``: body maps of the champion's body (the grown
+    model's, still frozen as the champion had it), reused where imprinting left them."""
     if learn.confused_replay_repeats <= 1 or not old:
         return None, {}, 0
     records = image_records(frame, classes, other_known="unknown")
     views = evenly_spaced([r for r in records if r.group in added], learn.confusion_views)
-    mistaken = mistaken_for(champion, views, data_root, evaluate.score_threshold, evaluate.batch_size)
+    source = None
+    if store is not None and body_fingerprint(champion) == store.fingerprint:
+        source = FeatureSource(store, sha_of(frame))
+    mistaken = mistaken_for(champion, views, data_root, evaluate.score_threshold, evaluate.batch_size,
+                            features=source)
     focus = confused_repeats(mistaken, old, learn.confusion_min_share, learn.confused_replay_repeats)
     others = [r.group for r in records if r.group not in added]
     return mistaken, focus, listed_images(others, focus) - len(others)

@@ -15,18 +15,21 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from ml.detector.feature_cache import FeatureSource
 from ml.detector.model import Detector
 from ml.engine.data import ImageRecord
 from ml.learn.judge import predictions_on
 
 
 def mistaken_for(champion: Detector, views: Sequence[ImageRecord], data_root: Path,
-                 score_threshold: float, batch_size: int = 4) -> dict[str, float]:
+                 score_threshold: float, batch_size: int = 4,
+                 features: FeatureSource | None = None) -> dict[str, float]:
     """Class -> share of ``views`` on which ``champion`` detects that class at ``score_threshold``
-    or above; classes it never detects are left out."""
+    or above; classes it never detects are left out. ``features``: the views' body maps (of the
+    champion's body), so that only its FPN and heads run."""
     if not views:
         return {}
-    predictions, _ = predictions_on(champion, views, data_root, batch_size)
+    predictions, _ = predictions_on(champion, views, data_root, batch_size, features=features)
     seen: Counter[str] = Counter()
     for prediction in predictions.values():
         keep = prediction["scores"] >= score_threshold

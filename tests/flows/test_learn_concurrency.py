@@ -45,9 +45,11 @@ def _outcome(workspace: Path, labels: list[str], registrations: int) -> None:
     assert sorted(s.rsplit("-", 1)[0] for s in sessions if s.rsplit("-", 1)[0] in labels) == sorted(labels)
     assert repo.status().clean
     client = connect(ws.mlflow_tracking_uri(params))
-    assert len(list_versions(client, params.detector_model)) == 1 + registrations
+    versions = list_versions(client, params.detector_model)
+    assert len(versions) == 1 + registrations
     last, _ = resolve_checkpoint("champion", ws, client, params.detector_model)
-    assert set(labels) <= set(load_checkpoint(last).classes)
+    assert set(labels) <= set(load_checkpoint(last).classes), \
+        [f"v{v.version} {list(v.aliases)}: {v.tags.get('gate')}" for v in versions]
 
 
 def _wait_for_deployment(name: str, timeout: float = 120.0) -> None:

@@ -76,6 +76,7 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
         done_stdout, done_stderr = first.communicate(timeout=300)
         assert first.returncode == 0, done_stderr
         assert f"ran warm (worker pid {worker.pid})" in done_stdout
+        assert "train done in" in done_stderr and "judge done in" in done_stderr  # its stages, live
         assert "objreg-detector v2 is champion" in done_stdout
         assert "learn-kiwi" in log.read_text()  # the flow ran in the worker's process
         # the first-call costs (MLflow's store, the champion's checkpoint, DVC) paid at its start
@@ -135,8 +136,12 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
     if version != versions_before:
         assert "kiwi" in DataRepo(ws, params.workspace).classes().names
 
+    # the killed worker's record stays; its pid taken by a live process, nothing on its port
+    record = json.loads((trained / ".objreg" / "worker.json").read_text())
+    (trained / ".objreg" / "worker.json").write_text(json.dumps({**record, "pid": os.getpid()}))
     again = objreg(*_learn_args(kiwi, "kiwi"), cwd=trained)  # a stale record: this one runs cold
     assert again.returncode == 0, again.stderr
+    assert "the warm worker's record is stale" in again.stderr
     assert "ran cold (no warm worker" in again.stdout
     assert "kiwi" in DataRepo(ws, params.workspace).classes().names
 

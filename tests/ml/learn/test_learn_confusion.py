@@ -57,3 +57,29 @@ def test_the_registration_replays_the_mistaken_class_more(shapes):
                        LearnParams(confused_replay_repeats=1),
                        EvaluateParams())
     assert off == (None, {}, 0)
+
+
+def test_the_look_reads_the_new_views_maps_that_imprinting_left(shapes, tmp_path):
+    """With a feature store, imprinting computes the new views' body maps once; the champion's
+    look at those views then runs only its FPN and heads on them, and sees the same."""
+    import copy
+    import hashlib
+
+    from ml.detector.feature_cache import FeatureStore
+    from ml.learn.candidate import imprint
+
+    root, manifest = shapes
+    manifest = manifest.assign(sha256=[hashlib.sha256((root / p).read_bytes()).hexdigest()
+                                       for p in manifest["image"]])  # the store's keys
+    champion = _naming_everything("square")
+    grown = copy.deepcopy(champion)  # its body is the champion's, as a frozen registration's is
+    store = FeatureStore(grown, tmp_path / "features")
+    imprint(grown, manifest, ["disc"], root, contrast=False, store=store)
+    discs = sum(r.group == "disc" for r in image_records(manifest, CLASSES))
+    assert store.stats["computed"] == discs
+    learn = LearnParams(confused_replay_repeats=3, confusion_views=4)
+    with_maps = replay_focus(champion, manifest, CLASSES, ["disc"], ["square"], root, learn,
+                             EvaluateParams(), store)
+    assert store.stats["computed"] == discs and store.stats["hits"] >= 4  # no body ran again
+    assert with_maps == replay_focus(champion, manifest, CLASSES, ["disc"], ["square"], root, learn,
+                                     EvaluateParams())
