@@ -158,19 +158,31 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
 def warm_up(ws: Workspace) -> str:
     """Pay a registration's first-call costs now, not in the first request's budget: MLflow's
     store opened and the champion found (1.5 s the first time in a process, then 0.01 s), its
-    checkpoint loaded once (1.5 s, then 0.3 s: the model code's lazy imports) and DVC opened
-    (0.7 s, then 0.1 s). Nothing is changed. Returns what it did, for the ready message; a
-    workspace without a champion yet is warmed when its first request comes."""
+    checkpoint loaded once (1.5 s, then 0.3 s: the model code's lazy imports), DVC opened
+    (0.7 s, then 0.1 s) and a judgement rehearsed on a few gate images (the first in a process
+    took 5.5 s against 3.5-3.7 s on 98 sim gate images). Nothing but the caches is changed.
+    Returns what it did, for the ready message; a workspace without a champion yet is warmed
+    when its first request comes."""
     from flows.learn_request import find_champion
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
+    from ml.learn.cached_features import feature_store
+    from ml.learn.gate_selection import registration_gate_images
+    from ml.learn.prime import WARM_UP_IMAGES, rehearse_judgement
+    from tasks.learn import prediction_cache
 
     started = time.perf_counter()
     params = ws.load_params()
     try:
-        DataRepo(ws, params.workspace).status()  # read-only
+        repo = DataRepo(ws, params.workspace)
+        repo.status()  # read-only
         path, champion = find_champion(ws, params)
-        load_checkpoint(path)
+        model = load_checkpoint(path)
+        manifest = repo.manifest()
+        images = registration_gate_images(manifest, model.classes, WARM_UP_IMAGES, 0)
+        rehearse_judgement(model, manifest, images, ws.data_dir, params.evaluate,
+                           prediction_cache(ws, champion["model"], champion["version"]),
+                           feature_store(model, params.learn, ws.feature_cache_dir))
     except Exception as err:  # noqa: BLE001 - the first request meets (and reports) the problem
         return f"not warmed up: {' '.join(str(err).split())[:120]}"
     return (f"warmed up on {champion['model']} v{champion['version']} in "
@@ -194,7 +206,7 @@ class RequestDoor(socketserver.ThreadingTCPServer):
         super().__init__(("127.0.0.1", 0), _RequestHandler)
         self.api_url = api_url
         self.token = secrets.token_hex(16)
-        self.me = {"pid": os.getpid(), "started_at": started_at}  # what :func:`_wait` needs
+        self.record = {"pid": os.getpid(), "started_at": started_at}  # what :func:`_wait` needs
 
     @property
     def port(self) -> int:
@@ -220,7 +232,7 @@ class _RequestHandler(socketserver.BaseRequestHandler):
             try:
                 future = learn_request.delay(**arguments, submitted_at=submitted_at)
                 with _forwarded_lines(str(future.task_run_id), send):
-                    _wait(door.me, future.task_run_id, None,
+                    _wait(door.record, future.task_run_id, None,
                           lambda place: send(event="place", place=place))
             except Exception as err:  # noqa: BLE001 - the client gets the one line
                 send(event="failed", error=one_line(err))

@@ -24,6 +24,8 @@ from ml.learn.predictions import PredictionCache
 from ml.learn.replay import ReplayMemory, by_class
 from ml.progress import progress_bar
 
+WARM_UP_IMAGES = 8  # a first judgement's first calls paid on these, not in the measured one
+
 
 def refresh_replay_memory(memory_file: Path, manifest: pd.DataFrame, classes: list[str],
                           learn: LearnParams, model_path: Path, model_version: str, data_root: Path,
@@ -75,10 +77,20 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
             store.warm({sha: data_root / image for image, sha in replay.items()},
                        (False, True) if hflip > 0 else (False,), progress)
         store.trim()
-    rehearsal = judge(model, model, manifest, images, data_root, evaluate, RegistryParams(), [],
-                      cache, features=store)
-    save_judge_seconds_per_image(state_dir, (rehearsal.seconds + 2 * load_s) / max(len(images), 1),
-                                 forward_s)
+    rehearse_judgement(model, manifest, images[:WARM_UP_IMAGES], data_root, evaluate, cache, store)
+    judge_s = rehearse_judgement(model, manifest, images, data_root, evaluate, cache, store)
+    save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(images), 1), forward_s)
     return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
             "body_maps_computed": store.stats["computed"] if store is not None else 0,
-            "judge_s": round(rehearsal.seconds, 2)}
+            "judge_s": round(judge_s, 2)}
+
+
+def rehearse_judgement(model: Detector, manifest: pd.DataFrame, images: list[str], data_root: Path,
+                       evaluate: EvaluateParams, cache: PredictionCache | None,
+                       store: FeatureStore | None) -> float:
+    """Judge ``model`` against itself on ``images`` as a registration would (its detections
+    from ``cache``, its body maps from ``store``); returns the seconds. The first judgement in a
+    process pays for first calls (5.5 s against 3.5-3.7 s for the same 98 sim gate images,
+    2026-12-22): priming and the warm worker run one on :data:`WARM_UP_IMAGES` first."""
+    return judge(model, model, manifest, images, data_root, evaluate, RegistryParams(), [], cache,
+                 features=store).seconds
