@@ -119,7 +119,7 @@ def train_candidate(
         log_params={}, resume_from=resume_from, group_transforms=group_transforms,
         features=training_source(store, frame, added, learn, params.train.hflip),
         # none drawn into the run: the flow's detections sheet of the gate images comes after
-        # registering, where these 0.8-1 s (4 images, sim) would have come out of the training
+        # registering; drawn here, with the learning curve, they took 1.7 s of the training's
         sample_images=0,
     )
     if store is not None:
