@@ -297,8 +297,9 @@ def _learn_warm(record: dict, request: LearnRequest) -> None:
         if event.get("event") == "place":
             err.print(f"the warm worker is busy: {describe_place(int(event['place']))}",
                       style="yellow", markup=False, highlight=False)
-        elif event.get("event") == "line":
-            err.print(str(event.get("text", "")), style="dim", markup=False, highlight=False)
+        elif event.get("event") == "line":  # the flow's own warnings stand out as they do cold
+            style = "yellow" if event.get("level") in ("WARNING", "ERROR", "CRITICAL") else "dim"
+            err.print(str(event.get("text", "")), style=style, markup=False, highlight=False)
 
     with err.status(what) as status:
         info = learn_warm(record, request, on_event=show,

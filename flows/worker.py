@@ -168,7 +168,7 @@ def warm_up(ws: Workspace) -> str:
     from ml.detector.checkpoint import load_checkpoint
     from ml.learn.cached_features import feature_store
     from ml.learn.gate_selection import registration_gate_images
-    from ml.learn.prime import WARM_UP_IMAGES, rehearse_judgement
+    from ml.learn.prime import pay_first_calls
     from tasks.learn import prediction_cache
 
     started = time.perf_counter()
@@ -179,10 +179,11 @@ def warm_up(ws: Workspace) -> str:
         path, champion = find_champion(ws, params)
         model = load_checkpoint(path)
         manifest = repo.manifest()
-        images = registration_gate_images(manifest, model.classes, WARM_UP_IMAGES, 0)
-        rehearse_judgement(model, manifest, images, ws.data_dir, params.evaluate,
-                           prediction_cache(ws, champion["model"], champion["version"]),
-                           feature_store(model, params.learn, ws.feature_cache_dir))
+        gate = registration_gate_images(manifest, model.classes, params.learn.old_eval_max_images,
+                                        params.learn.unknown_eval_max_images)  # as priming chose
+        pay_first_calls(model, manifest, gate, ws.data_dir, params.evaluate,
+                        prediction_cache(ws, champion["model"], champion["version"]),
+                        feature_store(model, params.learn, ws.feature_cache_dir))
     except Exception as err:  # noqa: BLE001 - the first request meets (and reports) the problem
         return f"not warmed up: {' '.join(str(err).split())[:120]}"
     return (f"warmed up on {champion['model']} v{champion['version']} in "

@@ -77,7 +77,7 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
             store.warm({sha: data_root / image for image, sha in replay.items()},
                        (False, True) if hflip > 0 else (False,), progress)
         store.trim()
-    rehearse_judgement(model, manifest, images[:WARM_UP_IMAGES], data_root, evaluate, cache, store)
+    pay_first_calls(model, manifest, images, data_root, evaluate, cache, store)
     judge_s = rehearse_judgement(model, manifest, images, data_root, evaluate, cache, store)
     save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(images), 1), forward_s)
     return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
@@ -91,6 +91,14 @@ def rehearse_judgement(model: Detector, manifest: pd.DataFrame, images: list[str
     """Judge ``model`` against itself on ``images`` as a registration would (its detections
     from ``cache``, its body maps from ``store``); returns the seconds. The first judgement in a
     process pays for first calls (5.5 s against 3.5-3.7 s for the same 98 sim gate images,
-    2026-12-22): priming and the warm worker run one on :data:`WARM_UP_IMAGES` first."""
+    2026-12-22): priming and the warm worker run :func:`pay_first_calls` first."""
     return judge(model, model, manifest, images, data_root, evaluate, RegistryParams(), [], cache,
                  features=store).seconds
+
+
+def pay_first_calls(model: Detector, manifest: pd.DataFrame, gate: list[str], data_root: Path,
+                    evaluate: EvaluateParams, cache: PredictionCache | None,
+                    store: FeatureStore | None) -> float:
+    """:func:`rehearse_judgement` on the first :data:`WARM_UP_IMAGES` of the ``gate`` images
+    (those priming cached), so that the process's next judgement runs at its usual speed."""
+    return rehearse_judgement(model, manifest, gate[:WARM_UP_IMAGES], data_root, evaluate, cache, store)
