@@ -162,7 +162,7 @@ def train_labeler(base: Path, manifest: pd.DataFrame, root: Path, out: Path, bud
         base, manifest, root,
         TrainParams(time_budget_s=budget_s, eval_every_s=1e9, checkpoint_every_s=120.0,
                     warmup_steps=10, lr=0.01, val_fraction=0.0),
-        out, trainable=trainable, hooks=[Snapshots()])
+        out, init="base", trainable=trainable, hooks=[Snapshots()])  # the paper's start
     info = {"checkpoint": str(out / "last.pt"), "steps": trained.result.steps,
             "seconds": round(time.perf_counter() - started, 1), "images": trained.images,
             "epochs": round(trained.result.epochs, 2), "trainable": trained.trainable,

@@ -4,16 +4,19 @@ ImageNet-pretrained body with the default ``params.yaml`` recipe, on views like 
     python -m benchmarks.learned_labeler [--data eth80,sim] [--train-s 150] [--sim-train mixed]
                                          [--sizes 256,352] [--thresholds 0.3,0.6]
 
-``benchmarks.labeling``'s learned labelers start from the simulated cell's base detector and train
-its RoI heads on base *scenes* (small objects) relabelled "object"; on unseen ETH-80 instances they
-reached 0.43-0.55 mean IoU. Here the whole default recipe trains (``ml.engine.train_detector``,
-the body's top stages, FPN, RPN and heads) from the ImageNet body, on close-up views:
+``benchmarks.labeling``'s learned labelers (``label.learned_init: base``) start from the simulated
+cell's base detector and train its RoI heads on base *scenes* (small objects) relabelled
+"object"; on unseen ETH-80 instances they reached 0.43-0.55 mean IoU. Here the product's
+``train_learned_labeler`` starts fresh (``label.learned_init: fresh``, the default): the whole
+default recipe trains (the body's top stages, FPN, RPN and heads) from the ImageNet body, on
+close-up views:
 
 * **eth80**: ETH-80 instances 1-3 of every category relabelled "object"; judged on instances 4
   and 5 (``benchmarks.labeling``'s split);
 * **sim**: simulated capture sessions (10 views a side) of the sim's kinds other than the four
   judged ones (orange, pear, mug, screwdriver); ``--sim-train default`` renders them all under
-  the default lamp, ``mixed`` every second kind under the low lamp with hard shadows. Judged on
+  the default lamp, ``mixed`` every second kind under the low lamp with hard shadows; ``base``
+  trains on the base scenes instead (what base training in a new sim workspace has). Judged on
   the four kinds' sessions (30 views a side) under the default cell and hard shadows.
 
 Each labeler is scored as ``benchmarks.labeling`` scores (mean IoU after the labeler's merge and
@@ -34,12 +37,14 @@ import pandas as pd
 import torch
 
 from benchmarks.common import RESULTS, write_result
+from benchmarks.labeling import CACHE as LABELING_CACHE
 from benchmarks.labeling import (
     ETH80,
     ETH_TEST,
     ETH_TRAIN,
     HARD_SHADOWS,
     NEW_KINDS,
+    base_data,
     eth80_frame,
     eth80_manifest,
     run_eth80,
@@ -49,9 +54,8 @@ from benchmarks.labeling import (
 )
 from ml.config import Params, SimParams, load_params, with_overrides
 from ml.detector import build_detector
-from ml.engine.runner import train_detector
 from ml.labeling import BackgroundLabeler
-from ml.labeling.learned import OBJECT, LearnedLabeler, relabel_as_object
+from ml.labeling.learned import OBJECT, LearnedLabeler, relabel_as_object, train_learned_labeler
 from ml.sim import KNOWN_KINDS, UNKNOWN_KINDS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,19 +71,24 @@ def _train(name: str, manifest: pd.DataFrame, root: Path, params: Params, train_
               "views", flush=True)
         train = with_overrides(params, {"train": {"time_budget_s": train_s, "early_stop_patience": 1000,
                                                   "eval_every_s": 1e9, "val_fraction": 0.0}}).train
-        result = train_detector(build_detector([OBJECT], params.model), manifest, root, train,
-                                out_dir=out, progress=False)
-        steps_file.write_text(str(result.steps))
+        # the product's labeler training from a fresh start (a base of the default architecture)
+        trained = train_learned_labeler(build_detector([OBJECT], params.model), manifest, root, train,
+                                        out, init="fresh", progress=False)
+        steps_file.write_text(str(trained.result.steps))
     return out / "last.pt", int(steps_file.read_text())
 
 
-def _sim_training(mode: str) -> pd.DataFrame:
+def _sim_training(mode: str, views: int) -> pd.DataFrame:
+    if mode == "base":  # what a sim workspace's base training trains it on: the base scenes
+        root = LABELING_CACHE / "base"
+        scenes = relabel_as_object(base_data(root))
+        return scenes.assign(image=[str(root / f) for f in scenes["image"]], split="train")
     kinds = [k for k in KNOWN_KINDS + UNKNOWN_KINDS if k not in NEW_KINDS]
     if mode == "default":
-        sessions = sim_sessions("labeler-train-many", SimParams(), 10, kinds)
+        sessions = sim_sessions("labeler-train-many", SimParams(), views, kinds)
     else:
-        sessions = (sim_sessions("labeler-train-many", SimParams(), 10, kinds[::2])
-                    + sim_sessions("labeler-train-hard", SimParams(**HARD_SHADOWS), 10, kinds[1::2]))
+        sessions = (sim_sessions("labeler-train-many", SimParams(), views, kinds[::2])
+                    + sim_sessions("labeler-train-hard", SimParams(**HARD_SHADOWS), views, kinds[1::2]))
     rows = []
     for session in sessions:
         gt = session.ground_truth()
@@ -109,12 +118,17 @@ def _row(data: str, labeler: str, scored: dict[str, Any], **extra) -> dict[str, 
 
 def run(args: argparse.Namespace) -> list[dict[str, Any]]:
     params = load_params(REPO / "params.yaml")
+    if args.train_size:  # the labelers train (and by default label) at this short side
+        params = with_overrides(params, {"model": {
+            "min_size": args.train_size,
+            "max_size": round(args.train_size * params.model.max_size / params.model.min_size)}})
     label = params.label
+    size_tag = f"-{args.train_size}px" if args.train_size else ""
     rows = []
     if "eth80" in args.data:
         frame = eth80_frame()
         train = relabel_as_object(eth80_manifest(frame[frame["rank"].isin(ETH_TRAIN)]))
-        checkpoint, steps = _train("eth80", train, ETH80, params, args.train_s)
+        checkpoint, steps = _train(f"eth80{size_tag}", train, ETH80, params, args.train_s)
         test = frame[frame["rank"].isin(ETH_TEST)]
         for name, labeler in (*_learned("learned (ImageNet body, ETH-80 1-3)", checkpoint, args, params),
                               ("background", BackgroundLabeler(label))):
@@ -122,11 +136,14 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
                              steps=steps if "learned" in name else None))
             print(rows[-1], flush=True)
     if "sim" in args.data:
-        checkpoint, steps = _train(f"sim-{args.sim_train}", _sim_training(args.sim_train), Path("/"),
+        views_tag = f"-{args.train_views}views" if args.train_views != 10 else ""
+        checkpoint, steps = _train(f"sim-{args.sim_train}{views_tag}{size_tag}",
+                                   _sim_training(args.sim_train, args.train_views), Path("/"),
                                    params, args.train_s)
         for tag, sim in (("sim", SimParams()), ("sim-hard-shadows", SimParams(**HARD_SHADOWS))):
             sessions = sim_sessions(tag, sim, 30, NEW_KINDS)
-            learned = f"learned (ImageNet body, the other 28 kinds, {args.sim_train} lamp)"
+            learned = ("learned (ImageNet body, the base scenes)" if args.sim_train == "base" else
+                       f"learned (ImageNet body, the other 28 kinds, {args.sim_train} lamp)")
             for name, labeler in (*_learned(learned, checkpoint, args, params),
                                   ("background", BackgroundLabeler(label))):
                 rows.append(_row(tag, name, score(*run_sessions(labeler, sessions)),
@@ -150,7 +167,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="eth80,sim")
     ap.add_argument("--train-s", type=float, default=150.0, help="training seconds of each labeler")
-    ap.add_argument("--sim-train", choices=["default", "mixed"], default="mixed")
+    ap.add_argument("--sim-train", choices=["default", "mixed", "base"], default="mixed",
+                    help="base: the sim base scenes (500, the five base fruits), as a fresh "
+                         "workspace's base training has them")
+    ap.add_argument("--train-size", type=int, default=None,
+                    help="the labelers' training short side (default: model.min_size)")
+    ap.add_argument("--train-views", type=int, default=10,
+                    help="views a side of each simulated training kind's session")
     ap.add_argument("--sizes", type=lambda v: [int(x) for x in v.split(",")], default=None,
                     help="the learned labelers' inference short sides, e.g. 256,352 (default: "
                          "model.min_size, which they train at)")

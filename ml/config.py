@@ -290,9 +290,15 @@ class LabelParams(Section):
     estimated_highlight_max_ratio: float = Field(default=1.6, gt=1.0)
     # learned: a checkpoint of the class-agnostic detector (None: the registry's champion).
     learned_checkpoint: str | None = None
-    learned_score_thresh: float = Field(default=0.3, ge=0.0, le=1.0)  # detections kept
-    # What the labeler trains on top of the base model: predictor (cls_score + bbox_pred),
-    # roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
+    # Detections kept (their merge is the box). 0.6: the fresh labeler's boxes beat 0.3's on
+    # unseen ETH-80 (0.908 / 0.900 mean IoU) and on the sim cell (docs/labelling.md).
+    learned_score_thresh: float = Field(default=0.6, ge=0.0, le=1.0)
+    # Where the labeler starts: fresh = a new one-class detector of the base's architecture (the
+    # ImageNet body where the backbone ships one), trained as the detector is; base = the base
+    # model's weights (the paper), only ``learned_trainable`` training.
+    learned_init: Literal["fresh", "base"] = "fresh"
+    # What trains on top of the base model (learned_init: base): predictor (cls_score +
+    # bbox_pred), roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
     learned_trainable: Literal["predictor", "roi_heads", "heads", "all"] = "roi_heads"
     # Rebuild the learned labeler in the base-training flow when the base data changed: auto =
     # only while ``labeler`` is learned (nothing else uses it), always, or never.

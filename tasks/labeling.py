@@ -65,11 +65,13 @@ def train_labeler(base_checkpoint: Path, manifest: pd.DataFrame, data_root: Path
                   train_params: TrainParams, out_dir: Path, label_params: LabelParams,
                   tracking_uri: str | None = None, run_id: str | None = None,
                   extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Train the class-agnostic labeler from the base checkpoint on the base data."""
+    """Train the class-agnostic labeler on the base data (``label.learned_init``: a fresh one
+    of the base checkpoint's architecture, or from its weights)."""
     from ml.labeling.learned import train_learned_labeler
 
     client = connect(tracking_uri) if tracking_uri is not None and run_id is not None else None
     return train_learned_labeler(base_checkpoint, manifest, data_root, train_params, out_dir,
+                                 init=label_params.learned_init,
                                  trainable=label_params.learned_trainable, mlflow_client=client,
                                  run_id=run_id if client is not None else None, extra=extra).summary()
 

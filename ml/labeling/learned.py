@@ -6,7 +6,11 @@ relabelled as "object", training only the classifier part (the RoI box head + pr
 * :func:`labeler_from_base`: base checkpoint -> one-class detector, base weights copied, the
   "object" row of the predictor initialised from the mean of the base classes' rows, everything
   outside ``trainable`` frozen.
-* :func:`train_learned_labeler`: the two above + ``ml.engine.train_detector``.
+* :func:`fresh_labeler`: base checkpoint -> a new one-class detector of its architecture, the
+  ImageNet body where the backbone ships one (``init="fresh"``, the default: trained as the
+  detector is, it labels unseen ETH-80 instances at 0.90 mean IoU where the paper's start
+  from the base's classifier part reached 0.43-0.55; ``docs/labelling.md``).
+* :func:`train_learned_labeler`: one of the two starts + ``ml.engine.train_detector``.
 * :class:`LearnedLabeler`: the :class:`~ml.labeling.types.Labeler` over such a checkpoint.
 """
 
@@ -33,6 +37,7 @@ from ml.labeling.types import Box, Proposal
 
 OBJECT = "object"
 TRAINABLE = ("predictor", "roi_heads", "heads", "all")
+INITS = ("fresh", "base")
 
 
 def relabel_as_object(manifest: pd.DataFrame, include_unknown: bool = True) -> pd.DataFrame:
@@ -128,20 +133,31 @@ def labeler_from_base(base: Detector | str | Path, trainable: str = "roi_heads")
     return model
 
 
+def fresh_labeler(base: Detector | str | Path) -> Detector:
+    """A new one-class ("object") detector with ``base``'s model params: its body from the
+    packaged ImageNet weights where ``model.backbone_weights`` names them (else random), the
+    rest new; what trains is what the detector's own recipe trains (``model.trainable_layers``)."""
+    if not isinstance(base, Detector):
+        base = load_checkpoint(base)
+    return build_detector([OBJECT], base.params)
+
+
 @dataclass(frozen=True)
 class LabelerTraining:
     """What :func:`train_learned_labeler` produced."""
 
     checkpoint: Path  # the labeler to use (best evaluated, else last)
     result: TrainResult
-    trainable: str
+    init: str  # fresh or base (see :data:`INITS`)
+    trainable: str  # what trained on top of the base (init base); "model" for a fresh start
     images: int  # training images
 
     def summary(self) -> dict[str, Any]:
-        """JSON-able: the checkpoint, steps, seconds, why it stopped, images, what trained."""
+        """JSON-able: the checkpoint, steps, seconds, why it stopped, images, the start and
+        what trained."""
         return {"checkpoint": str(self.checkpoint), "steps": self.result.steps,
                 "seconds": self.result.seconds, "stop_reason": self.result.stop_reason,
-                "images": self.images, "trainable": self.trainable}
+                "images": self.images, "init": self.init, "trainable": self.trainable}
 
 
 def train_learned_labeler(
@@ -151,6 +167,7 @@ def train_learned_labeler(
     train: TrainParams,
     out_dir: str | Path,
     *,
+    init: str = "fresh",
     trainable: str = "roi_heads",
     include_unknown: bool = True,
     mlflow_client: Any | None = None,
@@ -159,22 +176,31 @@ def train_learned_labeler(
     extra: dict[str, Any] | None = None,
     hooks: Sequence[HookBase] = (),
 ) -> LabelerTraining:
-    """Train the class-agnostic labeler on ``manifest`` (the base data) relabelled as "object".
+    """Train the class-agnostic labeler on ``manifest`` (the base data, with the registered
+    objects' capture views) relabelled as "object".
 
     Args:
-        base_checkpoint: the base detector (a checkpoint path or the model itself).
+        base_checkpoint: the base detector (a checkpoint path or the model itself): where
+            ``init="base"`` starts, and whose architecture ``init="fresh"`` builds anew.
         manifest / data_root: the base dataset (``ml.dataset.schema`` rows, paths under
             ``data_root``); its ``train`` split is trained on, ``val`` (when present) watched.
         train: the ``train`` section (time budget, lr, augmentation ...).
         out_dir: where the engine writes ``last.pt`` / ``best.pt``.
-        trainable: which part learns (``LabelParams.learned_trainable``; the paper: the
-            classifier part = ``roi_heads``).
+        init: ``fresh`` (:func:`fresh_labeler`) or ``base`` (:func:`labeler_from_base`; see
+            ``LabelParams.learned_init``).
+        trainable: which part learns on top of the base (``init="base"`` only;
+            ``LabelParams.learned_trainable``; the paper: the classifier part = ``roi_heads``).
         include_unknown: boxed unknown objects count as "object" too.
         mlflow_client / run_id: log the run there (both or neither).
         extra: JSON facts for the checkpoint sidecar (base version, data version ...).
         hooks: further engine hooks (e.g. snapshots), run after the built-in ones.
     """
-    model = labeler_from_base(base_checkpoint, trainable)
+    if init not in INITS:
+        raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
+    if init == "fresh":
+        model, trainable = fresh_labeler(base_checkpoint), "model"
+    else:
+        model = labeler_from_base(base_checkpoint, trainable)
     norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)
              and not any(p.requires_grad for p in m.parameters())]
     data = relabel_as_object(manifest, include_unknown=include_unknown)
@@ -189,14 +215,14 @@ def train_learned_labeler(
         run_id=run_id,
         progress=progress,
         hooks=[FrozenNorms(norms), *hooks],
-        checkpoint_extra={"role": "labeler", "base_checkpoint": base_ref,
+        checkpoint_extra={"role": "labeler", "base_checkpoint": base_ref, "init": init,
                           "trainable": trainable, **(extra or {})},
     )
     checkpoint = result.best_checkpoint_path or result.checkpoint_path
     if checkpoint is None:
         raise RuntimeError("labeler training wrote no checkpoint")
     images = int(data.loc[data["split"] == "train", "image"].nunique())
-    return LabelerTraining(Path(checkpoint), result, trainable, images)
+    return LabelerTraining(Path(checkpoint), result, init, trainable, images)
 
 
 def _to_box(values: np.ndarray, width: int, height: int) -> Box:

@@ -128,6 +128,7 @@ def test_base_training_rebuilds_the_learned_labeler_when_the_data_changed(worksp
     ws = Workspace(workspace)
     first = base_training(str(workspace), time_budget_s=3.0)
     assert first["labeler"]["model"] == "objreg-labeler" and first["labeler"]["version"] == "1"
+    assert first["labeler"]["init"] == "fresh"  # label.learned_init's default
     client = connect(ws.mlflow_tracking_uri(ws.load_params()))
     labeler = get_version(client, "objreg-labeler", CHAMPION)
     assert labeler.tags["data_version"] == first["data_version"]

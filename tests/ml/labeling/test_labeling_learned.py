@@ -1,5 +1,5 @@
-"""The learned class-agnostic labeler: built from a base checkpoint, classifier part trained,
-used as a labeler. A tiny detector on tiny images: this checks the plumbing, not the quality
+"""The learned class-agnostic labeler: built fresh or from a base checkpoint (classifier part
+trained), used as a labeler. A tiny detector on tiny images: this checks the plumbing, not the quality
 (the benchmark measures that)."""
 
 from pathlib import Path
@@ -15,6 +15,7 @@ from ml.detector import build_detector, load_checkpoint, save_checkpoint
 from ml.labeling.learned import (
     OBJECT,
     LearnedLabeler,
+    fresh_labeler,
     labeler_from_base,
     relabel_as_object,
     train_learned_labeler,
@@ -89,9 +90,10 @@ def test_training_moves_only_the_classifier_part(base, data, tmp_path):
     trained = train_learned_labeler(
         base, manifest, root, TrainParams(max_steps=2, batch_size=2, warmup_steps=0,
                                           val_fraction=0.0, num_threads=1),
-        tmp_path / "out", trainable="roi_heads",
+        tmp_path / "out", init="base", trainable="roi_heads",
     )
     assert trained.result.steps == 2 and trained.images == 6
+    assert trained.summary()["init"] == "base"
     after = load_checkpoint(trained.checkpoint)
     assert after.classes == [OBJECT]
     before = load_checkpoint(base).state_dict()
@@ -110,3 +112,34 @@ def test_training_moves_only_the_classifier_part(base, data, tmp_path):
         assert 0.0 <= r.confidence <= 1.0
         if r.box is not None:
             assert 0 <= r.box[0] < r.box[2] <= 96 and 0 <= r.box[1] < r.box[3] <= 72
+
+
+def test_a_fresh_labeler_has_the_bases_architecture_and_the_imagenet_body_not_its_weights(base_model):
+    trained_base = build_detector(["disc", "square"], TINY)
+    with torch.no_grad():  # a base whose every weight moved away from the packaged ones
+        for p in trained_base.parameters():
+            p.add_(0.5)
+    labeler = fresh_labeler(trained_base)
+    assert labeler.classes == [OBJECT] and labeler.params == trained_base.params
+    packaged = build_detector([OBJECT], TINY).state_dict()
+    state, base_state = labeler.state_dict(), trained_base.state_dict()
+    body = [k for k in state if k.startswith("backbone.body.") and state[k].is_floating_point()]
+    assert body and all(torch.equal(state[k], packaged[k]) for k in body)
+    weights = [k for k in body if k in dict(trained_base.named_parameters())]
+    assert weights and not any(torch.equal(state[k], base_state[k]) for k in weights)
+
+
+def test_a_fresh_labeler_trains_the_detectors_own_trainable_parts(base, data, tmp_path):
+    root, manifest = data
+    trained = train_learned_labeler(
+        base, manifest, root, TrainParams(max_steps=2, batch_size=2, warmup_steps=0,
+                                          val_fraction=0.0, num_threads=1),
+        tmp_path / "out", init="fresh", trainable="predictor",  # trainable: for init base only
+    )
+    assert trained.summary()["init"] == "fresh" and trained.trainable == "model"
+    start = fresh_labeler(base).state_dict()
+    state = load_checkpoint(trained.checkpoint).state_dict()
+    changed = {k for k in start if not torch.equal(start[k], state[k])}
+    assert any(k.startswith("rpn.") for k in changed) and any(k.startswith("roi_heads.") for k in changed)
+    with pytest.raises(ValueError, match="init must be one of"):
+        train_learned_labeler(base, manifest, root, TrainParams(max_steps=1), tmp_path / "x", init="warm")
