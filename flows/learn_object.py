@@ -53,7 +53,7 @@ from ml.dataset.fsutil import atomic_write_text
 from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
 from ml.gates import learn_description
-from ml.learn import registration_gate_images, sheet_images, training_seconds
+from ml.learn import judging_seconds, registration_gate_images, sheet_images, training_seconds
 from ml.learn.budget import (
     forward_seconds_per_image,
     judge_seconds_per_image,
@@ -347,7 +347,7 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
                      f"learn-{label}", {"objreg.flow": "learn-object", "objreg.label": label,
                                         "objreg.session": session}, manifest, version) as run_id:
         run = _Run(ws, params, clock, manifest, classes, label, version, uri, run_id)
-        training, images, train_s = _train(run, champion_path, champion, work, resume_from)
+        training, images, budget = _train(run, champion_path, champion, work, resume_from)
         with clock("judge"):
             verdict = judge_candidate(ws, Path(training["checkpoint"]), champion_path, champion,
                                       manifest, images, params.evaluate, params.registry,
@@ -360,7 +360,7 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
     with clock("after"):
         sheet = _after_registration(run, registered, verdict, images, training["added"], work)
     return {"run_id": run_id, "classes": classes, "training": training,
-            "train_budget_s": round(train_s, 1), "gate_images": len(images), **verdict.summary(),
+            **budget, "gate_images": len(images), **verdict.summary(),
             "registered": registered, "registered_at_s": registered_at,
             "time_budget_s": params.learn.time_budget_s, "detections_sheet": sheet,
             "score_threshold": params.evaluate.score_threshold}
@@ -382,9 +382,9 @@ class _Run:
 
 
 def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
-           resume_from: Path | None) -> tuple[dict[str, Any], list[str], float]:
+           resume_from: Path | None) -> tuple[dict[str, Any], list[str], dict[str, float]]:
     """Stage 5 (and the replay memory before it): the training's summary, the gate images and
-    the seconds the budget gave the training."""
+    the budget's split (the seconds it gave the training, the judging it expected)."""
     ws, params, clock = run.ws, run.params, run.clock
     with clock("replay"):
         old = [c for c in run.classes if c != run.label]
@@ -393,17 +393,20 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     replay_images = sorted({img for imgs in memory.values() for img in imgs})
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
+    speeds = {"seconds_per_image": judge_seconds_per_image(ws.state_dir),
+              "uncached_images": _uncached(run, images),
+              "forward_s_per_image": forward_seconds_per_image(ws.state_dir)}
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
-                               judge_seconds_per_image(ws.state_dir), params.learn.reserve_s,
-                               uncached_images=_uncached(run, images),
-                               forward_s_per_image=forward_seconds_per_image(ws.state_dir))
+                               reserve_s=params.learn.reserve_s, **speeds)
     train_s = min(train_s, params.learn.max_train_s or train_s)
+    budget = {"train_budget_s": round(train_s, 1),
+              "judge_estimate_s": round(judging_seconds(len(images), **speeds), 2)}
     with clock("train"):
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
                                    train_s, replay_images, work / "train", run.uri, run.run_id,
                                    {"data_version": run.version, "run_id": run.run_id,
                                     "label": run.label}, resume_from, ws.feature_cache_dir)
-    return training, images, train_s
+    return training, images, budget
 
 
 def _uncached(run: _Run, images: list[str]) -> int:

@@ -20,7 +20,7 @@ module's name: once that module is imported, the package attribute would be the 
 from importlib import import_module
 
 _HOMES = {
-    "BudgetError": "budget", "training_seconds": "budget",
+    "BudgetError": "budget", "judging_seconds": "budget", "training_seconds": "budget",
     "FREEZE_CHOICES": "freeze", "KeepFrozenInEval": "freeze",
     "gate_images": "gate_selection", "registration_gate_images": "gate_selection",
     "sheet_images": "gate_selection",

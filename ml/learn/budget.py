@@ -49,8 +49,7 @@ def training_seconds(
     Raises:
         BudgetError: less than ``min_train_s`` would be left.
     """
-    judging = eval_images * seconds_per_image + uncached_images * (forward_s_per_image + seconds_per_image)
-    after = judging + reserve_s
+    after = judging_seconds(eval_images, seconds_per_image, uncached_images, forward_s_per_image) + reserve_s
     left = budget_s - elapsed_s - after
     if left < min_train_s:
         raise BudgetError(
@@ -58,6 +57,12 @@ def training_seconds(
             f"{min_train_s:.0f} s; {elapsed_s:.1f} s spent before training, about "
             f"{after:.1f} s needed after it): raise --time-budget")
     return left
+
+
+def judging_seconds(eval_images: int, seconds_per_image: float, uncached_images: int = 0,
+                    forward_s_per_image: float = 0.0) -> float:
+    """The judge stage's expected seconds (the arguments as in :func:`training_seconds`)."""
+    return eval_images * seconds_per_image + uncached_images * (forward_s_per_image + seconds_per_image)
 
 
 def _saved(state_dir: Path) -> dict:
