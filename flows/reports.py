@@ -28,7 +28,8 @@ class LearnSummary(TypedDict, total=False):
     run_id: str  # the MLflow run
     classes: list[str]
     training: dict[str, Any]  # train_candidate's summary: steps, seconds, images, checkpoint ...
-    train_budget_s: float
+    train_budget_s: float  # the seconds the budget gave the training
+    judge_estimate_s: float  # the judge stage's seconds the budget expected (kept for it)
     gate_images: int
     table: list[dict[str, Any]]  # per class: status, champion/candidate AP50, drop, boxes
     judge_feature_cache: dict[str, int] | None

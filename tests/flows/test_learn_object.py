@@ -36,6 +36,7 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert set(looks) == {"imprint", "confusion", "setup"} and min(looks.values()) >= 0
     # the set-up and the looks come out of the training's seconds: the stage keeps to them
     assert info["stages_s"]["train"] <= info["train_budget_s"] + 1.5
+    assert info["judge_estimate_s"] > 0  # what the budget kept for the judge stage
     rows = repo.manifest()
     session = rows[rows["session"] == info["session"]]
     assert set(session["split"]) == {"train", "test"} and set(session["class_name"]) == {"kiwi"}

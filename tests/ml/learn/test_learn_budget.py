@@ -11,6 +11,7 @@ from ml.learn.budget import (
     BudgetError,
     forward_seconds_per_image,
     judge_seconds_per_image,
+    judging_seconds,
     save_judge_seconds_per_image,
     save_registration_judge_speed,
     training_seconds,
@@ -20,6 +21,13 @@ from ml.learn.budget import (
 def test_training_gets_what_is_left_after_the_judge_and_the_reserve():
     # 60 s budget, 14 s spent, 81 gate images at 0.05 s, 6 s kept for registering
     assert training_seconds(60.0, 14.0, 81, 0.05, 6.0) == pytest.approx(60 - 14 - 4.05 - 6)
+
+
+def test_uncached_gate_images_cost_a_whole_forward_and_a_heads_pass():
+    # 100 gate images at 0.05 s, 12 of them uncached at 0.2 s of forward each
+    assert judging_seconds(100, 0.05, 12, 0.2) == pytest.approx(100 * 0.05 + 12 * 0.25)
+    assert training_seconds(60.0, 14.0, 100, 0.05, 3.0, uncached_images=12, forward_s_per_image=0.2) \
+        == pytest.approx(60 - 14 - judging_seconds(100, 0.05, 12, 0.2) - 3.0)
 
 
 def test_a_budget_spent_before_training_says_what_took_it():
