@@ -1,6 +1,7 @@
-"""The learned class-agnostic labeler, as the paper ended up with (Sect. 5): a Faster R-CNN whose
-one class is "object", initialised from the base model's weights and trained on the base data
-relabelled as "object", training only the classifier part (the RoI box head + predictor).
+"""The learned class-agnostic labeler: a Faster R-CNN whose one class is "object", trained on the
+base data relabelled as "object". The paper (Sect. 5) starts it from the base model's weights and
+trains only the classifier part (the RoI box head + predictor); by default it starts fresh on the
+ImageNet body instead and trains as the detector does.
 
 * :func:`relabel_as_object`: base manifest -> every object box becomes class ``object``.
 * :func:`labeler_from_base`: base checkpoint -> one-class detector, base weights copied, the
@@ -136,7 +137,8 @@ def labeler_from_base(base: Detector | str | Path, trainable: str = "roi_heads")
 def fresh_labeler(base: Detector | str | Path) -> Detector:
     """A new one-class ("object") detector with ``base``'s model params: its body from the
     packaged ImageNet weights where ``model.backbone_weights`` names them (else random), the
-    rest new; what trains is what the detector's own recipe trains (``model.trainable_layers``)."""
+    rest new; what trains is what the detector's own recipe trains
+    (``model.trainable_backbone_layers`` and everything above the body)."""
     if not isinstance(base, Detector):
         base = load_checkpoint(base)
     return build_detector([OBJECT], base.params)
