@@ -21,7 +21,7 @@ from ml.engine.runner import TrainResult, train_detector
 from ml.learn.cached_features import feature_store, sha_of, training_source
 from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
 from ml.learn.distill import BoxDistillation
-from ml.learn.freeze import KeepFrozenInEval, batch_norms, freeze
+from ml.learn.freeze import KeepFrozenInEval, KeepOldRows, batch_norms, freeze
 from ml.learn.imprint import box_features, imprint_new_class
 from ml.learn.merge import balance_repeats, training_manifest
 from ml.learn.scene_scale import (
@@ -88,6 +88,8 @@ def train_candidate(
     if learn.freeze_bn_stats:
         frozen += batch_norms(model)  # weights still learn; running statistics stay
     hooks = [KeepFrozenInEval(frozen)] if frozen else []
+    if learn.freeze == "old_outputs":  # background + the champion's classes: their rows stay
+        hooks.append(KeepOldRows(model.roi_heads.box_predictor, len(champion.classes) + 1))
     hooks += open_set_hooks(model)
     if learn.distill_weight > 0:
         hooks.append(BoxDistillation(champion, learn.distill_weight, learn.distill_temperature))

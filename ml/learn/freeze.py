@@ -6,22 +6,27 @@ train mode would still drift its running means towards the new object's few imag
 
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 from ml.engine.trainer import HookBase
 
-FREEZE_CHOICES = ("none", "backbone", "backbone_fpn")
+FREEZE_CHOICES = ("none", "backbone", "backbone_fpn", "old_outputs")
 
 
 def frozen_modules(model: nn.Module, freeze: str) -> list[nn.Module]:
     """The modules ``freeze`` names: ``backbone`` = the backbone's body, ``backbone_fpn`` =
-    body + FPN (the whole ``model.backbone``), ``none`` = nothing."""
+    body + FPN (the whole ``model.backbone``), ``old_outputs`` = all that computes the old
+    classes' outputs but their predictor rows (:class:`KeepOldRows` holds those), ``none`` =
+    nothing."""
     if freeze == "none":
         return []
     if freeze == "backbone":
         return [model.backbone.body]
     if freeze == "backbone_fpn":
         return [model.backbone]
+    if freeze == "old_outputs":  # in eval mode the RPN proposes as in service and skips its loss
+        return [model.backbone, model.rpn, model.roi_heads.box_head]
     raise ValueError(f"unknown freeze {freeze!r} (choose from {', '.join(FREEZE_CHOICES)})")
 
 
@@ -48,3 +53,23 @@ class KeepFrozenInEval(HookBase):
     def before_step(self) -> None:
         for module in self.modules:
             module.eval()
+
+
+class KeepOldRows(HookBase):
+    """Puts the predictor's first ``old_rows`` class rows (background and the old classes) and
+    their box rows back after every step: with ``freeze: old_outputs`` only the new classes'
+    rows learn, so the old classes' logits and boxes stay bit-identical to the champion's (their
+    scores move only where the new class's logit competes). The rows share one tensor with the
+    new ones, so they cannot be frozen by ``requires_grad``; momentum and weight decay would
+    move them."""
+
+    def __init__(self, predictor: nn.Module, old_rows: int) -> None:
+        self.layers = [(predictor.cls_score, old_rows), (predictor.bbox_pred, 4 * old_rows)]
+        self.saved = [(layer.weight[:rows].detach().clone(), layer.bias[:rows].detach().clone())
+                      for layer, rows in self.layers]
+
+    def after_step(self) -> None:
+        with torch.no_grad():
+            for (layer, rows), (weight, bias) in zip(self.layers, self.saved, strict=True):
+                layer.weight[:rows].copy_(weight)
+                layer.bias[:rows].copy_(bias)
