@@ -375,6 +375,9 @@ class LearnParams(Section):
     # backbone (backbone: its body; backbone_fpn: body + FPN). backbone: in ~30 s on this CPU it
     # takes 1.6x the steps and was the best replay variant in three benchmarks.learn_object runs
     # (new AP50 0.955-0.973, worst old drop 2.8-4.1 points; nothing frozen: 0.87-0.89, 4-5).
+    # old_outputs: only the new class's predictor rows learn, the old classes' outputs stay the
+    # champion's (sim, warm 30 s: 2-3x the steps, at most 1.1 points lost in fresh scenes, but the
+    # new class 0.66-0.69 there; docs/learning.md "Only the new rows").
     freeze: Literal["none", "backbone", "backbone_fpn", "old_outputs"] = "backbone"
     # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
     # close-up views of one object would otherwise pull them away from the old classes' scenes.
