@@ -1,8 +1,9 @@
 """The learned labeler trained the way the detector is: a one-class ("object") detector from the
 ImageNet-pretrained body with the default ``params.yaml`` recipe, on views like the captures.
 
-    python -m benchmarks.learned_labeler [--data eth80,sim] [--train-s 150] [--sim-train mixed]
-                                         [--sizes 256,352] [--thresholds 0.3,0.6]
+    python -m benchmarks.learned_labeler [--data eth80,sim] [--train-s 150]
+                                         [--sim-train mixed|default|base] [--train-views 10]
+                                         [--train-size 256] [--sizes 256,352] [--thresholds 0.3,0.6]
 
 ``benchmarks.labeling``'s learned labelers (``label.learned_init: base``) start from the simulated
 cell's base detector and train its RoI heads on base *scenes* (small objects) relabelled
@@ -168,8 +169,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--data", default="eth80,sim")
     ap.add_argument("--train-s", type=float, default=150.0, help="training seconds of each labeler")
     ap.add_argument("--sim-train", choices=["default", "mixed", "base"], default="mixed",
-                    help="base: the sim base scenes (500, the five base fruits), as a fresh "
-                         "workspace's base training has them")
+                    help="base: the sim base scenes (about 200, 100 boxes of each of the five "
+                         "base fruits), as a new workspace's base training has them")
     ap.add_argument("--train-size", type=int, default=None,
                     help="the labelers' training short side (default: model.min_size)")
     ap.add_argument("--train-views", type=int, default=10,
