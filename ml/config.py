@@ -382,6 +382,12 @@ class LearnParams(Section):
     # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
     # close-up views of one object would otherwise pull them away from the old classes' scenes.
     freeze_bn_stats: bool = True
+    # The predictor's background and old-class rows put back after every step (always with
+    # freeze old_outputs): the old classes' logits then move only as the box head's features do.
+    # On: warm 30 s, 3 runs each on one base, the sim's worst old drop in fresh scenes 0.1-0.5
+    # points (off: 0.9-5.7), pear 0.64-0.68 there (off: 0.51-0.69); ETH-80 the same as off (cups
+    # 0.998-0.999, none fell) (docs/learning.md "Only the new rows").
+    keep_old_rows: bool = True
     lr: float = Field(default=0.01, gt=0)  # the heads' (RPN, box head, predictor)
     backbone_lr_factor: float = Field(default=0.1, gt=0, le=1.0)  # backbone + FPN: lr * this
     warmup_steps: int = Field(default=5, ge=0)

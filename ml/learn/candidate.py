@@ -88,7 +88,7 @@ def train_candidate(
     if learn.freeze_bn_stats:
         frozen += batch_norms(model)  # weights still learn; running statistics stay
     hooks = [KeepFrozenInEval(frozen)] if frozen else []
-    if learn.freeze == "old_outputs":  # background + the champion's classes: their rows stay
+    if learn.keep_old_rows or learn.freeze == "old_outputs":  # background + the champion's classes
         hooks.append(KeepOldRows(model.roi_heads.box_predictor, len(champion.classes) + 1))
     hooks += open_set_hooks(model)
     if learn.distill_weight > 0:

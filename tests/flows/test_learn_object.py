@@ -6,10 +6,11 @@ import json
 import subprocess
 
 import pytest
+import torch
 
 from flows.learn_object import LearnError, StageClock, learn_object
 from ml.dataset.versioning import DataRepo
-from ml.detector.checkpoint import read_sidecar
+from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.learn import BudgetError
 from ml.registry import resolve_checkpoint
 from ml.tracking import CHAMPION, connect, get_version
@@ -61,6 +62,13 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert "data:image/jpeg;base64," in sheet.data  # the picture itself, on the run page
     weights, _ = resolve_checkpoint(CHAMPION, ws, client, params.detector_model)
     assert read_sidecar(weights)["loss"]["kind"] == "intraspread_objectosphere"
+    # learn.keep_old_rows (the default): the background and old-class rows are v1's, bit for bit
+    old, new = (load_checkpoint(resolve_checkpoint(v, ws, client, params.detector_model)[0])
+                .roi_heads.box_predictor for v in ("1", "2"))
+    kept = len(info["classes"])  # background + the old classes = all classes but kiwi, + 1
+    assert torch.equal(new.cls_score.weight[:kept], old.cls_score.weight)
+    assert torch.equal(new.bbox_pred.bias[: 4 * kept], old.bbox_pred.bias)
+    assert new.cls_score.weight.shape[0] == kept + 1  # and kiwi's row beside them
     assert {"a_ose", "wi_r80", "unknown_fp_s80"} <= set(info["open_set"])  # open-set metrics
     table = {r["class"]: r for r in info["table"]}
     assert table["kiwi"]["status"] == "new" and table["apple"]["status"] == "old"
