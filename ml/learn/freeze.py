@@ -57,11 +57,12 @@ class KeepFrozenInEval(HookBase):
 
 class KeepOldRows(HookBase):
     """Puts the predictor's first ``old_rows`` class rows (background and the old classes) and
-    their box rows back after every step: with ``freeze: old_outputs`` only the new classes'
-    rows learn, so the old classes' logits and boxes stay bit-identical to the champion's (their
-    scores move only where the new class's logit competes). The rows share one tensor with the
-    new ones, so they cannot be frozen by ``requires_grad``; momentum and weight decay would
-    move them."""
+    their box rows back after every step (``learn.keep_old_rows``). With ``freeze: old_outputs``
+    only the new classes' rows learn, so the old classes' logits and boxes stay bit-identical to
+    the champion's (their scores move only where the new class's logit competes); with another
+    freeze the layers below still learn, and the old outputs move only as their features do.
+    The rows share one tensor with the new ones, so they cannot be frozen by ``requires_grad``;
+    momentum and weight decay would move them."""
 
     def __init__(self, predictor: nn.Module, old_rows: int) -> None:
         self.layers = [(predictor.cls_score, old_rows), (predictor.bbox_pred, 4 * old_rows)]
