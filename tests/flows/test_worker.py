@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -144,6 +145,46 @@ def test_a_worker_killed_mid_request_leaves_whole_data_and_the_champion(trained,
     assert "the warm worker's record is stale" in again.stderr
     assert "ran cold (no warm worker" in again.stdout
     assert "kiwi" in DataRepo(ws, params.workspace).classes().names
+
+
+# The race of a warm worker's first request, made certain: the global loop is busy (the task
+# worker submitting the run it just received) when the request thread's first event comes.
+FIRST_EVENTS = """
+import sys, time
+from prefect._internal.concurrency.api import create_call, from_sync
+from prefect.events.worker import EventsWorker
+from prefect.settings import PREFECT_API_URL, temporary_settings
+from flows.worker import start_events_worker
+
+with temporary_settings({PREFECT_API_URL: sys.argv[1]}):
+    if sys.argv[2] == "started":
+        start_events_worker()
+
+    def task_worker_receives_the_run():
+        time.sleep(0.5)
+        EventsWorker.instance()
+
+    from_sync.call_soon_in_loop_thread(create_call(task_worker_receives_the_run))
+    time.sleep(0.1)
+    EventsWorker.instance()
+print("both emitted", flush=True)
+"""
+
+
+def _first_events(api_url: str, mode: str) -> str | None:
+    """The script's output, or None when it was still waiting after 10 s."""
+    try:
+        return subprocess.run([sys.executable, "-c", FIRST_EVENTS, api_url, mode], cwd=REPO,
+                              capture_output=True, text=True, timeout=10).stdout
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def test_the_events_worker_started_first_keeps_the_first_request_from_deadlocking(prefect_api_url):
+    """Without ``start_events_worker`` Prefect deadlocks (when it no longer does, the call can
+    go); with it both events go out."""
+    assert _first_events(prefect_api_url, "lazy") is None
+    assert "both emitted" in (_first_events(prefect_api_url, "started") or "")
 
 
 def test_a_waiting_request_knows_its_place_in_the_worker_queue(prefect_api):
