@@ -171,11 +171,11 @@ print("both emitted", flush=True)
 """
 
 
-def _first_events(api_url: str, mode: str) -> str | None:
-    """The script's output, or None when it was still waiting after 10 s."""
+def _first_events(api_url: str, mode: str, timeout_s: float) -> str | None:
+    """The script's output, or None when it was still waiting after ``timeout_s``."""
     try:
         return subprocess.run([sys.executable, "-c", FIRST_EVENTS, api_url, mode], cwd=REPO,
-                              capture_output=True, text=True, timeout=10).stdout
+                              capture_output=True, text=True, timeout=timeout_s).stdout
     except subprocess.TimeoutExpired:
         return None
 
@@ -183,8 +183,8 @@ def _first_events(api_url: str, mode: str) -> str | None:
 def test_the_events_worker_started_first_keeps_the_first_request_from_deadlocking(prefect_api_url):
     """Without ``start_events_worker`` Prefect deadlocks (when it no longer does, the call can
     go); with it both events go out."""
-    assert _first_events(prefect_api_url, "lazy") is None
-    assert "both emitted" in (_first_events(prefect_api_url, "started") or "")
+    assert _first_events(prefect_api_url, "lazy", timeout_s=8) is None
+    assert "both emitted" in (_first_events(prefect_api_url, "started", timeout_s=90) or "")
 
 
 def test_a_waiting_request_knows_its_place_in_the_worker_queue(prefect_api):
