@@ -141,7 +141,7 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
     threading.Thread(target=door.serve_forever, name="request-door", daemon=True).start()
     try:
         with temporary_settings({PREFECT_API_URL: url}):
-            start_events_worker()  # before a request can arrive: see there
+            start_prefect_emitters()  # before a request can arrive: see there
             _write_record(ws, url, door.port, door.token)
             budget = ws.load_params().learn.warm_time_budget_s
             on_ready(f"warm worker for {ws.root}: pid {os.getpid()}, Prefect API {url}, requests "
@@ -156,16 +156,19 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
             server.stop()
 
 
-def start_events_worker() -> None:
-    """Start Prefect's events worker (its event emitter) now, from this thread and under this
-    thread's settings. Prefect 3 makes it on the first event: under a class lock, it asks the
-    global event loop to start it and waits. A request's first ``.delay()`` emits from the
-    request thread just as the task worker, on that loop, receives the run and emits too; the
-    loop then blocks on the lock, the start never runs, and both wait forever. Seen on
-    2026-12-22: a warm worker sat on its first request for 15 minutes, the client waiting."""
+def start_prefect_emitters() -> None:
+    """Start Prefect's event and log emitters now, from this thread and under its settings.
+    Prefect 3 makes each on its first use: under one lock that all its queue services share,
+    it asks the global event loop to start it and waits. A request's first ``.delay()`` emits
+    from the request thread just as the task worker, on that loop, receives the run and emits
+    too; the loop then blocks on the lock, the start never runs, and both wait forever (the
+    first log of a flow run, in another thread, can race the same way). Seen on 2026-12-22: a
+    warm worker sat on its first request for 15 minutes, the client waiting."""
     from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
 
     EventsWorker.instance()
+    APILogWorker.instance()
 
 
 def warm_up(ws: Workspace) -> str:

@@ -154,11 +154,11 @@ import sys, time
 from prefect._internal.concurrency.api import create_call, from_sync
 from prefect.events.worker import EventsWorker
 from prefect.settings import PREFECT_API_URL, temporary_settings
-from flows.worker import start_events_worker
+from flows.worker import start_prefect_emitters
 
 with temporary_settings({PREFECT_API_URL: sys.argv[1]}):
     if sys.argv[2] == "started":
-        start_events_worker()
+        start_prefect_emitters()
 
     def task_worker_receives_the_run():
         time.sleep(0.5)
@@ -180,8 +180,8 @@ def _first_events(api_url: str, mode: str, timeout_s: float) -> str | None:
         return None
 
 
-def test_the_events_worker_started_first_keeps_the_first_request_from_deadlocking(prefect_api_url):
-    """Without ``start_events_worker`` Prefect deadlocks (when it no longer does, the call can
+def test_emitters_started_first_keep_the_first_request_from_deadlocking(prefect_api_url):
+    """Without ``start_prefect_emitters`` Prefect deadlocks (when it no longer does, the call can
     go); with it both events go out."""
     assert _first_events(prefect_api_url, "lazy", timeout_s=8) is None
     assert "both emitted" in (_first_events(prefect_api_url, "started", timeout_s=90) or "")
