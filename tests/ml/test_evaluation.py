@@ -67,6 +67,28 @@ def test_a_missing_box_lowers_recall_as_by_hand():
     assert report.per_image["fn"].tolist() == [0, 1]
 
 
+def test_both_coco_backends_score_alike():
+    """``backend: auto`` takes faster_coco_eval (a dependency): it must score as pycocotools does
+    on many detections of several classes, misses, doubles and wrong labels among them."""
+    g = torch.Generator().manual_seed(0)
+    preds, targets = [], []
+    for _ in range(40):
+        n = int(torch.randint(1, 4, (1,), generator=g))
+        corner = torch.rand(n, 2, generator=g) * 200
+        boxes = torch.cat([corner, corner + 30 + torch.rand(n, 2, generator=g) * 60], 1)
+        labels = torch.randint(1, 3, (n,), generator=g)
+        targets.append({"boxes": boxes, "labels": labels})
+        guesses = boxes.repeat(10, 1) + torch.randn(10 * n, 4, generator=g) * 8
+        wrong = torch.rand(10 * n, generator=g) < 0.3
+        preds.append({"boxes": guesses, "scores": torch.rand(10 * n, generator=g),
+                      "labels": torch.where(wrong, 3 - labels.repeat(10), labels.repeat(10))})
+    reports = [evaluate_predictions(preds, targets, CLASSES, backend=b).per_class
+               for b in ("pycocotools", "faster_coco_eval")]
+    assert 0.1 < reports[0]["ap50"].min() < reports[0]["ap50"].max() < 0.99  # not a trivial case
+    for column in ("ap50", "ap50_95"):
+        assert reports[1][column].tolist() == pytest.approx(reports[0][column].tolist(), abs=1e-6)
+
+
 def test_operating_threshold_wrong_class_and_unknown_objects():
     targets = [_t([[10, 10, 50, 50]], [1], unknown=[[60, 60, 90, 90]])]
     preds = [_p(
