@@ -176,15 +176,19 @@ def warm_up(ws: Workspace) -> str:
     store opened and the champion found (1.5 s the first time in a process, then 0.01 s), its
     checkpoint loaded once (1.5 s, then 0.3 s: the model code's lazy imports), DVC opened
     (0.7 s, then 0.1 s) and a judgement rehearsed on a few gate images (the first in a process
-    took 5.5 s against 3.5-3.7 s on 98 sim gate images). Nothing but the caches is changed.
+    took 5.5 s against 3.5-3.7 s on 98 sim gate images). Then the whole judgement is rehearsed
+    and its speed saved for the first request's budget: this process's speed, where priming's
+    came from another (on ETH-80 the warm judge took 7.3-9.5 s against priming's 6.2, and
+    overran 38 s budgets, 2026-12-22/23). Nothing but the caches and that speed is changed.
     Returns what it did, for the ready message; a workspace without a champion yet is warmed
     when its first request comes."""
     from flows.learn_request import find_champion
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
+    from ml.learn.budget import save_judge_seconds_per_image
     from ml.learn.cached_features import feature_store
     from ml.learn.gate_selection import registration_gate_images
-    from ml.learn.prime import pay_first_calls
+    from ml.learn.prime import pay_first_calls, rehearse_judgement
     from tasks.learn import prediction_cache
 
     started = time.perf_counter()
@@ -194,16 +198,22 @@ def warm_up(ws: Workspace) -> str:
         repo.status()  # read-only
         path, champion = find_champion(ws, params)
         model = load_checkpoint(path)
+        loaded = time.perf_counter()
+        load_checkpoint(path)  # a judgement loads two models, at this second load's speed
+        load_s = time.perf_counter() - loaded
         manifest = repo.manifest()
         gate = registration_gate_images(manifest, model.classes, params.learn.old_eval_max_images,
                                         params.learn.unknown_eval_max_images)  # as priming chose
-        pay_first_calls(model, manifest, gate, ws.data_dir, params.evaluate,
-                        prediction_cache(ws, champion["model"], champion["version"]),
-                        feature_store(model, params.learn, ws.feature_cache_dir))
+        caches = (prediction_cache(ws, champion["model"], champion["version"]),
+                  feature_store(model, params.learn, ws.feature_cache_dir))
+        pay_first_calls(model, manifest, gate, ws.data_dir, params.evaluate, *caches)
+        judge_s = rehearse_judgement(model, manifest, gate, ws.data_dir, params.evaluate, *caches)
+        save_judge_seconds_per_image(ws.state_dir, (judge_s + 2 * load_s) / max(len(gate), 1))
     except Exception as err:  # noqa: BLE001 - the first request meets (and reports) the problem
         return f"not warmed up: {' '.join(str(err).split())[:120]}"
     return (f"warmed up on {champion['model']} v{champion['version']} in "
-            f"{time.perf_counter() - started:.1f} s")
+            f"{time.perf_counter() - started:.1f} s (a judgement of {len(gate)} gate images: "
+            f"{judge_s:.1f} s)")
 
 
 def _interrupt(signum, frame) -> None:

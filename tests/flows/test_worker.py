@@ -14,6 +14,7 @@ import pytest
 
 from flows.worker import learn_request, queue_place, read_record
 from ml.dataset.versioning import DataRepo
+from ml.learn.budget import JUDGE_SPEED_FILE
 from ml.learn.request import LearnRequest
 from ml.workspace import Workspace
 from tests.flows.learning import data_state, make_captures, set_params
@@ -68,9 +69,12 @@ def test_learn_runs_warm_in_the_worker_and_follows_a_rollback(trained, tmp_path,
     made elsewhere is followed by the next request."""
     log = tmp_path / "worker.log"
     set_params(trained, {"learn": {"warm_time_budget_s": 500.0}})  # the cold budget stays 600
+    speed = Workspace(trained).state_dir / JUDGE_SPEED_FILE
+    speed.unlink(missing_ok=True)  # priming's judging speed: the worker measures its own
     worker = _start_worker(trained, prefect_api_url, log)
     try:
         assert read_record(Workspace(trained))["pid"] == worker.pid
+        assert json.loads(speed.read_text())["judge_s_per_image"] > 0  # before any request
         kiwi, plum = (make_captures(trained, tmp_path / k, k, seed=s) for k, s in (("kiwi", 7), ("plum", 8)))
         first = _learn_until_it_trains(trained, kiwi, "kiwi")
         second = objreg(*_learn_args(plum, "plum"), cwd=trained)  # sent while kiwi trains
