@@ -360,10 +360,10 @@ class LearnParams(Section):
     # (benchmarks.warm_learn --repeats 3, docs/learning.md "The half minute, three times").
     time_budget_s: float = Field(default=45.0, gt=0, le=3600)
     # The same when ``objreg worker`` runs it (a request without --time-budget): no process or
-    # Prefect server to start, so 38 trains as long as a cold 45 (registered at ~35 s). At 30
-    # (registered at 25-30 s) the training is 40 % shorter: the sim pear 0.71-0.77 in fresh
-    # scenes (goal 0.80), ETH-80 car -1.1 and -2.4 points (goal: at most 1).
-    warm_time_budget_s: float = Field(default=38.0, gt=0, le=3600)
+    # Prefect server to start. 30 with freeze backbone_fpn: registered at 27.6-29.2 s, ETH-80
+    # cups 0.993-0.998 unseen, sim pear 0.85-0.88 in fresh scenes, at most 1.7 points lost by an
+    # old class, 6 of 6 promoted; at 38 car lost 8.6 once (docs/learning.md "The FPN frozen too").
+    warm_time_budget_s: float = Field(default=30.0, gt=0, le=3600)
     holdout_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)  # new views kept for evaluation
     # Old data replayed against forgetting: all, memory (replay_per_class chosen by
     # replay_selection), or none (naive fine-tuning; shows the forgetting).
@@ -372,13 +372,15 @@ class LearnParams(Section):
     replay_selection: Literal["herding", "random"] = "herding"
     new_share: float = Field(default=0.5, gt=0.0, lt=1.0)  # share of each epoch from the new object
     # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
-    # backbone (backbone: its body; backbone_fpn: body + FPN). backbone: in ~30 s on this CPU it
-    # takes 1.6x the steps and was the best replay variant in three benchmarks.learn_object runs
-    # (new AP50 0.955-0.973, worst old drop 2.8-4.1 points; nothing frozen: 0.87-0.89, 4-5).
-    # old_outputs: only the new class's predictor rows learn, the old classes' outputs stay the
-    # champion's (sim, warm 30 s: 2-3x the steps, at most 1.1 points lost in fresh scenes, but the
-    # new class 0.66-0.69 there; docs/learning.md "Only the new rows").
-    freeze: Literal["none", "backbone", "backbone_fpn", "old_outputs"] = "backbone"
+    # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN).
+    # Freezing the body gave 1.6x the steps in ~30 s and forgot less than nothing frozen
+    # (benchmarks.learn_object). backbone_fpn: no FPN or RoIAlign backward left, 1.3-1.9x the
+    # steps of backbone at warm 30 s; ETH-80 cups 0.993-0.998 unseen (backbone: 0.930-0.976),
+    # sim pear 0.85-0.88 in fresh scenes, worst old drop at most 1.7 points (backbone: 7.6 once).
+    # backbone_fpn_rpn: ETH-80 lost nothing, but the sim pear's held-out views 0.83-0.86 (goal
+    # 0.90). old_outputs: only the new class's predictor rows learn (sim pear 0.66-0.69 in fresh
+    # scenes). docs/learning.md "The FPN frozen too", "Only the new rows".
+    freeze: Literal["none", "backbone", "backbone_fpn", "backbone_fpn_rpn", "old_outputs"] = "backbone_fpn"
     # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
     # close-up views of one object would otherwise pull them away from the old classes' scenes.
     freeze_bn_stats: bool = True

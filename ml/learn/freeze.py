@@ -11,12 +11,13 @@ from torch import nn
 
 from ml.engine.trainer import HookBase
 
-FREEZE_CHOICES = ("none", "backbone", "backbone_fpn", "old_outputs")
+FREEZE_CHOICES = ("none", "backbone", "backbone_fpn", "backbone_fpn_rpn", "old_outputs")
 
 
 def frozen_modules(model: nn.Module, freeze: str) -> list[nn.Module]:
     """The modules ``freeze`` names: ``backbone`` = the backbone's body, ``backbone_fpn`` =
-    body + FPN (the whole ``model.backbone``), ``old_outputs`` = all that computes the old
+    body + FPN (the whole ``model.backbone``), ``backbone_fpn_rpn`` = those and the RPN (only the
+    box head and the predictor learn), ``old_outputs`` = all that computes the old
     classes' outputs but their predictor rows (:class:`KeepOldRows` holds those), ``none`` =
     nothing."""
     if freeze == "none":
@@ -25,6 +26,8 @@ def frozen_modules(model: nn.Module, freeze: str) -> list[nn.Module]:
         return [model.backbone.body]
     if freeze == "backbone_fpn":
         return [model.backbone]
+    if freeze == "backbone_fpn_rpn":  # in eval mode the RPN proposes as in service, no loss
+        return [model.backbone, model.rpn]
     if freeze == "old_outputs":  # in eval mode the RPN proposes as in service and skips its loss
         return [model.backbone, model.rpn, model.roi_heads.box_head]
     raise ValueError(f"unknown freeze {freeze!r} (choose from {', '.join(FREEZE_CHOICES)})")

@@ -39,3 +39,24 @@ def test_old_outputs_trains_the_new_rows_alone_and_keeps_the_old_detections(tmp_
         champion_logits, champion_boxes = champion.roi_heads.box_predictor(features)
     assert torch.equal(grown_logits[:, :old], champion_logits)
     assert torch.equal(grown_boxes[:, : 4 * old], champion_boxes)
+
+
+def test_each_freeze_leaves_training_what_it_names(tmp_path):
+    """Three steps under each freeze: the frozen parts' weights and BatchNorm statistics stay
+    the champion's, every part it leaves trainable moves."""
+    root = tmp_path / "data"
+    manifest = make_shapes(root, per_class=3, size=(96, 64))
+    parts = {"backbone.body.": "body", "backbone.fpn.": "fpn", "rpn.": "rpn",
+             "roi_heads.box_head.": "box_head", "roi_heads.box_predictor.": "predictor"}
+    frozen = {"backbone": {"body"}, "backbone_fpn": {"body", "fpn"},
+              "backbone_fpn_rpn": {"body", "fpn", "rpn"}}
+    for what, still in frozen.items():
+        model = add_class(build_detector(CLASSES[:1], tiny_model_params()).eval(), CLASSES[1])
+        before = {k: v.clone() for k, v in model.state_dict().items()}
+        params = tiny_train_params(max_steps=3, hflip=0.0, time_budget_s=600.0, lr=0.05)
+        train_detector(model, manifest, root, params, out_dir=tmp_path / what,
+                       hooks=[KeepFrozenInEval(freeze(model, what))])
+        state = model.state_dict()
+        moved = {part for prefix, part in parts.items()
+                 if any(k.startswith(prefix) and not torch.equal(before[k], state[k]) for k in state)}
+        assert moved == set(parts.values()) - still, (what, sorted(moved))
