@@ -360,9 +360,10 @@ class LearnParams(Section):
     # (benchmarks.warm_learn --repeats 3, docs/learning.md "The half minute, three times").
     time_budget_s: float = Field(default=45.0, gt=0, le=3600)
     # The same when ``objreg worker`` runs it (a request without --time-budget): no process or
-    # Prefect server to start. 30 with freeze backbone_fpn: registered at 27.6-29.2 s, ETH-80
-    # cups 0.993-0.998 unseen, sim pear 0.85-0.88 in fresh scenes, at most 1.7 points lost by an
-    # old class, 6 of 6 promoted; at 38 car lost 8.6 once (docs/learning.md "The FPN frozen too").
+    # Prefect server to start. 30 with freeze backbone_fpn: registered at 26.7-29.2 s, ETH-80
+    # cups 0.993-0.998 unseen, sim pear 0.85-0.92 in fresh scenes (two bases), at most 1.7 points
+    # lost by an old class, 9 of 9 promoted; at 38 ETH-80 car lost 8.6 once (docs/learning.md
+    # "The FPN frozen too").
     warm_time_budget_s: float = Field(default=30.0, gt=0, le=3600)
     holdout_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)  # new views kept for evaluation
     # Old data replayed against forgetting: all, memory (replay_per_class chosen by
@@ -376,7 +377,7 @@ class LearnParams(Section):
     # Freezing the body gave 1.6x the steps in ~30 s and forgot less than nothing frozen
     # (benchmarks.learn_object). backbone_fpn: no FPN or RoIAlign backward left, 1.3-1.9x the
     # steps of backbone at warm 30 s; ETH-80 cups 0.993-0.998 unseen (backbone: 0.930-0.976),
-    # sim pear 0.85-0.88 in fresh scenes, worst old drop at most 1.7 points (backbone: 7.6 once).
+    # sim pear 0.85-0.92 in fresh scenes, worst old drop at most 1.7 points (backbone: 7.6 once).
     # backbone_fpn_rpn: ETH-80 lost nothing, but the sim pear's held-out views 0.83-0.86 (goal
     # 0.90). old_outputs: only the new class's predictor rows learn (sim pear 0.66-0.69 in fresh
     # scenes). docs/learning.md "The FPN frozen too", "Only the new rows".
