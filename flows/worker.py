@@ -185,10 +185,9 @@ def warm_up(ws: Workspace) -> str:
     from flows.learn_request import find_champion
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
-    from ml.learn.budget import save_judge_seconds_per_image
     from ml.learn.cached_features import feature_store
     from ml.learn.gate_selection import registration_gate_images
-    from ml.learn.prime import pay_first_calls, rehearse_judgement
+    from ml.learn.prime import measure_judging_speed
     from tasks.learn import prediction_cache
 
     started = time.perf_counter()
@@ -204,11 +203,10 @@ def warm_up(ws: Workspace) -> str:
         manifest = repo.manifest()
         gate = registration_gate_images(manifest, model.classes, params.learn.old_eval_max_images,
                                         params.learn.unknown_eval_max_images)  # as priming chose
-        caches = (prediction_cache(ws, champion["model"], champion["version"]),
-                  feature_store(model, params.learn, ws.feature_cache_dir))
-        pay_first_calls(model, manifest, gate, ws.data_dir, params.evaluate, *caches)
-        judge_s = rehearse_judgement(model, manifest, gate, ws.data_dir, params.evaluate, *caches)
-        save_judge_seconds_per_image(ws.state_dir, (judge_s + 2 * load_s) / max(len(gate), 1))
+        judge_s = measure_judging_speed(
+            model, manifest, gate, ws.data_dir, params.evaluate,
+            prediction_cache(ws, champion["model"], champion["version"]),
+            feature_store(model, params.learn, ws.feature_cache_dir), ws.state_dir, load_s)
     except Exception as err:  # noqa: BLE001 - the first request meets (and reports) the problem
         return f"not warmed up: {' '.join(str(err).split())[:120]}"
     return (f"warmed up on {champion['model']} v{champion['version']} in "

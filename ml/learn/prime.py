@@ -77,12 +77,25 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
             store.warm({sha: data_root / image for image, sha in replay.items()},
                        (False, True) if hflip > 0 else (False,), progress)
         store.trim()
-    pay_first_calls(model, manifest, images, data_root, evaluate, cache, store)
-    judge_s = rehearse_judgement(model, manifest, images, data_root, evaluate, cache, store)
-    save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(images), 1), forward_s)
+    judge_s = measure_judging_speed(model, manifest, images, data_root, evaluate, cache, store,
+                                    state_dir, load_s, forward_s)
     return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
             "body_maps_computed": store.stats["computed"] if store is not None else 0,
             "judge_s": round(judge_s, 2)}
+
+
+def measure_judging_speed(model: Detector, manifest: pd.DataFrame, gate: list[str], data_root: Path,
+                          evaluate: EvaluateParams, cache: PredictionCache | None,
+                          store: FeatureStore | None, state_dir: Path, load_s: float = 0.0,
+                          forward_s: float | None = None) -> float:
+    """The first calls paid (:func:`pay_first_calls`), then a judgement of ``gate`` rehearsed;
+    its seconds per gate image, with ``load_s`` (the seconds of loading a model) twice, since a
+    registration loads the candidate and the champion, saved in ``state_dir`` for the next
+    registration's budget (and ``forward_s`` when given). Returns the rehearsal's seconds."""
+    pay_first_calls(model, manifest, gate, data_root, evaluate, cache, store)
+    judge_s = rehearse_judgement(model, manifest, gate, data_root, evaluate, cache, store)
+    save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(gate), 1), forward_s)
+    return judge_s
 
 
 def rehearse_judgement(model: Detector, manifest: pd.DataFrame, images: list[str], data_root: Path,
