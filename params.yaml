@@ -345,6 +345,16 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # 0 / 1.0 / 0 against 6.2 / 9.7 / 15.3, 30 s 0.8 / 2.6 / 7.0 against 3.4 / 11.9 / 9.1; sim
   # fresh scenes at 30 s 0.929 against 0.899 (medians); imprint: cow -32.9 (docs/learning.md).
   new_class_init: contrast
+  # The second pass (ml/learn/repair.py): this share of the training seconds beyond
+  # first_pass_min_s is kept back from the first pass; when its judgement refuses the
+  # candidate or shows a class confused with the new one, they go to a pass aimed at it and a
+  # second judgement (0: one pass only). At 45 / 30 s on a CPU there is none to keep.
+  repair_share: 0.3
+  first_pass_min_s: 20.0  # the first pass's training, at least
+  repair_repeats: 4  # hurt / confused classes' replay listed
+  repair_new_share: 0.7  # a weak new class's epoch share
+  # A new and an old class confused on this share of the gate images showing one: a repair
+  repair_confusion_share: 0.2
   # While the body is frozen, its maps of an image never change: they are cached
   # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a step
   # or a judgement runs only the FPN and the heads on them. old: the replayed old-class, unknown
@@ -375,8 +385,12 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   experiment_base: base-training
   experiment_learn: learn-object
   base_min_map50: 0.5
-  new_class_min_ap50: 0.8
-  max_old_class_drop: 0.05
+  new_class_min_ap50: 0.8  # on its held-out views
+  max_old_class_drop: 0.05  # AP50, champion - candidate
+  # A bar fails only when it fails with this confidence (one-sided) over paired bootstrap
+  # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
+  gate_confidence: 0.9
+  gate_resamples: 1000  # the draws (0: the point figures decide)
   # How many more unknown false positives (a known class at score >= 0.8 on an unknown object)
   # than the champion a candidate may make on the judge's unknown-object images: a count (2)
   # or a share of those objects ('10%').

@@ -13,6 +13,9 @@ from pathlib import Path
 from typing import Any
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# The real photographs beside the checkout (../shared/data/README.md); never copied in.
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ETH80 = SHARED_DATA / "eth80"
 
 
 def write_result(path: Path, result: dict[str, Any], indent: int = 2) -> Path:

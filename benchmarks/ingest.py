@@ -35,14 +35,12 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS, write_result
+from benchmarks.common import ETH80, RESULTS, write_result
 from ml.config import IngestParams, SimParams
 from ml.ingest import ingest_captures
 from ml.ingest.calibration import BAD_KINDS, bad_counts, session_views
 from ml.ingest.dedup import fingerprint
 
-REPO = Path(__file__).resolve().parents[1]
-ETH80 = REPO.parent / "shared" / "data" / "eth80"
 SIM_SESSIONS = [("kiwi", 0), ("apple", 1), ("banana", 2), ("mug", 3), ("nut", 4), ("lime", 5),
                 ("screwdriver", 6), ("cube", 7)]
 def _ingest(folder: Path, params: IngestParams, tmp: Path, sid: str) -> dict[str, Any]:

@@ -45,14 +45,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from benchmarks.common import RESULTS, write_result
+from benchmarks.common import ETH80, RESULTS, write_result
 from ml.config import LabelParams, ModelParams, SimParams, TrainParams
 from ml.labeling import BackgroundLabeler, ClassicalLabeler, LabelResult, contact_sheet, iou
 from ml.labeling.base import BaseLabeler
 
-REPO = Path(__file__).resolve().parents[1]
 CACHE = RESULTS / "cache"
-ETH80 = REPO.parent / "shared" / "data" / "eth80"
 BASE_CLASSES = ["apple", "tomato", "lime", "lemon", "banana"]
 NEW_KINDS = ["orange", "pear", "mug", "screwdriver"]  # never in the base data
 HARD_SHADOWS = {"shadow_strength": 0.7, "light_elevation_min_deg": 25.0,

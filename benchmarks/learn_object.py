@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import RESULTS, newest_summary, timed_run, write_result
+from benchmarks.common import ETH80, RESULTS, newest_summary, timed_run, write_result
 from benchmarks.services import OBJREG, child, prefect_server, wait_for_deployment
 from ml.sampling import evenly_spaced
 
@@ -323,9 +323,6 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
         print(f"  {title} (seed {seed}): new AP50 {rows[-1]['new_ap50']:.3f}, old mAP50 "
               f"{rows[-1]['old_map50']:.3f}, worst drop {rows[-1]['worst_old_drop']:+.3f}", flush=True)
     return rows
-
-
-ETH80 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "eth80"
 
 
 REAL_BASE = ("apple", "car", "cow", "pear")  # the real workspace's old classes

@@ -34,14 +34,13 @@ import pandas as pd
 import yaml
 
 from benchmarks.base_training import TestProbe
-from benchmarks.common import RESULTS, write_result
+from benchmarks.common import ETH80, RESULTS, write_result
 from ml.config import Params, load_params, with_overrides
 from ml.dataset.schema import COLUMNS
 from ml.detector.model import build_detector
 from ml.engine.runner import train_detector
 
 ROOT = Path(__file__).resolve().parents[1]
-ETH80 = ROOT.parent / "shared" / "data" / "eth80"
 CATEGORIES = ("apple", "car", "cow", "cup", "pear")
 
 # Layout and recipe of torchvision's fasterrcnn_mobilenet_v3_large_320_fpn, trained plainly.

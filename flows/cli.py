@@ -405,6 +405,19 @@ def rollback(
 
 
 @app.command()
+def promote(
+    version: Annotated[str, typer.Argument(help="The version to put into service (`objreg models`).")],
+    reason: Annotated[str, typer.Option(help="Why, in words: kept on the version in MLflow.")] = "",
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Put a version the gate held back into service knowingly (the counterpart of rollback)."""
+    ws, params = activate(workspace, runs_flows=False)
+    from flows.registry import promote as run
+
+    out.print(run(ws, params, version, reason))
+
+
+@app.command()
 def serve(workspace: WorkspaceOpt = None) -> None:
     """Serve the Prefect deployments (base-retrain on its cron schedule) until Ctrl-C."""
     ws, params = activate(workspace)

@@ -54,6 +54,7 @@ from ml.dataset.versioning import DataRepo, DataRepoError
 from ml.faults import failpoint
 from ml.gates import learn_description
 from ml.learn import judging_seconds, registration_gate_images, sheet_images, training_seconds
+from ml.learn.advice import advice_line
 from ml.learn.budget import (
     forward_seconds_per_image,
     judge_seconds_per_image,
@@ -62,6 +63,7 @@ from ml.learn.budget import (
 from ml.learn.cached_features import caches_body_maps
 from ml.learn.lock import describe_place, registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
+from ml.learn.repair import REPAIR_MIN_TRAIN_S, plan_repair, second_pass_seconds
 from ml.openset.rejection import report_unknowns
 from ml.workspace import Workspace
 from tasks.evaluation import save_detections
@@ -220,6 +222,11 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
             print(f"registration failed: restoring data version {prior[:8]}")
             checkout_data(ws, params.workspace, prior)
         raise
+    info["verdict"] = {**info.get("verdict", {}),
+                       "advice": advice_line(info, params.ingest.min_images,
+                                             params.registry.new_class_min_ap50)}
+    if info["verdict"]["advice"]:  # beside the version's description in the MLflow UI
+        _tag_version(ws, params, info["registered"], ADVICE_TAG, info["verdict"]["advice"])
     if not params.workspace.trainer:
         with clock("export"):  # after registration: a failure here leaves data and model as they are
             info["export"] = maybe_export(ws, params, info["registered"], version)
@@ -228,6 +235,16 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
     atomic_write_text(work / SUMMARY_FILE, json.dumps(info, indent=1, default=str))
     shutil.rmtree(ws.staging_dir / session, ignore_errors=True)  # the views are in data/ now
     return info
+
+
+ADVICE_TAG = "objreg.advice"  # a held-back version's one line for the operator
+
+
+def _tag_version(ws: Workspace, params: Params, registered: dict[str, str], key: str, value: str) -> None:
+    from ml.tracking import connect
+
+    connect(ws.mlflow_tracking_uri(params)).set_model_version_tag(
+        registered["model"], registered["version"], key, value)
 
 
 def _on_trainer(ws: Workspace, params: Params, clock: StageClock, label: str, session: str,
@@ -339,28 +356,32 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
                          label: str, session: str, version: str, champion_path: Path,
                          champion: dict[str, str], work: Path,
                          resume_from: Path | None = None) -> dict[str, Any]:
-    """Stages 5-7 in one MLflow run, then the registered version's leftovers (its gate
-    detections kept for the next registration, the detections sheet)."""
+    """Stages 5-7 in one MLflow run (with a second, aimed pass of training and judging when
+    the first judgement calls for it and the budget allows: :mod:`ml.learn.repair`), then the
+    registered version's leftovers (its gate detections kept for the next registration, the
+    detections sheet)."""
     manifest, classes = repo.manifest(), repo.classes().names
     uri = ws.mlflow_tracking_uri(params)
     with tracked_run(ws, params, params.registry.experiment_learn,
                      f"learn-{label}", {"objreg.flow": "learn-object", "objreg.label": label,
                                         "objreg.session": session}, manifest, version) as run_id:
         run = _Run(ws, params, clock, manifest, classes, label, version, uri, run_id)
-        training, images, budget = _train(run, champion_path, champion, work, resume_from)
+        first = _train(run, champion_path, champion, work, resume_from)
         with clock("judge"):
-            verdict = judge_candidate(ws, Path(training["checkpoint"]), champion_path, champion,
-                                      manifest, images, params.evaluate, params.registry,
-                                      training["added"], params.learn)
-        _log_judgement(uri, run_id, verdict, clock, params)
-        save_registration_judge_speed(ws.state_dir, clock.stages["judge"], len(images),
+            verdict = _judge(run, first.training, first.images, champion_path, champion)
+        save_registration_judge_speed(ws.state_dir, clock.stages["judge"], len(first.images),
                                       (verdict.feature_cache or {}).get("computed", 0))
+        passes = [pass_record(1, first.training, verdict)]
+        training, verdict = _second_pass(run, first, verdict, champion_path, champion, work, passes)
+        _log_judgement(uri, run_id, verdict, clock, params)
         registered = _register_candidate(run, session, Path(training["checkpoint"]), verdict)
     registered_at = round(clock.elapsed, 1)
     with clock("after"):
-        sheet = _after_registration(run, registered, verdict, images, training["added"], work)
+        sheet = _after_registration(run, registered, verdict, first.images, training["added"], work)
+    summary = verdict.summary()
     return {"run_id": run_id, "classes": classes, "training": training,
-            **budget, "gate_images": len(images), **verdict.summary(),
+            **first.budget, "gate_images": len(first.images), **summary,
+            "passes": passes, "verdict": {"certainty": summary["certainty"]},
             "registered": registered, "registered_at_s": registered_at,
             "time_budget_s": params.learn.time_budget_s, "detections_sheet": sheet,
             "score_threshold": params.evaluate.score_threshold}
@@ -381,10 +402,21 @@ class _Run:
     run_id: str
 
 
+@dataclass(frozen=True)
+class _FirstPass:
+    """Stage 5's outcome: what the first pass trained, on what it is judged, the budget's split."""
+
+    training: dict[str, Any]
+    images: list[str]  # the gate images
+    replay_images: list[str]
+    budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s
+
+
 def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
-           resume_from: Path | None) -> tuple[dict[str, Any], list[str], dict[str, float]]:
-    """Stage 5 (and the replay memory before it): the training's summary, the gate images and
-    the budget's split (the seconds it gave the training, the judging it expected)."""
+           resume_from: Path | None) -> _FirstPass:
+    """Stage 5 (and the replay memory before it): the first pass, trained for the seconds the
+    budget leaves but ``learn.repair_share`` of them (kept for a second pass; a resumed
+    training takes them all)."""
     ws, params, clock = run.ws, run.params, run.clock
     with clock("replay"):
         old = [c for c in run.classes if c != run.label]
@@ -393,20 +425,84 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     replay_images = sorted({img for imgs in memory.values() for img in imgs})
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
-    speeds = {"seconds_per_image": judge_seconds_per_image(ws.state_dir),
-              "uncached_images": _uncached(run, images),
-              "forward_s_per_image": forward_seconds_per_image(ws.state_dir)}
+    speeds = _speeds(run, images)
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                reserve_s=params.learn.reserve_s, **speeds)
     train_s = min(train_s, params.learn.max_train_s or train_s)
-    budget = {"train_budget_s": round(train_s, 1),
+    judge_s = judging_seconds(len(images), speeds["seconds_per_image"])  # a second judgement's
+    kept = 0.0 if resume_from is not None else second_pass_seconds(train_s, judge_s, params.learn)
+    budget = {"train_budget_s": round(train_s - kept, 1), "repair_budget_s": round(kept, 1),
               "judge_estimate_s": round(judging_seconds(len(images), **speeds), 2)}
     with clock("train"):
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
-                                   train_s, replay_images, work / "train", run.uri, run.run_id,
-                                   {"data_version": run.version, "run_id": run.run_id,
-                                    "label": run.label}, resume_from, ws.feature_cache_dir)
-    return training, images, budget
+                                   train_s - kept, replay_images, work / "train", run.uri, run.run_id,
+                                   _checkpoint_facts(run), resume_from, ws.feature_cache_dir)
+    return _FirstPass(training, images, replay_images, budget)
+
+
+def _speeds(run: _Run, images: list[str]) -> dict[str, float]:
+    """The measured judging speeds :func:`ml.learn.budget.training_seconds` counts with."""
+    return {"seconds_per_image": judge_seconds_per_image(run.ws.state_dir),
+            "uncached_images": _uncached(run, images),
+            "forward_s_per_image": forward_seconds_per_image(run.ws.state_dir)}
+
+
+def _checkpoint_facts(run: _Run) -> dict[str, str]:
+    return {"data_version": run.version, "run_id": run.run_id, "label": run.label}
+
+
+def _judge(run: _Run, training: dict[str, Any], images: list[str], champion_path: Path,
+           champion: dict[str, str]):
+    return judge_candidate(run.ws, Path(training["checkpoint"]), champion_path, champion,
+                           run.manifest, images, run.params.evaluate, run.params.registry,
+                           training["added"], run.params.learn)
+
+
+def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
+                 champion: dict[str, str], work: Path, passes: list[dict[str, Any]]):
+    """``(training, verdict)`` of the candidate to register: the first pass's, or, when its
+    judgement calls for a repair (:func:`ml.learn.repair.plan_repair`) and the budget leaves
+    :data:`~ml.learn.repair.REPAIR_MIN_TRAIN_S` after a second judgement, the second pass's
+    (unless the first passed the gate and the second does not). ``passes`` gets its record."""
+    params, clock = run.params, run.clock
+    plan = plan_repair(verdict.table, verdict.confusions, verdict.gate.passed, params.registry,
+                       params.learn) if params.learn.repair_share > 0 else None
+    if plan is None:
+        return first.training, verdict
+    judge_s = judging_seconds(len(first.images), judge_seconds_per_image(run.ws.state_dir))
+    left = min(params.learn.time_budget_s - clock.elapsed - judge_s - params.learn.reserve_s,
+               first.budget["repair_budget_s"] - judge_s)
+    if left < REPAIR_MIN_TRAIN_S:
+        passes[-1]["repair"] = f"not tried: {max(left, 0):.1f} s left for it ({plan.describe()})"
+        return first.training, verdict
+    print(f"second pass for {left:.1f} s: {plan.describe()}")
+    with clock("repair"):
+        second = train_candidate(champion_path, run.manifest, run.ws.data_dir, run.classes, params,
+                                 left, first.replay_images, work / "repair", run.uri, run.run_id,
+                                 _checkpoint_facts(run), feature_cache_dir=run.ws.feature_cache_dir,
+                                 repair=plan, first_pass=Path(first.training["checkpoint"]))
+    with clock("judge"):
+        repaired = _judge(run, second, first.images, champion_path, champion)
+    passes.append(pass_record(2, second, repaired, plan.describe()))
+    if verdict.gate.passed and not repaired.gate.passed:
+        passes[-1]["kept"] = False
+        return first.training, verdict
+    passes[0]["kept"] = False
+    return second, repaired
+
+
+def pass_record(number: int, training: dict[str, Any], verdict, aim: str = "") -> dict[str, Any]:
+    """One pass in the summary: what it trained and what the judge found."""
+    new = verdict.table[verdict.table["status"] == "new"]
+    old = verdict.table[(verdict.table["status"] == "old") & verdict.table["drop"].notna()]
+    worst = old.loc[old["drop"].idxmax()] if len(old) else None
+    return {"pass": number, "aim": aim, "steps": training["steps"], "train_s": training["seconds"],
+            "gate": verdict.gate.describe(), "promoted": verdict.gate.passed,
+            "certainty": verdict.gate.certainty,
+            "new_ap50": float(new["candidate_ap50"].min()) if len(new) else None,
+            "worst_old_drop": float(worst["drop"]) if worst is not None else None,
+            "worst_old_class": str(worst["class"]) if worst is not None else None,
+            "judge_s": round(verdict.seconds, 2), "kept": True}
 
 
 def _uncached(run: _Run, images: list[str]) -> int:

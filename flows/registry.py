@@ -1,14 +1,29 @@
-"""``objreg models`` and ``objreg rollback``: read and move the registry's aliases.
+"""``objreg models``, ``objreg rollback`` and ``objreg promote``: read and move the registry's
+aliases.
 
-Rolling back is moving ``champion`` to the version promoted before it; nothing is deleted, and
-the edge bundle / detection commands follow the alias.
+Rolling back is moving ``champion`` to the version promoted before it; promoting puts a version
+the gate held back into service, knowingly: the operator's reason stays on the version. Nothing
+is deleted, and the edge bundle / detection commands follow the alias.
 """
 
 from __future__ import annotations
 
 from ml.config import Params
-from ml.tracking import CHAMPION, connect, get_version, list_versions, previous_champion, set_alias
+from ml.tracking import (
+    CHALLENGER,
+    CHAMPION,
+    RegistryError,
+    connect,
+    get_version,
+    list_versions,
+    mark_promoted,
+    previous_champion,
+    set_alias,
+)
 from ml.workspace import Workspace
+
+PROMOTE_REASON = "objreg.promote_reason"  # the operator's words, on a version put into service by hand
+PROMOTED_OVER = "objreg.promoted_over"  # the champion it replaced
 
 
 def list_models(ws: Workspace, params: Params) -> str:
@@ -36,3 +51,33 @@ def rollback(ws: Workspace, params: Params, to: str | None) -> str:
         return f"v{current.version} is already {CHAMPION}"
     set_alias(client, name, CHAMPION, target.version)
     return f"{CHAMPION}: v{current.version} -> v{target.version}"
+
+
+def promote(ws: Workspace, params: Params, version: str, reason: str) -> str:
+    """Make ``version`` champion although its gate held it back: the operator's ``reason`` is
+    kept on the version (tag ``objreg.promote_reason``, and in its description), with the
+    champion it replaced; the rollback stamps are set as for any promotion."""
+    reason = " ".join(reason.split())
+    if not reason:
+        raise RegistryError("promote: say why (--reason \"...\"): the reason is kept on the version")
+    if not version.isdigit():
+        raise RegistryError(f"promote: '{version}' is not a version number (see `objreg models`)")
+    client = connect(ws.mlflow_tracking_uri(params))
+    name = params.detector_model
+    target = get_version(client, name, version)
+    try:
+        current = get_version(client, name, CHAMPION).version
+    except RegistryError:
+        current = None
+    if current == target.version:
+        return f"v{target.version} is already {CHAMPION}"
+    client.set_model_version_tag(name, target.version, PROMOTE_REASON, reason)
+    client.set_model_version_tag(name, target.version, PROMOTED_OVER, current or "")
+    described = client.get_model_version(name, target.version).description or ""
+    client.update_model_version(name, target.version,
+                                description=f"{described}; put into service by the operator: {reason}")
+    set_alias(client, name, CHAMPION, target.version)
+    mark_promoted(client, name, target.version)
+    if CHALLENGER in target.aliases:
+        client.delete_registered_model_alias(name, CHALLENGER)
+    return f"{CHAMPION}: v{current or '-'} -> v{target.version} (reason kept on the version: {reason})"

@@ -28,7 +28,8 @@ class LearnSummary(TypedDict, total=False):
     run_id: str  # the MLflow run
     classes: list[str]
     training: dict[str, Any]  # train_candidate's summary: steps, seconds, images, checkpoint ...
-    train_budget_s: float  # the seconds the budget gave the training
+    train_budget_s: float  # the seconds the budget gave the first pass of training
+    repair_budget_s: float  # the seconds kept back from it for a second pass (ml.learn.repair)
     judge_estimate_s: float  # the judge stage's seconds the budget expected (kept for it)
     gate_images: int
     table: list[dict[str, Any]]  # per class: status, champion/candidate AP50, drop, boxes
@@ -39,6 +40,11 @@ class LearnSummary(TypedDict, total=False):
     worst_old_drop: float | None
     gate: str  # the verdict in words
     promoted: bool
+    certainty: float | None  # the share of the gate's resampled draws that agree with the verdict
+    spread: dict[str, dict[str, float]] | None  # per class: quantiles of its drop / AP50 over them
+    confusions: list[dict[str, Any]]  # gate images of one class another fired on (with a new class)
+    passes: list[dict[str, Any]]  # each pass of training and judging: aim, steps, verdict, kept
+    verdict: dict[str, Any]  # certainty, and the operator's one line of advice when held back
     registered: dict[str, str]  # model, version, alias
     registered_at_s: float  # seconds from the operator's ask
     time_budget_s: float  # the registration's budget for that
@@ -99,6 +105,16 @@ def _mistaken_text(info: LearnSummary) -> str:
     return f"{seen}; replayed more: {more or 'none'}"
 
 
+def bound_text(row: dict[str, Any]) -> str:
+    """What the gate's spread bounds in a table row: an old class's drop from below
+    ("drop >= +0.021"), a new class's AP50 from above ("AP50 <= 0.930"); "" where not measured."""
+    if row["status"] == "new":
+        high = row.get("ci_high")
+        return "" if high is None or high != high else f"AP50 <= {high:.3f}"
+    low = row.get("ci_low")
+    return "" if low is None or low != low else f"drop >= {low:+.3f}"
+
+
 def number(value: float | None, spec: str) -> str:
     """``value`` formatted by ``spec``; "" for None or NaN (a class the champion did not know)."""
     return "" if value is None or value != value else format(value, spec)
@@ -114,7 +130,8 @@ def summary_markdown(info: LearnSummary) -> str:
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in info["stages_s"].items())
     rows = "\n".join(
         f"| {r['class']} | {r['status']} | {number(r['champion_ap50'], '.3f')} | "
-        f"{r['candidate_ap50']:.3f} | {number(r['drop'], '+.3f')} | {r['n_gt']} |" for r in info["table"])
+        f"{r['candidate_ap50']:.3f} | {number(r['drop'], '+.3f')} | {bound_text(r)} | {r['n_gt']} |"
+        for r in info["table"])
     ingest = info.get("ingest", {})
     quarantined = "\n".join(f"- `{q.get('source', q)}`: {q.get('reason', '')}"
                             for q in ingest.get("quarantine", [])) or "- none"
@@ -127,7 +144,9 @@ def summary_markdown(info: LearnSummary) -> str:
 | session | `{info['session']}` |
 | registered | `{reg['model']}` v{reg['version']} as **{reg['alias']}** after {info['registered_at_s']} s\
 {_of_budget(info)} |
-| gates | {table_cell(info['gate'])} |
+| gates | {table_cell(info['gate'])}{_certainty_text(info)} |
+| passes | {table_cell(_passes_text(info))} |
+| advice | {table_cell(_advice_text(info))} |
 | data version | `{info['data_version_before'][:8]}` -> `{info['data_version'][:8]}` |
 | views | {ingest.get('accepted', '-')} accepted, {ingest.get('quarantined', '-')} quarantined, \
 {ingest.get('labelled', '-')} labelled ({info.get('views', {})}) |
@@ -138,13 +157,45 @@ def summary_markdown(info: LearnSummary) -> str:
 | unknown objects | {table_cell(_unknown_text(info))} |
 | the champion took it for | {table_cell(_mistaken_text(info))} |
 
-| class | status | champion AP50 | candidate AP50 | drop | boxes |
-|---|---|---|---|---|---|
+| class | status | champion AP50 | candidate AP50 | drop | beyond the gate's noise | boxes |
+|---|---|---|---|---|---|---|
 {rows}
 
 Quarantined:
 {quarantined}
 """
+
+
+def _certainty_text(info: LearnSummary) -> str:
+    """' (sure: 93 % of the resampled gates agree)', or nothing where not measured."""
+    certainty = (info.get("verdict") or {}).get("certainty")
+    return "" if certainty is None else f" (sure: {certainty:.0%} of the resampled gates agree)"
+
+
+def _passes_text(info: LearnSummary) -> str:
+    """Each pass in a few words: its aim, steps, verdict, and which one was registered."""
+    passes = info.get("passes") or []
+    if not passes:
+        return "-"
+    parts = []
+    for p in passes:
+        what = "promoted" if p["promoted"] else f"held back ({p['gate']})"
+        aim = f" aimed at {p['aim']}" if p.get("aim") else ""
+        kept = ", registered" if p.get("kept", True) and len(passes) > 1 else ""
+        more = f"; {p['repair']}" if p.get("repair") else ""
+        parts.append(f"{p['pass']}{aim}: {p['steps']} steps, {what}{kept}{more}")
+    return " / ".join(parts)
+
+
+def _advice_text(info: LearnSummary) -> str:
+    advice = (info.get("verdict") or {}).get("advice")
+    if not advice:
+        return "-"
+    return f"{advice} (or put it into service knowingly: {promote_hint(info)})"
+
+
+def promote_hint(info: LearnSummary) -> str:
+    return f'objreg promote {info["registered"]["version"]} --reason "..."'
 
 
 def _of_budget(info: LearnSummary) -> str:
@@ -160,21 +211,28 @@ def result_table(info: LearnSummary):
 
     table = Table(title=f"learn {info['label']}: champion vs candidate on {info['gate_images']} "
                         "gate images")
-    for col in ("class", "status", "champion AP50", "candidate AP50", "drop", "boxes"):
+    for col in ("class", "status", "champion AP50", "candidate AP50", "drop", "beyond noise", "boxes"):
         table.add_column(col, justify="left" if col in ("class", "status") else "right")
     for r in info["table"]:
         table.add_row(r["class"], r["status"], number(r["champion_ap50"], ".3f"),
-                      f"{r['candidate_ap50']:.3f}", number(r["drop"], "+.3f"), str(r["n_gt"]))
+                      f"{r['candidate_ap50']:.3f}", number(r["drop"], "+.3f"), bound_text(r),
+                      str(r["n_gt"]))
     stages = Table(title="stage times (s)")
     for name in info["stages_s"]:
         stages.add_column(name, justify="right")
     stages.add_row(*(f"{v:.1f}" for v in info["stages_s"].values()))
     reg = info["registered"]
     verdict = (f"{reg['model']} v{reg['version']} is [bold]{reg['alias']}[/bold], registered "
-               f"{info['registered_at_s']} s after the start{_of_budget(info)} ({info['gate']})\n"
+               f"{info['registered_at_s']} s after the start{_of_budget(info)} ({info['gate']})"
+               f"{_certainty_text(info)}\n"
+               f"passes: {_passes_text(info)}\n"
                f"open set on the gate images: {_open_set_text(info.get('open_set', {}))}\n"
                f"unknown objects: {_unknown_text(info)}\n"
                f"the champion took {info['label']} for: {_mistaken_text(info)}")
+    advice = (info.get("verdict") or {}).get("advice")
+    if advice:
+        verdict += (f"\n[bold]what to do:[/bold] {advice}\n"
+                    f"[dim]to put it into service anyway: {promote_hint(info)}[/dim]")
     return Group(table, stages, verdict)
 
 
@@ -214,9 +272,11 @@ def base_training_line(info: BaseTrainingSummary) -> str:
 
 def learn_line(info: LearnSummary) -> str:
     reg = info["registered"]
+    advice = (info.get("verdict") or {}).get("advice")
     return (f"{reg['model']} v{reg['version']} -> {reg['alias']} in {info['registered_at_s']} s "
             f"(new AP50 {number(info['new_ap50'], '.3f')}, old mAP50 "
-            f"{number(info['old_map50'], '.3f')}; {info['gate']})")
+            f"{number(info['old_map50'], '.3f')}; {info['gate']}{_certainty_text(info)})"
+            + (f"; what to do: {advice}" if advice else ""))
 
 
 def publish_base_training(info: BaseTrainingSummary) -> None:

@@ -445,6 +445,16 @@ class LearnParams(Section):
     # 0 / 1.0 / 0 against 6.2 / 9.7 / 15.3, 30 s 0.8 / 2.6 / 7.0 against 3.4 / 11.9 / 9.1; sim
     # fresh scenes at 30 s 0.929 against 0.899 (medians); imprint: cow -32.9 (docs/learning.md).
     new_class_init: Literal["random", "imprint", "contrast"] = "contrast"
+    # The second pass (ml/learn/repair.py): this share of the training seconds beyond
+    # first_pass_min_s is kept back from the first pass; when its judgement refuses the
+    # candidate or shows a class confused with the new one, they go to a pass aimed at it and a
+    # second judgement (0: one pass only). At 45 / 30 s on a CPU there is none to keep.
+    repair_share: float = Field(default=0.3, ge=0.0, lt=1.0)
+    first_pass_min_s: float = Field(default=20.0, ge=0.0)  # the first pass's training, at least
+    repair_repeats: int = Field(default=4, ge=1, le=10)  # hurt / confused classes' replay listed
+    repair_new_share: float = Field(default=0.7, gt=0.0, lt=1.0)  # a weak new class's epoch share
+    # A new and an old class confused on this share of the gate images showing one: a repair
+    repair_confusion_share: float = Field(default=0.2, gt=0.0, le=1.0)
     feature_cache: Literal["off", "old", "all"] = "old"
     feature_cache_mb: float = Field(default=1024.0, gt=0)  # the folder's bound (least recently used go first)
 
@@ -477,8 +487,12 @@ class RegistryParams(Section):
     experiment_base: str = "base-training"
     experiment_learn: str = "learn-object"
     base_min_map50: float = Field(default=0.5, ge=0.0, le=1.0)
-    new_class_min_ap50: float = Field(default=0.8, ge=0.0, le=1.0)
-    max_old_class_drop: float = Field(default=0.05, ge=0.0, le=1.0)
+    new_class_min_ap50: float = Field(default=0.8, ge=0.0, le=1.0)  # on its held-out views
+    max_old_class_drop: float = Field(default=0.05, ge=0.0, le=1.0)  # AP50, champion - candidate
+    # A bar fails only when it fails with this confidence (one-sided) over paired bootstrap
+    # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
+    gate_confidence: float = Field(default=0.9, ge=0.5, lt=1.0)
+    gate_resamples: int = Field(default=1000, ge=0)  # the draws (0: the point figures decide)
     # More unknown false positives (score >= 0.8) than the champion on the same unknown-object
     # images that a candidate may make: a count (2) or a share of those objects ("10%").
     max_unknown_fp_increase: int | str = "10%"

@@ -4,9 +4,12 @@
 - A registration: :func:`learn_gate` on the :func:`forgetting_table` of candidate against
   champion on the same gate images (:mod:`ml.learn.gate_selection`): every new class at
   ``new_class_min_ap50``, no old class dropping more than ``max_old_class_drop``, and no more
-  unknown false positives than ``max_unknown_fp_increase`` allows.
+  unknown false positives than ``max_unknown_fp_increase`` allows. Where the table carries a
+  figure's bounds (``ci_low`` / ``ci_high``: one-sided, at ``registry.gate_confidence``, from
+  the paired bootstrap of :mod:`ml.learn.judge`), a bar fails only when its bound does: the
+  drop is larger than allowed, or the new class weaker than asked, *with that confidence*.
 
-Pure pandas: the CLI and the registry import it without torch.
+Pure pandas and numpy: the CLI and the registry import it without torch.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
+import numpy as np
 import pandas as pd
 
 from ml.config import RegistryParams, unknown_fp_allowance
@@ -23,10 +27,13 @@ TABLE_COLUMNS = ("class", "status", "champion_ap50", "candidate_ap50", "drop", "
 
 @dataclass(frozen=True)
 class GateResult:
-    """Whether a candidate may become champion, and why (one reason per failed gate)."""
+    """Whether a candidate may become champion, and why (one reason per failed gate).
+    ``certainty``: the share of the bootstrap's draws of the gate that agree with the verdict
+    (None: not measured)."""
 
     passed: bool
     reasons: tuple[str, ...]
+    certainty: float | None = None
 
     def describe(self) -> str:
         return "all gates passed" if self.passed else "; ".join(self.reasons)
@@ -76,6 +83,8 @@ def learn_description(table: pd.DataFrame, gate: GateResult, data_version: str) 
     new = table[table["status"] == "new"]
     old = table[(table["status"] == "old") & table["drop"].notna()]
     verdict = "promoted" if gate.passed else f"held back ({gate.describe()})"
+    if gate.certainty is not None:
+        verdict += f", sure: {gate.certainty:.0%}"
     aps = ", ".join(f"{r['class']} AP50 {r['candidate_ap50']:.2f}" for _, r in new.iterrows())
     worst = (f"worst old drop {old.loc[old['drop'].idxmax(), 'class']} "
              f"{-100 * old['drop'].max():+.1f} points" if len(old) else "no old class")
@@ -84,11 +93,14 @@ def learn_description(table: pd.DataFrame, gate: GateResult, data_version: str) 
 
 
 def learn_gate(table: pd.DataFrame, gates: RegistryParams,
-               unknown_fp: tuple[int, int, int] | None = None) -> GateResult:
+               unknown_fp: tuple[int, int, int] | None = None,
+               pass_share: float | None = None) -> GateResult:
     """Every new class reaches ``new_class_min_ap50``; no old class drops more than
-    ``max_old_class_drop`` AP50; with ``unknown_fp`` = (champion's, candidate's unknown false
+    ``max_old_class_drop`` AP50 (with ``ci_low`` / ``ci_high`` in the table: beyond that bound,
+    with ``gate_confidence``); with ``unknown_fp`` = (champion's, candidate's unknown false
     positives at score >= 0.8, unknown objects judged), the candidate makes at most
-    ``max_unknown_fp_increase`` more. One reason per failed gate."""
+    ``max_unknown_fp_increase`` more. ``pass_share``: the share of the gate's draws in which
+    every bar is met (the verdict's certainty is it, or one minus it). One reason per failed gate."""
     reasons = []
     if unknown_fp is not None:
         before, after, n_objects = unknown_fp
@@ -96,12 +108,44 @@ def learn_gate(table: pd.DataFrame, gates: RegistryParams,
         if after - before > allowed:
             reasons.append(f"unknown objects: {after} false positives at score >= 0.8 on "
                            f"{n_objects} (champion {before}; allowed +{allowed:g})")
+    sure = f" with {gates.gate_confidence:.0%} confidence"
     for row in table.to_dict("records"):
         name, ap, drop = row["class"], row["candidate_ap50"], row["drop"]
-        if row["status"] == "new" and ap < gates.new_class_min_ap50:
-            reasons.append(f"new class {name}: AP50 {ap:.3f} < gate {gates.new_class_min_ap50:.3f}")
-        elif row["status"] == "old" and drop is not None and not pd.isna(drop) \
-                and drop > gates.max_old_class_drop:
-            reasons.append(f"old class {name}: AP50 fell {drop:.3f} ({row['champion_ap50']:.3f} -> "
-                           f"{ap:.3f}) > allowed {gates.max_old_class_drop:.3f}")
-    return GateResult(not reasons, tuple(reasons))
+        if row["status"] == "new":
+            high = _bound(row, "ci_high", ap)
+            if high < gates.new_class_min_ap50:
+                within = f", at most {high:.3f}{sure}" if high != ap else ""
+                reasons.append(f"new class {name}: AP50 {ap:.3f}{within} < gate "
+                               f"{gates.new_class_min_ap50:.3f}")
+        elif row["status"] == "old" and drop is not None and not pd.isna(drop):
+            low = _bound(row, "ci_low", drop)
+            if low > gates.max_old_class_drop:
+                within = f", at least {low:.3f}{sure}" if low != drop else ""
+                reasons.append(f"old class {name}: AP50 fell {drop:.3f} ({row['champion_ap50']:.3f} -> "
+                               f"{ap:.3f}{within}) > allowed {gates.max_old_class_drop:.3f}")
+    passed = not reasons
+    certainty = None if pass_share is None else round(pass_share if passed else 1.0 - pass_share, 3)
+    return GateResult(passed, tuple(reasons), certainty)
+
+
+def _bound(row: dict, key: str, point: float) -> float:
+    """The row's bound ``key``, or the point figure where the table has none."""
+    value = row.get(key)
+    return point if value is None or pd.isna(value) else float(value)
+
+
+def meets_bars(table: pd.DataFrame, draws: dict[str, np.ndarray], gates: RegistryParams) -> np.ndarray:
+    """Per draw of the gate (``draws``: class -> its figure in each draw, an old class's drop or
+    a new class's AP50), whether every class meets its bar; a class not measured in a draw
+    (NaN) does not fail it."""
+    ok = None
+    for row in table.to_dict("records"):
+        values = draws.get(row["class"])
+        if values is None:
+            continue
+        if row["status"] == "new":
+            met = ~(values < gates.new_class_min_ap50)
+        else:
+            met = ~(values > gates.max_old_class_drop)
+        ok = met if ok is None else ok & met
+    return np.ones(1, bool) if ok is None else ok

@@ -24,6 +24,7 @@ from ml.learn.distill import BoxDistillation
 from ml.learn.freeze import KeepFrozenInEval, KeepOldRows, batch_norms, freeze
 from ml.learn.imprint import box_features, imprint_new_class
 from ml.learn.merge import balance_repeats, training_manifest
+from ml.learn.repair import REPAIR_LR_FACTOR, RepairPlan
 from ml.learn.scene_scale import (
     object_crops,
     scene_size_range,
@@ -73,17 +74,26 @@ def train_candidate(
     checkpoint_extra: dict[str, Any],
     resume_from: Path | None = None,
     feature_cache_dir: Path | None = None,
+    repair: RepairPlan | None = None,
+    first_pass: Path | None = None,
 ) -> dict[str, Any]:
     """Grow the champion by the classes it lacks and train it on the merged data for
     ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
     that was; ``feature_cache_dir``: where the frozen body's maps are cached, see
     ``learn.feature_cache``); returns the checkpoint and what the training did. ``train_s``
     counts from the call: the set-up (the champion loaded and grown, the data, the two looks
-    before training) comes out of it, so that the stage ends within the registration's budget."""
+    before training) comes out of it, so that the stage ends within the registration's budget.
+
+    ``repair`` with ``first_pass`` (that pass's checkpoint): the second pass of
+    :mod:`ml.learn.repair`, from the first pass's weights (no new rows to set, no look at the
+    champion), its replay aimed by the plan; the old rows kept are still the champion's."""
     entered = time.perf_counter()
     learn = params.learn
     champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
+    if first_pass is not None:
+        added = [c for c in classes if c not in champion.classes]
+        model = load_with_loss(first_pass, params.loss)
     frozen = freeze(model, learn.freeze)
     if learn.freeze_bn_stats:
         frozen += batch_norms(model)  # weights still learn; running statistics stay
@@ -100,12 +110,18 @@ def train_candidate(
     store = feature_store(model, learn, feature_cache_dir)
     started = time.perf_counter()
     imprinted = imprint(model, frame, added, Path(data_root), learn.new_class_init == "contrast", store) \
-        if learn.new_class_init != "random" else None
+        if learn.new_class_init != "random" and first_pass is None else None
     imprinted_at = time.perf_counter()
-    mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
-                                          learn, params.evaluate, store)
+    if repair is None:
+        mistaken, focus, extra = replay_focus(champion, frame, model.classes, added, old, Path(data_root),
+                                              learn, params.evaluate, store)
+    else:
+        mistaken, focus = None, {name: repair.repeats for name in repair.focus if name in old}
+        others = _groups(frame, model.classes, added)
+        extra = listed_images(others, focus) - len(others)
     looked_at = time.perf_counter()
-    repeats = {name: balance_repeats(n_new, n_other + extra, learn.new_share) for name in added} \
+    share = repair.new_share if repair is not None else learn.new_share
+    repeats = {name: balance_repeats(n_new, n_other + extra, share) for name in added} \
         if n_other else {}
     repeats = {**focus, **repeats}
     zoom = scene_zoom_range(frame, added, old)
@@ -114,6 +130,8 @@ def train_candidate(
                                          learn.scene_paste_p)
     ready_at = time.perf_counter()
     train = learn_train_params(params.train, learn, max(1.0, train_s - (ready_at - entered)))
+    if first_pass is not None:  # its own warm-up and cosine, from where the first pass ended
+        train = train.model_copy(update={"lr": learn.lr * REPAIR_LR_FACTOR})
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,
@@ -134,6 +152,7 @@ def train_candidate(
             "scene_zoom": [round(z, 2) for z in zoom] if zoom and learn.scene_zoom_p else None,
             "pasted_into": sorted(g for g in group_transforms if g not in added),
             "resumed_from": str(resume_from) if resume_from else None, "imprinted": imprinted,
+            "repair": repair.summary() if repair is not None else None,
             "before_training_s": {"imprint": round(imprinted_at - started, 2),
                                   "confusion": round(looked_at - imprinted_at, 2),
                                   "setup": round(ready_at - entered - (looked_at - started), 2)},
@@ -163,6 +182,13 @@ def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: P
         done[name] = imprint_new_class(model, name, box_features(model, views, data_root, maps=maps),
                                        negatives=negatives)
     return done
+
+
+def _groups(frame: pd.DataFrame, classes: Sequence[str], added: Sequence[str]) -> list[str]:
+    """The groups of the pictures that are not the new views (one per picture), as
+    :func:`replay_focus` counts them."""
+    records = image_records(frame, classes, other_known="unknown")
+    return [r.group for r in records if r.group not in added]
 
 
 def _stored_maps(store: FeatureStore | None, frame: pd.DataFrame, data_root: Path):

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import torch
 
@@ -17,8 +18,9 @@ from ml.detector.features import body_fingerprint
 from ml.detector.model import Detector
 from ml.engine.data import DetectionDataset, ImageRecord, image_records
 from ml.evaluation import EvaluationReport, evaluate_predictions, predict_dataset
-from ml.gates import GateResult, forgetting_table, learn_gate
+from ml.gates import GateResult, forgetting_table, learn_gate, meets_bars
 from ml.learn.cached_features import sha_of
+from ml.learn.paired_ap import bootstrap_ap, resample_weights
 from ml.learn.predictions import PredictionCache
 from ml.openset.metrics import open_set_summary
 from ml.openset.rejection import BODY, extend_body_rule, fit_rule, rule_facts
@@ -30,7 +32,7 @@ class Judgement:
     """What :func:`judge` found."""
 
     candidate: EvaluationReport
-    champion: EvaluationReport
+    champion: EvaluationReport | None  # on the gate images without a new class (None: there were none)
     table: pd.DataFrame  # ml.gates.TABLE_COLUMNS
     gate: GateResult
     candidate_predictions: dict[str, dict[str, torch.Tensor]]  # image -> detections
@@ -43,6 +45,12 @@ class Judgement:
     unknown_fp: tuple[int, int, int] | None = None
     # The body-map store's hits / computed / rebuilt while judging (None: no feature cache)
     feature_cache: dict[str, int] | None = None
+    # Per class, the quantiles of the judged figure (old: the drop, new: AP50) over the
+    # bootstrap's draws of the gate (QUANTILES), for whoever weighs the gate afterwards
+    spread: dict[str, dict[str, float]] | None = None
+    # Gate images of one class on which another class fires on its box (ConfusedPair rows
+    # involving a new class), worst first
+    confusions: tuple[dict[str, Any], ...] = ()
 
     def summary(self) -> dict[str, Any]:
         """JSON-able: the per-class table, the weakest new class's AP50, old mAP50 after and
@@ -62,6 +70,8 @@ class Judgement:
             "unknown_fp_s80": (dict(zip(("champion", "candidate", "objects"), self.unknown_fp, strict=True))
                                if self.unknown_fp else None),
             "unknown_rejection": rule_facts(self.unknown_rejection),
+            "certainty": self.gate.certainty, "spread": self.spread,
+            "confusions": list(self.confusions),
         }
 
 
@@ -120,14 +130,22 @@ def judge(
 ) -> Judgement:
     """Evaluate both models on ``images`` (the gate images) and apply the learn gates;
     ``progress(done, total)`` as the candidate (then the champion's cache misses) are run.
-    ``features``: the candidate's body maps (a model with another body runs its own)."""
+    ``features``: the candidate's body maps (a model with another body runs its own).
+
+    The candidate is judged on every gate image, the champion on those without a new class:
+    its old classes as they served before the new object came. An old class that fires on the
+    new object's views then counts against the candidate, as it would in service. Each class's
+    figure comes with its spread over ``gates.gate_resamples`` paired draws of the gate images
+    (:mod:`ml.learn.paired_ap`), which the gate weighs at ``gates.gate_confidence``."""
     started = time.perf_counter()
     source = FeatureSource(features, sha_of(manifest, images)) if features is not None else None
     cand_records = records_for(manifest, images, candidate.classes)
     cand_pred, _ = predictions_on(candidate, cand_records, data_root, evaluate.batch_size,
                                   progress=progress, features=source)
     per_image = (time.perf_counter() - started) / max(len(cand_records), 1)
-    champ_records = records_for(manifest, images, champion.classes)
+    new_images = set(manifest.loc[manifest["class_name"].isin(set(new_classes)), "image"])
+    old_images = [i for i in images if i not in new_images]
+    champ_records = records_for(manifest, old_images, champion.classes)
     same_body = source is not None and body_fingerprint(champion) == features.fingerprint
     champ_pred, ran = predictions_on(champion, champ_records, data_root, evaluate.batch_size,
                                      champion_cache, progress, source if same_body else None)
@@ -136,17 +154,88 @@ def judge(
     if champion_cache is not None and ran:
         champion_cache.store(champion.classes, champ_pred)
     cand_report = _report(candidate, cand_records, cand_pred, evaluate, per_image)
-    champ_report = _report(champion, champ_records, champ_pred, evaluate, per_image)
-    table = forgetting_table(_column(cand_report, "ap50"), _column(champ_report, "ap50"), new_classes,
+    champ_report = _report(champion, champ_records, champ_pred, evaluate, per_image) \
+        if champ_records else None  # a gate of the new views alone: no old class to compare
+    table = forgetting_table(_column(cand_report, "ap50"),
+                             _column(champ_report, "ap50") if champ_report else {}, new_classes,
                              _column(cand_report, "n_gt"))
+    table, spread, certainty = _with_spread(table, cand_records, cand_pred, champ_records, champ_pred,
+                                            candidate.classes, champion.classes, gates,
+                                            evaluate.iou_threshold)
     unknown_fp = unknown_fp_counts(cand_records, cand_pred, champ_pred, len(candidate.classes),
                                    evaluate.iou_threshold)
     rule = candidate_rule(candidate, champion, [cand_pred[r.image] for r in cand_records],
                           _targets(cand_records), f"{len(cand_records)} gate images", evaluate,
                           same_body)
-    return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp), cand_pred,
-                     time.perf_counter() - started, ran, rule, unknown_fp,
-                     dict(features.stats) if features is not None else None)
+    confusions = confused_pairs(cand_records, cand_pred, candidate.classes, new_classes,
+                                evaluate.score_threshold, evaluate.iou_threshold)
+    return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp, certainty),
+                     cand_pred, time.perf_counter() - started, ran, rule, unknown_fp,
+                     dict(features.stats) if features is not None else None, spread, confusions)
+
+
+QUANTILES = (0.05, 0.1, 0.2, 0.5, 0.8, 0.9, 0.95)
+
+
+def _with_spread(table: pd.DataFrame, cand_records: Sequence[ImageRecord], cand_pred: dict,
+                 champ_records: Sequence[ImageRecord], champ_pred: dict, cand_classes: Sequence[str],
+                 champ_classes: Sequence[str], gates: RegistryParams, iou_threshold: float):
+    """``(table with ci_low / ci_high, spread, certainty)``: each class's figure (an old class's
+    drop, a new class's AP50) at its one-sided bounds at ``gates.gate_confidence`` over paired
+    draws of the gate images, its quantiles, and the share of draws in which the candidate
+    meets every bar (None, and the table unchanged, when ``gates.gate_resamples`` is 0)."""
+    if gates.gate_resamples <= 0 or not cand_records:
+        return table, None, None
+    weights = resample_weights(len(cand_records), gates.gate_resamples, seed=0)
+    place = {r.image: i for i, r in enumerate(cand_records)}
+    cand = bootstrap_ap([cand_pred[r.image] for r in cand_records], _targets(cand_records),
+                        cand_classes, weights, iou_threshold=iou_threshold)
+    champ = bootstrap_ap([champ_pred[r.image] for r in champ_records], _targets(champ_records),
+                         champ_classes, weights, [place[r.image] for r in champ_records], iou_threshold)
+    draws, low, high, spread = {}, [], [], {}
+    for row in table.to_dict("records"):
+        name = row["class"]
+        values = cand[name] if row["status"] == "new" else champ.get(name, np.nan) - cand[name]
+        draws[name] = values
+        lo, hi = (np.nanquantile(values, [1 - gates.gate_confidence, gates.gate_confidence])
+                  if np.isfinite(values).any() else (np.nan, np.nan))
+        low.append(round(float(lo), 4))
+        high.append(round(float(hi), 4))
+        if np.isfinite(values).any():
+            spread[name] = {f"q{round(100 * q)}": round(float(v), 4)
+                            for q, v in zip(QUANTILES, np.nanquantile(values, QUANTILES), strict=True)}
+    table = table.assign(ci_low=low, ci_high=high)
+    passes = meets_bars(table, draws, gates)
+    return table, spread, round(float(np.mean(passes)), 3)
+
+
+def confused_pairs(records: Sequence[ImageRecord], predictions: dict, classes: Sequence[str],
+                   new_classes: Sequence[str], score_threshold: float,
+                   iou_threshold: float) -> tuple[dict[str, Any], ...]:
+    """For each class pair with a new class in it: on how many of the gate images showing
+    ``shown`` a detection of ``called`` (score >= ``score_threshold``) lies on a ``shown`` box
+    (IoU >= ``iou_threshold``); the pairs that happen, worst share first."""
+    from torchvision.ops import box_iou
+
+    new = set(new_classes)
+    shown_in: dict[str, int] = {}
+    called: dict[tuple[str, str], int] = {}
+    for record in records:
+        p = predictions[record.image]
+        keep = p["scores"] >= score_threshold
+        boxes, labels = p["boxes"][keep], p["labels"][keep]
+        for name in {classes[int(label) - 1] for label in record.labels}:
+            shown_in[name] = shown_in.get(name, 0) + 1
+            truth = torch.as_tensor(record.boxes[record.labels == classes.index(name) + 1])
+            others = {classes[int(label) - 1] for label, iou in
+                      zip(labels, box_iou(boxes, truth).amax(dim=1) if len(boxes) else [], strict=True)
+                      if iou >= iou_threshold and classes[int(label) - 1] != name}
+            for other in others:
+                if name in new or other in new:
+                    called[(name, other)] = called.get((name, other), 0) + 1
+    rows = [{"shown": a, "called": b, "images": shown_in[a], "share": round(n / shown_in[a], 3)}
+            for (a, b), n in called.items()]
+    return tuple(sorted(rows, key=lambda r: -r["share"]))
 
 
 def candidate_rule(candidate: Detector, champion: Detector, predictions: Sequence[dict],

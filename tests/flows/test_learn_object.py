@@ -49,7 +49,10 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert champion.version == info["registered"]["version"] == "2"
     assert champion.tags["label"] == "kiwi" and champion.tags["data_version"] == info["data_version"]
     description = client.get_model_version(params.detector_model, "2").description
-    assert description.startswith("added kiwi: promoted; kiwi AP50 ")
+    assert description.startswith("added kiwi: promoted, sure: ") and "; kiwi AP50 " in description
+    assert info["passes"][0]["pass"] == 1 and info["verdict"]["advice"] is None  # promoted: no advice
+    assert info["certainty"] == info["verdict"]["certainty"] and 0.5 <= info["certainty"] <= 1.0
+    assert all({"ci_low", "ci_high"} <= set(row) for row in info["table"])  # the gate's spread
     assert description.endswith(f"data {info['data_version'][:8]}")
     assert client.get_run(info["run_id"]).data.tags["mlflow.note.content"] == description
     assert "eval/detections.jpg" in [a.path for a in client.list_artifacts(info["run_id"], "eval")]
@@ -165,3 +168,63 @@ def test_time_queued_behind_another_registration_is_not_in_the_budget():
     clock = StageClock(triggered_at=time.time() - 5.0, queued_s=3.0)  # 3 of the 5 s in a queue
     assert clock.stages["queued"] == 3.0
     assert 2.0 <= clock.elapsed < 3.0 and 2.0 <= clock.stages["startup"] < 3.0
+
+
+def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained, tmp_path):
+    """With seconds to spare (here: a 12 s training and no floor for the first pass), a first
+    judgement that holds the new class back sends the kept seconds to a second pass that gives
+    it more of each epoch, judged again on the same gate; held back still (the bar is out of
+    reach), the registration ends with one line of advice, also on the version in MLflow."""
+    cap = make_captures(trained, tmp_path / "kiwi")
+    # the point figures decide (on its two held-out views the spread lets AP50 0.4 reach 1.0)
+    set_params(trained, {"registry": {"new_class_min_ap50": 1.0, "max_old_class_drop": 1.0,
+                                      "gate_resamples": 0},
+                         "learn": {"max_train_s": 12.0, "first_pass_min_s": 0.0, "repair_share": 0.6}})
+    info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+
+    assert not info["promoted"] and info["registered"]["alias"] == "challenger"
+    first, second = info["passes"]
+    assert first["pass"] == 1 and not first["promoted"] and first["kept"] is False
+    assert second["kept"] is True and "kiwi under its bar" in second["aim"]
+    assert info["training"]["repair"]["weak"] == ["kiwi"] and info["training"]["repair"]["new_share"] == 0.7
+    assert info["stages_s"]["repair"] > 0 and info["repair_budget_s"] > 0
+    assert info["train_budget_s"] + info["repair_budget_s"] == pytest.approx(12.0, abs=0.11)
+    advice = info["verdict"]["advice"]
+    assert advice and "\n" not in advice
+    ws = Workspace(trained)
+    params = ws.load_params()
+    version = connect(ws.mlflow_tracking_uri(params)).get_model_version(params.detector_model,
+                                                                          info["registered"]["version"])
+    assert version.tags["objreg.advice"] == advice
+    from flows.reports import summary_markdown
+
+    text = summary_markdown(info)
+    assert "| passes | 1: " in text and " / 2 aimed at kiwi under its bar" in text
+    assert f"objreg promote {info['registered']['version']} --reason" in text
+    # the operator who knows better puts it into service knowingly; the reason stays on it
+    import subprocess as sp
+    import sys
+    from pathlib import Path
+
+    objreg = str(Path(sys.executable).with_name("objreg"))
+    v = info["registered"]["version"]
+    refused = sp.run([objreg, "promote", v, "-w", str(trained)], capture_output=True, text=True)
+    assert refused.returncode == 1 and refused.stderr.strip().count("\n") == 0
+    assert "say why" in refused.stderr and get_version(connect(ws.mlflow_tracking_uri(params)),
+                                                       params.detector_model, CHAMPION).version == "1"
+    missing = sp.run([objreg, "promote", "99", "--reason", "x", "-w", str(trained)], capture_output=True,
+                     text=True)
+    assert missing.returncode == 1 and "99" in missing.stderr
+    done = sp.run([objreg, "promote", v, "--reason", "kiwi checked on the robot", "-w", str(trained)],
+                  capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    client = connect(ws.mlflow_tracking_uri(params))
+    promoted = client.get_model_version(params.detector_model, v)
+    assert get_version(client, params.detector_model, CHAMPION).version == v
+    assert promoted.tags["objreg.promote_reason"] == "kiwi checked on the robot"
+    assert promoted.tags["objreg.promoted_over"] == "1"
+    assert promoted.description.endswith("put into service by the operator: kiwi checked on the robot")
+    assert "challenger" not in promoted.aliases
+    from flows.registry import rollback
+
+    assert rollback(ws, params, None) == f"champion: v{v} -> v1"  # and back, as from any promotion

@@ -13,7 +13,9 @@ from ml.dataset.schema import COLUMNS
 
 CLASSES = ["disc", "square"]
 # BGR for cv2.imwrite
-_COLOURS = {"disc": (40, 40, 220), "square": (220, 60, 30), "unknown": (40, 180, 40)}
+# "triangle": a third class (a registration's new object); "unknown": a green triangle
+_COLOURS = {"disc": (40, 40, 220), "square": (220, 60, 30), "triangle": (200, 40, 200),
+            "unknown": (40, 180, 40)}
 
 
 def _row(image: str, cls: str, role: str, box, split: str, w: int, h: int) -> dict:

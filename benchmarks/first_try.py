@@ -1,0 +1,459 @@
+"""First try: how often a registration goes into service, across objects, judged on instances
+no model saw.
+
+    python -m benchmarks.first_try [--root DIR] [--eth80 apple,car,cow,cup,pear]
+                                   [--sim pear,orange,plum,kiwi,ficus] [--seeds 0,1,2]
+                                   [--modes cold,warm,plain] [--plain-seeds 0]
+                                   [--base-budget 300] [--sim-base-budget 150]
+                                   [--set SECTION.KEY=VALUE ...] [--busy] [--tag NAME]
+
+Cases:
+
+- **ETH-80, leave one class out**: each class of ``../shared/data/eth80`` in turn is the new
+  object, on a base of the other four (``objreg init --no-seed``, instances 1-3 imported as
+  train, instance 4 as test: the gate's; ``objreg train-base --time-budget B``). It is learned
+  from the 41 views of its instance 1 (``objreg learn --captures eth80/<class>/<class>1``).
+  Unseen: the old classes' instance 5 and the new class's instances 2-5.
+- **The simulated cell**: one base (``objreg init`` + ``train-base``; apple, tomato, lime,
+  lemon, banana), and each ``--sim`` kind captured (30 views a side) and learned on it. Unseen:
+  fresh simulated scenes of every class (40 boxes a class).
+
+Every registration starts from a fresh copy of its case's base workspace, with ``train.seed``
+set to the seed, and runs as an operator runs it:
+
+- ``cold``: ``objreg learn`` in a fresh process, at the default budget (``learn.time_budget_s``);
+- ``warm``: the same through ``objreg worker`` (``learn.warm_time_budget_s``);
+- ``plain``: the baseline, the plain recipe: ``objreg learn`` (cold budget) with the
+  registration's extra machinery switched off: the whole detector fine-tuned (nothing frozen,
+  BatchNorm statistics free) on the new views plus ~60 replayed pictures chosen at random, new
+  rows random, no confused-class replay, no old rows kept, no repair pass.
+
+With ``--busy`` a CPU-bound process runs beside every registration (the budget must still hold).
+
+Per registration: the verdict and how sure the gate was, registered-at seconds, the new class's
+AP50 on the unseen instances, each old class's drop on them (its AP50 over the unseen old views
+*and* the new object's other instances, against the champion's on the unseen old views alone:
+an old class that fires on the new object loses what it loses in service), and the false
+detections a picture between the new class and each old class (either called the other at
+score >= ``evaluate.score_threshold``).
+
+Outcomes (the definitions the docs quote):
+
+- *fit for service*: no old class lost more than 2 points on the unseen instances, and the
+  new class reached ``registry.new_class_min_ap50`` there;
+- *false refusal*: held back, but fit for service; *false promotion*: promoted, but not fit.
+
+Prints the table and the headline figures; writes ``benchmarks/results/first_try[_TAG].json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import ETH80, RESULTS, newest_summary, timed_run, write_result
+from benchmarks.services import OBJREG
+
+ETH80_CLASSES = ("apple", "car", "cow", "cup", "pear")
+TRAIN_INSTANCES, GATE_INSTANCE, UNSEEN_INSTANCE, CAPTURED_INSTANCE = (1, 2, 3), 4, 5, 1
+SIM_KINDS = ("pear", "orange", "plum", "kiwi", "ficus")
+SIM_CAPTURE_SEED = 11
+SIM_UNSEEN_PER_CLASS = 40
+FIT_MAX_DROP = 0.02  # an old class losing more than this on the unseen instances: not fit
+# The plain recipe: the same detector fine-tuned for the same seconds on the new views and ~60
+# replayed pictures (15 of each of the 4-5 old classes, at random), none of objreg's extras.
+PLAIN = ["learn.freeze=none", "learn.freeze_bn_stats=false", "learn.keep_old_rows=false",
+         "learn.replay_selection=random", "learn.replay_per_class=15",
+         "learn.confused_replay_repeats=1", "learn.new_class_init=random", "learn.feature_cache=off"]
+
+
+@dataclass
+class Case:
+    """One new object on one base: where the base is, what is captured, what is unseen."""
+
+    name: str  # eth80:cup, sim:pear
+    label: str
+    base: Path
+    captures: list[Path]
+    truth: Any = None  # manifest-like rows of the unseen pictures
+    root: Path | None = None  # where their files are
+    champion: dict = field(default_factory=dict)  # the base champion's unseen predictions
+
+
+def eth80_rows(classes: tuple[str, ...], instances: tuple[int, ...]):
+    """``boxes.csv`` rows of ``classes`` x ``instances``: positions 1-5 of each class's
+    instances in numeric order (car has car1, car2, car3, car5, car11: position 4 is car5)."""
+    import pandas as pd
+
+    boxes = pd.read_csv(ETH80 / "boxes.csv")
+    number = boxes["instance"].str.extract(r"(\d+)$")[0].astype(int)
+    position = number.groupby(boxes["category"]).rank(method="dense").astype(int)
+    return boxes[boxes["category"].isin(classes) & position.isin(instances)]
+
+
+def eth80_instance(label: str, position: int) -> str:
+    """The folder name of ``label``'s instance at ``position`` (see :func:`eth80_rows`)."""
+    return str(eth80_rows((label,), (position,))["instance"].iloc[0])
+
+
+def truth_of(rows, root: Path):
+    """Manifest-like truth of ``boxes.csv`` rows, with each file's sha256 (the body-map cache's key)."""
+    import pandas as pd
+
+    from ml.dataset.schema import COLUMNS
+
+    sha = [hashlib.sha256((root / image).read_bytes()).hexdigest() for image in rows["image"]]
+    return pd.DataFrame({
+        "image": rows["image"].to_numpy(), "sha256": sha, "width": rows["width"].to_numpy(),
+        "height": rows["height"].to_numpy(), "class_name": rows["category"].to_numpy(), "class_id": 0,
+        "role": "known", "x1": rows["xmin"].to_numpy(), "y1": rows["ymin"].to_numpy(),
+        "x2": rows["xmax"].to_numpy(), "y2": rows["ymax"].to_numpy(), "box_source": "mask",
+        "flags": "", "split": "test", "session": "eth80", "added_at": ""})[list(COLUMNS)]
+
+
+def ensure_eth80_base(ws: Path, old: tuple[str, ...], budget: float) -> None:
+    """``objreg init --no-seed``, instances 1-3 of ``old`` as train and instance 4 as test
+    (``objreg data import``), ``objreg train-base``; kept when ``ws`` has a champion."""
+    from benchmarks.learn_object import _eth80_coco, _has_champion
+
+    if _has_champion(ws):
+        return
+    if ws.exists():
+        shutil.rmtree(ws)
+    timed_run([OBJREG, "init", "--no-seed", str(ws)])
+    for split, instances in (("train", TRAIN_INSTANCES), ("test", (GATE_INSTANCE,))):
+        coco = _eth80_coco(eth80_rows(old, instances), ws.parent / f"{ws.name}-{split}.json")
+        timed_run([OBJREG, "data", "import", str(coco), "--format", "coco", "--split", split,
+                   "--session", f"eth80-{split}", "-w", str(ws)])
+    timed_run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
+
+
+def eth80_case(root: Path, label: str, budget: float) -> Case:
+    old = tuple(c for c in ETH80_CLASSES if c != label)
+    base = root / f"eth80-no-{label}"
+    ensure_eth80_base(base, old, budget)
+    unseen = [*((c, UNSEEN_INSTANCE) for c in old),
+              *((label, n) for n in range(1, 6) if n != CAPTURED_INSTANCE)]
+    import pandas as pd
+
+    rows = pd.concat([eth80_rows((c,), (n,)) for c, n in unseen])
+    return Case(f"eth80:{label}", label, base, [ETH80 / label / eth80_instance(label, CAPTURED_INSTANCE)],
+                truth_of(rows, ETH80), ETH80)
+
+
+def sim_case(root: Path, kind: str, budget: float) -> Case:
+    from benchmarks.learn_object import capture, ensure_base, fresh_scenes
+    from ml.workspace import Workspace
+
+    base = root / "sim"
+    ensure_base(base, budget)
+    folder = capture(base, kind, seed=SIM_CAPTURE_SEED)
+    classes = [*Workspace(base).load_params().seed.classes, kind]
+    truth, scenes = fresh_scenes(base, classes, SIM_UNSEEN_PER_CLASS)
+    truth = truth.copy()
+    truth["sha256"] = [hashlib.sha256((scenes / i).read_bytes()).hexdigest() for i in truth["image"]]
+    return Case(f"sim:{kind}", kind, base, [folder / "front", folder / "back"], truth, scenes)
+
+
+# -- one registration -------------------------------------------------------------------------
+def _copy(case: Case, mode: str, seed: int, tag: str) -> Path:
+    """A fresh copy of the case's base workspace (its own folder: MLflow keeps a path's sqlite
+    connection, so a store copied anew under a reused path would still read as the old one)."""
+    out = case.base.with_name(f"{case.base.name}-{case.label}-{mode}-s{seed}{tag}")
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(case.base, out, symlinks=True, ignore=shutil.ignore_patterns("worker.json"))
+    return out
+
+
+def _set_params(ws: Path, overrides: list[str]) -> None:
+    """``section.key=value`` items written into the copy's params.yaml (values parsed as YAML)."""
+    import yaml
+
+    raw = yaml.safe_load((ws / "params.yaml").read_text())
+    for item in overrides:
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        raw.setdefault(section, {})[name] = yaml.safe_load(value)
+    (ws / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+
+
+def _start_worker(ws: Path, log: Path, timeout: float = 300) -> subprocess.Popen:
+    from flows.worker_client import read_record
+    from ml.workspace import Workspace
+
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "OBJREG_WORKSPACE")}
+    worker = subprocess.Popen([OBJREG, "worker", "-w", str(ws)], stdout=log.open("w"),
+                              stderr=subprocess.STDOUT, env=env)
+    deadline = time.monotonic() + timeout
+    while read_record(Workspace(ws)) is None:
+        if worker.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"objreg worker did not start: {log.read_text()[-2000:]}")
+        time.sleep(0.5)
+    return worker
+
+
+def _busy() -> subprocess.Popen:
+    """A CPU-bound neighbour: one core spinning in pure Python until killed."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def register(case: Case, mode: str, seed: int, extra: list[str], busy: bool, tag: str) -> dict[str, Any]:
+    """One ``objreg learn`` of ``case`` in ``mode`` from a fresh copy: its summary and wall."""
+    ws = _copy(case, mode, seed, tag)
+    _set_params(ws, [f"train.seed={seed}", *(PLAIN if mode == "plain" else []), *extra])
+    worker = _start_worker(ws, ws.with_name(f"{ws.name}.worker.log")) if mode == "warm" else None
+    neighbour = _busy() if busy else None
+    back = ["--captures-back", str(case.captures[1])] if len(case.captures) > 1 else []
+    try:
+        wall = timed_run([OBJREG, "learn", "--label", case.label, "--captures", str(case.captures[0]),
+                          *back, "-w", str(ws)])
+    finally:
+        for process in (neighbour, worker):
+            if process is not None:
+                process.send_signal(signal.SIGTERM)
+                process.wait(timeout=120)
+    return {"workspace": ws, "wall_s": round(wall, 1), "summary": newest_summary(ws, case.label)}
+
+
+# -- judged on what no model saw --------------------------------------------------------------
+def _predict(model, truth, root: Path, features_dir: Path, images=None) -> dict:
+    """``model``'s detections on the unseen pictures (its body's maps cached in ``features_dir``)."""
+    from ml.detector.feature_cache import FeatureSource, FeatureStore
+    from ml.learn.cached_features import sha_of
+    from ml.learn.judge import predictions_on, records_for
+
+    images = sorted(set(truth["image"])) if images is None else images
+    records = records_for(truth, images, model.classes)
+    source = FeatureSource(FeatureStore(model, features_dir, 4096.0), sha_of(truth))
+    predictions, _ = predictions_on(model, records, root, 4, features=source)
+    return predictions
+
+
+def _ap50(model_classes, truth, images, predictions) -> dict[str, float]:
+    from ml.config import EvaluateParams
+    from ml.evaluation import evaluate_predictions
+    from ml.learn.judge import _targets, records_for
+
+    records = records_for(truth, images, model_classes)
+    report = evaluate_predictions([predictions[r.image] for r in records], _targets(records),
+                                  model_classes, backend=EvaluateParams().backend, ap50_95=False)
+    return {str(r["class"]): float(r["ap50"]) for _, r in report.per_class.iterrows()}
+
+
+def cross_detections(truth, predictions, classes: list[str], new: str, score: float) -> dict[str, float]:
+    """Old class -> false detections a picture between it and ``new``: detections of one at
+    ``score`` or above on a box of the other (IoU >= 0.5), over the pictures showing either."""
+    import torch
+    from torchvision.ops import box_iou
+
+    out = {}
+    by_image = {image: rows for image, rows in truth.groupby("image")}
+    for old in (c for c in classes if c != new):
+        pair, count, pictures = {new, old}, 0, 0
+        for image, rows in by_image.items():
+            rows = rows[rows["class_name"].isin(pair)]
+            if not len(rows):
+                continue
+            pictures += 1
+            p = predictions[image]
+            keep = p["scores"] >= score
+            names = [classes[int(i) - 1] for i in p["labels"][keep]]
+            gt = torch.as_tensor(rows[["x1", "y1", "x2", "y2"]].to_numpy(float), dtype=torch.float32)
+            iou = box_iou(p["boxes"][keep], gt) if len(names) else torch.zeros(0, len(rows))
+            for d, name in enumerate(names):
+                if name not in pair:
+                    continue
+                hit = [rows["class_name"].iloc[g] for g in range(len(rows)) if iou[d, g] >= 0.5]
+                if hit and name not in hit:
+                    count += 1
+        out[old] = round(count / max(pictures, 1), 3)
+    return out
+
+
+def judge_unseen(case: Case, registered: dict[str, Any], features_dir: Path) -> dict[str, Any]:
+    """The registered version against the base champion on the unseen pictures (see the module
+    docstring for how an old class's drop is counted)."""
+    from ml.config import EvaluateParams
+    from ml.registry import load_model
+    from ml.tracking import connect
+    from ml.workspace import Workspace
+
+    ws = Workspace(registered["workspace"])
+    params = ws.load_params()
+    client = connect(ws.mlflow_tracking_uri(params))
+    summary = registered["summary"]
+    candidate = load_model(str(summary["registered"]["version"]), ws, client, params.detector_model)
+    truth, classes = case.truth, list(candidate.classes)
+    old = [c for c in classes if c != case.label]
+    old_images = sorted(set(truth["image"]) - set(truth.loc[truth["class_name"] == case.label, "image"]))
+    if not case.champion:
+        champion = load_model(str(summary["champion"]["version"]), ws, client, params.detector_model)
+        case.champion = _ap50(champion.classes, truth, old_images,
+                              _predict(champion, truth, case.root, features_dir, old_images))
+    predictions = _predict(candidate, truth, case.root, features_dir)
+    after = _ap50(classes, truth, sorted(set(truth["image"])), predictions)
+    drops = {c: round(case.champion[c] - after[c], 4) for c in old}
+    worst = max(drops, key=drops.get)
+    cross = cross_detections(truth, predictions, classes, case.label, EvaluateParams().score_threshold)
+    mistaken = (summary.get("training") or {}).get("mistaken_for") or {}
+    taken_for = max(mistaken, key=mistaken.get) if mistaken else max(cross, key=cross.get)
+    return {"unseen_new_ap50": round(after[case.label], 4), "unseen_drops": drops,
+            "unseen_worst_old_drop": drops[worst], "unseen_worst_old_class": worst,
+            "unseen_champion_ap50": case.champion, "cross_per_picture": cross, "taken_for": taken_for,
+            "cross_taken_for": cross[taken_for], "cross_worst": max(cross.values())}
+
+
+# -- the table --------------------------------------------------------------------------------
+def outcome(row: dict[str, Any], new_min: float) -> dict[str, bool]:
+    fit = row["unseen_worst_old_drop"] <= FIT_MAX_DROP and row["unseen_new_ap50"] >= new_min
+    promoted = row["promoted"]
+    return {"fit": fit, "false_refusal": not promoted and fit, "false_promotion": promoted and not fit}
+
+
+def row_of(case: Case, mode: str, seed: int, registered: dict[str, Any], unseen: dict[str, Any],
+           new_min: float) -> dict[str, Any]:
+    s = registered["summary"]
+    training = s.get("training", {})
+    row = {"case": case.name, "mode": mode, "seed": seed, "wall_s": registered["wall_s"],
+           "registered_at_s": s["registered_at_s"], "budget_s": s["time_budget_s"],
+           "promoted": bool(s["promoted"]), "alias": s["registered"]["alias"], "gate": s["gate"],
+           "certainty": (s.get("verdict") or {}).get("certainty"),
+           "advice": (s.get("verdict") or {}).get("advice"),
+           "passes": len(s.get("passes") or []) or 1,
+           "gate_new_ap50": s.get("new_ap50"), "gate_worst_old_drop": s.get("worst_old_drop"),
+           "steps": training.get("steps"), "train_s": training.get("seconds"),
+           "stages_s": s.get("stages_s"), **unseen}
+    return {**row, **outcome(row, new_min)}
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| case | mode | seed | verdict (sure) | passes | registered at s / budget | gate: new AP50, "
+             "worst old drop | unseen: new AP50 | worst old drop (class) | false det./picture with "
+             "(class) | outcome |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        what = "false promotion" if r["false_promotion"] else "false refusal" if r["false_refusal"] \
+            else "right"
+        sure = f" ({r['certainty']:.0%})" if r.get("certainty") is not None else ""
+        lines.append(
+            f"| {r['case']} | {r['mode']} | {r['seed']} | {r['alias']}{sure} | {r['passes']} | "
+            f"{r['registered_at_s']:.1f} / {r['budget_s']:.0f} | {r['gate_new_ap50']:.3f}, "
+            f"{100 * r['gate_worst_old_drop']:+.1f} | {r['unseen_new_ap50']:.3f} | "
+            f"{100 * r['unseen_worst_old_drop']:+.1f} ({r['unseen_worst_old_class']}) | "
+            f"{r['cross_taken_for']:.2f} ({r['taken_for']}) | {what} |")
+    return "\n".join(lines)
+
+
+def headline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per mode: promoted on the first try, false refusals and promotions, medians."""
+    out = []
+    for mode in dict.fromkeys(r["mode"] for r in rows):
+        mine = [r for r in rows if r["mode"] == mode]
+        over = [r["registered_at_s"] - r["budget_s"] for r in mine]
+        out.append({
+            "mode": mode, "registrations": len(mine),
+            "promoted": sum(r["promoted"] for r in mine),
+            "fit_for_service": sum(r["fit"] for r in mine),
+            "false_refusals": sum(r["false_refusal"] for r in mine),
+            "false_promotions": sum(r["false_promotion"] for r in mine),
+            "median_unseen_new_ap50": round(statistics.median(r["unseen_new_ap50"] for r in mine), 3),
+            "median_unseen_worst_old_drop": round(statistics.median(r["unseen_worst_old_drop"]
+                                                                    for r in mine), 4),
+            "worst_unseen_old_drop": round(max(r["unseen_worst_old_drop"] for r in mine), 4),
+            "median_cross_taken_for": round(statistics.median(r["cross_taken_for"] for r in mine), 3),
+            "worst_cross": round(max(r["cross_worst"] for r in mine), 3),
+            "median_registered_at_s": round(statistics.median(r["registered_at_s"] for r in mine), 1),
+            "most_over_budget_s": round(max(over), 1),
+            "within_budget": sum(o <= 0 for o in over)})
+    return out
+
+
+def headline_table(summary: list[dict[str, Any]]) -> str:
+    lines = ["| mode | promoted first try | fit for service | false refusals | false promotions | "
+             "unseen new AP50 (median) | worst old drop median / worst | false det./picture median "
+             "/ worst | registered at s (median) | within budget |", "|---" * 10 + "|"]
+    for h in summary:
+        n = h["registrations"]
+        lines.append(
+            f"| {h['mode']} | {h['promoted']} of {n} | {h['fit_for_service']} of {n} | "
+            f"{h['false_refusals']} | {h['false_promotions']} | {h['median_unseen_new_ap50']:.3f} | "
+            f"{100 * h['median_unseen_worst_old_drop']:.1f} / {100 * h['worst_unseen_old_drop']:.1f} | "
+            f"{h['median_cross_taken_for']:.2f} / {h['worst_cross']:.2f} | "
+            f"{h['median_registered_at_s']:.1f} | {h['within_budget']} of {n} |")
+    return "\n".join(lines)
+
+
+def _names(text: str, allowed: tuple[str, ...], flag: str) -> list[str]:
+    names = [n for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in allowed]
+    if bad:
+        raise SystemExit(f"{flag}: {', '.join(bad)} not among {', '.join(allowed)}")
+    return names
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("/tmp/objreg-first-try"))
+    parser.add_argument("--eth80", default=",".join(ETH80_CLASSES),
+                        help="ETH-80 classes learned in turn on a base of the others ('' for none).")
+    parser.add_argument("--sim", default=",".join(SIM_KINDS), help="Simulated kinds ('' for none).")
+    parser.add_argument("--seeds", default="0,1,2", help="train.seed of the cold and warm runs.")
+    parser.add_argument("--plain-seeds", default="0", help="train.seed of the plain recipe's runs.")
+    parser.add_argument("--modes", default="cold,warm,plain")
+    parser.add_argument("--base-budget", type=float, default=300.0, help="ETH-80 bases' train-base s.")
+    parser.add_argument("--sim-base-budget", type=float, default=150.0)
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="A params override for every registration (repeatable).")
+    parser.add_argument("--busy", action="store_true", help="A CPU-bound process beside each one.")
+    parser.add_argument("--tag", default="", help="Suffix of the result file and the copies.")
+    args = parser.parse_args(argv)
+    modes = _names(args.modes, ("cold", "warm", "plain"), "--modes")
+    eth80 = _names(args.eth80, ETH80_CLASSES, "--eth80")
+    if eth80 and not (ETH80 / "boxes.csv").is_file():
+        print(f"skipped ETH-80: {ETH80} is absent", flush=True)
+        eth80 = []
+    from ml.sim import KNOWN_KINDS
+
+    sim = _names(args.sim, tuple(KNOWN_KINDS), "--sim")
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    plain_seeds = [int(s) for s in args.plain_seeds.split(",") if s.strip()]
+    root = args.root.resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    tag = f"-{args.tag}" if args.tag else ""
+    from ml.config import RegistryParams
+
+    new_min = RegistryParams().new_class_min_ap50
+    rows: list[dict[str, Any]] = []
+    result_path = RESULTS / f"first_try{tag.replace('-', '_')}.json"
+    cases = [("eth80", c) for c in eth80] + [("sim", k) for k in sim]
+    for data, label in cases:
+        case = eth80_case(root, label, args.base_budget) if data == "eth80" \
+            else sim_case(root, label, args.sim_base_budget)
+        for mode in modes:
+            for seed in plain_seeds if mode == "plain" else seeds:
+                print(f"== {case.name} {mode} seed {seed}", flush=True)
+                registered = register(case, mode, seed, args.set, args.busy, tag)
+                unseen = judge_unseen(case, registered, root / "unseen-features")
+                rows.append(row_of(case, mode, seed, registered, unseen, new_min))
+                shutil.rmtree(registered["workspace"], ignore_errors=True)  # GBs over a full run
+                print(table(rows[-1:]), flush=True)
+                write_result(result_path, {"root": str(root), "set": args.set, "busy": args.busy,
+                                           "rows": rows, "headline": headline(rows)})
+    summary = headline(rows)
+    print("\n" + table(rows) + "\n\n" + headline_table(summary))
+    print(f"wrote {result_path}")
+    return {"rows": rows, "headline": summary}
+
+
+if __name__ == "__main__":
+    main()
