@@ -268,7 +268,9 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # lost by an old class, 9 of 9 promoted; at 38 ETH-80 car lost 8.6 once (docs/learning.md
   # "The FPN frozen too").
   warm_time_budget_s: 30.0
-  holdout_fraction: 0.2  # new views kept for evaluation
+  # New views held out to judge the new class on, every 1/fraction-th in capture order (both
+  # sides of the flip): 15 of 60, 10 of ETH-80's 41 (at 0.2: 12 and 8).
+  holdout_fraction: 0.25
   # Old data replayed against forgetting: all, memory (replay_per_class chosen by
   # replay_selection), or none (naive fine-tuning; shows the forgetting).
   replay: memory
@@ -390,7 +392,7 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   # A bar fails only when it fails with this confidence (one-sided) over paired bootstrap
   # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
   gate_confidence: 0.9
-  gate_resamples: 1000  # the draws (0: the point figures decide)
+  gate_resamples: 500  # the draws (0: the point figures decide); ~0.4 s
   # How many more unknown false positives (a known class at score >= 0.8 on an unknown object)
   # than the champion a candidate may make on the judge's unknown-object images: a count (2)
   # or a share of those objects ('10%').

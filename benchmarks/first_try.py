@@ -176,11 +176,21 @@ def _copy(case: Case, mode: str, seed: int, tag: str) -> Path:
     return out
 
 
+# What a registration reads: the copy gets this code's defaults for them (the base keeps the
+# model and train sections it was trained with), then the overrides.
+REGISTRATION_SECTIONS = ("learn", "registry", "evaluate", "label", "ingest", "loss", "export")
+
+
 def _set_params(ws: Path, overrides: list[str]) -> None:
-    """``section.key=value`` items written into the copy's params.yaml (values parsed as YAML)."""
+    """The copy's params.yaml: :data:`REGISTRATION_SECTIONS` at the defaults of the code that
+    runs, then ``section.key=value`` items (values parsed as YAML)."""
     import yaml
 
+    from ml.config import Params
+
     raw = yaml.safe_load((ws / "params.yaml").read_text())
+    defaults = Params().model_dump()
+    raw.update({section: defaults[section] for section in REGISTRATION_SECTIONS})
     for item in overrides:
         key, value = item.split("=", 1)
         section, name = key.split(".", 1)

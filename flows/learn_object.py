@@ -58,6 +58,8 @@ from ml.learn.advice import advice_line
 from ml.learn.budget import (
     forward_seconds_per_image,
     judge_seconds_per_image,
+    load_factor,
+    machine_probe_s,
     save_registration_judge_speed,
 )
 from ml.learn.cached_features import caches_body_maps
@@ -370,7 +372,7 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
         with clock("judge"):
             verdict = _judge(run, first.training, first.images, champion_path, champion)
         save_registration_judge_speed(ws.state_dir, clock.stages["judge"], len(first.images),
-                                      (verdict.feature_cache or {}).get("computed", 0))
+                                      (verdict.feature_cache or {}).get("computed", 0), first.probe_s)
         passes = [pass_record(1, first.training, verdict)]
         training, verdict = _second_pass(run, first, verdict, champion_path, champion, work, passes)
         _log_judgement(uri, run_id, verdict, clock, params)
@@ -409,7 +411,9 @@ class _FirstPass:
     training: dict[str, Any]
     images: list[str]  # the gate images
     replay_images: list[str]
-    budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s
+    budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor
+    probe_s: float  # ml.learn.budget.machine_probe_s before the budget was split
+    load: float  # how much slower than when the judging speeds were measured
 
 
 def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
@@ -425,26 +429,30 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     replay_images = sorted({img for imgs in memory.values() for img in imgs})
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
-    speeds = _speeds(run, images)
+    probe_s = machine_probe_s()
+    load = load_factor(ws.state_dir, probe_s)
+    speeds = _speeds(run, images, load)
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                reserve_s=params.learn.reserve_s, **speeds)
     train_s = min(train_s, params.learn.max_train_s or train_s)
     judge_s = judging_seconds(len(images), speeds["seconds_per_image"])  # a second judgement's
     kept = 0.0 if resume_from is not None else second_pass_seconds(train_s, judge_s, params.learn)
     budget = {"train_budget_s": round(train_s - kept, 1), "repair_budget_s": round(kept, 1),
-              "judge_estimate_s": round(judging_seconds(len(images), **speeds), 2)}
+              "judge_estimate_s": round(judging_seconds(len(images), **speeds), 2),
+              "load_factor": round(load, 2)}
     with clock("train"):
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
                                    train_s - kept, replay_images, work / "train", run.uri, run.run_id,
                                    _checkpoint_facts(run), resume_from, ws.feature_cache_dir)
-    return _FirstPass(training, images, replay_images, budget)
+    return _FirstPass(training, images, replay_images, budget, probe_s, load)
 
 
-def _speeds(run: _Run, images: list[str]) -> dict[str, float]:
-    """The measured judging speeds :func:`ml.learn.budget.training_seconds` counts with."""
-    return {"seconds_per_image": judge_seconds_per_image(run.ws.state_dir),
+def _speeds(run: _Run, images: list[str], load: float) -> dict[str, float]:
+    """The measured judging speeds :func:`ml.learn.budget.training_seconds` counts with, on a
+    machine ``load`` times slower than when they were measured (:func:`ml.learn.budget.load_factor`)."""
+    return {"seconds_per_image": load * judge_seconds_per_image(run.ws.state_dir),
             "uncached_images": _uncached(run, images),
-            "forward_s_per_image": forward_seconds_per_image(run.ws.state_dir)}
+            "forward_s_per_image": load * forward_seconds_per_image(run.ws.state_dir)}
 
 
 def _checkpoint_facts(run: _Run) -> dict[str, str]:
@@ -469,7 +477,7 @@ def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
                        params.learn) if params.learn.repair_share > 0 else None
     if plan is None:
         return first.training, verdict
-    judge_s = judging_seconds(len(first.images), judge_seconds_per_image(run.ws.state_dir))
+    judge_s = judging_seconds(len(first.images), first.load * judge_seconds_per_image(run.ws.state_dir))
     left = min(params.learn.time_budget_s - clock.elapsed - judge_s - params.learn.reserve_s,
                first.budget["repair_budget_s"] - judge_s)
     if left < REPAIR_MIN_TRAIN_S:

@@ -365,7 +365,9 @@ class LearnParams(Section):
     # lost by an old class, 9 of 9 promoted; at 38 ETH-80 car lost 8.6 once (docs/learning.md
     # "The FPN frozen too").
     warm_time_budget_s: float = Field(default=30.0, gt=0, le=3600)
-    holdout_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)  # new views kept for evaluation
+    # New views held out to judge the new class on, every 1/fraction-th in capture order (both
+    # sides of the flip): 15 of 60, 10 of ETH-80's 41 (at 0.2: 12 and 8).
+    holdout_fraction: float = Field(default=0.25, ge=0.0, lt=1.0)
     # Old data replayed against forgetting: all, memory (replay_per_class chosen by
     # replay_selection), or none (naive fine-tuning; shows the forgetting).
     replay: Literal["all", "memory", "none"] = "memory"
@@ -492,7 +494,7 @@ class RegistryParams(Section):
     # A bar fails only when it fails with this confidence (one-sided) over paired bootstrap
     # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
     gate_confidence: float = Field(default=0.9, ge=0.5, lt=1.0)
-    gate_resamples: int = Field(default=1000, ge=0)  # the draws (0: the point figures decide)
+    gate_resamples: int = Field(default=500, ge=0)  # the draws (0: the point figures decide); ~0.4 s
     # More unknown false positives (score >= 0.8) than the champion on the same unknown-object
     # images that a candidate may make: a count (2) or a share of those objects ("10%").
     max_unknown_fp_increase: int | str = "10%"

@@ -5,11 +5,18 @@ gets what is left of ``learn.time_budget_s`` once ingest, labelling and the data
 minus what evaluation and registration will take. The judging is estimated from two measured
 speeds: seconds per gate image whose body maps are cached (only the heads run), and seconds of a
 whole forward pass, which the new object's held-out views need (no map of them is cached yet).
+
+A machine busy with something else judges slower than when those speeds were measured. So each
+measurement is saved with a :func:`machine_probe_s` taken beside it (a fixed few milliseconds of
+convolutions), and a registration probes again before it splits its budget: the speeds are scaled
+by the ratio (:func:`load_factor`), and the training takes what is left.
 """
 
 from __future__ import annotations
 
 import json
+import statistics
+import time
 from pathlib import Path
 
 from ml.dataset.fsutil import atomic_write_text
@@ -80,6 +87,33 @@ def _number(saved: dict, key: str, guess: float) -> float:
         return guess
 
 
+def machine_probe_s(repeats: int = 5) -> float:
+    """The median seconds of one fixed convolution (a 64-channel 3x3 over 64x64, about 150 MFLOP)
+    on this process's torch threads: how fast the machine computes right now."""
+    import torch
+
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 64, 64, 64, generator=generator)
+    w = torch.randn(64, 64, 3, 3, generator=generator)
+    times = []
+    with torch.no_grad():
+        torch.nn.functional.conv2d(x, w, padding=1)  # first call: allocation, kernel choice
+        for _ in range(repeats):
+            started = time.perf_counter()
+            torch.nn.functional.conv2d(x, w, padding=1)
+            times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def load_factor(state_dir: Path, probe_s: float) -> float:
+    """How much slower the machine is now (``probe_s``) than when the saved speeds were
+    measured (their probe): their ratio, within 0.5-4; 1 when nothing was saved with a probe."""
+    then = _number(_saved(state_dir), "probe_s", 0.0)
+    if then <= 0 or probe_s <= 0:
+        return 1.0
+    return min(4.0, max(0.5, probe_s / then))
+
+
 def judge_seconds_per_image(state_dir: Path) -> float:
     """Judging seconds per gate image with cached body maps, as the last judgement measured it
     (base training's priming or the last registration); a CPU guess before any."""
@@ -92,18 +126,32 @@ def forward_seconds_per_image(state_dir: Path) -> float:
     return _number(_saved(state_dir), "forward_s_per_image", GUESSED_FORWARD_S_PER_IMAGE)
 
 
-def save_judge_seconds_per_image(state_dir: Path, seconds: float, forward_s: float | None = None) -> None:
-    """Save the judging speed (and the forward pass's, when measured; else the saved one stays)."""
+def save_judge_seconds_per_image(state_dir: Path, seconds: float, forward_s: float | None = None,
+                                 probe_s: float | None = None) -> None:
+    """Save the judging speed (and the forward pass's, when measured; else the saved one stays),
+    with ``probe_s``, the :func:`machine_probe_s` beside the measurement (a forward speed kept
+    from before is rescaled to it)."""
+    before = _saved(state_dir)
     saved = {"judge_s_per_image": round(seconds, 4)}
-    forward = forward_s if forward_s is not None else _saved(state_dir).get("forward_s_per_image")
+    forward = forward_s
+    if forward is None and "forward_s_per_image" in before:
+        forward = float(before["forward_s_per_image"])
+        if probe_s and before.get("probe_s"):
+            forward *= probe_s / float(before["probe_s"])
     if forward is not None:
         saved["forward_s_per_image"] = round(float(forward), 4)
+    if probe_s:
+        saved["probe_s"] = round(float(probe_s), 6)
     atomic_write_text(Path(state_dir) / JUDGE_SPEED_FILE, json.dumps(saved))
 
 
-def save_registration_judge_speed(state_dir: Path, judge_s: float, images: int, computed: int) -> None:
+def save_registration_judge_speed(state_dir: Path, judge_s: float, images: int, computed: int,
+                                  probe_s: float | None = None) -> None:
     """A registration's judge stage (``judge_s`` over ``images`` gate images, of which it
-    computed the body maps of ``computed``) as the per-image speed :func:`training_seconds`
-    counts with: those images cost a whole forward (saved apart) and a second heads pass."""
-    body_s = computed * forward_seconds_per_image(state_dir)
-    save_judge_seconds_per_image(state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1))
+    computed the body maps of ``computed``, on a machine that probed ``probe_s``) as the
+    per-image speed :func:`training_seconds` counts with: those images cost a whole forward
+    (saved apart) and a second heads pass."""
+    body_s = computed * forward_seconds_per_image(state_dir) * (load_factor(state_dir, probe_s)
+                                                                if probe_s else 1.0)
+    save_judge_seconds_per_image(state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1),
+                                 probe_s=probe_s)

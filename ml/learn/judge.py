@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +52,9 @@ class Judgement:
     # Gate images of one class on which another class fires on its box (ConfusedPair rows
     # involving a new class), worst first
     confusions: tuple[dict[str, Any], ...] = ()
+    # Per new class, on its held-out views: how far its score on its box stands above the best
+    # other class's there (new_class_margins)
+    margins: dict[str, dict[str, Any]] | None = None
 
     def summary(self) -> dict[str, Any]:
         """JSON-able: the per-class table, the weakest new class's AP50, old mAP50 after and
@@ -71,7 +75,7 @@ class Judgement:
                                if self.unknown_fp else None),
             "unknown_rejection": rule_facts(self.unknown_rejection),
             "certainty": self.gate.certainty, "spread": self.spread,
-            "confusions": list(self.confusions),
+            "confusions": list(self.confusions), "margins": self.margins,
         }
 
 
@@ -169,9 +173,12 @@ def judge(
                           same_body)
     confusions = confused_pairs(cand_records, cand_pred, candidate.classes, new_classes,
                                 evaluate.score_threshold, evaluate.iou_threshold)
+    margins = new_class_margins(cand_records, cand_pred, candidate.classes, new_classes,
+                                evaluate.iou_threshold)
     return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp, certainty),
                      cand_pred, time.perf_counter() - started, ran, rule, unknown_fp,
-                     dict(features.stats) if features is not None else None, spread, confusions)
+                     dict(features.stats) if features is not None else None, spread, confusions,
+                     margins)
 
 
 QUANTILES = (0.05, 0.1, 0.2, 0.5, 0.8, 0.9, 0.95)
@@ -207,6 +214,42 @@ def _with_spread(table: pd.DataFrame, cand_records: Sequence[ImageRecord], cand_
     table = table.assign(ci_low=low, ci_high=high)
     passes = meets_bars(table, draws, gates)
     return table, spread, round(float(np.mean(passes)), 3)
+
+
+def new_class_margins(records: Sequence[ImageRecord], predictions: dict, classes: Sequence[str],
+                      new_classes: Sequence[str], iou_threshold: float) -> dict[str, dict[str, Any]]:
+    """Per new class, over the gate images showing it: the margin on each of its boxes (its
+    best detection's score there minus the best score another class reached on the box, 0 for
+    a class that has none), their median, the share under 0.5, and the class that came closest
+    most often (``nearest``): what predicts the new object being taken for that class beyond the
+    captured views."""
+    from torchvision.ops import box_iou
+
+    out: dict[str, dict[str, Any]] = {}
+    for name in new_classes:
+        label = classes.index(name) + 1
+        margins, nearest = [], Counter()
+        for record in records:
+            truth = record.boxes[record.labels == label]
+            if not len(truth):
+                continue
+            p = predictions[record.image]
+            on = box_iou(torch.as_tensor(truth), p["boxes"]) >= iou_threshold if len(p["boxes"]) \
+                else torch.zeros(len(truth), 0, dtype=torch.bool)
+            for row in on:
+                best = dict.fromkeys(range(1, len(classes) + 1), 0.0)
+                for c, score in zip(p["labels"][row].tolist(), p["scores"][row].tolist(), strict=True):
+                    best[c] = max(best[c], score)
+                own = best.pop(label)
+                other = max(best, key=best.get)
+                margins.append(own - best[other])
+                if best[other] > 0:
+                    nearest[classes[other - 1]] += 1
+        if margins:
+            out[name] = {"views": len(margins), "median": round(float(np.median(margins)), 3),
+                         "under_0.5": round(float(np.mean(np.asarray(margins) < 0.5)), 3),
+                         "nearest": nearest.most_common(1)[0][0] if nearest else None}
+    return out
 
 
 def confused_pairs(records: Sequence[ImageRecord], predictions: dict, classes: Sequence[str],

@@ -40,42 +40,58 @@ class ClassMatches:
     n_gt: np.ndarray
 
 
+def match_classes(predictions: Sequence[Mapping[str, torch.Tensor]],
+                  targets: Sequence[Mapping[str, torch.Tensor]], labels: Sequence[int], n_images: int,
+                  image_index: Sequence[int] | None = None, iou_threshold: float = 0.5,
+                  max_dets: int = 100) -> dict[int, ClassMatches]:
+    """Match each of ``labels``' detections (``boxes``, ``labels``, ``scores``) to its target
+    boxes (``boxes``, ``labels``), image by image; ``image_index`` places the i-th prediction's
+    image among ``n_images`` (default: in order)."""
+    index = range(len(predictions)) if image_index is None else image_index
+    found: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {c: [] for c in labels}
+    n_gt = {c: np.zeros(n_images, np.int64) for c in labels}
+    for i, prediction, target in zip(index, predictions, targets, strict=True):
+        det_labels = prediction["labels"].numpy()
+        gt_labels = target["labels"].numpy()
+        present = [c for c in labels if (det_labels == c).any() or (gt_labels == c).any()]
+        if not present:
+            continue
+        scores = prediction["scores"].float().numpy()
+        iou = box_iou(prediction["boxes"].reshape(-1, 4).float(),
+                      target["boxes"].reshape(-1, 4).float()).numpy()
+        for c in present:
+            gts = np.flatnonzero(gt_labels == c)
+            n_gt[c][i] += len(gts)
+            dets = np.flatnonzero(det_labels == c)
+            dets = dets[np.argsort(-scores[dets], kind="mergesort")][:max_dets]
+            found[c].append((scores[dets], np.full(len(dets), i, np.int64),
+                             _greedy(iou[np.ix_(dets, gts)], iou_threshold)))
+    out = {}
+    for c in labels:
+        parts = found[c]
+        score = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
+        order = np.argsort(-score, kind="mergesort")
+        image = np.concatenate([p[1] for p in parts])[order] if parts else np.zeros(0, np.int64)
+        tp = np.concatenate([p[2] for p in parts])[order] if parts else np.zeros(0, bool)
+        out[c] = ClassMatches(image, tp, n_gt[c])
+    return out
+
+
 def match_class(predictions: Sequence[Mapping[str, torch.Tensor]],
                 targets: Sequence[Mapping[str, torch.Tensor]], label: int, n_images: int,
-                image_index: Sequence[int] | None = None, iou_threshold: float = 0.5,
-                max_dets: int = 100) -> ClassMatches:
-    """Match ``label``'s detections (``boxes``, ``labels``, ``scores``) to its target boxes
-    (``boxes``, ``labels``), image by image; ``image_index`` places the i-th prediction's image
-    among ``n_images`` (default: in order)."""
-    index = list(range(len(predictions))) if image_index is None else list(image_index)
-    scores, images, hits = [], [], []
-    n_gt = np.zeros(n_images, np.int64)
-    for i, prediction, target in zip(index, predictions, targets, strict=True):
-        gt = target["boxes"][target["labels"] == label].reshape(-1, 4).float()
-        n_gt[i] += len(gt)
-        mine = prediction["labels"] == label
-        score = prediction["scores"][mine].float()
-        order = torch.argsort(score, descending=True, stable=True)[:max_dets]
-        boxes = prediction["boxes"][mine][order].reshape(-1, 4).float()
-        matched = _greedy(boxes, gt, iou_threshold)
-        scores.append(score[order].numpy())
-        images.append(np.full(len(order), i, np.int64))
-        hits.append(matched)
-    score = np.concatenate(scores) if scores else np.zeros(0)
-    order = np.argsort(-score, kind="mergesort")
-    image = np.concatenate(images)[order] if images else np.zeros(0, np.int64)
-    tp = np.concatenate(hits)[order] if hits else np.zeros(0, bool)
-    return ClassMatches(image, tp, n_gt)
+                image_index: Sequence[int] | None = None, iou_threshold: float = 0.5) -> ClassMatches:
+    """:func:`match_classes` for one label."""
+    return match_classes(predictions, targets, [label], n_images, image_index, iou_threshold)[label]
 
 
-def _greedy(boxes: torch.Tensor, gt: torch.Tensor, threshold: float) -> np.ndarray:
-    """COCO's matching of score-ordered ``boxes`` to ``gt``: whether each took a box."""
-    taken = np.zeros(len(gt), bool)
-    out = np.zeros(len(boxes), bool)
-    if not len(boxes) or not len(gt):
+def _greedy(iou: np.ndarray, threshold: float) -> np.ndarray:
+    """COCO's matching of score-ordered detections (the rows of ``iou``) to boxes (its columns):
+    whether each took a box."""
+    taken = np.zeros(iou.shape[1], bool)
+    out = np.zeros(iou.shape[0], bool)
+    if not iou.size:
         return out
-    iou = box_iou(boxes, gt).numpy()
-    for d in range(len(boxes)):
+    for d in range(iou.shape[0]):
         row = np.where(taken, -1.0, iou[d])
         best = int(np.argmax(row))
         if row[best] >= threshold:
@@ -99,10 +115,12 @@ def weighted_ap(matches: ClassMatches, weights: np.ndarray) -> np.ndarray:
         recall = tps / n_gt[:, None]
         precision = tps / (tps + fps + np.spacing(1))
     precision = np.maximum.accumulate(precision[:, ::-1], axis=1)[:, ::-1]  # COCO's envelope
-    for b in np.flatnonzero(n_gt > 0):
-        at = np.searchsorted(recall[b], RECALL_POINTS, side="left")
-        reached = at < recall.shape[1]
-        out[b] = precision[b, at[reached]].sum() / len(RECALL_POINTS)
+    # COCO reads each recall point r at the first detection whose recall reaches it: the points
+    # first reached at detection d are those in (recall[d - 1], recall[d]].
+    reached = np.searchsorted(RECALL_POINTS, np.nan_to_num(recall, nan=-1.0), side="right")
+    first = np.diff(reached, axis=1, prepend=0)
+    has = n_gt > 0
+    out[has] = (precision[has] * first[has]).sum(axis=1) / len(RECALL_POINTS)
     return out
 
 
@@ -119,7 +137,6 @@ def bootstrap_ap(predictions: Sequence[Mapping[str, torch.Tensor]],
     """Class name -> its AP50 under each draw of ``weights`` (``[draws, n_images]``, see
     :func:`resample_weights`); ``image_index`` as in :func:`match_class` (a model judged on a
     part of the gate: its images' places among all of it)."""
-    n_images = weights.shape[1]
-    return {name: weighted_ap(match_class(predictions, targets, label, n_images, image_index,
-                                          iou_threshold), weights)
-            for label, name in enumerate(classes, start=1)}
+    labels = list(range(1, len(classes) + 1))
+    matches = match_classes(predictions, targets, labels, weights.shape[1], image_index, iou_threshold)
+    return {name: weighted_ap(matches[label], weights) for label, name in zip(labels, classes, strict=True)}

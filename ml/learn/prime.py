@@ -16,7 +16,7 @@ from ml.detector.checkpoint import load_checkpoint
 from ml.detector.feature_cache import FeatureSource, FeatureStore
 from ml.detector.model import Detector
 from ml.engine.data import image_records
-from ml.learn.budget import save_judge_seconds_per_image
+from ml.learn.budget import machine_probe_s, save_judge_seconds_per_image
 from ml.learn.cached_features import sha_of
 from ml.learn.gate_selection import registration_gate_images
 from ml.learn.judge import judge, predictions_on, records_for
@@ -93,8 +93,11 @@ def measure_judging_speed(model: Detector, manifest: pd.DataFrame, gate: list[st
     registration loads the candidate and the champion, saved in ``state_dir`` for the next
     registration's budget (and ``forward_s`` when given). Returns the rehearsal's seconds."""
     pay_first_calls(model, manifest, gate, data_root, evaluate, cache, store)
+    probe_s = machine_probe_s()
     judge_s = rehearse_judgement(model, manifest, gate, data_root, evaluate, cache, store)
-    save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(gate), 1), forward_s)
+    probe_s = min(probe_s, machine_probe_s())  # the machine as it was while judging
+    save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(gate), 1), forward_s,
+                                 probe_s)
     return judge_s
 
 

@@ -79,3 +79,18 @@ def test_a_registrations_judge_stage_is_saved_as_the_budget_counts_it(tmp_path):
     assert judge_seconds_per_image(tmp_path) == round(9.0 / 110, 4)
     assert training_seconds(40.0, 10.0, 100, judge_seconds_per_image(tmp_path), 0.0, uncached_images=10,
                             forward_s_per_image=0.1) == pytest.approx(40 - 10 - 10, abs=0.01)
+
+
+def test_a_busier_machine_scales_the_saved_speeds(tmp_path):
+    from ml.learn.budget import load_factor, machine_probe_s
+
+    save_judge_seconds_per_image(tmp_path, 0.05, forward_s=0.1, probe_s=0.004)  # priming, quiet
+    assert load_factor(tmp_path, 0.008) == pytest.approx(2.0)  # twice as slow now
+    assert load_factor(tmp_path, 1.0) == 4.0 and load_factor(tmp_path, 0.0001) == 0.5  # bounded
+    assert load_factor(tmp_path / "nothing-saved", 0.008) == 1.0
+    # a registration judged on a busy machine saves its own probe: its speeds are read with it
+    save_judge_seconds_per_image(tmp_path, 0.1, probe_s=0.008)
+    assert judge_seconds_per_image(tmp_path) == pytest.approx(0.1)
+    assert forward_seconds_per_image(tmp_path) == pytest.approx(0.2)  # priming's, rescaled
+    assert load_factor(tmp_path, 0.004) == pytest.approx(0.5)  # quiet again: half the time
+    assert 0 < machine_probe_s() < 1.0

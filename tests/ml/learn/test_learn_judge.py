@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 
@@ -50,3 +51,24 @@ def test_a_candidate_with_the_champions_body_extends_its_rule_and_another_body_r
         next(candidate.backbone.body.parameters()).add_(1.0)
     refit = candidate_rule(candidate, champion, preds, targets, "gate", EvaluateParams())
     assert refit["threshold"] != 50.0 and refit["true_positives"] == 10
+
+
+def test_confusions_and_margins_say_which_class_the_new_object_is_taken_for():
+    import numpy as np
+
+    from ml.engine.data import ImageRecord
+    from ml.learn.judge import confused_pairs, new_class_margins
+
+    box = np.array([[10, 10, 50, 50]], np.float32)
+    classes = ["cow", "cup", "horse"]
+    records = [ImageRecord(f"h{i}.png", box, np.array([3]), group="horse") for i in range(4)]
+    records += [ImageRecord("c.png", box, np.array([1]), group="cow")]
+    on_box = torch.tensor([[10.0, 10.0, 50.0, 50.0]] * 2)
+    predictions = {f"h{i}.png": {"boxes": on_box, "labels": torch.tensor([3, 1]),
+                                 "scores": torch.tensor([0.9, 0.7 if i < 2 else 0.2])} for i in range(4)}
+    predictions["c.png"] = {"boxes": on_box[:1], "labels": torch.tensor([1]), "scores": torch.tensor([0.95])}
+    pairs = confused_pairs(records, predictions, classes, ["horse"], 0.5, 0.5)
+    assert pairs == ({"shown": "horse", "called": "cow", "images": 4, "share": 0.5},)
+    margins = new_class_margins(records, predictions, classes, ["horse"], 0.5)
+    assert margins["horse"]["views"] == 4 and margins["horse"]["nearest"] == "cow"
+    assert margins["horse"]["median"] == pytest.approx(0.45) and margins["horse"]["under_0.5"] == 0.5
