@@ -138,10 +138,57 @@ def ensure_eth80_base(ws: Path, old: tuple[str, ...], budget: float) -> None:
     timed_run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
 
 
+SPEEDS_MEASURED = "bench-speeds-measured"  # in a base's .objreg/: its judging speeds are quiet ones
+
+
+def measure_speeds(base: Path) -> None:
+    """The base's judging speeds measured again, once, on the quiet machine: priming measures
+    them inside base training, and a neighbour there (another job) makes every registration's
+    budget keep too much for judging. As priming does: a whole forward per image on 8 gate
+    images, then a judgement of the gate rehearsed (:func:`ml.learn.prime.measure_judging_speed`)."""
+    if (base / ".objreg" / SPEEDS_MEASURED).is_file():
+        return
+    from ml.dataset.versioning import DataRepo
+    from ml.detector.checkpoint import load_checkpoint
+    from ml.evaluation import predict
+    from ml.learn import registration_gate_images
+    from ml.learn.cached_features import feature_store
+    from ml.learn.prime import measure_judging_speed
+    from ml.registry import resolve_checkpoint
+    from ml.tracking import connect
+    from ml.workspace import Workspace
+    from tasks.learn import prediction_cache
+
+    ws = Workspace(base)
+    params = ws.load_params()
+    path, version = resolve_checkpoint("champion", ws, connect(ws.mlflow_tracking_uri(params)),
+                                       params.detector_model)
+    started = time.perf_counter()
+    model = load_checkpoint(path)
+    load_s = time.perf_counter() - started
+    repo = DataRepo(ws, params.workspace)
+    manifest = repo.manifest()
+    gate = registration_gate_images(manifest, repo.classes().names, params.learn.old_eval_max_images,
+                                    params.learn.unknown_eval_max_images)
+    predict(model, [ws.data_dir / i for i in gate[:2]])  # first calls paid
+    started = time.perf_counter()
+    predict(model, [ws.data_dir / i for i in gate[:8]], batch_size=params.evaluate.batch_size)
+    forward_s = (time.perf_counter() - started) / 8
+    judge_s = measure_judging_speed(model, manifest, gate, ws.data_dir, params.evaluate,
+                                    prediction_cache(ws, params.detector_model, str(version.version)),
+                                    feature_store(model, params.learn, ws.feature_cache_dir),
+                                    ws.state_dir, load_s, forward_s)
+    marker = base / ".objreg" / SPEEDS_MEASURED
+    marker.write_text(f"judge {judge_s:.2f} s, forward {forward_s:.3f} s/image\n")
+    print(f"  {base.name}: judging speeds measured again: judge {judge_s:.2f} s on {len(gate)} images, "
+          f"forward {forward_s:.3f} s an image", flush=True)
+
+
 def eth80_case(root: Path, label: str, budget: float) -> Case:
     old = tuple(c for c in ETH80_CLASSES if c != label)
     base = root / f"eth80-no-{label}"
     ensure_eth80_base(base, old, budget)
+    measure_speeds(base)
     unseen = [*((c, UNSEEN_INSTANCE) for c in old),
               *((label, n) for n in range(1, 6) if n != CAPTURED_INSTANCE)]
     import pandas as pd
@@ -157,6 +204,7 @@ def sim_case(root: Path, kind: str, budget: float) -> Case:
 
     base = root / "sim"
     ensure_base(base, budget)
+    measure_speeds(base)
     folder = capture(base, kind, seed=SIM_CAPTURE_SEED)
     classes = [*Workspace(base).load_params().seed.classes, kind]
     truth, scenes = fresh_scenes(base, classes, SIM_UNSEEN_PER_CLASS)
@@ -213,6 +261,20 @@ def _start_worker(ws: Path, log: Path, timeout: float = 300) -> subprocess.Popen
     return worker
 
 
+def _ensure_probe(ws: Path) -> None:
+    """A base primed before the judging speeds carried a machine probe gets one taken now, on
+    the quiet machine (what priming saves today), so that a busy registration can tell."""
+    import json
+
+    from ml.learn.budget import JUDGE_SPEED_FILE, machine_probe_s
+
+    path = ws / ".objreg" / JUDGE_SPEED_FILE
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        if "probe_s" not in saved:
+            path.write_text(json.dumps({**saved, "probe_s": round(machine_probe_s(), 6)}))
+
+
 def _busy() -> subprocess.Popen:
     """A CPU-bound neighbour: one core spinning in pure Python until killed."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -222,6 +284,8 @@ def register(case: Case, mode: str, seed: int, extra: list[str], busy: bool, tag
     """One ``objreg learn`` of ``case`` in ``mode`` from a fresh copy: its summary and wall."""
     ws = _copy(case, mode, seed, tag)
     _set_params(ws, [f"train.seed={seed}", *(PLAIN if mode == "plain" else []), *extra])
+    if busy:
+        _ensure_probe(ws)
     worker = _start_worker(ws, ws.with_name(f"{ws.name}.worker.log")) if mode == "warm" else None
     neighbour = _busy() if busy else None
     back = ["--captures-back", str(case.captures[1])] if len(case.captures) > 1 else []

@@ -49,7 +49,7 @@ class Judgement:
     # Per class, the quantiles of the judged figure (old: the drop, new: AP50) over the
     # bootstrap's draws of the gate (QUANTILES), for whoever weighs the gate afterwards
     spread: dict[str, dict[str, float]] | None = None
-    # Gate images of one class on which another class fires on its box (ConfusedPair rows
+    # Gate images of one class on which another class fires on its box (confused_pairs rows
     # involving a new class), worst first
     confusions: tuple[dict[str, Any], ...] = ()
     # Per new class, on its held-out views: how far its score on its box stands above the best
