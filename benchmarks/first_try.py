@@ -5,6 +5,7 @@ no model saw.
                                    [--sim pear,orange,plum,kiwi,ficus] [--seeds 0,1,2]
                                    [--modes cold,warm,plain] [--plain-seeds 0]
                                    [--base-budget 300] [--sim-base-budget 150]
+                                   [--cold-budget S] [--warm-budget S]
                                    [--set SECTION.KEY=VALUE ...] [--busy] [--tag NAME]
 
 Cases:
@@ -23,10 +24,12 @@ set to the seed, and runs as an operator runs it:
 
 - ``cold``: ``objreg learn`` in a fresh process, at the default budget (``learn.time_budget_s``);
 - ``warm``: the same through ``objreg worker`` (``learn.warm_time_budget_s``);
-- ``plain``: the baseline, the plain recipe: ``objreg learn`` (cold budget) with the
-  registration's extra machinery switched off: the whole detector fine-tuned (nothing frozen,
-  BatchNorm statistics free) on the new views plus ~60 replayed pictures chosen at random, new
-  rows random, no confused-class replay, no old rows kept, no repair pass.
+- ``plain``: the baseline, the plain recipe: ``objreg learn`` with the registration's extra
+  machinery switched off: the whole detector fine-tuned (nothing frozen, BatchNorm statistics
+  free) on the new views plus ~60 replayed pictures chosen at random, new rows random, no
+  confused-class replay, no old rows kept, no second pass; for the seconds the cold run of the
+  same case and seed trained (``learn.max_train_s``; its budget does not bind: with nothing
+  frozen nothing is cached, and its judge would otherwise eat its training).
 
 With ``--busy`` a CPU-bound process runs beside every registration (the budget must still hold).
 
@@ -281,7 +284,8 @@ def _busy() -> subprocess.Popen:
 
 
 def register(case: Case, mode: str, seed: int, extra: list[str], busy: bool, tag: str) -> dict[str, Any]:
-    """One ``objreg learn`` of ``case`` in ``mode`` from a fresh copy: its summary and wall."""
+    """One ``objreg learn`` of ``case`` in ``mode`` from a fresh copy: its summary and wall, or,
+    for a registration that failed (say, its budget left nothing to train), the error line."""
     ws = _copy(case, mode, seed, tag)
     _set_params(ws, [f"train.seed={seed}", *(PLAIN if mode == "plain" else []), *extra])
     if busy:
@@ -289,15 +293,20 @@ def register(case: Case, mode: str, seed: int, extra: list[str], busy: bool, tag
     worker = _start_worker(ws, ws.with_name(f"{ws.name}.worker.log")) if mode == "warm" else None
     neighbour = _busy() if busy else None
     back = ["--captures-back", str(case.captures[1])] if len(case.captures) > 1 else []
+    started = time.perf_counter()
     try:
-        wall = timed_run([OBJREG, "learn", "--label", case.label, "--captures", str(case.captures[0]),
-                          *back, "-w", str(ws)])
+        done = subprocess.run([OBJREG, "learn", "--label", case.label, "--captures", str(case.captures[0]),
+                               *back, "-w", str(ws)], stderr=subprocess.PIPE, text=True, timeout=3600)
     finally:
         for process in (neighbour, worker):
             if process is not None:
                 process.send_signal(signal.SIGTERM)
                 process.wait(timeout=120)
-    return {"workspace": ws, "wall_s": round(wall, 1), "summary": newest_summary(ws, case.label)}
+    wall = round(time.perf_counter() - started, 1)
+    if done.returncode:
+        lines = [line for line in done.stderr.splitlines() if line.strip()]
+        return {"workspace": ws, "wall_s": wall, "error": lines[-1] if lines else f"exit {done.returncode}"}
+    return {"workspace": ws, "wall_s": wall, "summary": newest_summary(ws, case.label)}
 
 
 # -- judged on what no model saw --------------------------------------------------------------
@@ -415,6 +424,8 @@ def row_of(case: Case, mode: str, seed: int, registered: dict[str, Any], unseen:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
+    failed = [r for r in rows if "error" in r]
+    rows = [r for r in rows if "error" not in r]
     lines = ["| case | mode | seed | verdict (sure) | passes | registered at s / budget | gate: new AP50, "
              "worst old drop | unseen: new AP50 | worst old drop (class) | false det./picture with "
              "(class) | outcome |", "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -428,6 +439,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{100 * r['gate_worst_old_drop']:+.1f} | {r['unseen_new_ap50']:.3f} | "
             f"{100 * r['unseen_worst_old_drop']:+.1f} ({r['unseen_worst_old_class']}) | "
             f"{r['cross_taken_for']:.2f} ({r['taken_for']}) | {what} |")
+    lines += [f"| {r['case']} | {r['mode']} | {r['seed']} | failed: {r['error']} |||||||" for r in failed]
     return "\n".join(lines)
 
 
@@ -435,10 +447,14 @@ def headline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per mode: promoted on the first try, false refusals and promotions, medians."""
     out = []
     for mode in dict.fromkeys(r["mode"] for r in rows):
-        mine = [r for r in rows if r["mode"] == mode]
+        failed = sum("error" in r for r in rows if r["mode"] == mode)
+        mine = [r for r in rows if r["mode"] == mode and "error" not in r]
+        if not mine:
+            out.append({"mode": mode, "registrations": failed, "failed": failed})
+            continue
         over = [r["registered_at_s"] - r["budget_s"] for r in mine]
         out.append({
-            "mode": mode, "registrations": len(mine),
+            "mode": mode, "registrations": len(mine) + failed, "failed": failed,
             "promoted": sum(r["promoted"] for r in mine),
             "fit_for_service": sum(r["fit"] for r in mine),
             "false_refusals": sum(r["false_refusal"] for r in mine),
@@ -461,6 +477,9 @@ def headline_table(summary: list[dict[str, Any]]) -> str:
              "/ worst | registered at s (median) | within budget |", "|---" * 10 + "|"]
     for h in summary:
         n = h["registrations"]
+        if "promoted" not in h:
+            lines.append(f"| {h['mode']} | 0 of {n} (all {n} failed) |||||||||")
+            continue
         lines.append(
             f"| {h['mode']} | {h['promoted']} of {n} | {h['fit_for_service']} of {n} | "
             f"{h['false_refusals']} | {h['false_promotions']} | {h['median_unseen_new_ap50']:.3f} | "
@@ -468,6 +487,15 @@ def headline_table(summary: list[dict[str, Any]]) -> str:
             f"{h['median_cross_taken_for']:.2f} / {h['worst_cross']:.2f} | "
             f"{h['median_registered_at_s']:.1f} | {h['within_budget']} of {n} |")
     return "\n".join(lines)
+
+
+def _plain_seconds(rows: list[dict[str, Any]], case: str, seed: int) -> list[str]:
+    """The plain recipe's overrides: the training seconds of the cold run of ``case`` and
+    ``seed`` (30 s without one), and a budget that does not bind."""
+    cold = [r for r in rows if r["case"] == case and r["mode"] == "cold" and r["seed"] == seed
+            and r.get("train_s")]
+    seconds = cold[-1]["train_s"] if cold else 30.0
+    return [f"learn.max_train_s={seconds}", "learn.time_budget_s=600"]
 
 
 def _names(text: str, allowed: tuple[str, ...], flag: str) -> list[str]:
@@ -491,6 +519,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--sim-base-budget", type=float, default=150.0)
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="A params override for every registration (repeatable).")
+    parser.add_argument("--cold-budget", type=float, default=None,
+                        help="learn.time_budget_s of the cold and plain runs (default: params').")
+    parser.add_argument("--warm-budget", type=float, default=None,
+                        help="learn.warm_time_budget_s of the warm runs (default: params').")
     parser.add_argument("--busy", action="store_true", help="A CPU-bound process beside each one.")
     parser.add_argument("--tag", default="", help="Suffix of the result file and the copies.")
     args = parser.parse_args(argv)
@@ -510,6 +542,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from ml.config import RegistryParams
 
     new_min = RegistryParams().new_class_min_ap50
+    budgets = [*([f"learn.time_budget_s={args.cold_budget}"] if args.cold_budget else []),
+               *([f"learn.warm_time_budget_s={args.warm_budget}"] if args.warm_budget else [])]
     rows: list[dict[str, Any]] = []
     result_path = RESULTS / f"first_try{tag.replace('-', '_')}.json"
     cases = [("eth80", c) for c in eth80] + [("sim", k) for k in sim]
@@ -519,9 +553,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for mode in modes:
             for seed in plain_seeds if mode == "plain" else seeds:
                 print(f"== {case.name} {mode} seed {seed}", flush=True)
-                registered = register(case, mode, seed, args.set, args.busy, tag)
-                unseen = judge_unseen(case, registered, root / "unseen-features")
-                rows.append(row_of(case, mode, seed, registered, unseen, new_min))
+                extra = [*budgets, *args.set]
+                if mode == "plain":
+                    extra += _plain_seconds(rows, case.name, seed)
+                registered = register(case, mode, seed, extra, args.busy, tag)
+                if "error" in registered:
+                    rows.append({"case": case.name, "mode": mode, "seed": seed, **registered,
+                                 "workspace": str(registered["workspace"])})
+                    print(f"   failed: {registered['error']}", flush=True)
+                else:
+                    unseen = judge_unseen(case, registered, root / "unseen-features")
+                    rows.append(row_of(case, mode, seed, registered, unseen, new_min))
                 shutil.rmtree(registered["workspace"], ignore_errors=True)  # GBs over a full run
                 print(table(rows[-1:]), flush=True)
                 write_result(result_path, {"root": str(root), "set": args.set, "busy": args.busy,
