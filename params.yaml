@@ -393,6 +393,9 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
   gate_confidence: 0.9
   gate_resamples: 500  # the draws (0: the point figures decide); ~0.4 s
+  # A new class firing on an old one's objects at the operating score, or the other way, on
+  # more than this share of the gate images showing it (with gate_confidence): held back.
+  max_confused_share: 0.1
   # How many more unknown false positives (a known class at score >= 0.8 on an unknown object)
   # than the champion a candidate may make on the judge's unknown-object images: a count (2)
   # or a share of those objects ('10%').

@@ -495,6 +495,9 @@ class RegistryParams(Section):
     # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
     gate_confidence: float = Field(default=0.9, ge=0.5, lt=1.0)
     gate_resamples: int = Field(default=500, ge=0)  # the draws (0: the point figures decide); ~0.4 s
+    # A new class firing on an old one's objects at the operating score, or the other way, on
+    # more than this share of the gate images showing it (with gate_confidence): held back.
+    max_confused_share: float = Field(default=0.1, ge=0.0, le=1.0)
     # More unknown false positives (score >= 0.8) than the champion on the same unknown-object
     # images that a candidate may make: a count (2) or a share of those objects ("10%").
     max_unknown_fp_increase: int | str = "10%"

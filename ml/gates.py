@@ -9,13 +9,17 @@
   the paired bootstrap of :mod:`ml.learn.judge`), a bar fails only when its bound does: the
   drop is larger than allowed, or the new class weaker than asked, *with that confidence*.
 
-Pure pandas and numpy: the CLI and the registry import it without torch.
+A new class and an old one taken for each other at the operating score on more than
+``max_confused_share`` of the gate images showing one of them (with that confidence) fail too.
+
+Pure pandas, numpy and scipy: the CLI and the registry import it without torch.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -94,14 +98,23 @@ def learn_description(table: pd.DataFrame, gate: GateResult, data_version: str) 
 
 def learn_gate(table: pd.DataFrame, gates: RegistryParams,
                unknown_fp: tuple[int, int, int] | None = None,
-               pass_share: float | None = None) -> GateResult:
+               pass_share: float | None = None,
+               confusions: Sequence[Mapping[str, Any]] = ()) -> GateResult:
     """Every new class reaches ``new_class_min_ap50``; no old class drops more than
     ``max_old_class_drop`` AP50 (with ``ci_low`` / ``ci_high`` in the table: beyond that bound,
     with ``gate_confidence``); with ``unknown_fp`` = (champion's, candidate's unknown false
     positives at score >= 0.8, unknown objects judged), the candidate makes at most
-    ``max_unknown_fp_increase`` more. ``pass_share``: the share of the gate's draws in which
-    every bar is met (the verdict's certainty is it, or one minus it). One reason per failed gate."""
+    ``max_unknown_fp_increase`` more; a new class and an old one are taken for each other at
+    the operating score on at most ``max_confused_share`` of the gate images showing one of them
+    (``confusions``: :func:`ml.learn.judge.confused_pairs`; the share's lower bound with
+    ``gate_confidence``, a Wilson interval, decides). AP50 alone misses that: a new class that
+    fires on every cup below the scores of its own views keeps its AP50 and the cup's, yet calls
+    cups by its name in service. ``pass_share``: the share of the gate's draws in which every
+    AP50 bar is met (the verdict's certainty is it, or one minus it). One reason per failed gate."""
     reasons = []
+    confused_sure = [_confused_reason(c, gates) for c in confusions]
+    confused_sure = [r for r in confused_sure if r is not None]
+    reasons += [text for text, _ in confused_sure]
     if unknown_fp is not None:
         before, after, n_objects = unknown_fp
         allowed = unknown_fp_allowance(gates.max_unknown_fp_increase, n_objects)
@@ -125,7 +138,27 @@ def learn_gate(table: pd.DataFrame, gates: RegistryParams,
                                f"{ap:.3f}{within}) > allowed {gates.max_old_class_drop:.3f}")
     passed = not reasons
     certainty = None if pass_share is None else round(pass_share if passed else 1.0 - pass_share, 3)
+    if confused_sure and certainty is not None:
+        certainty = max(certainty, *(sure for _, sure in confused_sure))
     return GateResult(passed, tuple(reasons), certainty)
+
+
+def _confused_reason(row: Mapping[str, Any], gates: RegistryParams) -> tuple[str, float] | None:
+    """``(reason, how sure)`` when ``row`` (shown, called, images, count) is a confusion beyond
+    ``max_confused_share`` with ``gate_confidence``; how sure: the chance of fewer such images,
+    were the true share at the bar."""
+    from scipy.stats import binom, binomtest  # 0.3 s to import: only where a pair is confused
+
+    count, images = int(row["count"]), int(row["images"])
+    if not images or count / images <= gates.max_confused_share:
+        return None
+    low = binomtest(count, images).proportion_ci(2 * gates.gate_confidence - 1, method="wilson").low
+    if low <= gates.max_confused_share:
+        return None
+    sure = float(binom.cdf(count - 1, images, gates.max_confused_share))
+    return (f"{row['called']} fires on {count} of {images} {row['shown']} gate images "
+            f"({count / images:.0%}, at least {low:.0%} with {gates.gate_confidence:.0%} confidence) > "
+            f"allowed {gates.max_confused_share:.0%}", round(sure, 3))
 
 
 def _bound(row: dict, key: str, point: float) -> float:

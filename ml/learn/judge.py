@@ -175,7 +175,8 @@ def judge(
                                 evaluate.score_threshold, evaluate.iou_threshold)
     margins = new_class_margins(cand_records, cand_pred, candidate.classes, new_classes,
                                 evaluate.iou_threshold)
-    return Judgement(cand_report, champ_report, table, learn_gate(table, gates, unknown_fp, certainty),
+    verdict = learn_gate(table, gates, unknown_fp, certainty, confusions)
+    return Judgement(cand_report, champ_report, table, verdict,
                      cand_pred, time.perf_counter() - started, ran, rule, unknown_fp,
                      dict(features.stats) if features is not None else None, spread, confusions,
                      margins)
@@ -276,7 +277,7 @@ def confused_pairs(records: Sequence[ImageRecord], predictions: dict, classes: S
             for other in others:
                 if name in new or other in new:
                     called[(name, other)] = called.get((name, other), 0) + 1
-    rows = [{"shown": a, "called": b, "images": shown_in[a], "share": round(n / shown_in[a], 3)}
+    rows = [{"shown": a, "called": b, "images": shown_in[a], "count": n, "share": round(n / shown_in[a], 3)}
             for (a, b), n in called.items()]
     return tuple(sorted(rows, key=lambda r: -r["share"]))
 

@@ -19,7 +19,7 @@ LEARN = {"learn": {"time_budget_s": 600.0, "warm_time_budget_s": 600.0, "max_tra
 # every gate open, the unknown-objects one too: a tiny model that trained a step or two can fire
 # on the unknown objects at score >= 0.8, and a held-back version would fail a queue test
 # (a fresh-clone CI run, 2026-12-21: pear registered as challenger, kiwi then on the old champion)
-OPEN_GATES = {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0,
+OPEN_GATES = {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0, "max_confused_share": 1.0,
                            "max_unknown_fp_increase": 1_000_000}}
 
 

@@ -60,3 +60,19 @@ def test_unknown_fp_allowance_is_a_count_or_a_share(limit, objects, allowed):
 def test_a_bad_unknown_fp_limit_is_refused(bad):
     with pytest.raises(ValueError, match="max_unknown_fp_increase"):
         RegistryParams(max_unknown_fp_increase=bad)
+
+
+def test_a_new_class_that_fires_on_an_old_ones_objects_is_held_back_beyond_noise():
+    table = forgetting_table({"cup": 0.99, "apple": 1.0}, {"cup": 0.99}, ["apple"])
+    gates = RegistryParams(max_confused_share=0.1, gate_confidence=0.9)
+
+    def pair(count, images=40):
+        return [{"shown": "cup", "called": "apple", "images": images, "count": count,
+                 "share": count / images}]
+
+    held = learn_gate(table, gates, pass_share=1.0, confusions=pair(37))
+    assert not held.passed and held.certainty == pytest.approx(1.0)
+    assert held.describe().startswith("apple fires on 37 of 40 cup gate images (92%, at least ")
+    assert learn_gate(table, gates, confusions=pair(5)).passed  # 12 %: within the gate's noise
+    assert not learn_gate(table, gates, confusions=pair(10)).passed  # 25 %: not
+    assert learn_gate(table, gates).passed  # AP50 alone saw nothing wrong
