@@ -7,6 +7,7 @@ no model saw.
                                    [--base-budget 300] [--sim-base-budget 150]
                                    [--cold-budget S] [--warm-budget S]
                                    [--set SECTION.KEY=VALUE ...] [--busy] [--tag NAME]
+    python -m benchmarks.first_try --reweigh benchmarks/results/first_try.json
 
 Cases:
 
@@ -42,8 +43,11 @@ score >= ``evaluate.score_threshold``).
 
 Outcomes (the definitions the docs quote):
 
-- *fit for service*: no old class lost more than 2 points on the unseen instances, and the
-  new class reached ``registry.new_class_min_ap50`` there;
+- *fit for service*: no old class lost more than 2 points on the unseen instances, the new
+  class reached ``registry.new_class_min_ap50`` there, and the new class and no old class
+  made more than 0.10 false detections a picture between them (the issue's goal for a
+  confusable pair: AP50 does not see a new class that fires on every cup below the scores of
+  its own views);
 - *false refusal*: held back, but fit for service; *false promotion*: promoted, but not fit.
 
 Prints the table and the headline figures; writes ``benchmarks/results/first_try[_TAG].json``.
@@ -73,6 +77,7 @@ SIM_KINDS = ("pear", "orange", "plum", "kiwi", "ficus")
 SIM_CAPTURE_SEED = 11
 SIM_UNSEEN_PER_CLASS = 40
 FIT_MAX_DROP = 0.02  # an old class losing more than this on the unseen instances: not fit
+FIT_MAX_CROSS = 0.10  # more false detections a picture between the new class and an old one: not fit
 # The plain recipe: the same detector fine-tuned for the same seconds on the new views and ~60
 # replayed pictures (15 of each of the 4-5 old classes, at random), none of objreg's extras.
 PLAIN = ["learn.freeze=none", "learn.freeze_bn_stats=false", "learn.keep_old_rows=false",
@@ -399,7 +404,8 @@ def judge_unseen(case: Case, registered: dict[str, Any], features_dir: Path) -> 
 
 # -- the table --------------------------------------------------------------------------------
 def outcome(row: dict[str, Any], new_min: float) -> dict[str, bool]:
-    fit = row["unseen_worst_old_drop"] <= FIT_MAX_DROP and row["unseen_new_ap50"] >= new_min
+    fit = (row["unseen_worst_old_drop"] <= FIT_MAX_DROP and row["unseen_new_ap50"] >= new_min
+           and row["cross_worst"] <= FIT_MAX_CROSS)
     promoted = row["promoted"]
     return {"fit": fit, "false_refusal": not promoted and fit, "false_promotion": promoted and not fit}
 
@@ -498,6 +504,51 @@ def _plain_seconds(rows: list[dict[str, Any]], case: str, seed: int) -> list[str
     return [f"learn.max_train_s={seconds}", "learn.time_budget_s=600"]
 
 
+QUANTILE_OF = {0.8: ("q20", "q80"), 0.9: ("q10", "q90"), 0.95: ("q5", "q95")}
+
+
+def reweigh(rows: list[dict[str, Any]], max_drop: float, confidence: float, max_confused: float | None,
+            new_min: float) -> dict[str, Any]:
+    """The verdicts another gate rule gives the recorded registrations (their first judgement's
+    table, spread and confusions; only where no second pass ran), and how they fare on the
+    unseen instances: promoted, false refusals, false promotions."""
+    import pandas as pd
+
+    from ml.config import RegistryParams
+    from ml.gates import learn_gate
+
+    gates = RegistryParams(max_old_class_drop=max_drop, gate_confidence=confidence,
+                           new_class_min_ap50=new_min, max_confused_share=max_confused or 1.0)
+    low_q, high_q = QUANTILE_OF[confidence]
+    judged = [r for r in rows if "error" not in r and r.get("passes", 1) == 1 and r.get("spread")]
+    out = {"rule": f"drop {max_drop:g}, confidence {confidence:g}, confused "
+                   f"{'-' if max_confused is None else f'{max_confused:g}'}",
+           "registrations": len(judged), "promoted": 0, "false_refusals": 0, "false_promotions": 0}
+    for r in judged:
+        table = pd.DataFrame(r["gate_table"])
+        spread = r["spread"]
+        table["ci_low"] = [spread.get(c, {}).get(low_q) for c in table["class"]]
+        table["ci_high"] = [spread.get(c, {}).get(high_q) for c in table["class"]]
+        passed = learn_gate(table, gates, confusions=r.get("confusions") or ()).passed
+        fit = outcome({**r, "promoted": passed}, new_min)
+        out["promoted"] += passed
+        out["false_refusals"] += fit["false_refusal"]
+        out["false_promotions"] += fit["false_promotion"]
+    return out
+
+
+def reweigh_table(rows: list[dict[str, Any]], new_min: float) -> str:
+    lines = ["| gate rule (allowed drop, confidence, confused share) | promoted | false refusals | "
+             "false promotions |", "|---|---|---|---|"]
+    for drop in (0.02, 0.05):
+        for confidence in (0.8, 0.9, 0.95):
+            for confused in (None, 0.1):
+                w = reweigh(rows, drop, confidence, confused, new_min)
+                lines.append(f"| {w['rule']} | {w['promoted']} of {w['registrations']} | "
+                             f"{w['false_refusals']} | {w['false_promotions']} |")
+    return "\n".join(lines)
+
+
 def _names(text: str, allowed: tuple[str, ...], flag: str) -> list[str]:
     names = [n for n in text.split(",") if n.strip()]
     bad = [n for n in names if n not in allowed]
@@ -525,7 +576,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         help="learn.warm_time_budget_s of the warm runs (default: params').")
     parser.add_argument("--busy", action="store_true", help="A CPU-bound process beside each one.")
     parser.add_argument("--tag", default="", help="Suffix of the result file and the copies.")
+    parser.add_argument("--reweigh", type=Path, default=None, metavar="RESULT_JSON",
+                        help="Run nothing: the verdicts other gate rules give the registrations "
+                        "recorded in RESULT_JSON (a first_try result).")
     args = parser.parse_args(argv)
+    if args.reweigh is not None:
+        import json
+
+        from ml.config import RegistryParams
+
+        new_min = RegistryParams().new_class_min_ap50
+        recorded = [r if "error" in r else {**r, **outcome(r, new_min)}  # today's definitions
+                    for r in json.loads(args.reweigh.read_text())["rows"]]
+        print(table(recorded) + "\n\n" + headline_table(headline(recorded)) + "\n\n"
+              + reweigh_table(recorded, new_min))
+        return {"rows": recorded}
     modes = _names(args.modes, ("cold", "warm", "plain"), "--modes")
     eth80 = _names(args.eth80, ETH80_CLASSES, "--eth80")
     if eth80 and not (ETH80 / "boxes.csv").is_file():

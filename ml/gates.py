@@ -149,7 +149,8 @@ def _confused_reason(row: Mapping[str, Any], gates: RegistryParams) -> tuple[str
     were the true share at the bar."""
     from scipy.stats import binom, binomtest  # 0.3 s to import: only where a pair is confused
 
-    count, images = int(row["count"]), int(row["images"])
+    images = int(row["images"])
+    count = int(row["count"]) if "count" in row else round(float(row["share"]) * images)
     if not images or count / images <= gates.max_confused_share:
         return None
     low = binomtest(count, images).proportion_ci(2 * gates.gate_confidence - 1, method="wilson").low
