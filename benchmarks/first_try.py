@@ -48,7 +48,10 @@ Outcomes (the definitions the docs quote):
   made more than 0.10 false detections a picture between them (the issue's goal for a
   confusable pair: AP50 does not see a new class that fires on every cup below the scores of
   its own views);
-- *false refusal*: held back, but fit for service; *false promotion*: promoted, but not fit.
+- *false refusal*: held back, but fit for service; *false promotion*: promoted, but an old
+  class lost more than 2 points there, or the pair made more than 0.10 false detections a
+  picture (a new class weak on its category's *other* instances is not one: the gate only has
+  the captured instance; its AP50 there is reported on its own).
 
 Prints the table and the headline figures; writes ``benchmarks/results/first_try[_TAG].json``.
 """
@@ -82,7 +85,8 @@ FIT_MAX_CROSS = 0.10  # more false detections a picture between the new class an
 # replayed pictures (15 of each of the 4-5 old classes, at random), none of objreg's extras.
 PLAIN = ["learn.freeze=none", "learn.freeze_bn_stats=false", "learn.keep_old_rows=false",
          "learn.replay_selection=random", "learn.replay_per_class=15",
-         "learn.confused_replay_repeats=1", "learn.new_class_init=random", "learn.feature_cache=off"]
+         "learn.confused_replay_repeats=1", "learn.new_class_init=random", "learn.feature_cache='off'",
+         "learn.repair_share=0"]
 
 
 @dataclass
@@ -404,10 +408,11 @@ def judge_unseen(case: Case, registered: dict[str, Any], features_dir: Path) -> 
 
 # -- the table --------------------------------------------------------------------------------
 def outcome(row: dict[str, Any], new_min: float) -> dict[str, bool]:
-    fit = (row["unseen_worst_old_drop"] <= FIT_MAX_DROP and row["unseen_new_ap50"] >= new_min
-           and row["cross_worst"] <= FIT_MAX_CROSS)
+    old_kept = row["unseen_worst_old_drop"] <= FIT_MAX_DROP and row["cross_worst"] <= FIT_MAX_CROSS
+    fit = old_kept and row["unseen_new_ap50"] >= new_min
     promoted = row["promoted"]
-    return {"fit": fit, "false_refusal": not promoted and fit, "false_promotion": promoted and not fit}
+    return {"fit": fit, "false_refusal": not promoted and fit,
+            "false_promotion": promoted and not old_kept}
 
 
 def row_of(case: Case, mode: str, seed: int, registered: dict[str, Any], unseen: dict[str, Any],
