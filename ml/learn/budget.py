@@ -15,7 +15,6 @@ by the ratio (:func:`load_factor`), and the training takes what is left.
 from __future__ import annotations
 
 import json
-import statistics
 import time
 from pathlib import Path
 
@@ -87,9 +86,12 @@ def _number(saved: dict, key: str, guess: float) -> float:
         return guess
 
 
-def machine_probe_s(repeats: int = 5) -> float:
-    """The median seconds of one fixed convolution (a 64-channel 3x3 over 64x64, about 150 MFLOP)
-    on this process's torch threads: how fast the machine computes right now."""
+def machine_probe_s(repeats: int = 15) -> float:
+    """The fastest of ``repeats`` runs of one fixed convolution (a 64-channel 3x3 over 64x64,
+    about 150 MFLOP) on this process's torch threads: how fast the machine computes right now.
+    The fastest, not the median: a moment's hiccup (a collection, another thread of this
+    process waking) must not read as a busy machine, while a neighbour holding a core slows
+    every run."""
     import torch
 
     generator = torch.Generator().manual_seed(0)
@@ -102,16 +104,22 @@ def machine_probe_s(repeats: int = 5) -> float:
             started = time.perf_counter()
             torch.nn.functional.conv2d(x, w, padding=1)
             times.append(time.perf_counter() - started)
-    return statistics.median(times)
+    return min(times)
+
+
+LOAD_DEAD_BAND = 1.3  # a probe within this ratio of the saved one is the same machine: noise
 
 
 def load_factor(state_dir: Path, probe_s: float) -> float:
     """How much slower the machine is now (``probe_s``) than when the saved speeds were
-    measured (their probe): their ratio, within 0.5-4; 1 when nothing was saved with a probe."""
+    measured (their probe): their ratio when it is beyond :data:`LOAD_DEAD_BAND`, at most 4;
+    1 otherwise, and when nothing was saved with a probe. Never below 1: a machine that only
+    seems faster would leave the judge short."""
     then = _number(_saved(state_dir), "probe_s", 0.0)
     if then <= 0 or probe_s <= 0:
         return 1.0
-    return min(4.0, max(0.5, probe_s / then))
+    ratio = probe_s / then
+    return min(4.0, ratio) if ratio >= LOAD_DEAD_BAND else 1.0
 
 
 def judge_seconds_per_image(state_dir: Path) -> float:

@@ -86,11 +86,12 @@ def test_a_busier_machine_scales_the_saved_speeds(tmp_path):
 
     save_judge_seconds_per_image(tmp_path, 0.05, forward_s=0.1, probe_s=0.004)  # priming, quiet
     assert load_factor(tmp_path, 0.008) == pytest.approx(2.0)  # twice as slow now
-    assert load_factor(tmp_path, 1.0) == 4.0 and load_factor(tmp_path, 0.0001) == 0.5  # bounded
+    assert load_factor(tmp_path, 1.0) == 4.0  # bounded
+    assert load_factor(tmp_path, 0.0001) == 1.0 and load_factor(tmp_path, 0.005) == 1.0  # noise
     assert load_factor(tmp_path / "nothing-saved", 0.008) == 1.0
     # a registration judged on a busy machine saves its own probe: its speeds are read with it
     save_judge_seconds_per_image(tmp_path, 0.1, probe_s=0.008)
     assert judge_seconds_per_image(tmp_path) == pytest.approx(0.1)
     assert forward_seconds_per_image(tmp_path) == pytest.approx(0.2)  # priming's, rescaled
-    assert load_factor(tmp_path, 0.004) == pytest.approx(0.5)  # quiet again: half the time
+    assert load_factor(tmp_path, 0.004) == 1.0  # quiet again: never below the saved speeds
     assert 0 < machine_probe_s() < 1.0
