@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import os
 import shutil
 import signal
 import statistics
@@ -72,7 +71,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import ETH80, RESULTS, newest_summary, timed_run, write_result
-from benchmarks.services import OBJREG
+from benchmarks.services import OBJREG, start_worker
 
 ETH80_CLASSES = ("apple", "car", "cow", "cup", "pear")
 TRAIN_INSTANCES, GATE_INSTANCE, UNSEEN_INSTANCE, CAPTURED_INSTANCE = (1, 2, 3), 4, 5, 1
@@ -258,21 +257,6 @@ def _set_params(ws: Path, overrides: list[str]) -> None:
     (ws / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
 
 
-def _start_worker(ws: Path, log: Path, timeout: float = 300) -> subprocess.Popen:
-    from flows.worker_client import read_record
-    from ml.workspace import Workspace
-
-    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "OBJREG_WORKSPACE")}
-    worker = subprocess.Popen([OBJREG, "worker", "-w", str(ws)], stdout=log.open("w"),
-                              stderr=subprocess.STDOUT, env=env)
-    deadline = time.monotonic() + timeout
-    while read_record(Workspace(ws)) is None:
-        if worker.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"objreg worker did not start: {log.read_text()[-2000:]}")
-        time.sleep(0.5)
-    return worker
-
-
 def _ensure_probe(ws: Path) -> None:
     """A base primed before the judging speeds carried a machine probe gets one taken now, on
     the quiet machine (what priming saves today), so that a busy registration can tell."""
@@ -299,7 +283,7 @@ def register(case: Case, mode: str, seed: int, extra: list[str], busy: bool, tag
     _set_params(ws, [f"train.seed={seed}", *(PLAIN if mode == "plain" else []), *extra])
     if busy:
         _ensure_probe(ws)
-    worker = _start_worker(ws, ws.with_name(f"{ws.name}.worker.log")) if mode == "warm" else None
+    worker = start_worker(ws, ws.with_name(f"{ws.name}.worker.log")) if mode == "warm" else None
     neighbour = _busy() if busy else None
     back = ["--captures-back", str(case.captures[1])] if len(case.captures) > 1 else []
     started = time.perf_counter()
@@ -441,8 +425,8 @@ def table(rows: list[dict[str, Any]]) -> str:
              "worst old drop | unseen: new AP50 | worst old drop (class) | false det./picture with "
              "(class) | outcome |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        what = "false promotion" if r["false_promotion"] else "false refusal" if r["false_refusal"] \
-            else "right"
+        what = ("false promotion" if r["false_promotion"] else "false refusal" if r["false_refusal"]
+                else "promoted; new class weak unseen" if r["promoted"] and not r["fit"] else "right")
         sure = f" ({r['certainty']:.0%})" if r.get("certainty") is not None else ""
         lines.append(
             f"| {r['case']} | {r['mode']} | {r['seed']} | {r['alias']}{sure} | {r['passes']} | "

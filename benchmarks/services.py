@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -101,3 +102,19 @@ def mlflow_ui(tracking_uri: str, env: dict[str, str], log: Path | None = None) -
                 "--host", "127.0.0.1", "--port", str(port), "--workers", "1"], env, log):
         wait_healthy(f"{url}/health")
         yield url
+
+
+def start_worker(ws: Path, log: Path, timeout: float = 300) -> subprocess.Popen:
+    """``objreg worker`` on ``ws`` (its output to ``log``), once its record says it is ready."""
+    from flows.worker_client import read_record
+    from ml.workspace import Workspace
+
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "OBJREG_WORKSPACE")}
+    worker = subprocess.Popen([OBJREG, "worker", "-w", str(ws)], stdout=log.open("w"),
+                              stderr=subprocess.STDOUT, env=env)
+    deadline = time.monotonic() + timeout
+    while read_record(Workspace(ws)) is None:
+        if worker.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"objreg worker did not start: {log.read_text()[-2000:]}")
+        time.sleep(0.5)
+    return worker

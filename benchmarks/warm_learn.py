@@ -27,11 +27,8 @@ Prints a table (and with repeats each mode's medians); writes ``benchmarks/resul
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import signal
-import subprocess
-import time
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +42,7 @@ from benchmarks.learn_object import (
     fresh_scenes,
     judge_unseen,
 )
-from benchmarks.services import OBJREG
+from benchmarks.services import OBJREG, start_worker
 
 
 def _copy(base: Path, mode: str, repeat: int = 0) -> Path:
@@ -92,21 +89,6 @@ def _learn(ws: Path, kind: str, folders: list[Path]) -> float:
     back = ["--captures-back", str(folders[1])] if len(folders) > 1 else []
     return timed_run([OBJREG, "learn", "--label", kind, "--captures", str(folders[0]), *back,
                       "-w", str(ws)])
-
-
-def _start_worker(ws: Path, log: Path, timeout: float = 300) -> subprocess.Popen:
-    from flows.worker_client import read_record
-    from ml.workspace import Workspace
-
-    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "OBJREG_WORKSPACE")}
-    worker = subprocess.Popen([OBJREG, "worker", "-w", str(ws)], stdout=log.open("w"),
-                              stderr=subprocess.STDOUT, env=env)
-    deadline = time.monotonic() + timeout
-    while read_record(Workspace(ws)) is None:
-        if worker.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"objreg worker did not start: {log.read_text()[-2000:]}")
-        time.sleep(0.5)
-    return worker
 
 
 def _fresh(ws: Path, version: str, kind: str, scenes) -> dict[str, Any]:
@@ -180,7 +162,7 @@ def _registrations(args, base_ws: Path) -> list[dict[str, Any]]:
             budget = args.cold_budget if mode == "cold" else args.warm_budget
             key = "learn.time_budget_s" if mode == "cold" else "learn.warm_time_budget_s"
             _apply(ws, args.set + ([f"{key}={budget}"] if budget else []))
-            worker = _start_worker(ws, ws.with_name(f"{ws.name}.log")) if mode == "warm" else None
+            worker = start_worker(ws, ws.with_name(f"{ws.name}.log")) if mode == "warm" else None
             try:
                 wall = _learn(ws, kind, folders)
             finally:
