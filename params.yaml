@@ -388,10 +388,14 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   experiment_learn: learn-object
   base_min_map50: 0.5
   new_class_min_ap50: 0.8  # on its held-out views
-  max_old_class_drop: 0.05  # AP50, champion - candidate
+  # AP50, champion - candidate. 0.02 at confidence 0.8: across 31 registrations of objects
+  # the project was not tuned on (benchmarks.first_try), 2 false promotions, against 5 at
+  # 0.05 / 0.9; what an old class lost on the gate's one instance it lost more on others
+  # (docs/first-try.md).
+  max_old_class_drop: 0.02
   # A bar fails only when it fails with this confidence (one-sided) over paired bootstrap
-  # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
-  gate_confidence: 0.9
+  # draws of the gate images (ml/learn/paired_ap.py): one box lost of ~40 is not refused.
+  gate_confidence: 0.8
   gate_resamples: 500  # the draws (0: the point figures decide); ~0.4 s
   # A new class firing on an old one's objects at the operating score, or the other way, on
   # more than this share of the gate images showing it (with gate_confidence): held back.

@@ -490,10 +490,14 @@ class RegistryParams(Section):
     experiment_learn: str = "learn-object"
     base_min_map50: float = Field(default=0.5, ge=0.0, le=1.0)
     new_class_min_ap50: float = Field(default=0.8, ge=0.0, le=1.0)  # on its held-out views
-    max_old_class_drop: float = Field(default=0.05, ge=0.0, le=1.0)  # AP50, champion - candidate
+    # AP50, champion - candidate. 0.02 at confidence 0.8: across 31 registrations of objects
+    # the project was not tuned on (benchmarks.first_try), 2 false promotions, against 5 at
+    # 0.05 / 0.9; what an old class lost on the gate's one instance it lost more on others
+    # (docs/first-try.md).
+    max_old_class_drop: float = Field(default=0.02, ge=0.0, le=1.0)
     # A bar fails only when it fails with this confidence (one-sided) over paired bootstrap
-    # draws of the gate images (ml/learn/paired_ap.py): a drop of a few boxes on ~40 is not refused.
-    gate_confidence: float = Field(default=0.9, ge=0.5, lt=1.0)
+    # draws of the gate images (ml/learn/paired_ap.py): one box lost of ~40 is not refused.
+    gate_confidence: float = Field(default=0.8, ge=0.5, lt=1.0)
     gate_resamples: int = Field(default=500, ge=0)  # the draws (0: the point figures decide); ~0.4 s
     # A new class firing on an old one's objects at the operating score, or the other way, on
     # more than this share of the gate images showing it (with gate_confidence): held back.
