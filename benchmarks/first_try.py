@@ -422,8 +422,8 @@ def table(rows: list[dict[str, Any]]) -> str:
     failed = [r for r in rows if "error" in r]
     rows = [r for r in rows if "error" not in r]
     lines = ["| case | mode | seed | verdict (sure) | passes | registered at s / budget | gate: new AP50, "
-             "worst old drop | unseen: new AP50 | worst old drop (class) | false det./picture with "
-             "(class) | outcome |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "worst old drop | unseen: new AP50 | worst old drop (class) | false det./picture with the "
+             "class taken for; worst | outcome |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         what = ("false promotion" if r["false_promotion"] else "false refusal" if r["false_refusal"]
                 else "promoted; new class weak unseen" if r["promoted"] and not r["fit"] else "right")
@@ -433,9 +433,18 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['registered_at_s']:.1f} / {r['budget_s']:.0f} | {r['gate_new_ap50']:.3f}, "
             f"{100 * r['gate_worst_old_drop']:+.1f} | {r['unseen_new_ap50']:.3f} | "
             f"{100 * r['unseen_worst_old_drop']:+.1f} ({r['unseen_worst_old_class']}) | "
-            f"{r['cross_taken_for']:.2f} ({r['taken_for']}) | {what} |")
+            f"{_cross_text(r)} | {what} |")
     lines += [f"| {r['case']} | {r['mode']} | {r['seed']} | failed: {r['error']} |||||||" for r in failed]
     return "\n".join(lines)
+
+
+def _cross_text(row: dict[str, Any]) -> str:
+    """The false detections a picture with the class the new one was taken for, and with the
+    worst pair where that is another class (the fit rule reads the worst)."""
+    cross = row["cross_per_picture"]
+    worst = max(cross, key=cross.get)
+    text = f"{row['cross_taken_for']:.2f} ({row['taken_for']})"
+    return text if worst == row["taken_for"] else f"{text}; {cross[worst]:.2f} ({worst})"
 
 
 def headline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -68,7 +68,7 @@ def test_confusions_and_margins_say_which_class_the_new_object_is_taken_for():
                                  "scores": torch.tensor([0.9, 0.7 if i < 2 else 0.2])} for i in range(4)}
     predictions["c.png"] = {"boxes": on_box[:1], "labels": torch.tensor([1]), "scores": torch.tensor([0.95])}
     pairs = confused_pairs(records, predictions, classes, ["horse"], 0.5, 0.5)
-    assert pairs == ({"shown": "horse", "called": "cow", "images": 4, "share": 0.5},)
+    assert pairs == ({"shown": "horse", "called": "cow", "images": 4, "count": 2, "share": 0.5},)
     margins = new_class_margins(records, predictions, classes, ["horse"], 0.5)
     assert margins["horse"]["views"] == 4 and margins["horse"]["nearest"] == "cow"
     assert margins["horse"]["median"] == pytest.approx(0.45) and margins["horse"]["under_0.5"] == 0.5
