@@ -91,6 +91,13 @@ model:  # The detector. CPU-sized defaults; the paper's settings are noted besid
   box_batch_size_per_image: 32  # torchvision: 512; keras-frcnn: 32
   box_score_thresh: 0.05
   box_nms_thresh: 0.5
+  # One name an object: after the per-class NMS, drop a detection that overlaps a higher-scoring
+  # one of another class by this IoU (null: off, as torchvision). Off: on 10 registrations
+  # across objects (benchmarks.first_try's what-if, 2026-12-24) 0.5 cut the false detections
+  # between a new and an old class (median 0.04 -> 0.03 a picture, eth80 pear-cow 0.21 -> 0.01)
+  # but took the new class's own boxes where an old class outscored it (sim plum 0.86 -> 0.63
+  # unseen) and the old class's where the new one did (apple learned: worst old drop 7.9 -> 17.9).
+  box_one_name_iou: null
   box_detections_per_img: 50
   anchor_sizes: [32, 64, 128, 256]
   aspect_ratios: [0.5, 1.0, 2.0]
@@ -276,7 +283,14 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   replay: memory
   replay_per_class: 20
   replay_selection: herding
-  new_share: 0.5  # share of each epoch from the new object
+  # Share of each epoch from the new object; the rest are replayed old pictures, which are
+  # also the new class's negatives. 0.25 against 0.5, 11 paired cold registrations across
+  # objects (benchmarks.first_try, ETH-80 seeds 1-2 and the sim pear, 90 s, 97 steps either
+  # way): worst old drop on unseen instances 2.6 against 4.0 points (medians; 18.5 -> none and
+  # 21.1 -> 4.7 among them), false detections between the new class and an old one 0.10
+  # against 0.16 a picture (lower in 9 of 11), the new class the same; the sim pear worse
+  # (0.80 against 0.87 in fresh scenes) (docs/first-try.md "The new object's share").
+  new_share: 0.25
   # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
   # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN).
   # Freezing the body gave 1.6x the steps in ~30 s and forgot less than nothing frozen

@@ -53,6 +53,10 @@ Outcomes (the definitions the docs quote):
   picture (a new class weak on its category's *other* instances is not one: the gate only has
   the captured instance; its AP50 there is reported on its own).
 
+Each row also keeps ``one_name``: the unseen figures again after a class-agnostic NMS on the
+same detections, the champion's the same way (a what-if of ``model.box_one_name_iou`` at IoU
+0.5 and 0.7, without a second registration).
+
 Prints the table and the headline figures; writes ``benchmarks/results/first_try[_TAG].json``.
 """
 
@@ -98,7 +102,8 @@ class Case:
     captures: list[Path]
     truth: Any = None  # manifest-like rows of the unseen pictures
     root: Path | None = None  # where their files are
-    champion: dict = field(default_factory=dict)  # the base champion's unseen predictions
+    champion: dict = field(default_factory=dict)  # the base champion's AP50s on the unseen old views
+    champion_one_name: dict = field(default_factory=dict)  # the same after one_name_a_box
 
 
 def eth80_rows(classes: tuple[str, ...], instances: tuple[int, ...]):
@@ -357,10 +362,36 @@ def cross_detections(truth, predictions, classes: list[str], new: str, score: fl
     return out
 
 
+ONE_NAME_IOUS = (0.5, 0.7)  # the what-if: detections of other classes overlapping this much, one kept
+
+
+def one_name_a_box(predictions: dict, iou: float) -> dict:
+    """The detections as a class-agnostic NMS (``torchvision.ops.nms`` at ``iou``) after the
+    per-class one would leave them: one name an object, the highest-scoring. A what-if the
+    benchmark reports beside the model's own output (``one_name``)."""
+    from torchvision.ops import nms
+
+    out = {}
+    for image, p in predictions.items():
+        keep = nms(p["boxes"], p["scores"], iou)
+        out[image] = {k: v[keep] for k, v in p.items() if k in ("boxes", "scores", "labels")}
+    return out
+
+
+def _unseen_figures(case: Case, classes: list[str], predictions: dict, champion: dict[str, float]
+                    ) -> dict[str, Any]:
+    from ml.config import EvaluateParams
+
+    truth = case.truth
+    after = _ap50(classes, truth, sorted(set(truth["image"])), predictions)
+    drops = {c: round(champion[c] - after[c], 4) for c in classes if c != case.label}
+    cross = cross_detections(truth, predictions, classes, case.label, EvaluateParams().score_threshold)
+    return {"new_ap50": round(after[case.label], 4), "drops": drops, "cross": cross}
+
+
 def judge_unseen(case: Case, registered: dict[str, Any], features_dir: Path) -> dict[str, Any]:
     """The registered version against the base champion on the unseen pictures (see the module
     docstring for how an old class's drop is counted)."""
-    from ml.config import EvaluateParams
     from ml.registry import load_model
     from ml.tracking import connect
     from ml.workspace import Workspace
@@ -371,22 +402,28 @@ def judge_unseen(case: Case, registered: dict[str, Any], features_dir: Path) -> 
     summary = registered["summary"]
     candidate = load_model(str(summary["registered"]["version"]), ws, client, params.detector_model)
     truth, classes = case.truth, list(candidate.classes)
-    old = [c for c in classes if c != case.label]
     old_images = sorted(set(truth["image"]) - set(truth.loc[truth["class_name"] == case.label, "image"]))
     if not case.champion:
         champion = load_model(str(summary["champion"]["version"]), ws, client, params.detector_model)
-        case.champion = _ap50(champion.classes, truth, old_images,
-                              _predict(champion, truth, case.root, features_dir, old_images))
+        before = _predict(champion, truth, case.root, features_dir, old_images)
+        case.champion = _ap50(champion.classes, truth, old_images, before)
+        case.champion_one_name = {iou: _ap50(champion.classes, truth, old_images,
+                                             one_name_a_box(before, iou)) for iou in ONE_NAME_IOUS}
     predictions = _predict(candidate, truth, case.root, features_dir)
-    after = _ap50(classes, truth, sorted(set(truth["image"])), predictions)
-    drops = {c: round(case.champion[c] - after[c], 4) for c in old}
+    raw = _unseen_figures(case, classes, predictions, case.champion)
+    one = {iou: _unseen_figures(case, classes, one_name_a_box(predictions, iou), case.champion_one_name[iou])
+           for iou in ONE_NAME_IOUS}
+    drops, cross = raw["drops"], raw["cross"]
     worst = max(drops, key=drops.get)
-    cross = cross_detections(truth, predictions, classes, case.label, EvaluateParams().score_threshold)
     mistaken = (summary.get("training") or {}).get("mistaken_for") or {}
     taken_for = max(mistaken, key=mistaken.get) if mistaken else max(cross, key=cross.get)
-    return {"unseen_new_ap50": round(after[case.label], 4), "unseen_drops": drops,
+    return {"unseen_new_ap50": raw["new_ap50"], "unseen_drops": drops,
             "unseen_worst_old_drop": drops[worst], "unseen_worst_old_class": worst,
             "unseen_champion_ap50": case.champion, "cross_per_picture": cross, "taken_for": taken_for,
+            "one_name": {str(iou): {"unseen_new_ap50": f["new_ap50"],
+                                    "unseen_worst_old_drop": max(f["drops"].values()),
+                                    "cross_worst": max(f["cross"].values()), "cross_per_picture": f["cross"]}
+                         for iou, f in one.items()},
             "cross_taken_for": cross[taken_for], "cross_worst": max(cross.values())}
 
 
@@ -471,8 +508,28 @@ def headline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "worst_cross": round(max(r["cross_worst"] for r in mine), 3),
             "median_registered_at_s": round(statistics.median(r["registered_at_s"] for r in mine), 1),
             "most_over_budget_s": round(max(over), 1),
-            "within_budget": sum(o <= 0 for o in over)})
+            "within_budget": sum(o <= 0 for o in over),
+            **_one_name_headline(mine)})
     return out
+
+
+def _one_name_headline(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The what-if of one name a box (``one_name_a_box``) over the rows that recorded it: how
+    many would be fit for service, and the false detections a picture (median / worst)."""
+    from ml.config import RegistryParams
+
+    rows = [r for r in rows if r.get("one_name")]
+    out = {}
+    for iou in ONE_NAME_IOUS if rows else ():
+        figures = [r["one_name"][str(iou)] for r in rows]
+        fit = [outcome({**f, "promoted": True}, RegistryParams().new_class_min_ap50)["fit"] for f in figures]
+        cross = [f["cross_worst"] for f in figures]
+        drop = [f["unseen_worst_old_drop"] for f in figures]
+        out[str(iou)] = {"registrations": len(rows), "fit_for_service": sum(fit),
+                         "median_unseen_worst_old_drop": round(statistics.median(drop), 4),
+                         "median_cross_worst": round(statistics.median(cross), 3),
+                         "worst_cross": round(max(cross), 3)}
+    return {"one_name": out} if out else {}
 
 
 def headline_table(summary: list[dict[str, Any]]) -> str:
@@ -490,6 +547,15 @@ def headline_table(summary: list[dict[str, Any]]) -> str:
             f"{100 * h['median_unseen_worst_old_drop']:.1f} / {100 * h['worst_unseen_old_drop']:.1f} | "
             f"{h['median_cross_taken_for']:.2f} / {h['worst_cross']:.2f} | "
             f"{h['median_registered_at_s']:.1f} | {h['within_budget']} of {n} |")
+    one = [(h["mode"], iou, f) for h in summary for iou, f in (h.get("one_name") or {}).items()]
+    if one:
+        lines += ["", "What if one name a box (a class-agnostic NMS after the model's own, on the "
+                  "same detections; the champion's the same way):", "",
+                  "| mode | IoU | fit for service | worst old drop (median) | false det./picture worst "
+                  "pair: median / worst |", "|---|---|---|---|---|"]
+        lines += [f"| {mode} | {iou} | {f['fit_for_service']} of {f['registrations']} | "
+                  f"{100 * f['median_unseen_worst_old_drop']:.1f} | "
+                  f"{f['median_cross_worst']:.2f} / {f['worst_cross']:.2f} |" for mode, iou, f in one]
     return "\n".join(lines)
 
 

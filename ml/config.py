@@ -142,6 +142,11 @@ class ModelParams(Section):
     box_batch_size_per_image: int = Field(default=32, ge=1)  # torchvision: 512; keras-frcnn: 32
     box_score_thresh: float = Field(default=0.05, ge=0.0, le=1.0)
     box_nms_thresh: float = Field(default=0.5, ge=0.0, le=1.0)
+    # One name an object: after the per-class NMS, a detection overlapping a higher-scoring one
+    # of another class by more than this IoU is dropped (a class-agnostic NMS); None: off, as in
+    # torchvision. Off by default: it turns a new class firing beside an old one into a miss of
+    # whichever scored lower (docs/first-try.md "One name a box").
+    box_one_name_iou: float | None = Field(default=None, gt=0.0, le=1.0)
     box_detections_per_img: int = Field(default=50, ge=1)
     anchor_sizes: list[int] = Field(default_factory=lambda: [32, 64, 128, 256])
     aspect_ratios: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0])
@@ -373,7 +378,7 @@ class LearnParams(Section):
     replay: Literal["all", "memory", "none"] = "memory"
     replay_per_class: int = Field(default=20, ge=1)
     replay_selection: Literal["herding", "random"] = "herding"
-    new_share: float = Field(default=0.5, gt=0.0, lt=1.0)  # share of each epoch from the new object
+    new_share: float = Field(default=0.25, gt=0.0, lt=1.0)  # share of each epoch from the new object
     # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
     # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN).
     # Freezing the body gave 1.6x the steps in ~30 s and forgot less than nothing frozen

@@ -178,6 +178,9 @@ class ObjregRoIHeads(RoIHeads):
     #: (``ml.learn.distill``: the champion's classifier kept on the same RoIs); a plain
     #: attribute, never part of the state dict
     distiller = None
+    #: after the per-class NMS, drop detections overlapping a higher-scoring one of any class
+    #: by this IoU (``model.box_one_name_iou``); None: torchvision's output
+    one_name_iou: float | None = None
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -310,6 +313,8 @@ class ObjregRoIHeads(RoIHeads):
             keep = box_ops.remove_small_boxes(boxes, min_size=1e-2)
             boxes, scores, labels, index = boxes[keep], scores[keep], labels[keep], index[keep]
             keep = box_ops.batched_nms(boxes, scores, labels, self.nms_thresh)
+            if self.one_name_iou is not None:  # sorted by score, as batched_nms leaves them
+                keep = keep[box_ops.nms(boxes[keep], scores[keep], self.one_name_iou)]
             keep = keep[: self.detections_per_img]
             boxes, scores, labels, index = boxes[keep], scores[keep], labels[keep], index[keep]
 

@@ -148,6 +148,7 @@ class Detector(FasterRCNN):
             params.box_nms_thresh,
             params.box_detections_per_img,
         )
+        self.roi_heads.one_name_iou = params.box_one_name_iou
 
     def forward(self, images, targets=None):
         """torchvision's forward; items that are :class:`~ml.detector.features.BodyFeatures`

@@ -279,7 +279,10 @@ class EdgeDetector:
         keep = np.nonzero(scores > spec["score_thresh"])[0]
         keep = keep[ops.remove_small(boxes[keep], spec["min_size"])]
         boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
-        kept = ops.batched_nms(boxes, scores, labels, spec["nms_thresh"])[: spec["detections_per_img"]]
+        kept = ops.batched_nms(boxes, scores, labels, spec["nms_thresh"])
+        if spec.get("one_name_iou") is not None:  # bundles before the key: off
+            kept = kept[ops.nms(boxes[kept], scores[kept], spec["one_name_iou"])]
+        kept = kept[: spec["detections_per_img"]]
         roi = (keep[kept] // (k - 1)).astype(np.int64)  # rows were [RoI, class 1..K-1] flattened
         return boxes[kept], scores[kept].astype(np.float32), labels[kept].astype(np.int64), roi
 

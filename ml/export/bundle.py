@@ -92,6 +92,7 @@ def _manifest(model: Detector, hw: tuple[int, int], names: list[str], objectness
         "box_head": {"files": {p: FILES["box_head"].format(p) for p in ("fp32", "int8")},
                      "input": "pooled", "outputs": BOX_HEAD_OUTPUTS, "num_rois": num_rois},
         "detections": {"score_thresh": float(heads.score_thresh), "nms_thresh": float(heads.nms_thresh),
+                       "one_name_iou": heads.one_name_iou,
                        "detections_per_img": int(heads.detections_per_img), "min_size": 1e-2,
                        "box_coder_weights": list(heads.box_coder.weights)},
         # The unknown-object rule (ml.openset.rejection: ||box_features|| or the body distance);

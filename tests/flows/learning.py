@@ -12,8 +12,10 @@ from ml.sim import capture_session
 from ml.workspace import Workspace
 
 # a registration small enough for a test: a few seconds of training, a handful of gate images
+# new_share 0.5: a tiny model trained 4 s detects the new object at all only when half of its
+# steps show it (at the default 0.25 a cell's pear views got no detection at score 0, once)
 LEARN = {"learn": {"time_budget_s": 600.0, "warm_time_budget_s": 600.0, "max_train_s": 4.0,
-                   "reserve_s": 1.0,
+                   "reserve_s": 1.0, "new_share": 0.5,
                    "old_eval_max_images": 8},
          "ingest": {"min_images": 8}}
 # every gate open, the unknown-objects one too: a tiny model that trained a step or two can fire

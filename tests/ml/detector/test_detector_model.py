@@ -170,18 +170,38 @@ def test_features_are_exposed_and_box_loss_replaceable(images, targets):
     assert torch.equal(out[0]["features"], model.roi_heads.last_features[idx])
 
 
-def test_postprocess_with_index_matches_torchvision(images):
+def _heads_inputs() -> tuple:
+    """Random box-head outputs for two images' crowded proposals: logits, deltas, proposals,
+    image shapes (seeded)."""
     torch.manual_seed(0)
-    model = build_detector(["a", "b"], tiny_params())
-    model.eval()
-    rh = model.roi_heads
     n = [17, 23]
     logits = torch.randn(sum(n), 3)
     deltas = torch.randn(sum(n), 12) * 0.1
     proposals = [torch.tensor([[5.0, 5.0, 30.0, 30.0]]).repeat(k, 1) + torch.rand(k, 4) * 20 for k in n]
-    shapes = [(64, 80), (72, 64)]
-    ours = rh.postprocess_with_index(logits, deltas, proposals, shapes)
-    theirs = RoIHeads.postprocess_detections(rh, logits, deltas, proposals, shapes)
+    return logits, deltas, proposals, [(64, 80), (72, 64)]
+
+
+def test_postprocess_with_index_matches_torchvision(images):
+    rh = build_detector(["a", "b"], tiny_params()).eval().roi_heads
+    inputs = _heads_inputs()
+    ours = rh.postprocess_with_index(*inputs)
+    theirs = RoIHeads.postprocess_detections(rh, *inputs)
     for a, b in zip(ours[:3], theirs, strict=True):
         for x, y in zip(a, b, strict=True):
             assert torch.equal(x, y)
+
+
+def test_one_name_a_box_drops_the_lower_scoring_class_on_the_same_object(images):
+    from torchvision.ops import box_iou
+
+    rh = build_detector(["a", "b"], tiny_params(box_one_name_iou=0.7)).eval().roi_heads
+    inputs = _heads_inputs()
+    one = rh.postprocess_with_index(*inputs)
+    rh.one_name_iou = None
+    both = rh.postprocess_with_index(*inputs)
+    for boxes, scores, labels, plain_boxes in zip(one[0], one[1], one[2], both[0], strict=True):
+        assert 0 < len(boxes) < len(plain_boxes)  # names dropped, the objects kept
+        assert torch.all(scores[:-1] >= scores[1:])
+        iou = box_iou(boxes, boxes)
+        other = labels[:, None] != labels[None, :]
+        assert not torch.any((iou > 0.7) & other)

@@ -211,6 +211,30 @@ def test_fp32_edge_detections_match_torch_and_int8_runs(bundle):
     assert (got.argmax(1) == want.argmax(1)).mean() >= 0.8
 
 
+def test_the_edge_runtime_gives_one_name_a_box_as_torch_does(bundle):
+    out, _, model = bundle
+    edge = EdgeDetector(out, "fp32")
+    assert edge.manifest["detections"]["one_name_iou"] is None  # the model's own: off
+    torch.manual_seed(3)
+    # near-even logits over crowded RoIs: both classes clear the score floor on the same objects
+    logits, deltas = torch.randn(40, 3) * 0.5, torch.randn(40, 12) * 0.1
+    rois = torch.tensor([[10.0, 8.0, 40.0, 36.0]]).repeat(40, 1) + torch.rand(40, 4) * 3
+    rois[20:] += 40.0  # a second object
+    heads = model.roi_heads
+    plain = heads.postprocess_with_index(logits, deltas, [rois], [(72, 96)])
+    heads.one_name_iou = edge.manifest["detections"]["one_name_iou"] = 0.7
+    try:
+        boxes, scores, labels, index = (t[0] for t in heads.postprocess_with_index(
+            logits, deltas, [rois], [(72, 96)]))
+    finally:
+        heads.one_name_iou = None
+    got = edge.postprocess(logits.numpy(), deltas.numpy(), rois.numpy(), (72, 96))
+    assert 0 < len(labels) < len(plain[2][0])
+    np.testing.assert_allclose(got[0], boxes.numpy(), atol=1e-4)
+    np.testing.assert_array_equal(got[2], labels.numpy())
+    np.testing.assert_array_equal(got[3], index.numpy())
+
+
 def test_a_part_file_that_differs_from_the_manifest_is_refused(bundle, tmp_path):
     out, manifest, _ = bundle
     names = {n for part in ("backbone", "box_head") for n in manifest[part]["files"].values()}
