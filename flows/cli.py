@@ -259,10 +259,9 @@ def learn(
     request = LearnRequest(str(ws.root), label, str(captures) if captures else None,
                            str(captures_back) if captures_back else None, time_budget, update,
                            review, camera, replay, freeze, export, resume, triggered_at)
-    from flows.learn_request import read_worker_record
-    from flows.worker_client import WorkerUnreachable
+    from flows.worker_client import WorkerUnreachable, read_record
 
-    warm = read_worker_record(ws)
+    warm = read_record(ws)
     if warm is not None:
         try:
             _learn_warm(warm, request)

@@ -122,15 +122,6 @@ def check_request(request: LearnRequest, champion: bool = True) -> str:
     return label
 
 
-def read_worker_record(ws: Workspace) -> dict[str, Any] | None:
-    """The workspace's live warm worker (``objreg worker``), or None; without importing Prefect."""
-    if not ws.worker_file.is_file():
-        return None
-    from flows.worker_client import read_record
-
-    return read_record(ws)
-
-
 def check_disk(ws: Workspace, params: Params, folders: list[Path], champion_path: Path) -> None:
     """Refuse to start without room for what a registration writes: the captures twice
     (staging, data/), the model four times (checkpoints, registry) and ``min_free_mb``."""

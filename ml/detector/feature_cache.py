@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from ml.detector.features import BodyFeatures, body_fingerprint, compute_body_features
+from ml.image_io import read_image
 
 log = logging.getLogger(__name__)
 
@@ -120,8 +121,6 @@ class FeatureStore:
         return self.stats["computed"] - before
 
     def _compute(self, image: Path | torch.Tensor, mirrored: bool) -> BodyFeatures:
-        from ml.engine.data import read_image  # the engine imports this module
-
         tensor = read_image(image) if isinstance(image, str | Path) else image
         if mirrored:
             tensor = tensor.flip(-1)

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 import pandas as pd
 import torch
@@ -32,6 +31,7 @@ from torchvision import tv_tensors
 from ml.dataset.schema import BOX_COLUMNS
 from ml.detector.feature_cache import FeatureSource
 from ml.detector.features import BodyFeatures
+from ml.image_io import read_image  # its callers may import it from here too
 
 log = logging.getLogger(__name__)
 
@@ -149,15 +149,6 @@ def holdout_split(
         held.update(idx[j] for j in order)
     train = [r for i, r in enumerate(records) if i not in held]
     return train, [r for i, r in enumerate(records) if i in held]
-
-
-def read_image(path: str | Path) -> torch.Tensor:
-    """RGB float tensor ``[3, H, W]`` in 0-1 (OpenCV decodes; BGR is converted)."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
 
 
 def _sample_seed(seed: int, epoch: int, index: int) -> int:
