@@ -402,8 +402,8 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   experiment_learn: learn-object
   base_min_map50: 0.5
   new_class_min_ap50: 0.8  # on its held-out views
-  # AP50, champion - candidate. 0.02 at confidence 0.8: across 31 registrations of objects
-  # the project was not tuned on (benchmarks.first_try), 2 false promotions, against 5 at
+  # AP50, champion - candidate. 0.02 at confidence 0.8: across 39 registrations of objects
+  # the project was not tuned on (benchmarks.first_try), 5 false promotions, against 11 at
   # 0.05 / 0.9; what an old class lost on the gate's one instance it lost more on others
   # (docs/first-try.md).
   max_old_class_drop: 0.02
