@@ -7,6 +7,7 @@ no model saw.
                                    [--base-budget 300] [--sim-base-budget 150]
                                    [--cold-budget S] [--warm-budget S]
                                    [--set SECTION.KEY=VALUE ...] [--busy] [--tag NAME]
+                                   [--cold-from RESULT_JSON]
     python -m benchmarks.first_try --reweigh benchmarks/results/first_try.json
 
 Cases:
@@ -30,7 +31,8 @@ set to the seed, and runs as an operator runs it:
   free) on the new views plus ~60 replayed pictures chosen at random, new rows random, no
   confused-class replay, no old rows kept, no second pass; for the seconds the cold run of the
   same case and seed trained (``learn.max_train_s``; its budget does not bind: with nothing
-  frozen nothing is cached, and its judge would otherwise eat its training).
+  frozen nothing is cached, and its judge would otherwise eat its training). ``--cold-from``
+  takes those seconds from a recorded result, so the baseline runs without its cold runs.
 
 With ``--busy`` a CPU-bound process runs beside every registration (the budget must still hold).
 
@@ -568,6 +570,17 @@ def _plain_seconds(rows: list[dict[str, Any]], case: str, seed: int) -> list[str
     return [f"learn.max_train_s={seconds}", "learn.time_budget_s=600"]
 
 
+def _recorded_cold(path: Path | None) -> list[dict[str, Any]]:
+    """The cold rows of a recorded first_try result (none without ``path``)."""
+    if path is None:
+        return []
+    import json
+
+    if not path.is_file():
+        raise SystemExit(f"--cold-from: {path} is not a file")
+    return [r for r in json.loads(path.read_text()).get("rows", []) if r.get("mode") == "cold"]
+
+
 QUANTILE_OF = {0.8: ("q20", "q80"), 0.9: ("q10", "q90"), 0.95: ("q5", "q95")}
 
 
@@ -640,6 +653,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         help="learn.warm_time_budget_s of the warm runs (default: params').")
     parser.add_argument("--busy", action="store_true", help="A CPU-bound process beside each one.")
     parser.add_argument("--tag", default="", help="Suffix of the result file and the copies.")
+    parser.add_argument("--cold-from", type=Path, default=None, metavar="RESULT_JSON",
+                        help="The cold runs' training seconds for the plain recipe from a recorded "
+                        "first_try result (otherwise from this run's cold rows).")
     parser.add_argument("--reweigh", type=Path, default=None, metavar="RESULT_JSON",
                         help="Run nothing: the verdicts other gate rules give the registrations "
                         "recorded in RESULT_JSON (a first_try result).")
@@ -674,6 +690,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     budgets = [*([f"learn.time_budget_s={args.cold_budget}"] if args.cold_budget else []),
                *([f"learn.warm_time_budget_s={args.warm_budget}"] if args.warm_budget else [])]
     rows: list[dict[str, Any]] = []
+    recorded_cold = _recorded_cold(args.cold_from)
     result_path = RESULTS / f"first_try{tag.replace('-', '_')}.json"
     cases = [("eth80", c) for c in eth80] + [("sim", k) for k in sim]
     for data, label in cases:
@@ -684,7 +701,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 print(f"== {case.name} {mode} seed {seed}", flush=True)
                 extra = [*budgets, *args.set]
                 if mode == "plain":
-                    extra += _plain_seconds(rows, case.name, seed)
+                    extra += _plain_seconds(recorded_cold + rows, case.name, seed)
                 registered = register(case, mode, seed, extra, args.busy, tag)
                 if "error" in registered:
                     rows.append({"case": case.name, "mode": mode, "seed": seed, **registered,

@@ -13,7 +13,6 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from itertools import pairwise
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -22,8 +21,6 @@ import yaml
 from ml.config import Params
 from ml.learn.request import LearnRequest
 from ml.workspace import PARAMS_FILE, Workspace, WorkspaceError, find_workspace
-
-log = logging.getLogger(__name__)
 
 
 def environment(ws: Workspace, params: Params) -> dict[str, str]:
@@ -248,34 +245,3 @@ def prepare_demo_folder(path: Path | None) -> Path:
     if not (root / PARAMS_FILE).exists() and source is not None and source.is_file():
         shutil.copyfile(source, root / PARAMS_FILE)
     return prepare_folder(root)
-
-
-def due_at(scheduled_start: float, states: list[tuple[float, str]]) -> float:
-    """When a deployment run was due (epoch seconds): its scheduled start, or, when it waited
-    for a concurrency slot (states ``(timestamp, name)``, any order), the moment it got one."""
-    due = scheduled_start
-    for (_, name), (next_at, _) in pairwise(sorted(states)):
-        if name == "AwaitingConcurrencySlot":
-            due = max(due, next_at)
-    return due
-
-
-def deployment_triggered_at() -> float | None:
-    """In a deployment's flow run: when it was due (see :func:`due_at`), so that its budget
-    covers the runner's polling and the process start, as ``objreg learn``'s covers the
-    command's. None in any other run, or when the API does not say."""
-    from prefect.client.orchestration import get_client
-    from prefect.context import FlowRunContext
-
-    context = FlowRunContext.get()
-    run = context.flow_run if context else None
-    if run is None or run.deployment_id is None or run.expected_start_time is None:
-        return None
-    try:
-        with get_client(sync_client=True) as client:
-            states = client.read_flow_run_states(run.id)
-    except Exception:  # noqa: BLE001 - the budget then counts from the flow's start
-        log.warning("could not read the flow run's states; its budget counts from the flow start")
-        return None
-    return due_at(run.expected_start_time.timestamp(),
-                  [(s.timestamp.timestamp(), s.name) for s in states if s.timestamp])

@@ -28,8 +28,8 @@ from typing import Any
 from prefect import flow, get_run_logger
 
 from flows.cells import held_slot
-from flows.learn_object import LOCK_WAIT_S, StageClock, maybe_export, resume_point, train_judge_register
 from flows.learn_request import LearnError, find_champion
+from flows.registration import LOCK_WAIT_S, StageClock, maybe_export, resume_point, train_judge_register
 from flows.reports import LearnSummary, publish_detections
 from ml.config import Params
 from ml.dataset.versioning import DataRepo, DataRepoError

@@ -8,7 +8,8 @@ import subprocess
 import pytest
 import torch
 
-from flows.learn_object import LearnError, StageClock, learn_object
+from flows.learn_object import LearnError, learn_object
+from flows.registration import StageClock
 from ml.dataset.versioning import DataRepo
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
 from ml.learn import BudgetError

@@ -7,7 +7,8 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from flows.runtime import due_at, environment
+from flows.registration import due_at
+from flows.runtime import environment
 from ml.config import Params
 from ml.workspace import Workspace
 
