@@ -148,6 +148,17 @@ train:  # The training engine (base training and learning a new object share it)
   grad_clip_norm: 10.0  # None: no clipping
   early_stop_max_images: 40  # held-out images per evaluation
   early_stop_min_fraction: 0.5  # of the budget, first
+  # Scenes (ml/engine/scenes.py): the share of training pictures of a known class replaced by a
+  # scene, its objects cut out of training views (GrabCut in their boxes) and pasted, touching
+  # and partly hidden, into a background photo of the train split (data import --role
+  # background); 0: off, and off without background photos.
+  scene_p: 0.0
+  scene_max_objects: 4  # objects a scene, the sample's own included
+  scene_height_min: 0.25  # an object's height / the scene's
+  scene_height_max: 0.5
+  scene_short_side: 384  # px; a scene is up to 4:3
+  scene_min_visible: 0.4  # less of an object left: no box
+  scene_cutouts_per_class: 24  # GrabCut ~15-40 ms each, once a training
 
 evaluate:  # Evaluation and the operating point.
   score_threshold: 0.5

@@ -144,16 +144,23 @@ def data_checkout(
 
 @data_app.command("import")
 def data_import(
-    source: Annotated[Path, typer.Argument(help="A COCO JSON file, a YOLO / VOC / labelme folder.")],
-    fmt: Annotated[str, typer.Option("--format", help="coco | yolo | voc | labelme")],
+    source: Annotated[Path, typer.Argument(help="A COCO JSON file, a YOLO / VOC / labelme folder, "
+                                           "or a folder of background pictures.")],
+    fmt: Annotated[str | None, typer.Option(
+        "--format", help="coco | yolo | voc | labelme | images (default with --role "
+        "background: images)")] = None,
     split: Annotated[str | None, typer.Option(help="Split for all images (default: from the "
                                               "source's train/test folders, else train).")] = None,
     session: Annotated[str | None, typer.Option(help="Session name (default: the folder name).")] = None,
     role: Annotated[str, typer.Option(
-        help="known | unknown (unknown objects train as background).")] = "known",
+        help="known | unknown (unknown objects train as background) | background (pictures "
+        "with no object: training shows them as background and composes scenes on them).")] = "known",
     workspace: WorkspaceOpt = None,
 ) -> None:
-    """Import hand-labelled images as one new data version."""
+    """Import hand-labelled images, or background pictures, as one new data version."""
+    if fmt is None and role != "background":
+        raise typer.BadParameter("--format is needed (coco | yolo | voc | labelme)", param_hint="--format")
+    fmt = fmt or "images"
     ws, _ = activate(workspace)
     from flows.data import data_import as run
 

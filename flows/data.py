@@ -14,7 +14,7 @@ from ml.dataset.versioning import DataRepo
 from ml.workspace import Workspace
 from tasks.versioning import checkout_data, export_data_coco, import_data, recover_data
 
-FORMATS = ("coco", "yolo", "voc", "labelme")
+FORMATS = ("coco", "yolo", "voc", "labelme", "images")  # images: a folder of background pictures
 
 
 def _open(root: str) -> tuple[Workspace, DataRepo]:
@@ -68,7 +68,8 @@ def data_import(
     session: str | None = None,
     role: str = "known",
 ) -> str:
-    """Import a labelled dataset (COCO JSON file, YOLO / VOC / labelme folder) as one version."""
+    """Import a labelled dataset (COCO JSON file, YOLO / VOC / labelme folder), or a folder of
+    background pictures (``fmt`` images, ``role`` background), as one version."""
     if fmt not in FORMATS:
         raise ValueError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
     src = Path(source).expanduser().resolve()

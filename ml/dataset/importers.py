@@ -1,4 +1,5 @@
-"""Import labelled datasets (COCO JSON, YOLO txt, Pascal VOC XML, labelme JSON) as manifest rows.
+"""Import labelled datasets (COCO JSON, YOLO txt, Pascal VOC XML, labelme JSON) and folders of
+background pictures as manifest rows.
 
 Each importer scans a source and returns an :class:`ImportResult`: manifest rows (class ids
 are filled in from the registry when the change is committed) and the image files to copy to
@@ -17,7 +18,9 @@ labelme rectangle corners in any order -> min/max (polygons -> their bounding bo
 ``from_polygon``).
 
 Roles: every imported box is ``role`` ("known", the default, or "unknown": an object trained as
-background for open-set work, whose label is kept in ``class_name`` and gets no class id).
+background for open-set work, whose label is kept in ``class_name`` and gets no class id). A
+folder of pictures without annotations (format ``images``) is imported as role "background":
+pictures with no object to learn, which training shows as background and composes scenes on.
 
 Splits: an explicit ``split`` wins; otherwise the first path component (relative to the source
 root) named train/val/valid/validation/test decides, else "train".
@@ -80,13 +83,23 @@ class _Box:
     flags: tuple[str, ...] = ()
 
 
+def check_role(fmt: str, role: str) -> None:
+    """Boxes are imported as "known" or "unknown"; a folder of pictures (``images``) as
+    "background"; anything else is an :class:`ImportError_` naming the mismatch."""
+    if fmt == "images" and role != "background":
+        raise ImportError_(f"role {role!r}: a folder of pictures (format images) is imported "
+                           "as role 'background'")
+    if fmt != "images" and role not in ("known", "unknown"):
+        hint = " (background pictures: a folder, format images)" if role == "background" else ""
+        raise ImportError_(f"role {role!r}: imported boxes are 'known' or 'unknown'{hint}")
+
+
 class _Collector:
     """Shared bookkeeping: decode and hash images, clip boxes, build rows and the skip report."""
 
     def __init__(self, fmt: str, root: Path, session: str, split: str | None,
                  role: str = "known") -> None:
-        if role not in ("known", "unknown"):
-            raise ImportError_(f"role {role!r}: imported boxes are 'known' or 'unknown'")
+        check_role(fmt, role)
         if not _SESSION.match(session):
             raise ImportError_(f"session {session!r}: use letters, digits, '.', '_' or '-'")
         if split is not None and split not in SPLITS:
@@ -259,6 +272,22 @@ def _images_under(root: Path) -> list[Path]:
     return sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
 
 
+def import_images(root: Path, session: str, *, split: str | None = None,
+                  role: str = "background") -> ImportResult:
+    """Every picture under ``root`` as a background row (no box): e.g. the empty work area,
+    the cell's surroundings, photos of clutter. Annotation files beside them are ignored."""
+    root = Path(root)
+    col = _Collector("images", root, session, split, role)
+    if not root.is_dir():
+        raise ImportError_(f"{root}: a folder of pictures is needed for role background")
+    images = _images_under(root)
+    if not images:
+        raise ImportError_(f"{root}: no pictures ({', '.join(IMAGE_SUFFIXES)})")
+    for image in images:
+        col.add(image, [])
+    return col.result()
+
+
 # -- Pascal VOC --------------------------------------------------------------------------------
 def _voc_image(xml_path: Path, root: Path, tree: ET.Element) -> Path:
     filename = (tree.findtext("filename") or "").strip()
@@ -342,11 +371,13 @@ def import_labelme(root: Path, session: str, *, split: str | None = None,
 
 IMPORTERS: dict[str, Callable[..., ImportResult]] = {
     "coco": import_coco, "yolo": import_yolo, "voc": import_voc, "labelme": import_labelme,
+    "images": import_images,
 }
 
 
 def import_dataset(fmt: str, source: Path, session: str, **options: Any) -> ImportResult:
-    """Dispatch on ``fmt`` (coco, yolo, voc, labelme)."""
+    """Dispatch on ``fmt`` (coco, yolo, voc, labelme, images)."""
     if fmt not in IMPORTERS:
         raise ImportError_(f"unknown format {fmt!r} (one of {', '.join(IMPORTERS)})")
+    check_role(fmt, options.get("role", "background" if fmt == "images" else "known"))
     return IMPORTERS[fmt](Path(source), session, **options)

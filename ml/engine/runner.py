@@ -33,6 +33,7 @@ from ml.engine.data import (
 )
 from ml.engine.hooks import Checkpointer, EarlyStopping, MlflowLogger, ProgressBar, TimeBudget
 from ml.engine.presets import train_transforms
+from ml.engine.scenes import ComposeScene, CutoutBank
 from ml.engine.schedule import BudgetedCosineLR
 from ml.engine.trainer import HookBase, Trainer
 
@@ -119,6 +120,29 @@ def repeat_records(records: Sequence[ImageRecord], repeats: Mapping[str, int]) -
     return out
 
 
+def scene_transforms(records: Sequence[ImageRecord], data_root: Path,
+                     train: TrainParams) -> dict[str, ComposeScene]:
+    """Record group -> the :class:`~ml.engine.scenes.ComposeScene` of ``train``'s scene
+    params, for every known class's group; cut-outs from ``records``' boxes, backgrounds from
+    its background pictures ({} without any: said once)."""
+    backgrounds = sorted({data_root / r.image for r in records if r.group == "background"})
+    if not backgrounds:
+        log.warning("train.scene_p %.2f: no background pictures in the train split, so no scenes "
+                    "(objreg data import DIR --role background)", train.scene_p)
+        return {}
+    started = time.perf_counter()
+    boxes = [(data_root / r.image, box, int(label)) for r in records
+             for box, label in zip(r.boxes, r.labels, strict=True)]
+    bank = CutoutBank(boxes, train.scene_cutouts_per_class)
+    scene = ComposeScene(bank, backgrounds, train.scene_p, train.scene_max_objects,
+                         (train.scene_height_min, train.scene_height_max), train.scene_short_side,
+                         train.scene_min_visible)
+    log.info("scenes: %d cut-outs of %d classes in %.1f s, %d background pictures", len(bank),
+             len(bank.labels), time.perf_counter() - started, len(backgrounds))
+    groups = {r.group for r in records if len(r.labels)}
+    return dict.fromkeys(sorted(groups), scene)
+
+
 def train_detector(
     model: Detector,
     manifest: pd.DataFrame,
@@ -179,6 +203,9 @@ def train_detector(
     train_records, val_records = split_records(manifest, model.classes, train)
     if not train_records:
         raise ValueError(f"no training images for classes {model.classes}")
+    if train.scene_p > 0:
+        group_transforms = {**scene_transforms(train_records, Path(data_root), train),
+                            **(group_transforms or {})}
     if repeat_groups:
         train_records = repeat_records(train_records, repeat_groups)
     dataset = DetectionDataset(train_records, data_root, train_transforms(train), seed=train.seed,

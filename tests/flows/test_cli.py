@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import yaml
 
@@ -145,3 +146,28 @@ def test_every_command_activates_the_workspace_before_importing_a_flow_module():
                  and node.module not in ("flows.runtime", "flows.label")  # no Prefect import
                  and node.lineno < min(calls)]
     assert late == []
+
+
+def test_background_pictures_import_as_a_data_version(workspace, tmp_path, prefect_api_url):
+    import cv2
+    import numpy as np
+
+    shelf = tmp_path / "shelf"
+    shelf.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(shelf / f"shelf_{i}.jpg"), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    env = {"PREFECT_API_URL": prefect_api_url}
+    before = (workspace / "data.dvc").read_text()
+    wrong = objreg("data", "import", str(shelf), "--format", "coco", "--role", "background",
+                   cwd=workspace, env=env)
+    assert wrong.returncode == 1 and "format images" in _error_line(wrong)
+    assert (workspace / "data.dvc").read_text() == before
+    done = objreg("data", "import", str(shelf), "--role", "background", "--split", "train",
+                  cwd=workspace, env=env)
+    assert done.returncode == 0, done.stderr
+    assert "imported 3 images (3 rows) as session 'shelf'" in done.stdout
+    manifest = pd.read_csv(workspace / "data" / "manifest.csv")
+    imported = manifest[manifest["session"] == "shelf"]
+    assert len(imported) == 3 and (imported["role"] == "background").all()
+    assert (workspace / "data.dvc").read_text() != before

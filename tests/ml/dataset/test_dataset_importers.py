@@ -167,3 +167,25 @@ def test_fruit_detection_labelme(shared_data):
     assert len(result.rows) == n_shapes
     rows = result.rows.assign(class_id=1)  # ids come from the registry at commit time
     validate(rows)  # every box inside its image, x2 > x1, y2 > y1
+
+
+def test_a_folder_of_pictures_imports_as_background_rows(tmp_path, image_factory):
+    image_factory(tmp_path / "shelf" / "a.jpg", 64, 48, seed=1)
+    image_factory(tmp_path / "shelf" / "sub" / "b.png", 32, 32, seed=2)
+    (tmp_path / "shelf" / "notes.txt").write_text("not a picture")
+    result = import_dataset("images", tmp_path / "shelf", "shelf", role="background", split="train")
+    validate(result.rows)
+    assert sorted(result.files) == ["images/shelf/a.jpg", "images/shelf/sub/b.png"]
+    assert (result.rows["role"] == "background").all() and result.rows["x1"].isna().all()
+    assert (result.rows["split"] == "train").all()
+
+
+def test_background_pictures_are_a_folder_and_nothing_else_is_background(tmp_path, image_factory):
+    image_factory(tmp_path / "shelf" / "a.jpg", 64, 48, seed=1)
+    with pytest.raises(ImportError_, match="role 'known'.*background"):
+        import_dataset("images", tmp_path / "shelf", "shelf", role="known")
+    with pytest.raises(ImportError_, match="format images"):
+        import_dataset("coco", tmp_path / "ann.json", "shelf", role="background")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ImportError_, match="no pictures"):
+        import_dataset("images", tmp_path / "empty", "empty", role="background")

@@ -1,0 +1,258 @@
+"""Clutter: a base trained on objects on a plain cloth, judged in real clutter it never saw.
+
+    python -m benchmarks.clutter [--root DIR] [--variants plain,backgrounds,scenes]
+                                 [--budget 300] [--scenes 120] [--set SECTION.KEY=VALUE ...]
+                                 [--tag NAME]
+
+Each variant is a base workspace made as an operator makes one (``objreg init --no-seed``;
+ETH-80 instances 1-3 of the five classes imported as train, instance 4 as test; ``objreg
+train-base --time-budget B``):
+
+- ``plain``: that alone (the product's base before scenes);
+- ``backgrounds``: plus four fifths of ``../shared/data/grocery-packages`` imported as
+  background pictures (``objreg data import DIR --role background``), trained as background;
+- ``scenes``: the same, and ``train.scene_p=0.5``: half the object pictures become scenes
+  composed on those backgrounds (:mod:`ml.engine.scenes`).
+
+Judged on pictures no variant trained on:
+
+- **clutter**: the other fifth of the grocery photos (384x384), each with 2-4 objects of
+  ETH-80's instance 5 of the five classes (never trained on) pasted by their true masks,
+  110-190 px tall, touching and partly hidden (an object left less than 40 % visible has no
+  box); mAP50, recall and false detections at score >= 0.8 a scene;
+- **unknown only**: those grocery photos as they are (cartons, hands, shelves): known-class
+  detections at score >= 0.8 a picture;
+- **plain**: instance 5's views on the plain cloth (the figures that must not get worse).
+
+Prints the table; writes ``benchmarks/results/clutter[_TAG].json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import ETH80, RESULTS, SHARED_DATA, timed_run, write_result
+from benchmarks.services import OBJREG
+
+CLASSES = ("apple", "car", "cow", "cup", "pear")
+TRAIN_INSTANCES, TEST_INSTANCE, UNSEEN_INSTANCE = (1, 2, 3), 4, 5
+GROCERY = SHARED_DATA / "grocery-packages"
+HELD_OUT_EVERY = 5  # every fifth grocery photo (sorted by name) is judged on, never trained on
+SCENE_SIDE = 384
+OBJECT_HEIGHT = (110 / SCENE_SIDE, 190 / SCENE_SIDE)
+SCORE = 0.8
+VARIANTS = {"plain": (False, []), "backgrounds": (True, []),
+            "scenes": (True, ["train.scene_p=0.5"])}
+
+
+def grocery_split() -> tuple[list[Path], list[Path]]:
+    """``(train, held_out)`` grocery photos: every :data:`HELD_OUT_EVERY`-th is held out."""
+    photos = sorted(GROCERY.glob("*.jpg"))
+    held = set(photos[::HELD_OUT_EVERY])
+    return [p for p in photos if p not in held], sorted(held)
+
+
+def _set_params(ws: Path, overrides: list[str]) -> None:
+    import yaml
+
+    path = ws / "params.yaml"
+    params = yaml.safe_load(path.read_text())
+    for item in overrides:
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        params.setdefault(section, {})[name] = yaml.safe_load(value)
+    path.write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def ensure_base(root: Path, variant: str, budget: float, extra: list[str]) -> Path:
+    """The variant's base workspace (kept when it has a model already)."""
+    from benchmarks.first_try import eth80_rows
+    from benchmarks.learn_object import _eth80_coco, _has_champion
+
+    ws = root / variant
+    if _has_champion(ws) or (ws / ".objreg" / "clutter-base-done").is_file():
+        return ws
+    if ws.exists():
+        shutil.rmtree(ws)
+    with_backgrounds, overrides = VARIANTS[variant]
+    timed_run([OBJREG, "init", "--no-seed", str(ws)])
+    _set_params(ws, [*overrides, *extra])
+    for split, instances in (("train", TRAIN_INSTANCES), ("test", (TEST_INSTANCE,))):
+        coco = _eth80_coco(eth80_rows(CLASSES, instances), root / f"{variant}-{split}.json")
+        timed_run([OBJREG, "data", "import", str(coco), "--format", "coco", "--split", split,
+                   "--session", f"eth80-{split}", "-w", str(ws)])
+    if with_backgrounds:
+        folder = root / "grocery-train"
+        if not folder.is_dir():
+            folder.mkdir(parents=True)
+            for photo in grocery_split()[0]:
+                (folder / photo.name).symlink_to(photo)
+        timed_run([OBJREG, "data", "import", str(folder), "--role", "background", "--split", "train",
+                   "--session", "grocery", "-w", str(ws)])
+    started = time.perf_counter()
+    # a base under registry.base_min_map50 is registered all the same (as challenger), and the
+    # command then exits non-zero: judged here either way
+    subprocess.run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)],
+                   timeout=3 * budget + 600, check=False)
+    seconds = time.perf_counter() - started
+    (ws / ".objreg" / "clutter-base-done").write_text(f"train-base {seconds:.0f}\n")
+    return ws
+
+
+def clutter_set(root: Path, n_scenes: int, seed: int = 0):
+    """The judged pictures, written once under ``root/judged``: the clutter scenes, the
+    unknown-only photos and the plain unseen views, as one manifest-like frame (split
+    ``clutter``, ``unknown`` and ``plain``)."""
+    import cv2
+    import numpy as np
+    import pandas as pd
+    import torch
+
+    from benchmarks.first_try import eth80_rows
+    from ml.dataset.manifest import make_rows
+    from ml.engine.scenes import compose, cut_out, scene_canvas
+    from ml.image_io import read_image
+
+    out = root / "judged"
+    table = out / "truth.csv"
+    if table.is_file():
+        return pd.read_csv(table), out
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    unseen = eth80_rows(CLASSES, (UNSEEN_INSTANCE,))
+    generator = torch.Generator().manual_seed(seed)
+    cutouts = []
+    for row in unseen.itertuples():
+        mask = cv2.imread(str(ETH80 / row.mask), cv2.IMREAD_GRAYSCALE) > 127
+        cutouts.append(cut_out(read_image(ETH80 / row.image), mask, CLASSES.index(row.category) + 1))
+    held = grocery_split()[1]
+    rows = []
+    for i in range(n_scenes):
+        canvas = scene_canvas(read_image(held[i % len(held)]), SCENE_SIDE, generator=generator)
+        count = 2 + int(torch.randint(3, (), generator=generator))
+        chosen = [cutouts[int(k)] for k in torch.randint(len(cutouts), (count,), generator=generator)]
+        image, boxes, labels = compose(canvas, chosen, height_range=OBJECT_HEIGHT, min_visible=0.4,
+                                       generator=generator)
+        name = f"images/scene_{i:04d}.png"
+        _write(out / name, image)
+        rows += make_rows(name, "", image.shape[-1], image.shape[-2],
+                          [{"class_name": CLASSES[int(c) - 1], "x1": b[0], "y1": b[1], "x2": b[2], "y2": b[3]}
+                           for b, c in zip(boxes.tolist(), labels.tolist(), strict=True)],
+                          split="clutter", session="clutter", box_source="mask")
+    for photo in held:
+        image = read_image(photo)
+        rows += make_rows(str(photo), "", image.shape[-1], image.shape[-2], [], split="unknown",
+                          session="grocery", box_source="none")
+    for row in unseen.itertuples():
+        rows += make_rows(str(ETH80 / row.image), "", int(row.width), int(row.height),
+                          [{"class_name": row.category, "x1": row.xmin, "y1": row.ymin,
+                            "x2": row.xmax, "y2": row.ymax}], split="plain", session="eth80",
+                          box_source="mask")
+    frame = pd.DataFrame(rows)
+    frame["class_id"] = np.where(frame["role"] == "known", 0, -1)
+    frame.to_csv(table, index=False)
+    return frame, out
+
+
+def _write(path: Path, image) -> None:
+    import cv2
+
+    pixels = (image.permute(1, 2, 0).numpy() * 255).round().astype("uint8")
+    cv2.imwrite(str(path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
+
+
+def judge(ws: Path, truth, data_root: Path) -> dict[str, Any]:
+    """The variant's base model (its first version, champion or not) on the judged pictures."""
+    from ml.config import EvaluateParams
+    from ml.evaluation import evaluate
+    from ml.registry import load_model
+    from ml.tracking import connect
+    from ml.workspace import Workspace
+
+    w = Workspace(ws)
+    params = w.load_params()
+    model = load_model("1", w, connect(w.mlflow_tracking_uri(params)), params.detector_model)
+    at = EvaluateParams(score_threshold=SCORE)
+    figures: dict[str, Any] = {}
+    for split in ("clutter", "plain"):
+        started = time.perf_counter()
+        report = evaluate(model, truth, data_root, at, split=split)
+        per_class = report.per_class.set_index("class")
+        figures[split] = {"map50": round(float(report.summary["map50"]), 3),
+                          f"recall_s{int(SCORE * 100)}": round(float(report.summary["recall"]), 3),
+                          "false_per_picture": round(float(report.per_image["fp"].mean()), 3),
+                          "ap50": {c: round(float(v), 3) for c, v in per_class["ap50"].items()},
+                          "pictures": int(report.summary["n_images"]),
+                          "seconds": round(time.perf_counter() - started, 1)}
+    report = evaluate(model, truth, data_root, at, split="unknown")
+    figures["unknown"] = {"known_per_picture": round(float(report.per_image["n_det"].mean()), 3),
+                          "pictures": int(report.summary["n_images"])}
+    summary = _training_summary(ws)
+    return {**figures, "training": summary}
+
+
+def _training_summary(ws: Path) -> dict[str, Any]:
+    """Steps and epochs of the base training (its last checkpoint's sidecar) and the wall
+    seconds of ``train-base``; {} when absent."""
+    sidecar = ws / ".objreg" / "runs" / "base-training" / "last.json"
+    marker = ws / ".objreg" / "clutter-base-done"
+    extra = json.loads(sidecar.read_text()).get("extra", {}) if sidecar.is_file() else {}
+    wall = marker.read_text().split()[1] if marker.is_file() else None
+    return {"steps": extra.get("step"), "epochs": extra.get("epoch"),
+            "train_base_s": float(wall) if wall else None}
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| variant | clutter mAP50 | clutter recall @0.8 | false det./scene @0.8 | "
+             "known det./unknown-only picture @0.8 | plain mAP50 (unseen instance) | per class in clutter |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c, p, u = r["clutter"], r["plain"], r["unknown"]
+        per_class = ", ".join(f"{k} {v:.2f}" for k, v in c["ap50"].items())
+        lines.append(f"| {r['variant']} | {c['map50']:.3f} | {c['recall_s80']:.3f} | "
+                     f"{c['false_per_picture']:.2f} | {u['known_per_picture']:.2f} | {p['map50']:.3f} | "
+                     f"{per_class} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("/tmp/objreg-clutter"))
+    parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument("--budget", type=float, default=300.0, help="train-base seconds of each base.")
+    parser.add_argument("--scenes", type=int, default=120, help="clutter scenes judged on.")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="A params override for every base (repeatable).")
+    parser.add_argument("--tag", default="")
+    args = parser.parse_args(argv)
+    variants = [v for v in args.variants.split(",") if v]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"--variants: {', '.join(unknown)} not among {', '.join(VARIANTS)}")
+    for needed in (ETH80 / "boxes.csv", GROCERY):
+        if not needed.exists():
+            raise SystemExit(f"{needed} is absent: the clutter benchmark needs ../shared/data")
+    root = args.root.resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    truth, data_root = clutter_set(root, args.scenes)
+    rows = []
+    result = RESULTS / f"clutter{'_' + args.tag if args.tag else ''}.json"
+    for variant in variants:
+        print(f"== {variant}", flush=True)
+        ws = ensure_base(root, variant, args.budget, args.set)
+        figures = judge(ws, truth, data_root)
+        rows.append({"variant": variant, "set": [*VARIANTS[variant][1], *args.set], **figures})
+        print(table(rows[-1:]), flush=True)
+        write_result(result, {"root": str(root), "budget": args.budget, "rows": rows})
+    print("\n" + table(rows))
+    print(f"wrote {result}")
+    return {"rows": rows}
+
+
+if __name__ == "__main__":
+    main()
