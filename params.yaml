@@ -154,8 +154,8 @@ train:  # The training engine (base training and learning a new object share it)
   # background); 0: off, and off without background photos.
   scene_p: 0.0
   scene_max_objects: 4  # objects a scene, the sample's own included
-  scene_height_min: 0.25  # an object's height / the scene's
-  scene_height_max: 0.5
+  scene_size_min: 0.25  # object's longer side / scene's shorter
+  scene_size_max: 0.5
   scene_short_side: 384  # px; a scene is up to 4:3
   scene_min_visible: 0.4  # less of an object left: no box
   scene_cutouts_per_class: 24  # GrabCut ~15-40 ms each, once a training

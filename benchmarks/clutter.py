@@ -18,7 +18,7 @@ Judged on pictures no variant trained on:
 
 - **clutter**: the other fifth of the grocery photos (384x384), each with 2-4 objects of
   ETH-80's instance 5 of the five classes (never trained on) pasted by their true masks,
-  110-190 px tall, touching and partly hidden (an object left less than 40 % visible has no
+  110-190 px on their longer side, touching and partly hidden (an object left less than 40 % visible has no
   box); mAP50, recall and false detections at score >= 0.8 a scene;
 - **unknown only**: those grocery photos as they are (cartons, hands, shelves): known-class
   detections at score >= 0.8 a picture;
@@ -45,7 +45,7 @@ TRAIN_INSTANCES, TEST_INSTANCE, UNSEEN_INSTANCE = (1, 2, 3), 4, 5
 GROCERY = SHARED_DATA / "grocery-packages"
 HELD_OUT_EVERY = 5  # every fifth grocery photo (sorted by name) is judged on, never trained on
 SCENE_SIDE = 384
-OBJECT_HEIGHT = (110 / SCENE_SIDE, 190 / SCENE_SIDE)
+OBJECT_SIDE = (110 / SCENE_SIDE, 190 / SCENE_SIDE)  # the longer side, px of the 384 px scene
 SCORE = 0.8
 VARIANTS = {"plain": (False, []), "backgrounds": (True, []),
             "scenes": (True, ["train.scene_p=0.5"])}
@@ -136,7 +136,7 @@ def clutter_set(root: Path, n_scenes: int, seed: int = 0):
         canvas = scene_canvas(read_image(held[i % len(held)]), SCENE_SIDE, generator=generator)
         count = 2 + int(torch.randint(3, (), generator=generator))
         chosen = [cutouts[int(k)] for k in torch.randint(len(cutouts), (count,), generator=generator)]
-        image, boxes, labels = compose(canvas, chosen, height_range=OBJECT_HEIGHT, min_visible=0.4,
+        image, boxes, labels = compose(canvas, chosen, size_range=OBJECT_SIDE, min_visible=0.4,
                                        generator=generator)
         name = f"images/scene_{i:04d}.png"
         _write(out / name, image)

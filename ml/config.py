@@ -226,8 +226,8 @@ class TrainParams(Section):
     # background); 0: off, and off without background photos.
     scene_p: float = Field(default=0.0, ge=0.0, le=1.0)
     scene_max_objects: int = Field(default=4, ge=1, le=12)  # objects a scene, the sample's own included
-    scene_height_min: float = Field(default=0.25, gt=0.0, le=1.0)  # an object's height / the scene's
-    scene_height_max: float = Field(default=0.5, gt=0.0, le=1.0)
+    scene_size_min: float = Field(default=0.25, gt=0.0, le=1.0)  # object's longer side / scene's shorter
+    scene_size_max: float = Field(default=0.5, gt=0.0, le=1.0)
     scene_short_side: int = Field(default=384, ge=64)  # px; a scene is up to 4:3
     scene_min_visible: float = Field(default=0.4, gt=0.0, le=1.0)  # less of an object left: no box
     scene_cutouts_per_class: int = Field(default=24, ge=1)  # GrabCut ~15-40 ms each, once a training
@@ -236,8 +236,8 @@ class TrainParams(Section):
     def _scale_range(self) -> TrainParams:
         if self.scale_max < self.scale_min:
             raise ValueError("scale_max must be >= scale_min")
-        if self.scene_height_max < self.scene_height_min:
-            raise ValueError("scene_height_max must be >= scene_height_min")
+        if self.scene_size_max < self.scene_size_min:
+            raise ValueError("scene_size_max must be >= scene_size_min")
         return self
 
 

@@ -135,7 +135,7 @@ def scene_transforms(records: Sequence[ImageRecord], data_root: Path,
              for box, label in zip(r.boxes, r.labels, strict=True)]
     bank = CutoutBank(boxes, train.scene_cutouts_per_class)
     scene = ComposeScene(bank, backgrounds, train.scene_p, train.scene_max_objects,
-                         (train.scene_height_min, train.scene_height_max), train.scene_short_side,
+                         (train.scene_size_min, train.scene_size_max), train.scene_short_side,
                          train.scene_min_visible)
     log.info("scenes: %d cut-outs of %d classes in %.1f s, %d background pictures", len(bank),
              len(bank.labels), time.perf_counter() - started, len(backgrounds))

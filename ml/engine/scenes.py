@@ -105,14 +105,14 @@ def _randint(high: int, generator: torch.Generator | None) -> int:
 
 
 def compose(background: torch.Tensor, cutouts: Sequence[Cutout], *,
-            height_range: tuple[float, float] = (0.3, 0.5), min_visible: float = 0.4,
+            size_range: tuple[float, float] = (0.3, 0.5), min_visible: float = 0.4,
             blur_max: float = 1.5, hflip: float = 0.5,
             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``cutouts`` pasted into ``background`` in order (each one hides what it covers of
-    the ones before), each ``height_range`` of the picture's height tall (smaller where its
-    width would not fit), at a random place inside, mirrored with probability ``hflip``, its
-    mask's edge blurred by a Gaussian of sigma up to ``blur_max`` px (Dwibedi et al.'s
-    blending: no sharp seam to learn).
+    the ones before): each one's longer side ``size_range`` of the picture's shorter side (a
+    car seen from the side as long as a cup is tall), at a random place inside, mirrored with
+    probability ``hflip``, its mask's edge blurred by a Gaussian of sigma up to ``blur_max``
+    px (Dwibedi et al.'s blending: no sharp seam to learn).
 
     Returns ``(image, boxes, labels)``: each box is the tight box of what is left visible of
     its object; an object with less than ``min_visible`` of its pixels left visible has no
@@ -124,7 +124,8 @@ def compose(background: torch.Tensor, cutouts: Sequence[Cutout], *,
     areas = []
     for index, cut in enumerate(cutouts):
         h0, w0 = cut.alpha.shape
-        scale = min(_uniform(*height_range, generator) * height / h0, width / w0, height / h0)
+        side = _uniform(*size_range, generator) * min(height, width)
+        scale = min(side / max(h0, w0), width / w0, height / h0)
         h, w = max(2, round(h0 * scale)), max(2, round(w0 * scale))
         pixels = nnf.interpolate(cut.pixels[None], size=(h, w), mode="bilinear", antialias=True,
                                  align_corners=False)[0]
@@ -230,11 +231,11 @@ class ComposeScene:
     """
 
     def __init__(self, bank: CutoutBank, backgrounds: Sequence[Path], p: float, max_objects: int,
-                 height_range: tuple[float, float], short_side: int, min_visible: float) -> None:
+                 size_range: tuple[float, float], short_side: int, min_visible: float) -> None:
         if not backgrounds:
             raise ValueError("ComposeScene needs at least one background picture")
         self.bank, self.backgrounds, self.p = bank, list(backgrounds), p
-        self.max_objects, self.height_range = max_objects, height_range
+        self.max_objects, self.size_range = max_objects, size_range
         self.short_side, self.min_visible = short_side, min_visible
 
     def __call__(self, image: tv_tensors.Image, target: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
@@ -250,7 +251,7 @@ class ComposeScene:
         background = read_image(self.backgrounds[_randint(len(self.backgrounds), None)])
         canvas = scene_canvas(background, self.short_side)
         pixels, boxes, labels = compose(canvas, [objects[i] for i in order],
-                                        height_range=self.height_range, min_visible=self.min_visible)
+                                        size_range=self.size_range, min_visible=self.min_visible)
         return tv_tensors.Image(pixels), {
             **target, "labels": labels,
             "boxes": tv_tensors.BoundingBoxes(boxes, format="XYXY", canvas_size=tuple(pixels.shape[-2:]))}

@@ -54,7 +54,7 @@ def test_each_box_is_what_is_left_visible_of_its_object():
     hidden_half = [_solid(RED, 40, 40, 1), _solid(BLUE, 40, 20, 2)]  # blue covers half of red
     for seed in range(5):
         generator = torch.Generator().manual_seed(seed)
-        image, boxes, labels = compose(background, hidden_half, height_range=(1.0, 1.0),
+        image, boxes, labels = compose(background, hidden_half, size_range=(1.0, 1.0),
                                        min_visible=0.4, blur_max=0.0, hflip=0.0, generator=generator)
         assert labels.tolist() == [1, 2]
         assert boxes[0].tolist() == _box_of(image, RED)  # red's box shrank to its visible part
@@ -64,22 +64,23 @@ def test_each_box_is_what_is_left_visible_of_its_object():
 def test_an_object_hidden_beyond_min_visible_loses_its_box():
     background = torch.zeros(3, 40, 40)
     image, boxes, labels = compose(background, [_solid(RED, 40, 40, 1), _solid(BLUE, 40, 40, 2)],
-                                   height_range=(1.0, 1.0), blur_max=0.0, hflip=0.0)
+                                   size_range=(1.0, 1.0), blur_max=0.0, hflip=0.0)
     assert labels.tolist() == [2] and boxes.tolist() == [[0.0, 0.0, 40.0, 40.0]]
     mostly_hidden = [_solid(RED, 40, 40, 1), _solid(BLUE, 40, 30, 2)]  # red keeps 25 %
-    _, _, labels = compose(background, mostly_hidden, height_range=(1.0, 1.0), min_visible=0.4,
+    _, _, labels = compose(background, mostly_hidden, size_range=(1.0, 1.0), min_visible=0.4,
                            blur_max=0.0, hflip=0.0)
     assert labels.tolist() == [2]
 
 
-def test_objects_are_pasted_at_the_asked_height_and_inside_the_picture():
+def test_objects_are_pasted_at_the_asked_size_and_inside_the_picture():
     background = torch.zeros(3, 300, 400)
     generator = torch.Generator().manual_seed(3)
-    for _ in range(10):
-        image, boxes, _ = compose(background, [_solid(RED, 50, 25, 1)], height_range=(0.2, 0.4),
-                                  blur_max=0.0, generator=generator)
-        height = float(boxes[0, 3] - boxes[0, 1])
-        assert 0.2 * 300 - 1 <= height <= 0.4 * 300 + 1
+    for tall in (True, False):  # the longer side is sized, whichever it is
+        cut = _solid(RED, 50, 25, 1) if tall else _solid(RED, 25, 50, 1)
+        image, boxes, _ = compose(background, [cut], size_range=(0.2, 0.4), blur_max=0.0,
+                                  generator=generator)
+        longer = float(max(boxes[0, 3] - boxes[0, 1], boxes[0, 2] - boxes[0, 0]))
+        assert 0.2 * 300 - 1 <= longer <= 0.4 * 300 + 1
         assert boxes[0, 0] >= 0 and boxes[0, 2] <= 400 and boxes[0, 3] <= 300
 
 
