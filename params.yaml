@@ -151,7 +151,8 @@ train:  # The training engine (base training and learning a new object share it)
   # Scenes (ml/engine/scenes.py): the share of training pictures of a known class replaced by a
   # scene, its objects cut out of training views (GrabCut in their boxes) and pasted, touching
   # and partly hidden, into a background photo of the train split (data import --role
-  # background); 0: off, and off without background photos.
+  # background), which then train only as the scenes' canvases; 0: off (the photos train as
+  # background pictures), and off without background photos.
   scene_p: 0.0
   scene_max_objects: 4  # objects a scene, the sample's own included
   scene_size_min: 0.25  # object's longer side / scene's shorter

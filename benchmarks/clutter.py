@@ -24,7 +24,9 @@ Judged on pictures no variant trained on:
   detections at score >= 0.8 a picture;
 - **plain**: instance 5's views on the plain cloth (the figures that must not get worse).
 
-Prints the table; writes ``benchmarks/results/clutter[_TAG].json``.
+Prints the table; writes ``benchmarks/results/clutter[_TAG].json`` and, per variant, a sheet of
+its detections at score >= 0.8 on 8 clutter scenes and 4 unknown-only photos
+(``benchmarks/results/clutter_<variant>.jpg``).
 """
 
 from __future__ import annotations
@@ -192,8 +194,17 @@ def judge(ws: Path, truth, data_root: Path) -> dict[str, Any]:
     report = evaluate(model, truth, data_root, at, split="unknown")
     figures["unknown"] = {"known_per_picture": round(float(report.per_image["n_det"].mean()), 3),
                           "pictures": int(report.summary["n_images"])}
-    summary = _training_summary(ws)
-    return {**figures, "training": summary}
+    figures["sheet"] = str(_sheet(model, truth, data_root, RESULTS / f"clutter_{ws.name}.jpg"))
+    return {**figures, "training": _training_summary(ws)}
+
+
+def _sheet(model, truth, data_root: Path, out: Path) -> Path:
+    """The first 8 clutter scenes and 4 unknown-only photos with the model's detections."""
+    from ml.evaluation import detections_sheet, predict
+
+    images = [data_root / i for i in [*sorted(set(truth.loc[truth["split"] == "clutter", "image"]))[:8],
+                                      *sorted(set(truth.loc[truth["split"] == "unknown", "image"]))[:4]]]
+    return detections_sheet(images, predict(model, images), model.classes, out, SCORE)
 
 
 def _training_summary(ws: Path) -> dict[str, Any]:

@@ -223,7 +223,8 @@ class TrainParams(Section):
     # Scenes (ml/engine/scenes.py): the share of training pictures of a known class replaced by a
     # scene, its objects cut out of training views (GrabCut in their boxes) and pasted, touching
     # and partly hidden, into a background photo of the train split (data import --role
-    # background); 0: off, and off without background photos.
+    # background), which then train only as the scenes' canvases; 0: off (the photos train as
+    # background pictures), and off without background photos.
     scene_p: float = Field(default=0.0, ge=0.0, le=1.0)
     scene_max_objects: int = Field(default=4, ge=1, le=12)  # objects a scene, the sample's own included
     scene_size_min: float = Field(default=0.25, gt=0.0, le=1.0)  # object's longer side / scene's shorter

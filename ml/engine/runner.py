@@ -143,6 +143,18 @@ def scene_transforms(records: Sequence[ImageRecord], data_root: Path,
     return dict.fromkeys(sorted(groups), scene)
 
 
+def with_scenes(records: Sequence[ImageRecord], data_root: Path, train: TrainParams,
+                group_transforms: Mapping[str, Callable] | None) -> tuple[list[ImageRecord], dict]:
+    """``(records, group_transforms)`` as training uses them: with ``train.scene_p`` > 0 and
+    background pictures among ``records``, the known groups' scene transforms
+    (:func:`scene_transforms`; a group's own transform wins), and the background pictures out
+    of the records: they are the scenes' canvases now, not pictures of their own."""
+    scenes = scene_transforms(records, data_root, train) if train.scene_p > 0 else {}
+    if not scenes:
+        return list(records), dict(group_transforms or {})
+    return [r for r in records if r.group != "background"], {**scenes, **(group_transforms or {})}
+
+
 def train_detector(
     model: Detector,
     manifest: pd.DataFrame,
@@ -203,9 +215,8 @@ def train_detector(
     train_records, val_records = split_records(manifest, model.classes, train)
     if not train_records:
         raise ValueError(f"no training images for classes {model.classes}")
-    if train.scene_p > 0:
-        group_transforms = {**scene_transforms(train_records, Path(data_root), train),
-                            **(group_transforms or {})}
+    train_records, group_transforms = with_scenes(train_records, Path(data_root), train,
+                                                  group_transforms)
     if repeat_groups:
         train_records = repeat_records(train_records, repeat_groups)
     dataset = DetectionDataset(train_records, data_root, train_transforms(train), seed=train.seed,

@@ -12,7 +12,7 @@ from engine_shapes import CLASSES, make_shapes, tiny_model_params, tiny_train_pa
 from ml.detector import build_detector
 from ml.engine import train_detector
 from ml.engine.data import DetectionDataset, image_records
-from ml.engine.runner import scene_transforms
+from ml.engine.runner import scene_transforms, with_scenes
 from ml.engine.scenes import ComposeScene, Cutout, CutoutBank, compose, grabcut_mask, scene_canvas
 from ml.image_io import read_image
 from tests.conftest import shared_data
@@ -123,6 +123,16 @@ def test_scene_samples_carry_boxes_of_the_pasted_objects_on_a_background(tmp_pat
             assert saturated.float().mean() > 0.3
     again, _ = dataset[known[0]]
     assert torch.equal(again, dataset[known[0]][0])  # seeded per sample
+
+
+def test_with_scenes_the_background_pictures_are_canvases_not_pictures(tmp_path):
+    root, manifest = _shapes_with_backgrounds(tmp_path, backgrounds=2)
+    records = image_records(manifest, CLASSES)
+    kept, transforms = with_scenes(records, root, tiny_train_params(scene_p=0.5), None)
+    assert len(records) - len(kept) == 2 and all(r.group != "background" for r in kept)
+    assert set(transforms) == set(CLASSES)
+    off, none = with_scenes(records, root, tiny_train_params(scene_p=0.0), None)
+    assert len(off) == len(records) and none == {}
 
 
 def test_no_background_pictures_no_scenes(tmp_path, caplog):
