@@ -169,9 +169,9 @@ def _write(path: Path, image) -> None:
 
 
 def judge(ws: Path, truth, data_root: Path) -> dict[str, Any]:
-    """The variant's base model (its first version, champion or not) on the judged pictures."""
-    from ml.config import EvaluateParams
-    from ml.evaluation import evaluate
+    """The variant's base model (its first version, champion or not) on the judged pictures,
+    with the unknown-object rule off (its raw detections) and on (the detections its fitted
+    rule calls unknown left out, as ``objreg detect --unknown drop`` does)."""
     from ml.registry import load_model
     from ml.tracking import connect
     from ml.workspace import Workspace
@@ -179,23 +179,47 @@ def judge(ws: Path, truth, data_root: Path) -> dict[str, Any]:
     w = Workspace(ws)
     params = w.load_params()
     model = load_model("1", w, connect(w.mlflow_tracking_uri(params)), params.detector_model)
-    at = EvaluateParams(score_threshold=SCORE)
     figures: dict[str, Any] = {}
-    for split in ("clutter", "plain"):
+    for split in ("clutter", "plain", "unknown"):
         started = time.perf_counter()
-        report = evaluate(model, truth, data_root, at, split=split)
-        per_class = report.per_class.set_index("class")
-        figures[split] = {"map50": round(float(report.summary["map50"]), 3),
-                          f"recall_s{int(SCORE * 100)}": round(float(report.summary["recall"]), 3),
-                          "false_per_picture": round(float(report.per_image["fp"].mean()), 3),
-                          "ap50": {c: round(float(v), 3) for c, v in per_class["ap50"].items()},
-                          "pictures": int(report.summary["n_images"]),
+        off, on = _judged(model, truth[truth["split"] == split], data_root)
+        figures[split] = {**_figures(off, split), "rule_on": _figures(on, split),
                           "seconds": round(time.perf_counter() - started, 1)}
-    report = evaluate(model, truth, data_root, at, split="unknown")
-    figures["unknown"] = {"known_per_picture": round(float(report.per_image["n_det"].mean()), 3),
-                          "pictures": int(report.summary["n_images"])}
     figures["sheet"] = str(_sheet(model, truth, data_root, RESULTS / f"clutter_{ws.name}.jpg"))
     return {**figures, "training": _training_summary(ws)}
+
+
+def _judged(model, frame, data_root: Path):
+    """``(report with the rule off, report with it on)`` of ``model`` on ``frame``'s pictures."""
+    import torch
+
+    from ml.config import EvaluateParams
+    from ml.engine.data import image_records
+    from ml.evaluation import evaluate_predictions, predict
+    from ml.openset.rejection import unknown_mask
+
+    records = image_records(frame, model.classes, other_known="unknown")
+    predictions = predict(model, [data_root / r.image for r in records])
+    kept = []
+    for p in predictions:
+        known = ~unknown_mask(p, model.unknown_rejection)
+        kept.append({k: p[k][known] for k in ("boxes", "labels", "scores")})
+    targets = [{"boxes": torch.as_tensor(r.boxes), "labels": torch.as_tensor(r.labels)} for r in records]
+    backend = EvaluateParams().backend
+    return tuple(evaluate_predictions(ps, targets, model.classes, score_threshold=SCORE, backend=backend,
+                                      ap50_95=False) for ps in (predictions, kept))
+
+
+def _figures(report, split: str) -> dict[str, Any]:
+    if split == "unknown":
+        return {"known_per_picture": round(float(report.per_image["n_det"].mean()), 3),
+                "pictures": int(report.summary["n_images"])}
+    per_class = report.per_class.set_index("class")
+    return {"map50": round(float(report.summary["map50"]), 3),
+            f"recall_s{int(SCORE * 100)}": round(float(report.summary["recall"]), 3),
+            "false_per_picture": round(float(report.per_image["fp"].mean()), 3),
+            "ap50": {c: round(float(v), 3) for c, v in per_class["ap50"].items()},
+            "pictures": int(report.summary["n_images"])}
 
 
 def _sheet(model, truth, data_root: Path, out: Path) -> Path:
@@ -219,15 +243,16 @@ def _training_summary(ws: Path) -> dict[str, Any]:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| variant | clutter mAP50 | clutter recall @0.8 | false det./scene @0.8 | "
-             "known det./unknown-only picture @0.8 | plain mAP50 (unseen instance) | per class in clutter |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| variant | clutter mAP50 | clutter recall @0.8, rule off / on | false det./scene @0.8 | "
+             "known det./unknown-only picture @0.8, rule off / on | plain mAP50 (unseen instance) | "
+             "per class in clutter |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         c, p, u = r["clutter"], r["plain"], r["unknown"]
         per_class = ", ".join(f"{k} {v:.2f}" for k, v in c["ap50"].items())
-        lines.append(f"| {r['variant']} | {c['map50']:.3f} | {c['recall_s80']:.3f} | "
-                     f"{c['false_per_picture']:.2f} | {u['known_per_picture']:.2f} | {p['map50']:.3f} | "
-                     f"{per_class} |")
+        lines.append(f"| {r['variant']} | {c['map50']:.3f} | {c['recall_s80']:.3f} / "
+                     f"{c['rule_on']['recall_s80']:.3f} | {c['false_per_picture']:.2f} | "
+                     f"{u['known_per_picture']:.2f} / {u['rule_on']['known_per_picture']:.2f} | "
+                     f"{p['map50']:.3f} | {per_class} |")
     return "\n".join(lines)
 
 
