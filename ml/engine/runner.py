@@ -124,7 +124,7 @@ def scene_transforms(records: Sequence[ImageRecord], data_root: Path,
                      train: TrainParams) -> dict[str, ComposeScene]:
     """Record group -> the :class:`~ml.engine.scenes.ComposeScene` of ``train``'s scene
     params, for every known class's group; cut-outs from ``records``' boxes, backgrounds from
-    its background pictures ({} without any: said once)."""
+    its background pictures ({} without any, and the log says why)."""
     backgrounds = sorted({data_root / r.image for r in records if r.group == "background"})
     if not backgrounds:
         log.warning("train.scene_p %.2f: no background pictures in the train split, so no scenes "
