@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import ETH80, RESULTS, SHARED_DATA, timed_run, write_result
+from benchmarks.common import ETH80, RESULTS, SHARED_DATA, set_params, timed_run, write_result
 from benchmarks.services import OBJREG
 
 CLASSES = ("apple", "car", "cow", "cup", "pear")
@@ -60,18 +60,6 @@ def grocery_split() -> tuple[list[Path], list[Path]]:
     return [p for p in photos if p not in held], sorted(held)
 
 
-def _set_params(ws: Path, overrides: list[str]) -> None:
-    import yaml
-
-    path = ws / "params.yaml"
-    params = yaml.safe_load(path.read_text())
-    for item in overrides:
-        key, value = item.split("=", 1)
-        section, name = key.split(".", 1)
-        params.setdefault(section, {})[name] = yaml.safe_load(value)
-    path.write_text(yaml.safe_dump(params, sort_keys=False))
-
-
 def ensure_base(root: Path, variant: str, budget: float, extra: list[str]) -> Path:
     """The variant's base workspace (kept when it has a model already)."""
     from benchmarks.first_try import eth80_rows
@@ -84,7 +72,7 @@ def ensure_base(root: Path, variant: str, budget: float, extra: list[str]) -> Pa
         shutil.rmtree(ws)
     with_backgrounds, overrides = VARIANTS[variant]
     timed_run([OBJREG, "init", "--no-seed", str(ws)])
-    _set_params(ws, [*overrides, *extra])
+    set_params(ws, [*overrides, *extra])
     for split, instances in (("train", TRAIN_INSTANCES), ("test", (TEST_INSTANCE,))):
         coco = _eth80_coco(eth80_rows(CLASSES, instances), root / f"{variant}-{split}.json")
         timed_run([OBJREG, "data", "import", str(coco), "--format", "coco", "--split", split,

@@ -39,3 +39,17 @@ def newest_summary(ws: Path, label: str) -> dict[str, Any]:
     if not found:
         raise RuntimeError(f"no registration summary of {label} in {ws}")
     return json.loads(found[-1].read_text())
+
+
+def set_params(ws: Path, overrides: list[str], reset: dict[str, Any] | None = None) -> None:
+    """Rewrite ``ws``'s params.yaml: the sections of ``reset`` replaced whole, then each
+    ``section.key=value`` item of ``overrides`` (the value parsed as YAML)."""
+    import yaml
+
+    raw = yaml.safe_load((ws / "params.yaml").read_text())
+    raw.update(reset or {})
+    for item in overrides:
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        raw.setdefault(section, {})[name] = yaml.safe_load(value)
+    (ws / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))

@@ -76,7 +76,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import ETH80, RESULTS, newest_summary, timed_run, write_result
+from benchmarks.common import ETH80, RESULTS, newest_summary, set_params, timed_run, write_result
 from benchmarks.services import OBJREG, start_worker
 
 ETH80_CLASSES = ("apple", "car", "cow", "cup", "pear")
@@ -250,18 +250,10 @@ REGISTRATION_SECTIONS = ("learn", "registry", "evaluate", "label", "ingest", "lo
 def _set_params(ws: Path, overrides: list[str]) -> None:
     """The copy's params.yaml: :data:`REGISTRATION_SECTIONS` at the defaults of the code that
     runs, then ``section.key=value`` items (values parsed as YAML)."""
-    import yaml
-
     from ml.config import Params
 
-    raw = yaml.safe_load((ws / "params.yaml").read_text())
     defaults = Params().model_dump()
-    raw.update({section: defaults[section] for section in REGISTRATION_SECTIONS})
-    for item in overrides:
-        key, value = item.split("=", 1)
-        section, name = key.split(".", 1)
-        raw.setdefault(section, {})[name] = yaml.safe_load(value)
-    (ws / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    set_params(ws, overrides, {section: defaults[section] for section in REGISTRATION_SECTIONS})
 
 
 def _ensure_probe(ws: Path) -> None:
