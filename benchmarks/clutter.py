@@ -156,10 +156,12 @@ def _write(path: Path, image) -> None:
     cv2.imwrite(str(path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
 
 
-def judge(ws: Path, truth, data_root: Path) -> dict[str, Any]:
+def judge(ws: Path, truth, data_root: Path, refit_rule: bool = False) -> dict[str, Any]:
     """The variant's base model (its first version, champion or not) on the judged pictures,
     with the unknown-object rule off (its raw detections) and on (the detections its fitted
-    rule calls unknown left out, as ``objreg detect --unknown drop`` does)."""
+    rule calls unknown left out, as ``objreg detect --unknown drop`` does). ``refit_rule``:
+    the rule fitted anew as base training fits it now, for a base trained before."""
+    from ml.openset.rejection import describe_rule
     from ml.registry import load_model
     from ml.tracking import connect
     from ml.workspace import Workspace
@@ -167,7 +169,10 @@ def judge(ws: Path, truth, data_root: Path) -> dict[str, Any]:
     w = Workspace(ws)
     params = w.load_params()
     model = load_model("1", w, connect(w.mlflow_tracking_uri(params)), params.detector_model)
-    figures: dict[str, Any] = {}
+    if refit_rule:
+        model.unknown_rejection = _refit_rule(w, params, model)
+    figures: dict[str, Any] = {"rule": describe_rule(model.unknown_rejection),
+                               "rule_fitted_on": model.unknown_rejection["fitted_on"]}
     for split in ("clutter", "plain", "unknown"):
         started = time.perf_counter()
         off, on = _judged(model, truth[truth["split"] == split], data_root)
@@ -175,6 +180,17 @@ def judge(ws: Path, truth, data_root: Path) -> dict[str, Any]:
                           "seconds": round(time.perf_counter() - started, 1)}
     figures["sheet"] = str(_sheet(model, truth, data_root, RESULTS / f"clutter_{ws.name}.jpg"))
     return {**figures, "training": _training_summary(ws)}
+
+
+def _refit_rule(w, params, model) -> dict[str, Any]:
+    """``model``'s unknown rule fitted as ``objreg train-base`` fits it (the product's task)."""
+    from ml.dataset.versioning import DataRepo
+    from ml.engine.runner import training_scenes
+    from ml.openset.rejection import fit_unknown_rejection
+
+    manifest = DataRepo(w, params.workspace).manifest()
+    scenes = training_scenes(manifest, model.classes, w.data_dir, params.train)
+    return fit_unknown_rejection(model, manifest, w.data_dir, params.evaluate, group_transforms=scenes)
 
 
 def _judged(model, frame, data_root: Path):
@@ -252,6 +268,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--scenes", type=int, default=120, help="clutter scenes judged on.")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="A params override for every base (repeatable).")
+    parser.add_argument("--refit-rule", action="store_true",
+                        help="Fit each base's unknown rule anew, as train-base now fits it.")
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
     variants = [v for v in args.variants.split(",") if v]
@@ -269,7 +287,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for variant in variants:
         print(f"== {variant}", flush=True)
         ws = ensure_base(root, variant, args.budget, args.set)
-        figures = judge(ws, truth, data_root)
+        figures = judge(ws, truth, data_root, args.refit_rule)
         rows.append({"variant": variant, "set": [*VARIANTS[variant][1], *args.set], **figures})
         print(table(rows[-1:]), flush=True)
         write_result(result, {"root": str(root), "budget": args.budget, "rows": rows})

@@ -78,7 +78,7 @@ def _train_evaluate_register(ws: Workspace, params: Params, run_id: str, classes
                                    out_dir, uri, run_id, {"data_version": version, "run_id": run_id},
                                    resume=resume, loss=params.loss)
     checkpoint = Path(training["checkpoint"])
-    rejection = fit_unknown_rule(checkpoint, manifest, ws.data_dir, params.evaluate)
+    rejection = fit_unknown_rule(checkpoint, manifest, ws.data_dir, params.evaluate, params.train)
     evaluation = evaluate_checkpoint(checkpoint, manifest, ws.data_dir, params.evaluate, uri, run_id,
                                      split="test", artifact_key="base-training-evaluation")
     publish_test_detections(checkpoint, manifest, ws.data_dir, params.evaluate,

@@ -10,8 +10,9 @@ from prefect import task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
-from ml.config import EvaluateParams
+from ml.config import EvaluateParams, TrainParams
 from ml.detector.checkpoint import load_checkpoint, save_checkpoint
+from ml.engine.runner import training_scenes
 from ml.evaluation import detections_sheet, evaluate, sheet_test_images
 from ml.openset.rejection import fit_unknown_rejection, predict_reporting_unknowns
 from ml.progress import progress_bar
@@ -36,10 +37,12 @@ def evaluate_checkpoint(checkpoint: Path, manifest: pd.DataFrame, data_root: Pat
 
 @task(name="fit-unknown-rejection", cache_policy=NO_CACHE)
 def fit_unknown_rule(checkpoint: Path, manifest: pd.DataFrame, data_root: Path,
-                     params: EvaluateParams) -> dict[str, Any] | None:
-    """Fit the unknown-object rule on training images and keep it in ``checkpoint``'s sidecar."""
+                     params: EvaluateParams, train: TrainParams | None = None) -> dict[str, Any] | None:
+    """Fit the unknown-object rule on training images (composed into scenes as ``train``'s
+    were, when it composed any) and keep it in ``checkpoint``'s sidecar."""
     model = load_checkpoint(checkpoint)
-    rule = fit_unknown_rejection(model, manifest, data_root, params)
+    scenes = training_scenes(manifest, model.classes, data_root, train) if train else None
+    rule = fit_unknown_rejection(model, manifest, data_root, params, group_transforms=scenes)
     if rule is not None:
         model.unknown_rejection = rule
         save_checkpoint(model, checkpoint, (model.checkpoint_meta or {}).get("extra"))

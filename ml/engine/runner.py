@@ -143,6 +143,17 @@ def scene_transforms(records: Sequence[ImageRecord], data_root: Path,
     return dict.fromkeys(sorted(groups), scene)
 
 
+def training_scenes(manifest: pd.DataFrame, classes: Sequence[str], data_root: Path,
+                    train: TrainParams) -> dict[str, ComposeScene]:
+    """The scene transforms base training composes with on ``manifest``'s train split
+    (:func:`scene_transforms`), for other passes over its pictures (the unknown rule's fit);
+    {} when ``train.scene_p`` is 0 or there is no background picture."""
+    if train.scene_p <= 0:
+        return {}
+    return scene_transforms(image_records(manifest[manifest["split"] == "train"], classes),
+                            data_root, train)
+
+
 def with_scenes(records: Sequence[ImageRecord], data_root: Path, train: TrainParams,
                 group_transforms: Mapping[str, Callable] | None) -> tuple[list[ImageRecord], dict]:
     """``(records, group_transforms)`` as training uses them: with ``train.scene_p`` > 0 and

@@ -31,7 +31,7 @@ from __future__ import annotations
 import base64
 import functools
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -441,19 +441,25 @@ def fit_unknown_rejection(
     *,
     split: str = "train",
     max_images: int = 600,
+    group_transforms: Mapping[str, Callable] | None = None,
 ) -> dict[str, Any] | None:
     """Fit the rule (:func:`fit_rule`) on up to ``max_images`` images of ``split`` holding known
     objects (spread evenly over the manifest, so every class is seen); None when the model finds
     none of them. 600: the body rule's 320-channel covariance from 120 images (123 true
-    positives) called 41 of 239 known ETH-80 detections unknown, from 600 one (its 1 %)."""
+    positives) called 41 of 239 known ETH-80 detections unknown, from 600 one (its 1 %).
+    ``group_transforms`` (record group -> transform, as :class:`DetectionDataset` takes them):
+    e.g. the scenes base training composed (:func:`ml.engine.runner.training_scenes`), so that
+    the rule also knows what a known object among other things looks like to the body."""
     classes = list(model.classes)
     rows = manifest[(manifest["split"] == split) & (manifest["role"] == "known")]
     records = image_records(rows, classes)
     if not records:
         return None
-    dataset = DetectionDataset(evenly_spaced(records, max_images), data_root)
+    dataset = DetectionDataset(evenly_spaced(records, max_images), data_root,
+                               group_transforms=group_transforms)
     predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
-    return fit_rule(predictions, targets, len(classes), f"{len(dataset)} {split} images", params)
+    scenes = " (some composed into scenes)" if group_transforms else ""
+    return fit_rule(predictions, targets, len(classes), f"{len(dataset)} {split} images{scenes}", params)
 
 
 def label_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None, mode: str,

@@ -9,12 +9,15 @@ import pytest
 import torch
 from engine_shapes import CLASSES, make_shapes, tiny_model_params, tiny_train_params
 
+from ml.config import EvaluateParams
+
 from ml.detector import build_detector
 from ml.engine import train_detector
 from ml.engine.data import DetectionDataset, image_records
-from ml.engine.runner import scene_transforms, with_scenes
+from ml.engine.runner import scene_transforms, training_scenes, with_scenes
 from ml.engine.scenes import ComposeScene, Cutout, CutoutBank, compose, grabcut_mask, scene_canvas
 from ml.image_io import read_image
+from ml.openset.rejection import fit_unknown_rejection
 from tests.conftest import shared_data
 
 RED, BLUE, GREEN = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0)
@@ -139,6 +142,37 @@ def test_no_background_pictures_no_scenes(tmp_path, caplog):
     root, manifest = _shapes_with_backgrounds(tmp_path, backgrounds=0)
     assert scene_transforms(image_records(manifest, CLASSES), root, tiny_train_params(scene_p=0.5)) == {}
     assert "no background pictures" in caplog.text
+
+
+def test_training_scenes_are_the_train_splits_and_none_when_scenes_are_off(tmp_path):
+    root, manifest = _shapes_with_backgrounds(tmp_path, backgrounds=2)
+    params = tiny_train_params(scene_p=0.5)
+    assert set(training_scenes(manifest, CLASSES, root, params)) == set(CLASSES)
+    assert training_scenes(manifest, CLASSES, root, tiny_train_params(scene_p=0.0)) == {}
+    held_out = manifest.assign(split=np.where(manifest["role"] == "background", "test", manifest["split"]))
+    assert training_scenes(held_out, CLASSES, root, params) == {}  # no background in train
+
+
+class _CountingScenes:
+    """The scene transform, counting the pictures it was asked to compose."""
+
+    def __init__(self, scene: ComposeScene) -> None:
+        self.scene, self.calls = scene, 0
+
+    def __call__(self, image, target):
+        self.calls += 1
+        return self.scene(image, target)
+
+
+def test_the_unknown_rule_is_fitted_on_the_scenes_training_composed(tmp_path):
+    root, manifest = _shapes_with_backgrounds(tmp_path, backgrounds=2)
+    scenes = training_scenes(manifest, CLASSES, root, tiny_train_params(scene_p=1.0, scene_short_side=64))
+    counting = {group: _CountingScenes(scene) for group, scene in scenes.items()}
+    torch.manual_seed(0)
+    model = build_detector(CLASSES, tiny_model_params(min_size=64, max_size=96))
+    fit_unknown_rejection(model.eval(), manifest, root, EvaluateParams(), max_images=6,
+                          group_transforms=counting)
+    assert sum(c.calls for c in counting.values()) == 6  # every picture the fit saw
 
 
 def test_compose_scene_needs_backgrounds():
