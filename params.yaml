@@ -330,11 +330,10 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # at 0.75 the new class's AP50 on fresh cell scenes rose 0.40 -> 0.53, but on its held-out
   # views fell 1.00 -> 0.85 and banana lost 14 points (benchmarks.learn_object variants).
   scene_zoom_p: 0.0
-  # Share of the other training pictures (replayed scenes, unknowns) the new object is pasted
-  # into, at the old objects' size (ml.engine.presets.PasteObject): it then must be told from
-  # them by its looks, not by being the one close-up. Off: at 0.5 the new class's AP50 on
-  # fresh scenes rose 0.37 -> 0.48-0.50, but banana's fell 8-12 points there (3 without).
-  scene_paste_p: 0.0
+  # Share of the new views composed into scenes (ml/engine/scenes.py, train.scene_*): the
+  # new object's cut-out among the replayed classes' on the workspace's background pictures,
+  # so that it is learned in clutter too; 0-1, 0: off. Needs background pictures.
+  scene_p: 0.0
   # Old-class test images the judge runs (shared out over the classes). 200: 40 a class, where
   # one box moves AP50 by ~2.5 points (at 60, ~8). With the cached body maps the ETH-80 gate of
   # 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The simulated

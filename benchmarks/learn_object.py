@@ -127,10 +127,10 @@ VARIANTS = [  # each names what it trains, whatever the workspace's params say
     ("replay memory, random", {"replay": "memory", "replay_selection": "random", "freeze": "none"},
      None),
     ("memory + frozen backbone (default)", {"replay": "memory", "freeze": "backbone",
-                                            "scene_paste_p": 0.0, "scene_zoom_p": 0.0}, None),
+                                            "scene_p": 0.0, "scene_zoom_p": 0.0}, None),
     ("memory + frozen backbone, 25 views captured", {"replay": "memory", "freeze": "backbone"}, 25),
-    ("memory + frozen backbone, new object pasted into scenes",
-     {"replay": "memory", "freeze": "backbone", "scene_paste_p": 0.5}, None),
+    ("memory + frozen backbone, new views composed into scenes",
+     {"replay": "memory", "freeze": "backbone", "scene_p": 0.5}, None),
     ("memory + frozen backbone, new views zoomed out",
      {"replay": "memory", "freeze": "backbone", "scene_zoom_p": 0.75}, None),
 ]

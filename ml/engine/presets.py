@@ -22,12 +22,9 @@ scene). Zooming the views out to the scenes' object size removes that shortcut.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
 from typing import Any
 
 import torch
-import torch.nn.functional as nnf
 from torchvision import tv_tensors
 from torchvision.transforms import v2
 
@@ -74,87 +71,6 @@ def scene_zoom_out(side_range: tuple[float, float], fill: tuple[float, float, fl
     by that factor once the detector resizes the canvas."""
     return v2.RandomZoomOut(fill={tv_tensors.Image: list(fill), "others": 0},
                             side_range=side_range, p=p)
-
-
-class PasteObject:
-    """Paste one object crop into the picture, at a random free place and a given size.
-
-    For a registration's replayed scenes: the new object then appears among the old ones, at
-    their size, and the detector must tell it apart by its looks (a class seen only in
-    close-ups is otherwise learned as "the big object"). torchvision's ``SimpleCopyPaste``
-    lives in its references, not the library, and needs instance masks; a box crop with a
-    feathered edge is enough on a plain work area.
-
-    Args:
-        crops: (crop ``[3, h, w]`` RGB 0-1, the object's XYXY box in it ``[4]``, label).
-        size_range: the pasted box's geometric-mean side over the picture's short side.
-        p: probability of pasting (else the sample passes unchanged).
-        max_cover: a place is free when the crop covers at most this share of every box.
-        feather: the blend ramp's width, as a share of the crop's shorter side.
-        tries: places tried before giving up on this sample.
-    Called as ``(image, target)`` with a ``tv_tensors.Image`` and ``boxes`` / ``labels``.
-    """
-
-    def __init__(self, crops: Sequence[tuple[torch.Tensor, torch.Tensor, int]],
-                 size_range: tuple[float, float], p: float, max_cover: float = 0.0,
-                 feather: float = 0.2, tries: int = 10) -> None:
-        if not crops:
-            raise ValueError("PasteObject needs at least one crop")
-        self.crops, self.size_range, self.p = list(crops), size_range, p
-        self.max_cover, self.feather, self.tries = max_cover, feather, tries
-
-    def __call__(self, image: tv_tensors.Image, target: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
-        if float(torch.rand(())) >= self.p:
-            return image, target
-        crop, box, label = self.crops[int(torch.randint(len(self.crops), ()))]
-        height, width = image.shape[-2:]
-        lo, hi = self.size_range
-        side = (lo + (hi - lo) * float(torch.rand(()))) * min(height, width)
-        scale = side / math.sqrt(float((box[2] - box[0]) * (box[3] - box[1])))
-        scale = min(scale, height / crop.shape[-2], width / crop.shape[-1])
-        h, w = max(2, round(crop.shape[-2] * scale)), max(2, round(crop.shape[-1] * scale))
-        boxes = target["boxes"].as_subclass(torch.Tensor)
-        for _ in range(self.tries):
-            y0 = int(torch.randint(height - h + 1, ()))
-            x0 = int(torch.randint(width - w + 1, ()))
-            if _covers(boxes, (x0, y0, x0 + w, y0 + h)) <= self.max_cover:
-                break
-        else:
-            return image, target
-        resized = nnf.interpolate(crop[None], size=(h, w), mode="bilinear", antialias=True,
-                                  align_corners=False)[0]
-        alpha = _feathered(h, w, self.feather)
-        pixels = image.as_subclass(torch.Tensor).clone()
-        region = pixels[:, y0:y0 + h, x0:x0 + w]
-        pixels[:, y0:y0 + h, x0:x0 + w] = alpha * resized + (1 - alpha) * region
-        pasted = box * torch.tensor([w / crop.shape[-1], h / crop.shape[-2]] * 2) + torch.tensor(
-            [x0, y0, x0, y0], dtype=torch.float32)
-        target = {**target,
-                  "boxes": tv_tensors.wrap(torch.cat([boxes, pasted[None].to(boxes.dtype)]),
-                                           like=target["boxes"]),
-                  "labels": torch.cat([target["labels"], torch.tensor([label])])}
-        return tv_tensors.wrap(pixels, like=image), target
-
-
-def _covers(boxes: torch.Tensor, rect: tuple[int, int, int, int]) -> float:
-    """The largest share of any of ``boxes`` that ``rect`` covers (0 without boxes)."""
-    if not len(boxes):
-        return 0.0
-    x1, y1, x2, y2 = rect
-    iw = (boxes[:, 2].clamp(max=x2) - boxes[:, 0].clamp(min=x1)).clamp(min=0)
-    ih = (boxes[:, 3].clamp(max=y2) - boxes[:, 1].clamp(min=y1)).clamp(min=0)
-    area = ((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])).clamp(min=1e-6)
-    return float((iw * ih / area).max())
-
-
-def _feathered(h: int, w: int, feather: float) -> torch.Tensor:
-    """``[1, h, w]`` alpha: 1 inside, ramping to 0 over the outer ``feather`` of the short side."""
-    ramp = max(1.0, feather * min(h, w))
-    ys = torch.arange(h, dtype=torch.float32)
-    xs = torch.arange(w, dtype=torch.float32)
-    dy = torch.minimum(ys + 0.5, h - ys - 0.5)[:, None]
-    dx = torch.minimum(xs + 0.5, w - xs - 0.5)[None, :]
-    return (torch.minimum(dy, dx) / ramp).clamp(max=1.0)[None]
 
 
 def train_transforms(params: TrainParams) -> v2.Compose:

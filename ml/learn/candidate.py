@@ -16,8 +16,8 @@ from ml.detector.feature_cache import FeatureSource, FeatureStore
 from ml.detector.features import body_fingerprint
 from ml.detector.model import Detector, add_class
 from ml.engine.data import image_records
-from ml.engine.presets import PasteObject, scene_zoom_out
-from ml.engine.runner import TrainResult, train_detector
+from ml.engine.presets import scene_zoom_out
+from ml.engine.runner import TrainResult, scene_transforms, train_detector
 from ml.learn.cached_features import feature_store, sha_of, training_source
 from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
 from ml.learn.distill import BoxDistillation
@@ -26,8 +26,6 @@ from ml.learn.imprint import box_features, imprint_new_class
 from ml.learn.merge import balance_repeats, training_manifest
 from ml.learn.repair import REPAIR_LR_FACTOR, RepairPlan
 from ml.learn.scene_scale import (
-    object_crops,
-    scene_size_range,
     scene_zoom_range,
     work_area_colour,
 )
@@ -126,8 +124,8 @@ def train_candidate(
     repeats = {**focus, **repeats}
     zoom = scene_zoom_range(frame, added, old)
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
-    group_transforms |= new_object_paste(frame, added, old, model.classes, Path(data_root),
-                                         learn.scene_paste_p)
+    group_transforms |= new_object_scenes(frame, added, model.classes, Path(data_root), params.train,
+                                          learn.scene_p)
     ready_at = time.perf_counter()
     train = learn_train_params(params.train, learn, max(1.0, train_s - (ready_at - entered)))
     if first_pass is not None:  # its own warm-up and cosine, from where the first pass ended
@@ -259,13 +257,15 @@ def new_view_zoom(frame: pd.DataFrame, added: Sequence[str], data_root: Path,
     return {name: zoom for name in added}
 
 
-def new_object_paste(frame: pd.DataFrame, added: Sequence[str], old: Sequence[str],
-                     model_classes: Sequence[str], data_root: Path, p: float) -> dict[str, Any]:
-    """Group transforms pasting crops of the new classes' views, at the old classes' object
-    size, into ``p`` of the other training pictures (replayed scenes, unknown objects, empty
-    work area); none when ``p`` is 0 or there is no old class."""
-    size_range = scene_size_range(frame, old) if p > 0 and added else None
-    if size_range is None:
+def new_object_scenes(frame: pd.DataFrame, added: Sequence[str], model_classes: Sequence[str],
+                      data_root: Path, train: TrainParams, p: float) -> dict[str, Any]:
+    """Group transforms composing ``p`` of the new classes' views into scenes
+    (:class:`~ml.engine.scenes.ComposeScene` at ``train``'s scene params): their cut-outs
+    beside the replayed classes' on ``frame``'s background pictures. Only the new views: the
+    replayed pictures keep their cached body maps (a scene needs its pixels). None when ``p``
+    is 0 or ``frame`` has no background picture."""
+    if p <= 0:
         return {}
-    paste = PasteObject(object_crops(frame, added, model_classes, data_root), size_range, p)
-    return {group: paste for group in [*old, "unknown", "background"]}
+    scenes = scene_transforms(image_records(frame, model_classes), data_root,
+                              train.model_copy(update={"scene_p": p}))
+    return {name: scenes[name] for name in added if name in scenes}

@@ -16,7 +16,7 @@ from ml.engine import (
     image_records,
     train_transforms,
 )
-from ml.engine.presets import PasteObject, scene_zoom_out
+from ml.engine.presets import scene_zoom_out
 
 
 def test_known_rows_of_the_classes_become_targets(tmp_path):
@@ -129,41 +129,6 @@ def test_group_transforms_run_on_their_group_only(tmp_path):
     side = zoomed[disc][1]["boxes"][0, 2:] - zoomed[disc][1]["boxes"][0, :2]
     assert torch.allclose(side, plain[disc][1]["boxes"][0, 2:] - plain[disc][1]["boxes"][0, :2])
     assert torch.equal(zoomed[square][0], plain[square][0])
-
-
-def _disc_crop() -> tuple[torch.Tensor, torch.Tensor, int]:
-    crop = torch.ones(3, 40, 40)
-    crop[0, 10:30, 10:30], crop[1:, 10:30, 10:30] = 0.9, 0.1  # a red patch on white
-    return crop, torch.tensor([10.0, 10.0, 30.0, 30.0]), 2
-
-
-def _scene(boxes: list[list[float]]) -> tuple[tv_tensors.Image, dict]:
-    target = {"boxes": tv_tensors.BoundingBoxes(torch.tensor(boxes).reshape(-1, 4), format="XYXY",
-                                                canvas_size=(100, 200)),
-              "labels": torch.ones(len(boxes), dtype=torch.int64)}
-    return tv_tensors.Image(torch.ones(3, 100, 200)), target
-
-
-def test_paste_object_adds_its_box_at_the_size_asked_without_covering_the_others():
-    paste = PasteObject([_disc_crop()], size_range=(0.3, 0.3), p=1.0)
-    torch.manual_seed(0)
-    for _ in range(20):
-        image, target = paste(*_scene([[0.0, 0.0, 60.0, 60.0]]))
-        assert target["labels"].tolist() == [1, 2]
-        x1, y1, x2, y2 = target["boxes"][1].tolist()
-        assert (x2 - x1) == pytest.approx(30, abs=1) and (y2 - y1) == pytest.approx(30, abs=1)
-        assert not (x1 < 60 and y1 < 60)  # the old box's corner stays clear
-        inside = image[:, int(y1) + 5:int(y2) - 5, int(x1) + 5:int(x2) - 5]
-        assert inside[0].min() > 0.85 and inside[1].max() < 0.2  # the patch, fully opaque
-        assert torch.equal(image[:, :60, :60], torch.ones(3, 60, 60))  # the old object untouched
-
-
-def test_paste_object_gives_up_when_no_place_is_free_and_respects_p():
-    paste = PasteObject([_disc_crop()], size_range=(0.5, 0.5), p=1.0)
-    image, target = paste(*_scene([[0.0, 0.0, 200.0, 100.0]]))  # one box covers everything
-    assert target["labels"].tolist() == [1] and torch.equal(image, torch.ones(3, 100, 200))
-    never = PasteObject([_disc_crop()], size_range=(0.3, 0.3), p=0.0)
-    assert never(*_scene([]))[1]["labels"].tolist() == []
 
 
 def _source(tmp_path, records, hflip: float):

@@ -10,13 +10,13 @@ import torch
 from engine_shapes import CLASSES, make_shapes, tiny_model_params, tiny_train_params
 
 from ml.config import EvaluateParams
-
 from ml.detector import build_detector
 from ml.engine import train_detector
 from ml.engine.data import DetectionDataset, image_records
 from ml.engine.runner import scene_transforms, training_scenes, with_scenes
 from ml.engine.scenes import ComposeScene, Cutout, CutoutBank, compose, grabcut_mask, scene_canvas
 from ml.image_io import read_image
+from ml.learn.candidate import new_object_scenes
 from ml.openset.rejection import fit_unknown_rejection
 from tests.conftest import shared_data
 
@@ -151,6 +151,19 @@ def test_training_scenes_are_the_train_splits_and_none_when_scenes_are_off(tmp_p
     assert training_scenes(manifest, CLASSES, root, tiny_train_params(scene_p=0.0)) == {}
     held_out = manifest.assign(split=np.where(manifest["role"] == "background", "test", manifest["split"]))
     assert training_scenes(held_out, CLASSES, root, params) == {}  # no background in train
+
+
+def test_a_registration_composes_only_its_new_views_into_scenes(tmp_path):
+    root, manifest = _shapes_with_backgrounds(tmp_path, backgrounds=2)
+    new = CLASSES[1]
+    scenes = new_object_scenes(manifest, [new], CLASSES, root, tiny_train_params(scene_short_side=96), 1.0)
+    assert list(scenes) == [new]  # the replayed pictures keep their cached body maps
+    records = [r for r in image_records(manifest, CLASSES) if r.group == new]
+    image, target = DetectionDataset(records, root, group_transforms=scenes, seed=0)[0]
+    assert tuple(image.shape) == (3, 96, 128) and len(target["labels"]) >= 1
+    assert new_object_scenes(manifest, [new], CLASSES, root, tiny_train_params(), 0.0) == {}
+    no_backgrounds = manifest[manifest["role"] != "background"]
+    assert new_object_scenes(no_backgrounds, [new], CLASSES, root, tiny_train_params(), 1.0) == {}
 
 
 class _CountingScenes:
