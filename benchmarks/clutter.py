@@ -60,12 +60,15 @@ def grocery_split() -> tuple[list[Path], list[Path]]:
     return [p for p in photos if p not in held], sorted(held)
 
 
-def ensure_base(root: Path, variant: str, budget: float, extra: list[str]) -> Path:
-    """The variant's base workspace (kept when it has a model already)."""
+def ensure_base(root: Path, variant: str, budget: float, extra: list[str],
+                classes: tuple[str, ...] = CLASSES) -> Path:
+    """The variant's base workspace of ``classes`` (kept when it has a model already); one
+    without a class of :data:`CLASSES` is named ``<variant>-no-<class>``."""
     from benchmarks.first_try import eth80_rows
     from benchmarks.learn_object import _eth80_coco, _has_champion
 
-    ws = root / variant
+    left_out = [c for c in CLASSES if c not in classes]
+    ws = root / (f"{variant}-no-{'-'.join(left_out)}" if left_out else variant)
     if _has_champion(ws) or (ws / ".objreg" / "clutter-base-done").is_file():
         return ws
     if ws.exists():
@@ -74,7 +77,7 @@ def ensure_base(root: Path, variant: str, budget: float, extra: list[str]) -> Pa
     timed_run([OBJREG, "init", "--no-seed", str(ws)])
     set_params(ws, [*overrides, *extra])
     for split, instances in (("train", TRAIN_INSTANCES), ("test", (TEST_INSTANCE,))):
-        coco = _eth80_coco(eth80_rows(CLASSES, instances), root / f"{variant}-{split}.json")
+        coco = _eth80_coco(eth80_rows(classes, instances), root / f"{ws.name}-{split}.json")
         timed_run([OBJREG, "data", "import", str(coco), "--format", "coco", "--split", split,
                    "--session", f"eth80-{split}", "-w", str(ws)])
     if with_backgrounds:
@@ -156,8 +159,45 @@ def _write(path: Path, image) -> None:
     cv2.imwrite(str(path), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
 
 
-def judge(ws: Path, truth, data_root: Path, refit_rule: bool = False) -> dict[str, Any]:
-    """The variant's base model (its first version, champion or not) on the judged pictures,
+def register(base: Path, label: str, scene_p: float, budget: float | None) -> dict[str, Any]:
+    """``objreg learn`` of ETH-80 ``label``'s captured instance (its views on the plain cloth)
+    on a fresh copy of ``base``, with ``learn.scene_p`` at ``scene_p``: the copy, the wall
+    seconds and the registration's summary."""
+    from benchmarks.common import newest_summary
+    from benchmarks.first_try import CAPTURED_INSTANCE, eth80_instance
+
+    ws = base.with_name(f"{base.name}-{label}-p{scene_p:g}")
+    if ws.exists():
+        shutil.rmtree(ws)
+    shutil.copytree(base, ws, symlinks=True, ignore=shutil.ignore_patterns("worker.json"))
+    set_params(ws, [f"learn.scene_p={scene_p}"])
+    captures = ETH80 / label / eth80_instance(label, CAPTURED_INSTANCE)
+    budget_args = ["--time-budget", str(budget)] if budget else []
+    started = time.perf_counter()
+    subprocess.run([OBJREG, "learn", "--label", label, "--captures", str(captures), *budget_args,
+                    "-w", str(ws)], check=True, timeout=3600)
+    return {"workspace": ws, "wall_s": round(time.perf_counter() - started, 1),
+            "summary": newest_summary(ws, label)}
+
+
+def registration_row(registered: dict[str, Any], label: str, scene_p: float, truth,
+                     data_root: Path) -> dict[str, Any]:
+    """The registered model (champion or not) judged as a base is, with the verdict."""
+    s = registered["summary"]
+    version = str(s["registered"]["version"])
+    training = s.get("training") or {}
+    return {"variant": f"+{label}, learn.scene_p {scene_p:g}", "set": [f"learn.scene_p={scene_p}"],
+            **judge(registered["workspace"], truth, data_root, version=version),
+            "registration": {"promoted": bool(s["promoted"]), "alias": s["registered"]["alias"],
+                             "gate": s["gate"], "wall_s": registered["wall_s"],
+                             "steps": training.get("steps"), "train_s": training.get("seconds"),
+                             "gate_new_ap50": s.get("new_ap50"),
+                             "gate_worst_old_drop": s.get("worst_old_drop")}}
+
+
+def judge(ws: Path, truth, data_root: Path, refit_rule: bool = False,
+          version: str = "1") -> dict[str, Any]:
+    """The workspace's model ``version`` (the base's first, champion or not) on the judged pictures,
     with the unknown-object rule off (its raw detections) and on (the detections its fitted
     rule calls unknown left out, as ``objreg detect --unknown drop`` does). ``refit_rule``:
     the rule fitted anew as base training fits it now, for a base trained before."""
@@ -168,7 +208,7 @@ def judge(ws: Path, truth, data_root: Path, refit_rule: bool = False) -> dict[st
 
     w = Workspace(ws)
     params = w.load_params()
-    model = load_model("1", w, connect(w.mlflow_tracking_uri(params)), params.detector_model)
+    model = load_model(version, w, connect(w.mlflow_tracking_uri(params)), params.detector_model)
     if refit_rule:
         model.unknown_rejection = _refit_rule(w, params, model)
     figures: dict[str, Any] = {"rule": describe_rule(model.unknown_rejection),
@@ -179,6 +219,8 @@ def judge(ws: Path, truth, data_root: Path, refit_rule: bool = False) -> dict[st
         figures[split] = {**_figures(off, split), "rule_on": _figures(on, split),
                           "seconds": round(time.perf_counter() - started, 1)}
     figures["sheet"] = str(_sheet(model, truth, data_root, RESULTS / f"clutter_{ws.name}.jpg"))
+    if version != "1":
+        return figures
     return {**figures, "training": _training_summary(ws)}
 
 
@@ -249,15 +291,23 @@ def _training_summary(ws: Path) -> dict[str, Any]:
 def table(rows: list[dict[str, Any]]) -> str:
     lines = ["| variant | clutter mAP50 | clutter recall @0.8, rule off / on | false det./scene @0.8 | "
              "known det./unknown-only picture @0.8, rule off / on | plain mAP50 (unseen instance) | "
-             "per class in clutter |", "|---|---|---|---|---|---|---|"]
+             "per class in clutter | registration |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         c, p, u = r["clutter"], r["plain"], r["unknown"]
         per_class = ", ".join(f"{k} {v:.2f}" for k, v in c["ap50"].items())
         lines.append(f"| {r['variant']} | {c['map50']:.3f} | {c['recall_s80']:.3f} / "
                      f"{c['rule_on']['recall_s80']:.3f} | {c['false_per_picture']:.2f} | "
                      f"{u['known_per_picture']:.2f} / {u['rule_on']['known_per_picture']:.2f} | "
-                     f"{p['map50']:.3f} | {per_class} |")
+                     f"{p['map50']:.3f} | {per_class} | {_registration_text(r)} |")
     return "\n".join(lines)
+
+
+def _registration_text(row: dict[str, Any]) -> str:
+    reg = row.get("registration")
+    if not reg:
+        return "-"
+    return (f"{reg['alias']}, {reg['steps']} steps, {reg['wall_s']:.0f} s"
+            + ("" if reg["promoted"] else f" ({reg['gate']})"))
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -268,6 +318,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--scenes", type=int, default=120, help="clutter scenes judged on.")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="A params override for every base (repeatable).")
+    parser.add_argument("--learn", choices=CLASSES, metavar="CLASS",
+                        help="Leave CLASS out of the bases, then register it from its captured "
+                             "instance's plain views on each (`objreg learn`) and judge that too.")
+    parser.add_argument("--learn-scene-p", default="0,0.5",
+                        help="learn.scene_p values of those registrations (comma-separated).")
+    parser.add_argument("--learn-budget", type=float, default=None,
+                        help="objreg learn --time-budget (default: the product's).")
     parser.add_argument("--refit-rule", action="store_true",
                         help="Fit each base's unknown rule anew, as train-base now fits it.")
     parser.add_argument("--tag", default="")
@@ -286,11 +343,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     result = RESULTS / f"clutter{'_' + args.tag if args.tag else ''}.json"
     for variant in variants:
         print(f"== {variant}", flush=True)
-        ws = ensure_base(root, variant, args.budget, args.set)
+        classes = tuple(c for c in CLASSES if c != args.learn)
+        ws = ensure_base(root, variant, args.budget, args.set, classes)
         figures = judge(ws, truth, data_root, args.refit_rule)
-        rows.append({"variant": variant, "set": [*VARIANTS[variant][1], *args.set], **figures})
+        rows.append({"variant": ws.name, "set": [*VARIANTS[variant][1], *args.set], **figures})
         print(table(rows[-1:]), flush=True)
         write_result(result, {"root": str(root), "budget": args.budget, "rows": rows})
+        for scene_p in [float(v) for v in args.learn_scene_p.split(",") if v] if args.learn else []:
+            registered = register(ws, args.learn, scene_p, args.learn_budget)
+            rows.append(registration_row(registered, args.learn, scene_p, truth, data_root))
+            print(table(rows[-1:]), flush=True)
+            write_result(result, {"root": str(root), "budget": args.budget, "rows": rows})
     print("\n" + table(rows))
     print(f"wrote {result}")
     return {"rows": rows}

@@ -614,12 +614,33 @@ def _describe(err: ValidationError, source: str) -> str:
     return f"{source}: {key + ': ' if key else ''}{message}{suffix}"
 
 
+# Keys a workspace written by an older objreg may still carry: (section, key) -> (the value that
+# meant "off", what replaced it). Off, the key is dropped; set, the file is refused with the news.
+RETIRED_KEYS: dict[tuple[str, str], tuple[Any, str]] = {
+    ("learn", "scene_paste_p"): (0.0, "learn.scene_p composes the new views into scenes instead"),
+}
+
+
+def _without_retired(raw: dict[str, Any], source: str) -> dict[str, Any]:
+    """``raw`` without the :data:`RETIRED_KEYS` left at their off value; ParamsError for one set."""
+    out = dict(raw)
+    for (section, key), (off, instead) in RETIRED_KEYS.items():
+        values = out.get(section)
+        if not isinstance(values, dict) or key not in values:
+            continue
+        if values[key] != off:
+            raise ParamsError(f"{source}: {section}.{key}: removed ({instead}); delete the key")
+        out[section] = {k: v for k, v in values.items() if k != key}
+    return out
+
+
 def parse_params(raw: dict[str, Any] | None, source: str = "params.yaml") -> Params:
-    """Validate an already-parsed mapping into :class:`Params`."""
+    """Validate an already-parsed mapping into :class:`Params` (retired keys left off are dropped)."""
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):
         raise ParamsError(f"{source}: the top level must be a mapping of sections")
+    raw = _without_retired(raw, source)
     try:
         return Params.model_validate(raw)
     except ValidationError as err:

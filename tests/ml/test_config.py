@@ -17,6 +17,12 @@ def test_unknown_key_is_named():
         parse_params({"train": {"learning_rate": 0.1}})
 
 
+def test_a_retired_key_left_off_is_dropped_and_one_set_is_refused_with_its_replacement():
+    assert parse_params({"learn": {"scene_paste_p": 0.0, "lr": 0.02}}).learn.lr == 0.02
+    with pytest.raises(ParamsError, match=r"learn\.scene_paste_p: removed \(learn\.scene_p"):
+        parse_params({"learn": {"scene_paste_p": 0.5}})
+
+
 def test_wrong_type_is_named():
     with pytest.raises(ParamsError, match=r"train\.batch_size: Input should be a valid integer"):
         parse_params({"train": {"batch_size": "four"}})

@@ -1,0 +1,163 @@
+"""Near unknowns: objects a base never learned, some of which look like one it knows.
+
+    python -m benchmarks.near_unknowns [--root DIR] [--eth80 apple,car,cow,cup,pear]
+                                       [--sim pear,orange,plum,kiwi,ficus]
+                                       [--base-budget 300] [--sim-base-budget 150] [--tag NAME]
+
+The bases are :mod:`benchmarks.first_try`'s (made the same way when absent, kept when
+present under ``--root``):
+
+- **ETH-80, leave one class out**: each class in turn is the unknown, shown to the base of the
+  other four (instances 1-3 trained, 4 the test split): all 205 views of its five instances.
+  A pear looks like an apple to a detector that never saw a pear; a car like nothing it knows.
+- **The simulated cell** (apple, tomato, lime, lemon, banana): each ``--sim`` kind's capture
+  session (60 views on the work area), kinds the base never saw (a kiwi beside apples, a plum
+  beside tomatoes, an orange beside lemons).
+- **Far unknowns**, on every base: the held-out fifth of ``../shared/data/grocery-packages``
+  (173 shelf photos of cartons, hands and shelves; :func:`benchmarks.clutter.grocery_split`).
+
+Per row: known-class detections at score >= 0.8 a picture with the base's unknown rule off
+and on (``objreg detect --unknown drop``), the known class they name most, and the base's known
+recall at 0.8 on its own test split with the rule off and on (what the rule costs).
+
+Prints the table; writes ``benchmarks/results/near_unknowns[_TAG].json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import ETH80, RESULTS, write_result
+
+SCORE = 0.8
+
+
+def _load_champion(ws: Path):
+    from ml.registry import load_model
+    from ml.tracking import connect
+    from ml.workspace import Workspace
+
+    w = Workspace(ws)
+    params = w.load_params()
+    return load_model("champion", w, connect(w.mlflow_tracking_uri(params)), params.detector_model), w, params
+
+
+def known_detections(model, paths: list[Path]) -> dict[str, Any]:
+    """Known-class detections at score >= :data:`SCORE` a picture over ``paths``, with the
+    unknown rule off and on, and how many of them each known class made (rule off)."""
+    from ml.evaluation import predict
+    from ml.openset.rejection import unknown_mask
+
+    predictions = predict(model, paths, SCORE)
+    off = on = 0
+    named: Counter[str] = Counter()
+    for p in predictions:
+        unknown = unknown_mask(p, model.unknown_rejection)
+        off += len(p["scores"])
+        on += int((~unknown).sum())
+        named.update(model.classes[int(label) - 1] for label in p["labels"])
+    n = max(1, len(paths))
+    return {"pictures": len(paths), "known_per_picture": round(off / n, 3),
+            "known_per_picture_rule_on": round(on / n, 3),
+            "named_most": named.most_common(1)[0][0] if named else "-",
+            "named": dict(named.most_common())}
+
+
+def known_recall(model, ws, params) -> dict[str, float]:
+    """Recall at score >= :data:`SCORE` on the base's test split, the unknown rule off and on."""
+    import torch
+
+    from ml.dataset.versioning import DataRepo
+    from ml.engine.data import image_records
+    from ml.evaluation import evaluate_predictions, predict
+    from ml.openset.rejection import unknown_mask
+
+    manifest = DataRepo(ws, params.workspace).manifest()
+    records = image_records(manifest[manifest["split"] == "test"], model.classes)
+    predictions = predict(model, [ws.data_dir / r.image for r in records])
+    kept = [{k: p[k][~unknown_mask(p, model.unknown_rejection)] for k in ("boxes", "labels", "scores")}
+            for p in predictions]
+    targets = [{"boxes": torch.as_tensor(r.boxes), "labels": torch.as_tensor(r.labels)} for r in records]
+    out = {}
+    for key, ps in (("recall", predictions), ("recall_rule_on", kept)):
+        report = evaluate_predictions(ps, targets, model.classes, score_threshold=SCORE,
+                                      backend=params.evaluate.backend, ap50_95=False)
+        out[key] = round(float(report.summary["recall"]), 3)
+    return out
+
+
+def eth80_views(label: str) -> list[Path]:
+    from benchmarks.first_try import eth80_rows
+
+    return [ETH80 / image for image in eth80_rows((label,), (1, 2, 3, 4, 5))["image"]]
+
+
+def judge_base(ws: Path, base: str, unknowns: dict[str, list[Path]], far: list[Path]) -> list[dict[str, Any]]:
+    """One row per near unknown shown to the champion of ``ws``, and one for the far unknowns."""
+    model, w, params = _load_champion(ws)
+    recall = known_recall(model, w, params)
+    rows = []
+    for kind, paths in [*unknowns.items(), ("grocery photos (far)", far)]:
+        rows.append({"base": base, "unknown": kind, "far": kind.endswith("(far)"),
+                     **known_detections(model, paths), **recall})
+        print(table(rows[-1:]), flush=True)
+    return rows
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| base | unknown shown | pictures | known det./picture @0.8: rule off / on | named most | "
+             "known recall @0.8 on the base's test split: off / on |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['base']} | {r['unknown']} | {r['pictures']} | {r['known_per_picture']:.2f} / "
+                     f"{r['known_per_picture_rule_on']:.2f} | {r['named_most']} | "
+                     f"{r['recall']:.3f} / {r['recall_rule_on']:.3f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from benchmarks.clutter import GROCERY, grocery_split
+    from benchmarks.first_try import ETH80_CLASSES, SIM_CAPTURE_SEED, SIM_KINDS, _names, ensure_eth80_base
+    from benchmarks.learn_object import capture, ensure_base
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("/tmp/objreg-first-try"))
+    parser.add_argument("--eth80", default=",".join(ETH80_CLASSES))
+    parser.add_argument("--sim", default=",".join(SIM_KINDS))
+    parser.add_argument("--base-budget", type=float, default=300.0)
+    parser.add_argument("--sim-base-budget", type=float, default=150.0)
+    parser.add_argument("--tag", default="")
+    args = parser.parse_args(argv)
+    eth80 = _names(args.eth80, ETH80_CLASSES, "--eth80")
+    sim = _names(args.sim, SIM_KINDS, "--sim")
+    for needed in (ETH80 / "boxes.csv", GROCERY):
+        if not needed.exists():
+            raise SystemExit(f"{needed} is absent: the near-unknown benchmark needs ../shared/data")
+    root = args.root.resolve()
+    far = grocery_split()[1]
+    rows: list[dict[str, Any]] = []
+    result = RESULTS / f"near_unknowns{'_' + args.tag if args.tag else ''}.json"
+    for label in eth80:
+        ws = root / f"eth80-no-{label}"
+        ensure_eth80_base(ws, tuple(c for c in ETH80_CLASSES if c != label), args.base_budget)
+        rows += judge_base(ws, f"ETH-80 without {label}", {f"{label} (5 instances)": eth80_views(label)}, far)
+        write_result(result, {"root": str(root), "rows": rows})
+    if sim:
+        ws = root / "sim"
+        ensure_base(ws, args.sim_base_budget)
+        unknowns = {}
+        for kind in sim:
+            folder = capture(ws, kind, seed=SIM_CAPTURE_SEED)
+            views = [sorted((folder / side).iterdir()) for side in ("front", "back")]
+            unknowns[f"sim {kind}"] = [*views[0], *views[1]]
+        rows += judge_base(ws, "sim (apple, tomato, lime, lemon, banana)", unknowns, far)
+        write_result(result, {"root": str(root), "rows": rows})
+    print("\n" + table(rows))
+    print(f"wrote {result}")
+    return {"rows": rows}
+
+
+if __name__ == "__main__":
+    main()
