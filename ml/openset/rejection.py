@@ -150,7 +150,6 @@ def fit_rejection_rule(
 
 
 NORM, BODY = "norm", "body_mahalanobis"
-IN_SCENES = "in_scenes"  # a rule's key: fitted on pictures composed into scenes too
 MIN_TRUE_POSITIVES = 8  # fewer: no body rule (its covariance and held-out threshold need more)
 
 
@@ -366,28 +365,25 @@ def extend_body_rule(
             means[label - 1] = features[own].mean(axis=0)
             added += int(own.sum())
         if scales is not None:
-            scales[label - 1] = _new_class_scale(features[own], body, bool(rule.get(IN_SCENES)))
+            scales[label - 1] = _new_class_scale(features[own], body)
     return {**rule, **BodyRule(means, body.precision, scales).to_json(),
             "true_positives": int(rule["true_positives"]) + added,
             "fitted_on": f"{rule['fitted_on']}; new classes: {added} true positives on {fitted_on}"}
 
 
-def _new_class_scale(features: np.ndarray, body: BodyRule, in_scenes: bool = False) -> float:
+def _new_class_scale(features: np.ndarray, body: BodyRule) -> float:
     """A new class's scale: the median distance of its true positives, each to the mean of the
     other folds (under the champion's covariance); the old classes' median scale when it has
-    too few of them. ``in_scenes`` (the old scales were measured in scenes too, the new one on
-    its plain views alone): at least the old classes' median scale, or the new object is
-    filed as unknown wherever it stands among other things."""
-    old_scale = float(np.nanmedian(body.scales))
+    too few of them."""
     if len(features) < MIN_TRUE_POSITIVES:
-        return old_scale
+        return float(np.nanmedian(body.scales))
     one_class = np.ones(len(features), dtype=np.int64)
     fold = contiguous_folds(one_class)
     held = np.full(len(features), np.nan)
     for k in np.unique(fold):
         rest = BodyRule(features[fold != k].mean(axis=0, keepdims=True), body.precision)
         held[fold == k] = rest.distances(features[fold == k], one_class[fold == k])
-    return max(float(np.median(held)), old_scale) if in_scenes else float(np.median(held))
+    return float(np.median(held))
 
 
 def unknown_mask(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None) -> torch.Tensor:
@@ -463,8 +459,7 @@ def fit_unknown_rejection(
                                group_transforms=group_transforms)
     predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
     scenes = " (some composed into scenes)" if group_transforms else ""
-    rule = fit_rule(predictions, targets, len(classes), f"{len(dataset)} {split} images{scenes}", params)
-    return {**rule, IN_SCENES: True} if rule is not None and group_transforms else rule
+    return fit_rule(predictions, targets, len(classes), f"{len(dataset)} {split} images{scenes}", params)
 
 
 def label_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None, mode: str,

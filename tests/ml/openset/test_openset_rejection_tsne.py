@@ -12,7 +12,6 @@ from ml.config import EvaluateParams, LossParams
 from ml.openset.heads import build_open_set_detector
 from ml.openset.rejection import (
     BODY,
-    IN_SCENES,
     NORM,
     BodyRule,
     class_scales,
@@ -222,19 +221,3 @@ def test_a_champions_body_rule_is_extended_by_the_new_class_mean():
     view_targets = [{"boxes": torch.tensor([BOX]), "labels": torch.tensor([3])}] * 12
     wide = BodyRule.from_json(extend_body_rule(rule, views, view_targets, 3, "12 gate images"))
     assert wide.scales[2] > 10 * np.median(old.scales)  # spread 2.0 against the old classes' 0.3
-
-
-def test_a_new_class_seen_only_on_plain_views_gets_at_least_the_old_spread_of_a_rule_fitted_in_scenes():
-    preds, targets, _ = _body_data()
-    rule = fit_rule(preds, targets, 2, "24 train images", EvaluateParams())
-    rng = np.random.default_rng(4)
-    views = [{**_pred([BOX], [3], [0.9], [10.0]),
-              "body_features": torch.tensor((np.full(6, 5.0) + rng.normal(0, 0.01, 6))[None],
-                                            dtype=torch.float32)} for _ in range(12)]
-    view_targets = [{"boxes": torch.tensor([BOX]), "labels": torch.tensor([3])}] * 12
-    old_median = np.median(BodyRule.from_json(rule).scales)
-    plain = BodyRule.from_json(extend_body_rule(rule, views, view_targets, 3, "12 gate images"))
-    assert plain.scales[2] < old_median / 10  # tight plain views: a tight spread of its own
-    in_scenes = BodyRule.from_json(extend_body_rule({**rule, IN_SCENES: True}, views, view_targets, 3,
-                                                    "12 gate images"))
-    assert in_scenes.scales[2] == pytest.approx(old_median, rel=1e-6)
