@@ -233,10 +233,10 @@ def load_with_loss(path: Path, loss: LossParams):
 
 def learn_train_params(train: TrainParams, learn: LearnParams, seconds: float) -> TrainParams:
     """The ``train`` section as a registration trains: its budget, its learning rate and
-    warm-up, its checkpoint period, no held-out split (the gate evaluates afterwards) and no
-    scenes (``train.scene_p`` is base training's: a registration's scene pictures would need
-    their pixels, not the cached body maps its half minute depends on, and the cut-outs ~4 s;
-    not measured yet)."""
+    warm-up, its checkpoint period, no held-out split (the gate evaluates afterwards) and none
+    of base training's scenes (``train.scene_p``): a registration composes only its new views,
+    at ``learn.scene_p`` (:func:`new_object_scenes`), so the replayed pictures keep their
+    cached body maps."""
     return train.model_copy(update={
         "time_budget_s": float(seconds), "lr": learn.lr, "warmup_steps": learn.warmup_steps,
         "val_fraction": 0.0, "checkpoint_every_s": learn.checkpoint_every_s,

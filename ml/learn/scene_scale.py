@@ -3,7 +3,7 @@
 A capture session films one object from close by (the robot circles it), while the scenes the
 model works on show several objects from the cell's working distance. Learned only from its
 close-ups, the new class is the one "bigger than all the others", and the detector takes that
-shortcut: in a scene it then calls every object by the new name, with a box too big. Two
+shortcut: in a scene it then calls every object by the new name, with a box too big. One
 remedy uses the sizes measured here: zoom the new views out
 (:func:`ml.engine.presets.scene_zoom_out`) by the ratio of their object size to the old
 classes'. The other composes the new views into scenes among other objects
