@@ -2,7 +2,8 @@
 
     python -m benchmarks.near_unknowns [--root DIR] [--eth80 apple,car,cow,cup,pear]
                                        [--sim pear,orange,plum,kiwi,ficus]
-                                       [--base-budget 300] [--sim-base-budget 150] [--tag NAME]
+                                       [--base-budget 300] [--sim-base-budget 150]
+                                       [--quantiles 0.01,0.001] [--tag NAME]
 
 The bases are :mod:`benchmarks.first_try`'s (made the same way when absent, kept when
 present under ``--root``):
@@ -18,7 +19,9 @@ present under ``--root``):
 
 Per row: known-class detections at score >= 0.8 a picture with the base's unknown rule off
 and on (``objreg detect --unknown drop``), the known class they name most, and the base's known
-recall at 0.8 on its own test split with the rule off and on (what the rule costs).
+recall at 0.8 on its own test split with the rule off and on (what the rule costs). With
+``--quantiles``, the same again for the rule fitted anew at each ``evaluate.unknown_quantile``
+(the trade between near unknowns let through and known objects filed as unknown).
 
 Prints the table; writes ``benchmarks/results/near_unknowns[_TAG].json``.
 """
@@ -45,48 +48,72 @@ def _load_champion(ws: Path):
     return load_model("champion", w, connect(w.mlflow_tracking_uri(params)), params.detector_model), w, params
 
 
-def known_detections(model, paths: list[Path]) -> dict[str, Any]:
-    """Known-class detections at score >= :data:`SCORE` a picture over ``paths``, with the
-    unknown rule off and on, and how many of them each known class made (rule off)."""
-    from ml.evaluation import predict
+def known_detections(model, predictions, rule) -> dict[str, Any]:
+    """Known-class detections at score >= :data:`SCORE` a picture in ``predictions``, with the
+    unknown ``rule`` off and on, and how many of them each known class made (rule off)."""
     from ml.openset.rejection import unknown_mask
 
-    predictions = predict(model, paths, SCORE)
     off = on = 0
     named: Counter[str] = Counter()
     for p in predictions:
-        unknown = unknown_mask(p, model.unknown_rejection)
-        off += len(p["scores"])
-        on += int((~unknown).sum())
-        named.update(model.classes[int(label) - 1] for label in p["labels"])
-    n = max(1, len(paths))
-    return {"pictures": len(paths), "known_per_picture": round(off / n, 3),
+        sure = p["scores"] >= SCORE
+        unknown = unknown_mask(p, rule)
+        off += int(sure.sum())
+        on += int((sure & ~unknown).sum())
+        named.update(model.classes[int(label) - 1] for label in p["labels"][sure])
+    n = max(1, len(predictions))
+    return {"pictures": len(predictions), "known_per_picture": round(off / n, 3),
             "known_per_picture_rule_on": round(on / n, 3),
             "named_most": named.most_common(1)[0][0] if named else "-",
             "named": dict(named.most_common())}
 
 
-def known_recall(model, ws, params) -> dict[str, float]:
-    """Recall at score >= :data:`SCORE` on the base's test split, the unknown rule off and on."""
+def test_split(model, ws, params):
+    """``(predictions, targets)`` of ``model`` on the workspace's test split."""
     import torch
 
     from ml.dataset.versioning import DataRepo
     from ml.engine.data import image_records
-    from ml.evaluation import evaluate_predictions, predict
-    from ml.openset.rejection import unknown_mask
+    from ml.evaluation import predict
 
     manifest = DataRepo(ws, params.workspace).manifest()
     records = image_records(manifest[manifest["split"] == "test"], model.classes)
-    predictions = predict(model, [ws.data_dir / r.image for r in records])
-    kept = [{k: p[k][~unknown_mask(p, model.unknown_rejection)] for k in ("boxes", "labels", "scores")}
-            for p in predictions]
     targets = [{"boxes": torch.as_tensor(r.boxes), "labels": torch.as_tensor(r.labels)} for r in records]
+    return predict(model, [ws.data_dir / r.image for r in records]), targets
+
+
+def known_recall(model, predictions, targets, rule, backend: str) -> dict[str, float]:
+    """Recall at score >= :data:`SCORE` over ``predictions``, the unknown ``rule`` off and on."""
+    from ml.evaluation import evaluate_predictions
+    from ml.openset.rejection import unknown_mask
+
+    kept = [{k: p[k][~unknown_mask(p, rule)] for k in ("boxes", "labels", "scores")} for p in predictions]
     out = {}
     for key, ps in (("recall", predictions), ("recall_rule_on", kept)):
-        report = evaluate_predictions(ps, targets, model.classes, score_threshold=SCORE,
-                                      backend=params.evaluate.backend, ap50_95=False)
+        report = evaluate_predictions(ps, targets, model.classes, score_threshold=SCORE, backend=backend,
+                                      ap50_95=False)
         out[key] = round(float(report.summary["recall"]), 3)
     return out
+
+
+def rules_of(model, ws, params, quantiles: list[float]) -> dict[str, Any]:
+    """The champion's own rule, and with ``quantiles`` the rule fitted again as base training
+    fits it (one pass over its pictures) at each ``evaluate.unknown_quantile``."""
+    from ml.dataset.versioning import DataRepo
+    from ml.engine.runner import training_scenes
+    from ml.openset.rejection import fit_rule, rule_fit_predictions
+
+    rules = {"fitted": model.unknown_rejection}
+    if not quantiles:
+        return rules
+    manifest = DataRepo(ws, params.workspace).manifest()
+    scenes = training_scenes(manifest, model.classes, ws.data_dir, params.train)
+    predictions, targets, fitted_on = rule_fit_predictions(model, manifest, ws.data_dir, params.evaluate,
+                                                           group_transforms=scenes)
+    for q in quantiles:
+        evaluate = params.evaluate.model_copy(update={"unknown_quantile": q})
+        rules[f"quantile {q:g}"] = fit_rule(predictions, targets, len(model.classes), fitted_on, evaluate)
+    return rules
 
 
 def eth80_views(label: str) -> list[Path]:
@@ -95,25 +122,35 @@ def eth80_views(label: str) -> list[Path]:
     return [ETH80 / image for image in eth80_rows((label,), (1, 2, 3, 4, 5))["image"]]
 
 
-def judge_base(ws: Path, base: str, unknowns: dict[str, list[Path]], far: list[Path]) -> list[dict[str, Any]]:
-    """One row per near unknown shown to the champion of ``ws``, and one for the far unknowns."""
+def judge_base(ws: Path, base: str, unknowns: dict[str, list[Path]], far: list[Path],
+               quantiles: list[float]) -> list[dict[str, Any]]:
+    """One row per near unknown shown to the champion of ``ws`` and one for the far unknowns,
+    for each of its rules (:func:`rules_of`)."""
+    from ml.evaluation import predict
+
     model, w, params = _load_champion(ws)
-    recall = known_recall(model, w, params)
+    rules = rules_of(model, w, params, quantiles)
+    test_predictions, targets = test_split(model, w, params)
+    sets = [*unknowns.items(), ("grocery photos (far)", far)]
+    shown = {kind: predict(model, paths, SCORE) for kind, paths in sets}
     rows = []
-    for kind, paths in [*unknowns.items(), ("grocery photos (far)", far)]:
-        rows.append({"base": base, "unknown": kind, "far": kind.endswith("(far)"),
-                     **known_detections(model, paths), **recall})
-        print(table(rows[-1:]), flush=True)
+    for name, rule in rules.items():
+        recall = known_recall(model, test_predictions, targets, rule, params.evaluate.backend)
+        for kind, predictions in shown.items():
+            rows.append({"base": base, "rule": name, "unknown": kind, "far": kind.endswith("(far)"),
+                         **known_detections(model, predictions, rule), **recall})
+            print(table(rows[-1:]), flush=True)
     return rows
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| base | unknown shown | pictures | known det./picture @0.8: rule off / on | named most | "
-             "known recall @0.8 on the base's test split: off / on |", "|---|---|---|---|---|---|"]
+    lines = ["| base | rule | unknown shown | pictures | known det./picture @0.8: rule off / on | "
+             "named most | known recall @0.8 on the base's test split: off / on |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['base']} | {r['unknown']} | {r['pictures']} | {r['known_per_picture']:.2f} / "
-                     f"{r['known_per_picture_rule_on']:.2f} | {r['named_most']} | "
-                     f"{r['recall']:.3f} / {r['recall_rule_on']:.3f} |")
+        lines.append(f"| {r['base']} | {r['rule']} | {r['unknown']} | {r['pictures']} | "
+                     f"{r['known_per_picture']:.2f} / {r['known_per_picture_rule_on']:.2f} | "
+                     f"{r['named_most']} | {r['recall']:.3f} / {r['recall_rule_on']:.3f} |")
     return "\n".join(lines)
 
 
@@ -128,8 +165,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--sim", default=",".join(SIM_KINDS))
     parser.add_argument("--base-budget", type=float, default=300.0)
     parser.add_argument("--sim-base-budget", type=float, default=150.0)
+    parser.add_argument("--quantiles", default="",
+                        help="Also fit each base's rule again at these evaluate.unknown_quantile "
+                             "values (comma-separated) and judge each.")
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
+    quantiles = [float(q) for q in args.quantiles.split(",") if q]
     eth80 = _names(args.eth80, ETH80_CLASSES, "--eth80")
     sim = _names(args.sim, SIM_KINDS, "--sim")
     for needed in (ETH80 / "boxes.csv", GROCERY):
@@ -142,7 +183,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for label in eth80:
         ws = root / f"eth80-no-{label}"
         ensure_eth80_base(ws, tuple(c for c in ETH80_CLASSES if c != label), args.base_budget)
-        rows += judge_base(ws, f"ETH-80 without {label}", {f"{label} (5 instances)": eth80_views(label)}, far)
+        rows += judge_base(ws, f"ETH-80 without {label}", {f"{label} (5 instances)": eth80_views(label)}, far,
+                           quantiles)
         write_result(result, {"root": str(root), "rows": rows})
     if sim:
         ws = root / "sim"
@@ -152,7 +194,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             folder = capture(ws, kind, seed=SIM_CAPTURE_SEED)
             views = [sorted((folder / side).iterdir()) for side in ("front", "back")]
             unknowns[f"sim {kind}"] = [*views[0], *views[1]]
-        rows += judge_base(ws, "sim (apple, tomato, lime, lemon, banana)", unknowns, far)
+        rows += judge_base(ws, "sim (apple, tomato, lime, lemon, banana)", unknowns, far, quantiles)
         write_result(result, {"root": str(root), "rows": rows})
     print("\n" + table(rows))
     print(f"wrote {result}")

@@ -443,23 +443,43 @@ def fit_unknown_rejection(
     max_images: int = 600,
     group_transforms: Mapping[str, Callable] | None = None,
 ) -> dict[str, Any] | None:
-    """Fit the rule (:func:`fit_rule`) on up to ``max_images`` images of ``split`` holding known
-    objects (spread evenly over the manifest, so every class is seen); None when the model finds
-    none of them. 600: the body rule's 320-channel covariance from 120 images (123 true
-    positives) called 41 of 239 known ETH-80 detections unknown, from 600 one (its 1 %).
-    ``group_transforms`` (record group -> transform, as :class:`DetectionDataset` takes them):
-    e.g. the scenes base training composed (:func:`ml.engine.runner.training_scenes`), so that
-    the rule also knows what a known object among other things looks like to the body."""
-    classes = list(model.classes)
+    """Fit the rule (:func:`fit_rule`) on :func:`rule_fit_predictions`; None when the model
+    finds no known object there."""
+    fitted = rule_fit_predictions(model, manifest, data_root, params, split=split,
+                                  max_images=max_images, group_transforms=group_transforms)
+    if fitted is None:
+        return None
+    predictions, targets, fitted_on = fitted
+    return fit_rule(predictions, targets, len(model.classes), fitted_on, params)
+
+
+def rule_fit_predictions(
+    model: nn.Module,
+    manifest: pd.DataFrame,
+    data_root: str | Path,
+    params: EvaluateParams,
+    *,
+    split: str = "train",
+    max_images: int = 600,
+    group_transforms: Mapping[str, Callable] | None = None,
+) -> tuple[list[dict[str, torch.Tensor]], list[dict[str, torch.Tensor]], str] | None:
+    """``(predictions, targets, what they are)`` the rule is fitted on: ``model`` on up to
+    ``max_images`` images of ``split`` holding known objects (spread evenly over the manifest,
+    so every class is seen); None without such images. 600: the body rule's 320-channel
+    covariance from 120 images (123 true positives) called 41 of 239 known ETH-80 detections
+    unknown, from 600 one (its 1 %). ``group_transforms`` (record group -> transform, as
+    :class:`DetectionDataset` takes them): e.g. the scenes base training composed
+    (:func:`ml.engine.runner.training_scenes`), so that the rule also knows what a known
+    object among other things looks like to the body."""
     rows = manifest[(manifest["split"] == split) & (manifest["role"] == "known")]
-    records = image_records(rows, classes)
+    records = image_records(rows, list(model.classes))
     if not records:
         return None
     dataset = DetectionDataset(evenly_spaced(records, max_images), data_root,
                                group_transforms=group_transforms)
     predictions, targets = predict_with_features(model, dataset, batch_size=params.batch_size)
     scenes = " (some composed into scenes)" if group_transforms else ""
-    return fit_rule(predictions, targets, len(classes), f"{len(dataset)} {split} images{scenes}", params)
+    return predictions, targets, f"{len(dataset)} {split} images{scenes}"
 
 
 def label_unknowns(prediction: Mapping[str, Any], rule: Mapping[str, Any] | None, mode: str,
