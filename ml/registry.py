@@ -64,14 +64,13 @@ def _download_into(client: MlflowClient, version: RegisteredModel, cache: Path) 
     partial = Path(tempfile.mkdtemp(prefix=f".{cache.name}.", suffix=".partial", dir=cache.parent))
     try:
         folder = download_checkpoint(client, version, partial)
-        if (cache / WEIGHTS_FILE).is_file():
-            return  # another download finished first
-        shutil.rmtree(cache, ignore_errors=True)
         try:
-            os.replace(folder, cache)
+            os.rename(folder, cache)  # fails onto a folder that has files: never deletes one
         except OSError:
-            if not (cache / WEIGHTS_FILE).is_file():
-                raise
+            if (cache / WEIGHTS_FILE).is_file():
+                return  # another download finished first; the caller may be reading it now
+            os.rename(cache, partial / "stale")  # a broken leftover: set aside, not deleted in place
+            os.rename(folder, cache)
     finally:
         shutil.rmtree(partial, ignore_errors=True)
 

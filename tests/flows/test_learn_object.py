@@ -177,10 +177,13 @@ def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained,
     it more of each epoch, judged again on the same gate; held back still (the bar is out of
     reach), the registration ends with one line of advice, also on the version in MLflow."""
     cap = make_captures(trained, tmp_path / "kiwi")
-    # the point figures decide (on its two held-out views the spread lets AP50 0.4 reach 1.0)
+    # the point figures decide (on its two held-out views the spread lets AP50 0.4 reach 1.0);
+    # random new rows that a near-zero rate cannot move keep the bar out of reach in both passes
+    # (at the default rate a 6 s first pass has reached AP50 1.0, and the test found no repair)
     set_params(trained, {"registry": {"new_class_min_ap50": 1.0, "max_old_class_drop": 1.0,
                                       "gate_resamples": 0},
-                         "learn": {"max_train_s": 12.0, "first_pass_min_s": 0.0, "repair_share": 0.6}})
+                         "learn": {"max_train_s": 12.0, "first_pass_min_s": 0.0, "repair_share": 0.6,
+                                   "lr": 1e-9, "new_class_init": "random"}})
     info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
 
     assert not info["promoted"] and info["registered"]["alias"] == "challenger"
