@@ -26,16 +26,18 @@ def small(tmp_path):
 
 
 class _StepClock(HookBase):
-    """Records each step's wall time."""
+    """Records each step's wall time, and when each ended."""
 
     def __init__(self):
         self.times = []
+        self.ends = []
 
     def before_step(self):
         self._t0 = time.perf_counter()
 
     def after_step(self):
-        self.times.append(time.perf_counter() - self._t0)
+        self.ends.append(time.perf_counter())
+        self.times.append(self.ends[-1] - self._t0)
 
 
 def test_time_budget_is_respected_within_5_percent(small, tmp_path):
@@ -59,7 +61,13 @@ def test_time_budget_is_respected_within_5_percent(small, tmp_path):
     step = statistics.median(clock.times)
     if step > 0.05 * budget:  # the load rose sharply between the probe and the run
         pytest.skip(f"steps of {step:.2f} s cannot resolve a 5% bound of a {budget} s budget")
-    assert abs(took - budget) <= 0.05 * budget, (took, result.steps)
+    assert took <= 1.05 * budget, (took, result.steps)
+    # Early only by the step it expected next: the median of the last five, end to end (a loaded
+    # run, 2026-12-24, saw its last steps slow beside the other test worker and stopped 2.4 s
+    # early, rightly: another step would have run late).
+    last = [b - a for a, b in zip(clock.ends[-6:], clock.ends[-5:])]
+    expected_next = statistics.median(last)
+    assert budget - took <= expected_next + 0.05 * budget, (took, last)
     # the cosine was fitted to the budget: training ended near the end of the schedule
     assert result.final_lr < 0.25 * params.lr, result.final_lr
     assert result.checkpoint_path is not None and result.checkpoint_path.is_file()
