@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import ETH80, RESULTS, SHARED_DATA, set_params, timed_run, write_result
+from benchmarks.common import ETH80, RESULTS, SHARED_DATA, load_version, set_params, timed_run, write_result
 from benchmarks.services import OBJREG
 
 CLASSES = ("apple", "car", "cow", "cup", "pear")
@@ -202,13 +202,8 @@ def judge(ws: Path, truth, data_root: Path, refit_rule: bool = False,
     rule calls unknown left out, as ``objreg detect --unknown drop`` does). ``refit_rule``:
     the rule fitted anew as base training fits it now, for a base trained before."""
     from ml.openset.rejection import describe_rule
-    from ml.registry import load_model
-    from ml.tracking import connect
-    from ml.workspace import Workspace
 
-    w = Workspace(ws)
-    params = w.load_params()
-    model = load_model(version, w, connect(w.mlflow_tracking_uri(params)), params.detector_model)
+    model, w, params = load_version(ws, version)
     if refit_rule:
         model.unknown_rejection = _refit_rule(w, params, model)
     figures: dict[str, Any] = {"rule": describe_rule(model.unknown_rejection),

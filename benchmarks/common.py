@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import time
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,27 @@ def write_result(path: Path, result: dict[str, Any], indent: int = 2) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=indent, default=str) + "\n")
     return path
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A Markdown table: ``header``'s cells, then each row's cells (already formatted, or
+    anything ``str`` writes as wanted)."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def load_version(workspace: Path, ref: str = "champion"):
+    """``(model, Workspace, Params)``: the detector ``ref`` (an alias or a version) of the
+    workspace at ``workspace``, from its MLflow registry, in eval mode."""
+    from ml.registry import load_model
+    from ml.tracking import connect
+    from ml.workspace import Workspace
+
+    ws = Workspace(Path(workspace))
+    params = ws.load_params()
+    client = connect(ws.mlflow_tracking_uri(params))
+    return load_model(ref, ws, client, params.detector_model), ws, params
 
 
 def timed_run(args: list[str], env: dict[str, str] | None = None, timeout: float = 3600) -> float:

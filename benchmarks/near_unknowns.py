@@ -33,19 +33,9 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import ETH80, RESULTS, write_result
+from benchmarks.common import ETH80, RESULTS, load_version, markdown_table, write_result
 
 SCORE = 0.8
-
-
-def _load_champion(ws: Path):
-    from ml.registry import load_model
-    from ml.tracking import connect
-    from ml.workspace import Workspace
-
-    w = Workspace(ws)
-    params = w.load_params()
-    return load_model("champion", w, connect(w.mlflow_tracking_uri(params)), params.detector_model), w, params
 
 
 def known_detections(model, predictions, rule) -> dict[str, Any]:
@@ -128,7 +118,7 @@ def judge_base(ws: Path, base: str, unknowns: dict[str, list[Path]], far: list[P
     for each of its rules (:func:`rules_of`)."""
     from ml.evaluation import predict
 
-    model, w, params = _load_champion(ws)
+    model, w, params = load_version(ws)
     rules = rules_of(model, w, params, quantiles)
     test_predictions, targets = test_split(model, w, params)
     sets = [*unknowns.items(), ("grocery photos (far)", far)]
@@ -144,14 +134,12 @@ def judge_base(ws: Path, base: str, unknowns: dict[str, list[Path]], far: list[P
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| base | rule | unknown shown | pictures | known det./picture @0.8: rule off / on | "
-             "named most | known recall @0.8 on the base's test split: off / on |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['base']} | {r['rule']} | {r['unknown']} | {r['pictures']} | "
-                     f"{r['known_per_picture']:.2f} / {r['known_per_picture_rule_on']:.2f} | "
-                     f"{r['named_most']} | {r['recall']:.3f} / {r['recall_rule_on']:.3f} |")
-    return "\n".join(lines)
+    return markdown_table(
+        ["base", "rule", "unknown shown", "pictures", "known det./picture @0.8: rule off / on",
+         "named most", "known recall @0.8 on the base's test split: off / on"],
+        ([r["base"], r["rule"], r["unknown"], r["pictures"],
+          f"{r['known_per_picture']:.2f} / {r['known_per_picture_rule_on']:.2f}", r["named_most"],
+          f"{r['recall']:.3f} / {r['recall_rule_on']:.3f}"] for r in rows))
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

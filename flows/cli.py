@@ -90,13 +90,16 @@ def sim_capture(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder for the session.")],
     views: Annotated[int | None, typer.Option(help="Views per side (default: sim.views_per_side).")] = None,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    beside: Annotated[str, typer.Option(help="Kinds beside it, e.g. apple,lime (a mixed session).")] = "",
+    copies: Annotated[int, typer.Option(min=1, help="How many of the object stand in the views.")] = 1,
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Render one capture session: front/, back/, empty.png, poses.csv, ground_truth.csv."""
     _, params = activate(workspace)
     from flows.simulate import simulate_capture
 
-    out.print(simulate_capture(out_dir, object_kind, params.sim, seed, views))
+    kinds = [k.strip() for k in beside.split(",") if k.strip()]
+    out.print(simulate_capture(out_dir, object_kind, params.sim, seed, views, kinds, copies))
 
 
 # ---------------------------------------------------------------------------- dataset

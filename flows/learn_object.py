@@ -59,7 +59,7 @@ from ml.learn.advice import advice_line
 from ml.learn.lock import describe_place, registration_lock
 from ml.learn.merge import quarantine_flagged, session_change
 from ml.workspace import Workspace
-from tasks.labeling import label_images, publish_contact_sheet
+from tasks.labeling import label_images, publish_contact_sheet, resolve_mixed_views
 from tasks.versioning import checkout_data, commit_data, recover_data
 
 
@@ -154,7 +154,8 @@ def _register(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, 
     info: dict[str, Any] = {"label": label, "session": session, "champion": champion,
                             "data_version_before": prior, "resumed": resuming}
     if not resuming:
-        info.update(_add_views(ws, params, clock, repo, label, session, front, back, work, review))
+        info.update(_add_views(ws, params, clock, repo, label, session, front, back, work, review,
+                               champion_path))
     else:
         print(f"session {session} is already in the data: continuing its registration")
         info["data_version"] = prior
@@ -223,10 +224,12 @@ class RegisteredElsewhere(LearnError):
 
 
 def _add_views(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo, label: str,
-               session: str, front: Path, back: Path | None, work: Path, review: bool) -> dict[str, Any]:
+               session: str, front: Path, back: Path | None, work: Path, review: bool,
+               champion_path: Path | None) -> dict[str, Any]:
     """Stages 2-4: ingest, label and commit the views as a new data version; ``{"ingest",
     "views", "data_version"}``."""
-    results, ingest = _ingest_and_label(ws, params, clock, front, back, session, work, review)
+    results, ingest = _ingest_and_label(ws, params, clock, front, back, session, work, review,
+                                        champion_path)
     with clock("merge"):
         change, counts = session_change(results, label, session, ingest["labeler"],
                                         params.learn.holdout_fraction, Path(ingest["staging"]),
@@ -236,8 +239,10 @@ def _add_views(ws: Workspace, params: Params, clock: StageClock, repo: DataRepo,
 
 
 def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: Path,
-                      back: Path | None, session: str, work: Path, review: bool):
-    """Stages 2-3: the accepted, labelled views (capture order) and a JSON-able summary."""
+                      back: Path | None, session: str, work: Path, review: bool,
+                      champion_path: Path | None):
+    """Stages 2-3: the accepted, labelled views (capture order; a mixed view resolved by the
+    champion) and a JSON-able summary."""
     from tasks.ingest import ingest_captures_task
 
     _set_aside(ws.staging_dir / session)  # left by an earlier, interrupted attempt
@@ -252,6 +257,10 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
 
             checkpoint = Path(learned_checkpoint(params.label, ws))
         results = label_images(images, ingested.empty_image, params.label, checkpoint=checkpoint)
+        results, mixed = resolve_mixed_views(results, champion_path, params.label)
+        if mixed:
+            print(f"{mixed} views show more than the new object: the champion named the known "
+                  "ones, the rest boxed as the new object")
         failpoint("label")
         results, flagged = _keep_labelled(results, review)
         if flagged:
@@ -264,7 +273,8 @@ def _ingest_and_label(ws: Workspace, params: Params, clock: StageClock, front: P
         sheet = publish_contact_sheet(results + flagged, work / "contact_sheet.jpg",
                                       title=session, artifact_key="learn-labels")
     summary = {"accepted": ingested.n_accepted, "quarantined": ingested.n_quarantined + len(flagged),
-               "labelled": len(results), "flagged": len(flagged), "labeler": params.label.labeler,
+               "labelled": len(results), "flagged": len(flagged), "mixed": mixed,
+               "labeler": params.label.labeler,
                "quarantine": [*ingested.quarantined[["file", "reason"]].to_dict("records"),
                               *({"file": r.image.name, "reason": f"label: {r.flags_text}"}
                                 for r in flagged)],

@@ -6,6 +6,7 @@ workspace changes), so there is nothing to orchestrate or track.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from ml.config import SimParams
@@ -32,12 +33,16 @@ def simulate_base(out_dir: Path, classes: list[str], instances: int, sim: SimPar
 
 
 def simulate_capture(out_dir: Path, kind: str, sim: SimParams, seed: int,
-                     views: int | None) -> str:
-    """One capture session of ``kind``: front/, back/, empty.png, poses.csv, ground_truth.csv."""
-    _check_kinds([kind])
+                     views: int | None, beside: Sequence[str] = (), copies: int = 1) -> str:
+    """One capture session of ``kind``: front/, back/, empty.png, poses.csv, ground_truth.csv;
+    with known kinds ``beside`` it and ``copies`` of it, a mixed one."""
+    _check_kinds([kind, *beside])
     with progress_bar(f"capture {kind}") as progress:
         session = capture_session(out_dir, kind, sim, seed, views_per_side=views,
-                                  progress=progress)
+                                  progress=progress, beside=beside, copies=copies)
     n = len(session.images())
-    return (f"wrote {n} views of {kind} to {session.root} (front/, back/, empty.png, "
+    mixed = ""
+    if beside or copies > 1:
+        mixed = f" ({copies} of it" + (f", beside {', '.join(beside)}" if beside else "") + ")"
+    return (f"wrote {n} views of {kind}{mixed} to {session.root} (front/, back/, empty.png, "
             f"poses.csv; true boxes in ground_truth.csv, for evaluation only)")

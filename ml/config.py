@@ -281,6 +281,17 @@ class LabelParams(Section):
     border_margin_px: int = Field(default=1, ge=0)  # box within this of the edge: touches_border
     cluster_gap_px: int = Field(default=6, ge=0)  # boxes further apart: several_objects
     several_min_rel: float = Field(default=0.25, ge=0.0, le=1.0)  # 2nd cluster's weight vs 1st
+    # A registration's views flagged several_objects are resolved with the champion
+    # (ml/labeling/mixed.py): an object group it detects at mixed_known_score or more, at IoU
+    # mixed_known_iou, is that known object (labelled as its class); the others are the new
+    # object's copies. 0.8: the unknown-object gate's score (1.0: it names none, all are copies).
+    mixed_known_score: float = Field(default=0.8, ge=0.0, le=1.0)
+    mixed_known_iou: float = Field(default=0.5, gt=0.0, le=1.0)
+    # ... and a group is the new object only when it gives it no known class this score or more;
+    # a group in between leaves the view flagged (the champion half knows it). 0.3: no known object
+    # labelled as new in 160 mixed sim views, 12 accepted (0.5: 2 known as new, 21 accepted; 0.8:
+    # 26, 80), benchmarks.mixed_captures (docs/labelling.md "Mixed captures").
+    mixed_new_max_score: float = Field(default=0.3, ge=0.0, le=1.0)
     # Mask labelers (classical, background).
     work_size: int = Field(default=320, ge=64)  # long side the masks are computed at (speed)
     min_component_frac: float = Field(default=0.001, ge=0.0, lt=1.0)  # of the image: else noise

@@ -13,7 +13,8 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import LabelParams, TrainParams
-from ml.labeling import LabelResult, contact_sheet, make_labeler, split_flagged
+from ml.labeling import SEVERAL_OBJECTS, LabelResult, contact_sheet, make_labeler, split_flagged
+from ml.labeling.mixed import resolve_with_champion
 from ml.tracking import connect
 from tasks.artifacts import image_markdown
 
@@ -28,6 +29,18 @@ def label_images(
 ) -> list[LabelResult]:
     """Label ``images`` (one object each) with ``labeler`` (default ``params.labeler``)."""
     return make_labeler(params, labeler, checkpoint).label(images, reference)
+
+
+@task(name="resolve-mixed-views", cache_policy=NO_CACHE)
+def resolve_mixed_views(results: list[LabelResult], champion_path: Path | None,
+                        params: LabelParams) -> tuple[list[LabelResult], int]:
+    """The views flagged ``several_objects`` resolved with the champion at ``champion_path``
+    (:func:`ml.labeling.mixed.resolve_with_champion`); none without a champion."""
+    if champion_path is None or not any(SEVERAL_OBJECTS in r.flags for r in results):
+        return list(results), 0
+    from ml.detector.checkpoint import load_checkpoint  # torch-heavy: only for a mixed capture
+
+    return resolve_with_champion(results, load_checkpoint(champion_path), params)
 
 
 def sheet_markdown(results: list[LabelResult], sheet: Path, title: str) -> str:

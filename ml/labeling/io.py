@@ -9,7 +9,7 @@ from typing import Any
 import pandas as pd
 
 from ml.dataset.fsutil import sha256_file
-from ml.labeling.types import LabelResult
+from ml.labeling.types import Box, LabelResult
 
 BOXES_COLUMNS: tuple[str, ...] = ("file", "x1", "y1", "x2", "y2", "confidence", "flags")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -63,22 +63,31 @@ def manifest_rows(
     split: str,
     image_path: Any = None,
 ) -> list[dict[str, Any]]:
-    """Manifest rows (``ml.dataset.schema``) for labelled images: one known box each, with
-    ``box_source`` ``auto:<labeler>`` and the flags joined by ";". ``image_path(result) -> str``
-    gives the path under ``data/`` (default: the file name). Images without a box are left out
-    (a capture of an object with no box is no background picture)."""
+    """Manifest rows (``ml.dataset.schema``) for labelled images: a ``class_name`` box for each
+    of the result's :attr:`~ml.labeling.types.LabelResult.boxes` (``box_source``
+    ``auto:<labeler>``, the flags joined by ";"), and one for each known object the champion
+    recognised beside it (its own class, ``box_source`` ``auto:champion``).
+    ``image_path(result) -> str`` gives the path under ``data/`` (default: the file name).
+    Images without a box are left out (a capture of an object with no box is no background
+    picture)."""
     from ml.dataset.manifest import make_rows
 
     rows: list[dict[str, Any]] = []
     for r in results:
         if r.box is None:
             continue
-        x1, y1, x2, y2 = r.box
         rel = image_path(r) if image_path is not None else Path(r.image).name
-        rows += make_rows(
-            rel, sha256_file(Path(r.image)), r.width, r.height,
-            [{"class_name": class_name, "x1": x1, "y1": y1, "x2": x2, "y2": y2,
-              "flags": r.flags_text}],
-            split=split, session=session, box_source=f"auto:{labeler}",
-        )
+        digest = sha256_file(Path(r.image))
+        new = [_box_row(class_name, box, r.flags_text) for box in r.boxes]
+        rows += make_rows(rel, digest, r.width, r.height, new, split=split, session=session,
+                          box_source=f"auto:{labeler}")
+        if r.known_objects:
+            known = [_box_row(name, box, "") for box, name in r.known_objects]
+            rows += make_rows(rel, digest, r.width, r.height, known, split=split, session=session,
+                              box_source="auto:champion")
     return rows
+
+
+def _box_row(class_name: str, box: Box, flags: str) -> dict[str, Any]:
+    x1, y1, x2, y2 = box
+    return {"class_name": class_name, "x1": x1, "y1": y1, "x2": x2, "y2": y2, "flags": flags}

@@ -1,7 +1,8 @@
 """Contact sheet: every labelled image as a thumbnail with its box, in one picture.
 
 Green box = accepted, red box + flag text = flagged, thin grey boxes = the raw candidates
-(before merging), an optional blue box = a true box (benchmarks). People would rather look than
+(before merging), a thin purple box = a known object the champion named beside the new one (a
+mixed capture, with its class), an optional blue box = a true box (benchmarks). People would rather look than
 read: the sheet is what an operator checks before a session's labels go into training.
 """
 
@@ -20,6 +21,7 @@ GREEN = (60, 200, 60)
 RED = (40, 40, 230)
 GREY = (160, 160, 160)
 BLUE = (230, 140, 30)
+PURPLE = (170, 60, 170)
 _CAPTION_PX = 30
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -52,9 +54,13 @@ def tile(result: LabelResult, thumb: int, truth: Box | None = None) -> np.ndarra
     if truth is not None:
         p1, p2 = _scaled(truth, s)
         cv2.rectangle(canvas, p1, p2, BLUE, 1)
+    for box, name in result.known_objects:
+        p1, p2 = _scaled(box, s)
+        cv2.rectangle(canvas, p1, p2, PURPLE, 1)
+        cv2.putText(canvas, name, (p1[0] + 2, p1[1] + 10), _FONT, 0.33, PURPLE, 1, cv2.LINE_AA)
     colour = GREEN if result.ok else RED
-    if result.box is not None:
-        p1, p2 = _scaled(result.box, s)
+    for box in result.boxes:
+        p1, p2 = _scaled(box, s)
         cv2.rectangle(canvas, p1, p2, colour, 2)
     font = 0.36
     name = _fit_text(f"{result.confidence:.2f} {result.image.name}", thumb, font)

@@ -47,6 +47,10 @@ class LabelResult:
         raw_boxes: the labeler's candidate boxes before post-processing, best first.
         flags: quality-control flags (see :data:`FLAGS`); empty when the label looks fine.
         width / height: the image size in pixels.
+        extra_boxes: further boxes of the new object (copies of it) in a resolved mixed capture
+            (:mod:`ml.labeling.mixed`); empty for a single-object view.
+        known_objects: ``(box, class name)`` of the known objects the champion recognised
+            beside it in a mixed capture: labelled as theirs, never as the new object.
     """
 
     image: Path
@@ -57,6 +61,13 @@ class LabelResult:
     width: int = 0
     height: int = 0
     raw_scores: tuple[float, ...] = field(default=(), compare=False)
+    extra_boxes: tuple[Box, ...] = ()
+    known_objects: tuple[tuple[Box, str], ...] = ()
+
+    @property
+    def boxes(self) -> tuple[Box, ...]:
+        """Every box of the new object in the image: ``box`` first, then ``extra_boxes``."""
+        return () if self.box is None else (self.box, *self.extra_boxes)
 
     @property
     def ok(self) -> bool:

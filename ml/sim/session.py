@@ -7,7 +7,12 @@ Folder layout written by :func:`capture_session`::
       front/front_000.jpg   views_per_side views of the front side
       back/back_000.jpg     ... of the flipped object
       poses.csv             file, side, view, azimuth_deg, elevation_deg, rotation_deg, scale
-      ground_truth.csv      file, class_name, x1, y1, x2, y2, width, height (evaluation only)
+      ground_truth.csv      file, class_name, x1, y1, x2, y2, width, height (evaluation only;
+                            a row an object: a mixed session lists the known ones beside too)
+
+A *mixed* session (``beside``, ``copies``) photographs the object with known objects standing
+beside it, or as several copies: the camera circles them all, so their places turn in the
+picture from view to view, and it stands back to keep them in view.
 
 The lamp rides on the robot with the camera, so the light stays put in the image while the
 camera circles the object: the object turns in the picture, its shadow keeps its direction.
@@ -17,7 +22,7 @@ Small per-view changes remain (lamp jitter, camera position over the paper, expo
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -37,6 +42,8 @@ from ml.sim.subject import Subject, cutout_subject, procedural_subject, render_s
 
 POSE_COLUMNS = ("file", "side", "view", "azimuth_deg", "elevation_deg", "rotation_deg", "scale")
 _MAX_SESSION_SIZE = 0.75  # of the image's short side
+_MIXED_ZOOM = 0.5  # a mixed session's camera stands this much further back (sizes x this)
+_MIXED_GAP = 1.4  # centre distance to a neighbour: this x the half sizes of the two (apart, not touching)
 
 
 @dataclass(frozen=True)
@@ -131,6 +138,8 @@ def capture_session(
     image_format: str = "jpg",
     jpeg_quality: int = 92,
     progress: Callable[[int, int], None] | None = None,
+    beside: Sequence[str] = (),
+    copies: int = 1,
 ) -> CaptureSession:
     """Simulate the cell teaching one object: ``views_per_side`` (default
     ``sim.views_per_side``) photos of each side, plus ``empty.png``, ``poses.csv`` and
@@ -139,11 +148,14 @@ def capture_session(
     ``kind`` is a procedural kind, or with ``cutouts`` a class or instance of that library (a
     real object, front = its views with azimuth < 180). ``class_name`` (default: the kind /
     the cut-out's class) goes into ``ground_truth.csv``. ``progress(done, total)`` after each
-    image. Byte-identical output for the same arguments.
+    image. Byte-identical output for the same arguments. ``beside``: procedural kinds standing
+    beside the object in every view (a mixed session); ``copies``: how many of the object.
     """
     n = sim.views_per_side if views_per_side is None else int(views_per_side)
     if n < 1:
         raise ValueError("views_per_side must be >= 1")
+    if copies < 1:
+        raise ValueError("copies must be >= 1")
     rng = make_rng(seed, "session", kind)
     if cutouts is not None:
         subject = cutout_subject(cutouts, kind, rng, class_name)
@@ -168,6 +180,9 @@ def capture_session(
     paper = paper_texture(rng, height + 2 * margin, width + 2 * margin, sim.paper_texture)
     short = min(width, height)
     base_size = min(object_size(subject, rng, sim, sim.session_zoom), _MAX_SESSION_SIZE * short)
+    neighbours = _neighbours(subject, name, beside, copies, seed, kind, sim)
+    if neighbours:
+        base_size *= _MIXED_ZOOM
     empty, _ = photograph(
         [],
         light,
@@ -189,31 +204,69 @@ def capture_session(
             vr = make_rng(seed, "session", kind, side, k)
             view_light = replace(light, azimuth=light.azimuth + math.radians(vr.normal(0.0, 2.0)))
             placed, pose = _view(subject, side, k, n, start, base_size, view_light, vr, sim)
+            around = _place_neighbours(neighbours, placed, pose, base_size, view_light, vr, sim)
             dx, dy = (int(v) for v in vr.integers(0, 2 * margin + 1, 2))
             crop = paper[dy : dy + height, dx : dx + width]
-            image, boxes = photograph([placed], view_light, crop, vr, sim)
+            image, boxes = photograph([placed, *(p for p, _ in around)], view_light, crop, vr, sim)
             file = f"{side}/{side}_{k:03d}.{image_format}"
             write_image(
                 folder / f"{side}_{k:03d}.{image_format}", image, image_format, jpeg_quality
             )
             poses.append({"file": file, **pose})
-            box = boxes[0]
-            if box is not None:
-                truth.append(
-                    {
-                        "file": file,
-                        "class_name": name,
-                        "x1": box[0],
-                        "y1": box[1],
-                        "x2": box[2],
-                        "y2": box[3],
-                        "width": width,
-                        "height": height,
-                    }
-                )
+            for box, class_name in zip(boxes, [name, *(c for _, c in around)], strict=True):
+                if box is not None:
+                    truth.append({"file": file, "class_name": class_name, "x1": box[0], "y1": box[1],
+                                  "x2": box[2], "y2": box[3], "width": width, "height": height})
             done += 1
             if progress is not None:
                 progress(done, total)
     pd.DataFrame(poses, columns=list(POSE_COLUMNS)).to_csv(session.poses_csv, index=False)
     pd.DataFrame(truth, columns=list(COLUMNS)).to_csv(session.ground_truth_csv, index=False)
     return session
+
+
+@dataclass(frozen=True)
+class _Neighbour:
+    """An object standing beside the session's subject: where on the table, how big."""
+
+    subject: Subject
+    class_name: str
+    angle: float  # radians around the subject, at the first view
+    size: float  # longest extent in pixels at the session's zoom, before _MIXED_ZOOM
+
+
+def _neighbours(subject: Subject, name: str, beside: Sequence[str], copies: int, seed: int,
+                kind: str, sim: SimParams) -> list[_Neighbour]:
+    """The known kinds ``beside`` (fresh instances) and ``copies - 1`` more of ``subject``,
+    spread evenly around it."""
+    rng = make_rng(seed, "session", kind, "beside")
+    others = [(procedural_subject(k, rng), k) for k in beside] + [(subject, name)] * (copies - 1)
+    start = float(rng.uniform(0.0, 2.0 * math.pi))
+    return [_Neighbour(s, c, start + 2.0 * math.pi * j / len(others),
+                       object_size(s, rng, sim, sim.session_zoom))
+            for j, (s, c) in enumerate(others)]
+
+
+def _place_neighbours(neighbours: Sequence[_Neighbour], subject: Placed, pose: dict, base_size: float,
+                      light: Lighting, rng: np.random.Generator, sim: SimParams) -> list[tuple[Placed, str]]:
+    """Each neighbour rendered for this view (the camera's azimuth turns their places around
+    the subject), beside the subject's placed sprite, inside the image."""
+    box = subject.box()
+    if box is None or not neighbours:
+        return []
+    cx, cy = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
+    turn = math.radians(pose["azimuth_deg"])
+    placed = []
+    for nb in neighbours:
+        size = nb.size * _MIXED_ZOOM
+        distance = _MIXED_GAP * (max(box[2] - box[0], box[3] - box[1]) + size) / 2.0
+        angle = nb.angle - turn
+        center = (cx + distance * math.cos(angle), cy + distance * math.sin(angle))
+        view = View(pose["azimuth_deg"], pose["elevation_deg"], float(rng.uniform(0, 360)), "front")
+        roll = float(rng.normal(0.0, 6.0))
+        sprite, _, _ = render_subject(nb.subject, view, size, light, roll, rng)
+        fitted = _fit(warp_sprite(sprite, center, roll, random_tilt(rng, sim)), sim.image_width,
+                      sim.image_height)
+        if fitted is not None:
+            placed.append((fitted, nb.class_name))
+    return placed

@@ -34,9 +34,11 @@ def set_params(workspace: Path, values: dict) -> None:
     path.write_text(yaml.safe_dump(raw))
 
 
-def make_captures(workspace: Path, out: Path, kind: str = "kiwi", views: int = 6, seed: int = 7) -> Path:
-    """A simulated capture session of ``kind`` (``views`` a side) in ``out``."""
-    capture_session(out, kind, Workspace(workspace).load_params().sim, seed, views_per_side=views)
+def make_captures(workspace: Path, out: Path, kind: str = "kiwi", views: int = 6, seed: int = 7,
+                  **mixed) -> Path:
+    """A simulated capture session of ``kind`` (``views`` a side) in ``out``; ``mixed``: the
+    session's ``beside`` / ``copies``."""
+    capture_session(out, kind, Workspace(workspace).load_params().sim, seed, views_per_side=views, **mixed)
     return out
 
 

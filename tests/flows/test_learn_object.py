@@ -171,6 +171,22 @@ def test_time_queued_behind_another_registration_is_not_in_the_budget():
     assert 2.0 <= clock.elapsed < 3.0 and 2.0 <= clock.stages["startup"] < 3.0
 
 
+def test_a_capture_of_two_copies_registers_both_boxes_of_every_view(trained, tmp_path):
+    """Each view shows two kiwis: flagged several_objects by the labeler, resolved with the
+    champion (told here to know nothing: the tiny one knows little), and committed with both
+    boxes."""
+    cap = make_captures(trained, tmp_path / "kiwi", views=10, copies=2)
+    set_params(trained, {"label": {"mixed_known_score": 1.0, "mixed_new_max_score": 1.0}})
+    info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+
+    assert info["ingest"]["mixed"] == info["ingest"]["labelled"] >= 8
+    ws = Workspace(trained)
+    rows = DataRepo(ws, ws.load_params().workspace).manifest()
+    session = rows[rows["session"] == info["session"]]
+    assert set(session["class_name"]) == {"kiwi"}
+    assert (session.groupby("image").size() == 2).all()
+
+
 def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained, tmp_path):
     """With seconds to spare (here: a 12 s training and no floor for the first pass), a first
     judgement that holds the new class back sends the kept seconds to a second pass that gives

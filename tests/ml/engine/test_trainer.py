@@ -65,7 +65,7 @@ def test_time_budget_is_respected_within_5_percent(small, tmp_path):
     # Early only by the step it expected next: the median of the last five, end to end (a loaded
     # run, 2026-12-24, saw its last steps slow beside the other test worker and stopped 2.4 s
     # early, rightly: another step would have run late).
-    last = [b - a for a, b in zip(clock.ends[-6:], clock.ends[-5:])]
+    last = [b - a for a, b in zip(clock.ends[-6:-1], clock.ends[-5:], strict=True)]
     expected_next = statistics.median(last)
     assert budget - took <= expected_next + 0.05 * budget, (took, last)
     # the cosine was fitted to the budget: training ended near the end of the schedule
