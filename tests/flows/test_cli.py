@@ -101,6 +101,20 @@ def test_sim_capture_writes_a_session(tmp_path):
     assert (session / "empty.png").is_file() and (session / "ground_truth.csv").is_file()
 
 
+def test_sim_capture_of_a_mixed_session_lists_every_object(tmp_path):
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump({"sim": {"image_width": 192, "image_height": 144}}))
+    result = objreg("sim", "capture", "--object", "kiwi", "--views", "2", "--beside", "apple",
+                    "--copies", "2", "--out", str(tmp_path / "kiwi"), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "(2 of it, beside apple)" in result.stdout
+    truth = pd.read_csv(tmp_path / "kiwi" / "ground_truth.csv")
+    per_view = truth.groupby("file")["class_name"].apply(sorted)
+    assert len(per_view) == 4 and all(names == ["apple", "kiwi", "kiwi"] for names in per_view)
+    refused = objreg("sim", "capture", "--object", "kiwi", "--beside", "unicorn", "--out",
+                     str(tmp_path / "u"), cwd=tmp_path)
+    assert refused.returncode != 0 and "unicorn" in refused.stderr and not (tmp_path / "u").exists()
+
+
 def test_learn_refuses_bad_requests_with_one_line_and_no_change(workspace, tmp_path):
     before = (workspace / "data.dvc").read_text()
     (tmp_path / "front").mkdir()
