@@ -36,8 +36,10 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert info["time_budget_s"] == params.learn.time_budget_s  # not the warm worker's
     looks = info["training"]["before_training_s"]  # the row's start, the confusion look, set-up
     assert set(looks) == {"imprint", "confusion", "setup"} and min(looks.values()) >= 0
-    # the set-up and the looks come out of the training's seconds: the stage keeps to them
-    assert info["stages_s"]["train"] <= info["train_budget_s"] + 1.5
+    # the set-up and the looks come out of the training's seconds: the stage keeps to them,
+    # within a step (beside the other test worker a fresh-clone run, 2026-12-24, took 5.9 s of 4)
+    step_s = info["training"]["seconds"] / max(1, info["training"]["steps"])
+    assert info["stages_s"]["train"] <= info["train_budget_s"] + 1.5 + step_s, info["training"]
     assert info["judge_estimate_s"] > 0  # what the budget kept for the judge stage
     rows = repo.manifest()
     session = rows[rows["session"] == info["session"]]
