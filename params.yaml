@@ -208,8 +208,8 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   mixed_known_iou: 0.5
   # ... and a group is the new object only when it gives it no known class this score or more;
   # a group in between leaves the view flagged (the champion half knows it). 0.3: no known object
-  # labelled as new in 160 mixed sim views, 12 accepted (0.5: 2 known as new, 21 accepted; 0.8:
-  # 26, 80), benchmarks.mixed_captures (docs/labelling.md "Mixed captures").
+  # labelled as new in 160 mixed sim views, 11 accepted (0.5: 2 known as new, 23 accepted; 0.8:
+  # 33, 83), benchmarks.mixed_captures (docs/labelling.md "Mixed captures").
   mixed_new_max_score: 0.3
   # Mask labelers (classical, background).
   # long side the masks are computed at (speed)

@@ -72,6 +72,17 @@ def judge(results, truth, kind: str) -> dict[str, Any]:
             "known_as_new": known_as_new, "known_objects": known_total, "known_named": known_named}
 
 
+def _rules(text: str) -> list[tuple[float, float]]:
+    """``--rules``: ``KNOWN/NEW`` pairs, comma-separated (empty: none given)."""
+    try:
+        rules = [tuple(float(v) for v in pair.split("/")) for pair in text.split(",") if pair]
+    except ValueError:
+        rules = [()]
+    if any(len(r) != 2 for r in rules):
+        raise SystemExit(f"--rules {text!r}: pairs KNOWN/NEW such as 0.8/0.3, comma-separated")
+    return rules  # type: ignore[return-value]
+
+
 def _headline(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ious = sorted(r["mean_iou"] for r in rows if r["mean_iou"] is not None)
     return {"sessions": len(rows), "views": sum(r["views"] for r in rows),
@@ -103,6 +114,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     "compare, e.g. 0.8/0.8,0.8/0.5 (default: params').")
     ap.add_argument("--out", type=Path, default=RESULTS / "cache" / "mixed-captures")
     args = ap.parse_args(argv)
+    rules = _rules(args.rules)
     if not (args.workspace / "params.yaml").is_file():
         raise SystemExit(f"{args.workspace}: no workspace (python -m benchmarks.first_try makes one)")
 
@@ -111,8 +123,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     champion, _, params = load_version(args.workspace)
     known = list(champion.classes)
-    ours = (params.label.mixed_known_score, params.label.mixed_new_max_score)
-    rules = [tuple(float(v) for v in r.split("/")) for r in args.rules.split(",")] if args.rules else [ours]
+    rules = rules or [(params.label.mixed_known_score, params.label.mixed_new_max_score)]
     rows = []
     for s in sessions([k for k in args.kinds.split(",") if k], known, args.views, args.out, params.sim):
         session = s["session"]

@@ -289,8 +289,8 @@ class LabelParams(Section):
     mixed_known_iou: float = Field(default=0.5, gt=0.0, le=1.0)
     # ... and a group is the new object only when it gives it no known class this score or more;
     # a group in between leaves the view flagged (the champion half knows it). 0.3: no known object
-    # labelled as new in 160 mixed sim views, 12 accepted (0.5: 2 known as new, 21 accepted; 0.8:
-    # 26, 80), benchmarks.mixed_captures (docs/labelling.md "Mixed captures").
+    # labelled as new in 160 mixed sim views, 11 accepted (0.5: 2 known as new, 23 accepted; 0.8:
+    # 33, 83), benchmarks.mixed_captures (docs/labelling.md "Mixed captures").
     mixed_new_max_score: float = Field(default=0.3, ge=0.0, le=1.0)
     # Mask labelers (classical, background).
     work_size: int = Field(default=320, ge=64)  # long side the masks are computed at (speed)

@@ -14,7 +14,6 @@ from prefect.cache_policies import NO_CACHE
 
 from ml.config import LabelParams, TrainParams
 from ml.labeling import SEVERAL_OBJECTS, LabelResult, contact_sheet, make_labeler, split_flagged
-from ml.labeling.mixed import resolve_with_champion
 from ml.tracking import connect
 from tasks.artifacts import image_markdown
 
@@ -38,7 +37,9 @@ def resolve_mixed_views(results: list[LabelResult], champion_path: Path | None,
     (:func:`ml.labeling.mixed.resolve_with_champion`); none without a champion."""
     if champion_path is None or not any(SEVERAL_OBJECTS in r.flags for r in results):
         return list(results), 0
-    from ml.detector.checkpoint import load_checkpoint  # torch-heavy: only for a mixed capture
+    # torch and the evaluation code (~7 s to import): only for a mixed capture
+    from ml.detector.checkpoint import load_checkpoint
+    from ml.labeling.mixed import resolve_with_champion
 
     return resolve_with_champion(results, load_checkpoint(champion_path), params)
 

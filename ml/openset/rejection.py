@@ -34,7 +34,7 @@ import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 import pandas as pd
@@ -433,20 +433,19 @@ def describe_rule(rule: Mapping[str, Any]) -> str:
     return f"body distance > {rule['threshold']:.3g}"
 
 
-def fit_unknown_rejection(
-    model: nn.Module,
-    manifest: pd.DataFrame,
-    data_root: str | Path,
-    params: EvaluateParams,
-    *,
-    split: str = "train",
-    max_images: int = 600,
-    group_transforms: Mapping[str, Callable] | None = None,
-) -> dict[str, Any] | None:
-    """Fit the rule (:func:`fit_rule`) on :func:`rule_fit_predictions`; None when the model
-    finds no known object there."""
-    fitted = rule_fit_predictions(model, manifest, data_root, params, split=split,
-                                  max_images=max_images, group_transforms=group_transforms)
+class RuleFitImages(TypedDict, total=False):
+    """Which pictures the rule is fitted on (:func:`rule_fit_predictions`' keywords)."""
+
+    split: str
+    max_images: int
+    group_transforms: Mapping[str, Callable] | None
+
+
+def fit_unknown_rejection(model: nn.Module, manifest: pd.DataFrame, data_root: str | Path,
+                          params: EvaluateParams, **images: Unpack[RuleFitImages]) -> dict[str, Any] | None:
+    """Fit the rule (:func:`fit_rule`) on :func:`rule_fit_predictions` (``images``: its
+    keywords); None when the model finds no known object there."""
+    fitted = rule_fit_predictions(model, manifest, data_root, params, **images)
     if fitted is None:
         return None
     predictions, targets, fitted_on = fitted

@@ -180,7 +180,7 @@ def capture_session(
     paper = paper_texture(rng, height + 2 * margin, width + 2 * margin, sim.paper_texture)
     short = min(width, height)
     base_size = min(object_size(subject, rng, sim, sim.session_zoom), _MAX_SESSION_SIZE * short)
-    neighbours = _neighbours(subject, name, beside, copies, seed, kind, sim)
+    neighbours = _neighbours(subject, name, beside, copies, base_size, seed, kind, sim)
     if neighbours:
         base_size *= _MIXED_ZOOM
     empty, _ = photograph(
@@ -204,7 +204,7 @@ def capture_session(
             vr = make_rng(seed, "session", kind, side, k)
             view_light = replace(light, azimuth=light.azimuth + math.radians(vr.normal(0.0, 2.0)))
             placed, pose = _view(subject, side, k, n, start, base_size, view_light, vr, sim)
-            around = _place_neighbours(neighbours, placed, pose, base_size, view_light, vr, sim)
+            around = _place_neighbours(neighbours, placed, pose, view_light, vr, sim)
             dx, dy = (int(v) for v in vr.integers(0, 2 * margin + 1, 2))
             crop = paper[dy : dy + height, dx : dx + width]
             image, boxes = photograph([placed, *(p for p, _ in around)], view_light, crop, vr, sim)
@@ -235,20 +235,21 @@ class _Neighbour:
     size: float  # longest extent in pixels at the session's zoom, before _MIXED_ZOOM
 
 
-def _neighbours(subject: Subject, name: str, beside: Sequence[str], copies: int, seed: int,
-                kind: str, sim: SimParams) -> list[_Neighbour]:
-    """The known kinds ``beside`` (fresh instances) and ``copies - 1`` more of ``subject``,
-    spread evenly around it."""
+def _neighbours(subject: Subject, name: str, beside: Sequence[str], copies: int, size: float,
+                seed: int, kind: str, sim: SimParams) -> list[_Neighbour]:
+    """The known kinds ``beside`` (fresh instances, sized as a session sizes them) and
+    ``copies - 1`` more of ``subject`` (its ``size``), spread evenly around it."""
     rng = make_rng(seed, "session", kind, "beside")
-    others = [(procedural_subject(k, rng), k) for k in beside] + [(subject, name)] * (copies - 1)
+    known = [(procedural_subject(k, rng), k) for k in beside]
     start = float(rng.uniform(0.0, 2.0 * math.pi))
-    return [_Neighbour(s, c, start + 2.0 * math.pi * j / len(others),
-                       object_size(s, rng, sim, sim.session_zoom))
-            for j, (s, c) in enumerate(others)]
+    others = [(s, k, object_size(s, rng, sim, sim.session_zoom)) for s, k in known]
+    others += [(subject, name, size)] * (copies - 1)
+    return [_Neighbour(s, c, start + 2.0 * math.pi * j / len(others), z)
+            for j, (s, c, z) in enumerate(others)]
 
 
-def _place_neighbours(neighbours: Sequence[_Neighbour], subject: Placed, pose: dict, base_size: float,
-                      light: Lighting, rng: np.random.Generator, sim: SimParams) -> list[tuple[Placed, str]]:
+def _place_neighbours(neighbours: Sequence[_Neighbour], subject: Placed, pose: dict, light: Lighting,
+                       rng: np.random.Generator, sim: SimParams) -> list[tuple[Placed, str]]:
     """Each neighbour rendered for this view (the camera's azimuth turns their places around
     the subject), beside the subject's placed sprite, inside the image."""
     box = subject.box()

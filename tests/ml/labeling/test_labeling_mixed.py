@@ -10,8 +10,8 @@ import torch
 from ml.config import LabelParams, SimParams
 from ml.dataset.classes import ClassRegistry
 from ml.dataset.manifest import assign_class_ids, rows_frame, validate
-from ml.labeling import SEVERAL_OBJECTS, BackgroundLabeler, iou, manifest_rows
-from ml.labeling.mixed import known_class, resolve_mixed, resolve_session
+from ml.labeling import LOW_CONFIDENCE, SEVERAL_OBJECTS, BackgroundLabeler, iou, manifest_rows
+from ml.labeling.mixed import holds_known, known_class, object_groups, resolve_mixed, resolve_session
 from ml.sim.session import capture_session
 
 KNOWN = ("apple", "lime")
@@ -62,6 +62,7 @@ def test_the_champion_names_the_known_objects_and_the_new_one_is_boxed(beside):
         gt = _truth_of(truth, result)
         pear = tuple(gt[gt["class_name"] == "pear"][["x1", "y1", "x2", "y2"]].iloc[0])
         assert SEVERAL_OBJECTS not in result.flags and result.extra_boxes == ()
+        assert LOW_CONFIDENCE not in result.flags  # the confidence now counts every object found
         assert iou(result.box, pear) >= 0.8, (result.image.name, result.box, pear)
         assert sorted(name for _, name in result.known_objects) == ["apple", "lime"]
 
@@ -117,3 +118,21 @@ def test_a_resolved_view_becomes_manifest_rows_of_both_classes(beside, tmp_path)
     assert set(rows.loc[rows["class_name"] != "pear", "box_source"]) == {"auto:champion"}
     classes = ClassRegistry()
     assert len(validate(assign_class_ids(rows, classes), classes)) == 3  # rows that agree on their image
+
+
+def test_a_group_holding_a_known_object_without_being_it_leaves_the_view_flagged(beside):
+    """Objects touching make one group; a known detection inside it (IoU under 0.5 with the
+    group) says so, and the view is not resolved."""
+    truth, results = beside
+    result = results[0]
+    pear_group = next(box for box, _, whole in object_groups(result, LabelParams()) if whole
+                      and known_class(box, _champion_sees(_truth_of(truth, result)), 0.8, 0.5) is None)
+    x1, y1, x2, y2 = pear_group
+    inside = (x1, y1, (x1 + x2) // 2, (y1 + y2) // 2)  # a quarter of the group: IoU 0.25
+    touching = _champion_sees(_truth_of(truth, result))
+    touching["boxes"] = torch.cat([touching["boxes"], torch.tensor([inside], dtype=torch.float32)])
+    touching["scores"] = torch.cat([touching["scores"], torch.tensor([0.9])])
+    touching["class_names"] = [*touching["class_names"], "apple"]
+    assert holds_known(pear_group, touching, 0.8)
+    assert not holds_known(pear_group, _champion_sees(_truth_of(truth, result)), 0.8)
+    assert resolve_mixed(result, touching, LabelParams()) == result
