@@ -1,15 +1,16 @@
 # objreg parameters: one section per flow/stage, validated by ml/config.py (unknown keys and
 # wrong types are errors naming the key). CPU-sized defaults; paper settings noted beside them.
+# Written by `python tools/write_params.py` from ml/config.py: edit that file, not this one.
 
 workspace:  # Where the workspace's state lives. Relative paths are relative to the workspace.
   mlflow_tracking_uri: ''  # empty: sqlite:///<workspace>/mlflow.db
   # A Prefect server's API (http://host:4200/api); empty: $PREFECT_API_URL, else a temporary
   # server per command.
   prefect_api_url: ''
-  mlflow_artifacts: mlartifacts
-  prefect_home: .prefect
+  mlflow_artifacts: mlartifacts  # artifact folder of the sqlite store
+  prefect_home: .prefect  # Prefect's home (temporary server's db)
   dvc_remote: .dvc-remote  # a folder, or s3://bucket/path, ssh://host/path
-  dvc_remote_name: local
+  dvc_remote_name: local  # the DVC remote's name in .dvc/config
   # An ssh:// remote's private key file (kept in .dvc/config.local, never committed); empty:
   # the SSH agent's or ~/.ssh's keys.
   dvc_remote_keyfile: ''
@@ -21,8 +22,8 @@ workspace:  # Where the workspace's state lives. Relative paths are relative to 
   service_timeout_s: 30  # one MLflow HTTP request
   # A registration refuses to start with less free disk than its copies need plus this.
   min_free_mb: 200.0
-  # This robot cell's name (letters, digits, - and _; empty: one cell alone). Tagged objreg.cell
-  # on every MLflow run and model version (docs/cells.md).
+  # This robot cell's name (letters, digits, - and _; empty: a single cell). Tagged
+  # ``objreg.cell`` on every MLflow run and model version the workspace makes.
   cell: ''
   # A trainer's name (``objreg deploy --trainer <name>`` on the trainer): registrations then
   # train, judge and register there, the views travelling through the DVC remote; empty:
@@ -32,29 +33,29 @@ workspace:  # Where the workspace's state lives. Relative paths are relative to 
   trainer_pickup_s: 120.0
 
 seed:  # The seed dataset ``objreg init`` generates (deterministic for ``seed``).
-  seed: 0
-  classes: [apple, tomato, lime, lemon, banana]
-  # 200 a class, a fifth of the scenes as test: the learn gate then judges 36-44 old boxes a class
-  # (at 0.15 of 160: 24 banana boxes, where one box moves AP50 by 4 points; docs/learning.md).
+  seed: 0  # the seed scenes' random seed
+  classes: [apple, tomato, lime, lemon, banana]  # sim kinds (ml.sim) the base learns
+  # 200 a class with a fifth of the scenes as test: the learn gate judges 36-44 old boxes a
+  # class (at 160 a class, 24 banana boxes: one box moved AP50 by 4 points).
   instances_per_class: 200
-  test_fraction: 0.2
-  unknown_kinds: 20
-  unknown_images_per_kind: 2
-  image_format: jpg
-  jpeg_quality: 92
+  test_fraction: 0.2  # share of scenes in the test split
+  unknown_kinds: 20  # workshop kinds shown as unknown objects
+  unknown_images_per_kind: 2  # pictures of each unknown kind
+  image_format: jpg  # the seed pictures' file format
+  jpeg_quality: 92  # 50-100
 
 sim:  # The simulated robot cell (camera, light, paper, objects).
-  image_width: 576
-  image_height: 432
-  views_per_side: 30
-  objects_per_scene_min: 1
-  objects_per_scene_max: 4
-  shadow_strength: 0.45
-  light_gradient: 0.25
-  vignetting: 0.3
-  noise_sigma: 3.0
-  blur_max: 1.2
-  exposure_jitter: 0.15
+  image_width: 576  # px; the camera picture
+  image_height: 432  # px
+  views_per_side: 30  # views a capture session takes per side
+  objects_per_scene_min: 1  # objects in a base scene, at least
+  objects_per_scene_max: 4  # and at most
+  shadow_strength: 0.45  # 0-1: the light a shadow takes away
+  light_gradient: 0.25  # 0-1: paper brightness drop across it
+  vignetting: 0.3  # 0-1: the lens's corner darkening
+  noise_sigma: 3.0  # sensor noise std, grey levels
+  blur_max: 1.2  # defocus blur sigma, px, drawn up to this
+  exposure_jitter: 0.15  # 0-1: gain drawn within +- this
   light_elevation_min_deg: 35.0  # lamp above the table
   light_elevation_max_deg: 65.0  # (low: long shadows)
   shadow_softness: 0.006  # penumbra blur, fraction of width
@@ -89,18 +90,16 @@ model:  # The detector. CPU-sized defaults; the paper's settings are noted besid
   rpn_post_nms_top_n_test: 150  # torchvision: 1000
   rpn_batch_size_per_image: 128  # torchvision: 256
   box_batch_size_per_image: 32  # torchvision: 512; keras-frcnn: 32
-  box_score_thresh: 0.05
-  box_nms_thresh: 0.5
-  # One name an object: after the per-class NMS, drop a detection that overlaps a higher-scoring
-  # one of another class by this IoU (null: off, as torchvision). Off: on 10 registrations
-  # across objects (benchmarks.first_try's what-if, 2026-12-24) 0.5 cut the false detections
-  # between a new and an old class (median 0.04 -> 0.03 a picture, eth80 pear-cow 0.21 -> 0.01)
-  # but took the new class's own boxes where an old class outscored it (sim plum 0.86 -> 0.63
-  # unseen) and the old class's where the new one did (apple learned: worst old drop 7.9 -> 17.9).
+  box_score_thresh: 0.05  # detections kept above this score
+  box_nms_thresh: 0.5  # per-class NMS IoU (torchvision's)
+  # One name an object: after the per-class NMS, a detection overlapping a higher-scoring one
+  # of another class by more than this IoU is dropped (a class-agnostic NMS); None: off, as in
+  # torchvision. Off by default: it turns a new class firing beside an old one into a miss of
+  # whichever scored lower (docs/first-try.md "One name a box").
   box_one_name_iou: null
-  box_detections_per_img: 50
-  anchor_sizes: [32, 64, 128, 256]
-  aspect_ratios: [0.5, 1.0, 2.0]
+  box_detections_per_img: 50  # at most this many detections a picture
+  anchor_sizes: [32, 64, 128, 256]  # px, one per FPN level
+  aspect_ratios: [0.5, 1.0, 2.0]  # height / width of the anchors
   # Backbone stages left trainable (counted from the top). None: torchvision's rule, 3 when
   # backbone_weights is set, all otherwise. Range: lite0 0-8 (stem + 7 stages), mobilenet 0-6,
   # resnet18 0-5, vgg16 0-5 blocks.
@@ -110,21 +109,21 @@ model:  # The detector. CPU-sized defaults; the paper's settings are noted besid
 
 train:  # The training engine (base training and learning a new object share it).
   time_budget_s: 1200.0  # base training (learn: learn.time_budget_s)
-  max_epochs: null
-  max_steps: null
-  batch_size: 4
-  optimizer: sgd
+  max_epochs: null  # None: the time budget decides
+  max_steps: null  # None: the time budget decides
+  batch_size: 4  # pictures a step
+  optimizer: sgd  # sgd (torchvision's recipe) or adamw
   # 0.01: from scratch at batch 4, test mAP50 0.83 after 570 steps, 0.72 at lr 0.02 (paired
   # runs, benchmarks.base_training --max-steps 570 --threads 1); lr 0.04 had 0.04 at step 400.
   lr: 0.01
-  momentum: 0.9
-  weight_decay: 0.0001
-  warmup_steps: 50
-  seed: 0
+  momentum: 0.9  # sgd's
+  weight_decay: 0.0001  # L2 on the trained weights
+  warmup_steps: 50  # linear lr warm-up before the cosine
+  seed: 0  # sampling, augmentation and init seed
   num_threads: null  # None: all cores
-  num_workers: 0
-  hflip: 0.5
-  vflip: 0.0
+  num_workers: 0  # DataLoader processes (0: this one)
+  hflip: 0.5  # probability of a mirrored picture
+  vflip: 0.0  # probability of an upside-down picture
   # Random multiple of 90 degrees (keras-frcnn's rot_90, the rotation the paper trained with):
   # boxes stay exact. rotation_deg is a further small free rotation whose boxes are the rotated
   # corners' hull, i.e. loose (a disc rotated by 15 deg gets a box of IoU 0.67 with its true
@@ -132,16 +131,16 @@ train:  # The training engine (base training and learning a new object share it)
   # reached the simulated cell's mAP50 0.9 in 81 s against 110 s, and ETH-80 fold 5 0.954 against
   # 0.936 in 120 s (benchmarks.base_training, benchmarks.real_folds; docs/backbone.md).
   rot90: false
-  rotation_deg: 0.0
-  scale_min: 0.8
-  scale_max: 1.2
-  color_jitter: 0.2
-  val_fraction: 0.1
-  eval_every_s: 60.0
-  early_stop_patience: 3
-  early_stop_min_delta: 0.005
-  checkpoint_every_s: 60.0
-  log_every_steps: 10
+  rotation_deg: 0.0  # degrees, free: loose boxes
+  scale_min: 0.8  # random rescale of a picture, at least
+  scale_max: 1.2  # and at most
+  color_jitter: 0.2  # 0-1: brightness/contrast/saturation
+  val_fraction: 0.1  # train images held out for early stopping
+  eval_every_s: 60.0  # early stopping's evaluation period
+  early_stop_patience: 3  # evaluations without gain, then stop
+  early_stop_min_delta: 0.005  # mAP50 gain that counts as one
+  checkpoint_every_s: 60.0  # periodic checkpoint for --resume
+  log_every_steps: 10  # MLflow metrics every this many steps
   # "auto": cuda when available, else cpu; or an explicit torch device string.
   device: auto
   final_lr_factor: 0.01  # cosine ends at lr * this
@@ -156,26 +155,25 @@ train:  # The training engine (base training and learning a new object share it)
   scene_p: 0.0
   scene_max_objects: 4  # objects a scene, the sample's own included
   scene_size_min: 0.25  # object's longer side / scene's shorter
-  scene_size_max: 0.5
+  scene_size_max: 0.5  # and at most
   scene_short_side: 384  # px; a scene is up to 4:3
   scene_min_visible: 0.4  # less of an object left: no box
   scene_cutouts_per_class: 24  # GrabCut ~15-40 ms each, once a training
 
 evaluate:  # Evaluation and the operating point.
-  score_threshold: 0.5
-  iou_threshold: 0.5
-  batch_size: 4
+  score_threshold: 0.5  # the operating score: what counts as found
+  iou_threshold: 0.5  # a match to a true box (AP50: 0.5)
+  batch_size: 4  # pictures a forward pass
   # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
   backend: auto
   # The unknown-object rule that `objreg detect --unknown report|drop` applies, fitted by base
-  # training and by each registration. body_mahalanobis: a detection whose body map (under its
-  # box) is far from its class's is not a known object: 0-0.03 fruit photos a picture called a
-  # known class at score >= 0.8, where the norm rule (||F(x)|| small) let 0.17-0.81 through
-  # and, on ETH-80, cost up to 31 points of known recall (2026-12-19,
-  # benchmarks.openset_rejection; docs/openset.md).
+  # training and by each registration (ml.openset.rejection): body_mahalanobis, the distance of
+  # the body's map under a detection to its class's; norm, ||F(x)|| (the paper's magnitude),
+  # which let 0.17-0.81 unknown fruit a picture through as known (docs/openset.md).
   unknown_rule: body_mahalanobis
-  # Its threshold: the share of known objects held out from the fit it may call unknown. 0.01:
-  # no known recall lost on sim or ETH-80 (two seeds each); 0.05 lost 1-7 points.
+  # The share of known objects held out from the fit (body) or found when it is fitted (norm)
+  # that the rule may call unknown: its threshold. 0.01: no known recall lost on the sim or
+  # ETH-80 (two seeds each); 0.05 lost 1-7 points.
   unknown_quantile: 0.01
   # body_mahalanobis: each class's distances over its median held-out distance before that
   # threshold, a threshold per class scaled to the class's spread (docs/openset.md).
@@ -205,7 +203,7 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   # mixed_known_iou, is that known object (labelled as its class); the others are the new
   # object's copies. 0.8: the unknown-object gate's score (1.0: it names none, all are copies).
   mixed_known_score: 0.8
-  mixed_known_iou: 0.5
+  mixed_known_iou: 0.5  # the box overlap that makes it the same object
   # ... and a group is the new object only when it gives it no known class this score or more;
   # a group in between leaves the view flagged (the champion half knows it). 0.3: no known object
   # labelled as new in 160 mixed sim views, 11 accepted (0.5: 2 known as new, 23 accepted; 0.8:
@@ -239,7 +237,7 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   # Without an empty.png the reference is estimated from the image's margins, row by row,
   # and looser thresholds apply (real shadows on cloth shift the colour a little).
   estimated_chroma_threshold: 0.15
-  estimated_highlight_max_ratio: 1.6
+  estimated_highlight_max_ratio: 1.6  # highlight_max_ratio, margin reference
   # learned: a checkpoint of the class-agnostic detector (None: the registry's champion).
   learned_checkpoint: null
   # Detections kept (their merge is the box). 0.6: the fresh labeler's boxes beat 0.3's on
@@ -247,7 +245,7 @@ label:  # Automatic labelling of a new object's capture session (paper Sect. 5).
   learned_score_thresh: 0.6
   # Where the labeler starts: fresh = a new one-class detector of the base's architecture (the
   # ImageNet body where the backbone ships one), trained as the detector is; base = the base
-  # model's weights (the paper), only learned_trainable training.
+  # model's weights (the paper), only ``learned_trainable`` training.
   learned_init: fresh
   # What trains on top of the base model (learned_init: base): predictor (cls_score +
   # bbox_pred), roi_heads (box head + predictor: the paper's "classifier part"), heads (+ RPN), all.
@@ -271,7 +269,7 @@ ingest:  # Checks on a new object's captures before anything is labelled or stor
   max_files: 2000  # a captures folder holding more is refused
   max_file_mb: 100.0  # a bigger file is quarantined unread
   max_label_chars: 64  # the new object's label
-  min_side_px: 64
+  min_side_px: 64  # a smaller picture is refused
   max_aspect: 4.0  # long side / short side
   max_pixels: 40000000  # decompression-bomb limit, before decoding
   work_side_px: 320  # checks run on this long side (never upscaled)
@@ -283,9 +281,9 @@ ingest:  # Checks on a new object's captures before anything is labelled or stor
   # Duplicates: perceptual hash (256 bits) within this Hamming distance AND the 64 x 64 grey
   # thumbnails within duplicate_max_diff grey levels everywhere (after removing the median).
   duplicate_max_distance: 32
-  duplicate_max_diff: 30.0
+  duplicate_max_diff: 30.0  # grey levels (see above)
   camera_frames: 30  # ``--camera``: frames per side
-  camera_interval_s: 0.5
+  camera_interval_s: 0.5  # ``--camera``: seconds between frames
 
 learn:  # The learn-object flow: one new object, from its captures to a registered model.
   # The whole registration, from the command's start to the registered, judged model. 45:
@@ -304,15 +302,10 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # Old data replayed against forgetting: all, memory (replay_per_class chosen by
   # replay_selection), or none (naive fine-tuning; shows the forgetting).
   replay: memory
-  replay_per_class: 20
-  replay_selection: herding
-  # Share of each epoch from the new object; the rest are replayed old pictures, which are
-  # also the new class's negatives. 0.25 against 0.5, 11 paired cold registrations across
-  # objects (benchmarks.first_try, ETH-80 seeds 1-2 and the sim pear, 90 s, 97 steps either
-  # way): worst old drop on unseen instances 2.6 against 4.0 points (medians; 18.5 -> none and
-  # 21.1 -> 4.7 among them), false detections between the new class and an old one 0.10
-  # against 0.16 a picture (lower in 9 of 11), the new class the same; the sim pear worse
-  # (0.80 against 0.87 in fresh scenes) (docs/first-try.md "The new object's share").
+  replay_per_class: 20  # replay memory: pictures a class
+  replay_selection: herding  # herding (iCaRL's) or random
+  # Share of each epoch from the new object; the rest are replayed old pictures, the new
+  # class's negatives too. 0.25 forgot less than 0.5 across objects (docs/first-try.md).
   new_share: 0.25
   # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
   # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN).
@@ -335,7 +328,7 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   keep_old_rows: true
   lr: 0.01  # the heads' (RPN, box head, predictor)
   backbone_lr_factor: 0.1  # backbone + FPN: lr * this
-  warmup_steps: 5
+  warmup_steps: 5  # linear lr warm-up of a registration
   # Share of the new views zoomed out to the old classes' object size in the training data
   # (ml/learn/scene_scale.py): close-ups alone teach "the new class is the big object". Off:
   # at 0.75 the new class's AP50 on fresh cell scenes rose 0.40 -> 0.53, but on its held-out
@@ -346,9 +339,9 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # so that it is learned in clutter too; 0-1, 0: off. Needs background pictures.
   scene_p: 0.0
   # Old-class test images the judge runs (shared out over the classes). 200: 40 a class, where
-  # one box moves AP50 by ~2.5 points (at 60, ~8). With the cached body maps the ETH-80 gate of
-  # 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The simulated
-  # seed has 78 test images (36-44 boxes a class): all of them (docs/learning.md).
+  # one box moves AP50 by ~2.5 points (at 60, ~8). With the cached body maps the ETH-80 gate
+  # of 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The
+  # simulated seed has 78 test images (36-44 boxes a class): all of them.
   old_eval_max_images: 200
   # Images showing only unknown objects (role unknown) the judge runs both models on, to count
   # the candidate's unknown false positives (registry.max_unknown_fp_increase); 0: not judged.
@@ -367,15 +360,15 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # near the champion's classifier on every RoI it trains on, with this weight (0: off) and
   # softmax temperature.
   distill_weight: 0.0
-  distill_temperature: 2.0
+  distill_temperature: 2.0  # softmax temperature of that loss
   # The old classes the champion detects on the new object's training views (ml/learn/confusion.py:
   # at the operating score, on at least confusion_min_share of confusion_views of them) are the
   # ones the new class takes detections from; their replayed images are listed this many times
   # per epoch (1: off). 3: on ETH-80 no old class fell on unseen views in 3 of 3 paired seeds
   # (at 1: cow -3.5 in one); on the sim pear +4.6 points in fresh scenes (docs/learning.md).
   confused_replay_repeats: 3
-  confusion_views: 8
-  confusion_min_share: 0.25
+  confusion_views: 8  # training views the champion looks at
+  confusion_min_share: 0.25  # of them, to count a class as confused
   # The new class's predictor rows: random (small, zero-mean), imprint (from the box head's
   # features at 16 of its training views' boxes, ml/learn/imprint.py), or contrast (the row a
   # logistic regression finds between those boxes and the old objects' in 16 replayed pictures).
@@ -394,16 +387,16 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # A new and an old class confused on this share of the gate images showing one: a repair
   repair_confusion_share: 0.2
   # While the body is frozen, its maps of an image never change: they are cached
-  # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a step
-  # or a judgement runs only the FPN and the heads on them. old: the replayed old-class, unknown
-  # and background pictures and the gate images (flipped exactly: the mirrored image's own maps;
-  # no scale or colour jitter for them); all: the new views too; off.
+  # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a
+  # step or a judgement runs only the FPN and the heads on them. old: the replayed old-class,
+  # unknown and background pictures and the gate images (flipped exactly: the mirrored
+  # image's own maps; no scale or colour jitter for them); all: the new views too; off.
   feature_cache: old
   feature_cache_mb: 1024.0  # the folder's bound (least recently used go first)
 
 export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8.
   enabled: false  # the learn flow exports after promotion
-  opset: 17
+  opset: 17  # the ONNX opset, 11 at least
   num_rois: 150  # box head's fixed RoI batch (150 = one call per image)
   calibration_images: 32  # INT8 calibration, from the train split
   # onnxruntime calibration before the scales become powers of two (percentile: INT8 - FP32
@@ -413,16 +406,17 @@ export:  # ``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, 
   # copy of the model learns weights on the DPU's power-of-two int8 grid; 0 quantizes the
   # model's own weights. (see docs/fpga.md for what it gives)
   int8_fine_tune_steps: 100
-  int8_fine_tune_lr: 0.0001
+  int8_fine_tune_lr: 0.0001  # that fine-tune's learning rate
 
 registry:  # MLflow registry names and the gates that decide whether ``champion`` moves.
-  detector_model_name: objreg-detector
-  # false: all cells register into detector_model_name; true: each into <name>-<cell>.
+  detector_model_name: objreg-detector  # the MLflow registered model
+  # false: every cell registers into ``detector_model_name``; true: each into its own model,
+  # ``<detector_model_name>-<workspace.cell>`` (see Params.detector_model).
   model_per_cell: false
-  labeler_model_name: objreg-labeler
-  experiment_base: base-training
-  experiment_learn: learn-object
-  base_min_map50: 0.5
+  labeler_model_name: objreg-labeler  # the learned labeller's model
+  experiment_base: base-training  # MLflow experiment of base trainings
+  experiment_learn: learn-object  # and of registrations
+  base_min_map50: 0.5  # a base model's test mAP50, at least
   new_class_min_ap50: 0.8  # on its held-out views
   # AP50, champion - candidate. 0.02 at confidence 0.8: across 39 registrations of objects
   # the project was not tuned on (benchmarks.first_try), 5 false promotions, against 11 at
@@ -436,22 +430,21 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   # A new class firing on an old one's objects at the operating score, or the other way, on
   # more than this share of the gate images showing it (with gate_confidence): held back.
   max_confused_share: 0.1
-  # How many more unknown false positives (a known class at score >= 0.8 on an unknown object)
-  # than the champion a candidate may make on the judge's unknown-object images: a count (2)
-  # or a share of those objects ('10%').
+  # More unknown false positives (score >= 0.8) than the champion on the same unknown-object
+  # images that a candidate may make: a count (2) or a share of those objects ("10%").
   max_unknown_fp_increase: 10%
 
 serve:  # ``objreg serve``: the Prefect deployments and their schedules.
   base_retrain_cron: 0 3 * * *  # nightly at 03:00
-  timezone: UTC
+  timezone: UTC  # of the cron schedule
   # How often the runner asks the API for due runs; Prefect's default is 10 s, which a
   # learn-object run would spend of its minute waiting to be picked up.
   poll_s: 1.0
 
 demo:  # ``objreg demo``: the end-to-end run on the simulated cell.
-  # Base training inside the demo. At 150 s on the pretrained backbone `objreg demo` took
-  # 4.9-5.4 min (2026-12-18, four runs; 5.4 with the cached body maps and the 81-image gate;
-  # at 210 s from scratch ~6.5 min). The install comes on top on a fresh clone (4-6 min earlier).
+  # Base training inside the demo. At 150 s on the pretrained backbone `objreg demo` took 5.1 min
+  # (2026-12-18; at 210 s from scratch ~6.5 min). The install comes on top on a fresh clone
+  # (4-6 min earlier).
   base_time_budget_s: 150.0
   # The demo's gate for that short training (registry.base_min_map50 is for real use): 0, so
   # the demo always goes on to learning; the mAP50 it prints says how good the base is.

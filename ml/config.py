@@ -35,10 +35,10 @@ class WorkspaceParams(Section):
     # A Prefect server's API (http://host:4200/api); empty: $PREFECT_API_URL, else a temporary
     # server per command.
     prefect_api_url: str = ""
-    mlflow_artifacts: str = "mlartifacts"
-    prefect_home: str = ".prefect"
+    mlflow_artifacts: str = "mlartifacts"  # artifact folder of the sqlite store
+    prefect_home: str = ".prefect"  # Prefect's home (temporary server's db)
     dvc_remote: str = ".dvc-remote"  # a folder, or s3://bucket/path, ssh://host/path
-    dvc_remote_name: str = "local"
+    dvc_remote_name: str = "local"  # the DVC remote's name in .dvc/config
     # An ssh:// remote's private key file (kept in .dvc/config.local, never committed); empty:
     # the SSH agent's or ~/.ssh's keys.
     dvc_remote_keyfile: str = ""
@@ -64,30 +64,33 @@ class WorkspaceParams(Section):
 class SeedParams(Section):
     """The seed dataset ``objreg init`` generates (deterministic for ``seed``)."""
 
-    seed: int = 0
+    seed: int = 0  # the seed scenes' random seed
+    # sim kinds (ml.sim) the base learns
     classes: list[str] = Field(default_factory=lambda: ["apple", "tomato", "lime", "lemon", "banana"])
+    # 200 a class with a fifth of the scenes as test: the learn gate judges 36-44 old boxes a
+    # class (at 160 a class, 24 banana boxes: one box moved AP50 by 4 points).
     instances_per_class: int = Field(default=200, ge=1)
-    test_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)
-    unknown_kinds: int = Field(default=20, ge=0)
-    unknown_images_per_kind: int = Field(default=2, ge=0)
-    image_format: Literal["png", "jpg"] = "jpg"
-    jpeg_quality: int = Field(default=92, ge=50, le=100)
+    test_fraction: float = Field(default=0.2, ge=0.0, lt=1.0)  # share of scenes in the test split
+    unknown_kinds: int = Field(default=20, ge=0)  # workshop kinds shown as unknown objects
+    unknown_images_per_kind: int = Field(default=2, ge=0)  # pictures of each unknown kind
+    image_format: Literal["png", "jpg"] = "jpg"  # the seed pictures' file format
+    jpeg_quality: int = Field(default=92, ge=50, le=100)  # 50-100
 
 
 class SimParams(Section):
     """The simulated robot cell (camera, light, paper, objects)."""
 
-    image_width: int = Field(default=576, ge=64)
-    image_height: int = Field(default=432, ge=64)
-    views_per_side: int = Field(default=30, ge=1)
-    objects_per_scene_min: int = Field(default=1, ge=1)
-    objects_per_scene_max: int = Field(default=4, ge=1)
-    shadow_strength: float = Field(default=0.45, ge=0.0, le=1.0)
-    light_gradient: float = Field(default=0.25, ge=0.0, le=1.0)
-    vignetting: float = Field(default=0.3, ge=0.0, le=1.0)
-    noise_sigma: float = Field(default=3.0, ge=0.0)
-    blur_max: float = Field(default=1.2, ge=0.0)
-    exposure_jitter: float = Field(default=0.15, ge=0.0, le=1.0)
+    image_width: int = Field(default=576, ge=64)  # px; the camera picture
+    image_height: int = Field(default=432, ge=64)  # px
+    views_per_side: int = Field(default=30, ge=1)  # views a capture session takes per side
+    objects_per_scene_min: int = Field(default=1, ge=1)  # objects in a base scene, at least
+    objects_per_scene_max: int = Field(default=4, ge=1)  # and at most
+    shadow_strength: float = Field(default=0.45, ge=0.0, le=1.0)  # 0-1: the light a shadow takes away
+    light_gradient: float = Field(default=0.25, ge=0.0, le=1.0)  # 0-1: paper brightness drop across it
+    vignetting: float = Field(default=0.3, ge=0.0, le=1.0)  # 0-1: the lens's corner darkening
+    noise_sigma: float = Field(default=3.0, ge=0.0)  # sensor noise std, grey levels
+    blur_max: float = Field(default=1.2, ge=0.0)  # defocus blur sigma, px, drawn up to this
+    exposure_jitter: float = Field(default=0.15, ge=0.0, le=1.0)  # 0-1: gain drawn within +- this
     light_elevation_min_deg: float = Field(default=35.0, ge=5.0, le=90.0)  # lamp above the table
     light_elevation_max_deg: float = Field(default=65.0, ge=5.0, le=90.0)  # (low: long shadows)
     shadow_softness: float = Field(default=0.006, ge=0.0)  # penumbra blur, fraction of width
@@ -140,15 +143,16 @@ class ModelParams(Section):
     rpn_post_nms_top_n_test: int = Field(default=150, ge=1)  # torchvision: 1000
     rpn_batch_size_per_image: int = Field(default=128, ge=1)  # torchvision: 256
     box_batch_size_per_image: int = Field(default=32, ge=1)  # torchvision: 512; keras-frcnn: 32
-    box_score_thresh: float = Field(default=0.05, ge=0.0, le=1.0)
-    box_nms_thresh: float = Field(default=0.5, ge=0.0, le=1.0)
+    box_score_thresh: float = Field(default=0.05, ge=0.0, le=1.0)  # detections kept above this score
+    box_nms_thresh: float = Field(default=0.5, ge=0.0, le=1.0)  # per-class NMS IoU (torchvision's)
     # One name an object: after the per-class NMS, a detection overlapping a higher-scoring one
     # of another class by more than this IoU is dropped (a class-agnostic NMS); None: off, as in
     # torchvision. Off by default: it turns a new class firing beside an old one into a miss of
     # whichever scored lower (docs/first-try.md "One name a box").
     box_one_name_iou: float | None = Field(default=None, gt=0.0, le=1.0)
-    box_detections_per_img: int = Field(default=50, ge=1)
-    anchor_sizes: list[int] = Field(default_factory=lambda: [32, 64, 128, 256])
+    box_detections_per_img: int = Field(default=50, ge=1)  # at most this many detections a picture
+    anchor_sizes: list[int] = Field(default_factory=lambda: [32, 64, 128, 256])  # px, one per FPN level
+    # height / width of the anchors
     aspect_ratios: list[float] = Field(default_factory=lambda: [0.5, 1.0, 2.0])
     # Backbone stages left trainable (counted from the top). None: torchvision's rule, 3 when
     # backbone_weights is set, all otherwise. Range: lite0 0-8 (stem + 7 stages), mobilenet 0-6,
@@ -182,21 +186,21 @@ class TrainParams(Section):
     """The training engine (base training and learning a new object share it)."""
 
     time_budget_s: float = Field(default=1200.0, gt=0)  # base training (learn: learn.time_budget_s)
-    max_epochs: int | None = Field(default=None, ge=1)
-    max_steps: int | None = Field(default=None, ge=1)
-    batch_size: int = Field(default=4, ge=1)
-    optimizer: Literal["sgd", "adamw"] = "sgd"
+    max_epochs: int | None = Field(default=None, ge=1)  # None: the time budget decides
+    max_steps: int | None = Field(default=None, ge=1)  # None: the time budget decides
+    batch_size: int = Field(default=4, ge=1)  # pictures a step
+    optimizer: Literal["sgd", "adamw"] = "sgd"  # sgd (torchvision's recipe) or adamw
     # 0.01: from scratch at batch 4, test mAP50 0.83 after 570 steps, 0.72 at lr 0.02 (paired
     # runs, benchmarks.base_training --max-steps 570 --threads 1); lr 0.04 had 0.04 at step 400.
     lr: float = Field(default=0.01, gt=0)
-    momentum: float = Field(default=0.9, ge=0.0, lt=1.0)
-    weight_decay: float = Field(default=1e-4, ge=0.0)
-    warmup_steps: int = Field(default=50, ge=0)
-    seed: int = 0
+    momentum: float = Field(default=0.9, ge=0.0, lt=1.0)  # sgd's
+    weight_decay: float = Field(default=1e-4, ge=0.0)  # L2 on the trained weights
+    warmup_steps: int = Field(default=50, ge=0)  # linear lr warm-up before the cosine
+    seed: int = 0  # sampling, augmentation and init seed
     num_threads: int | None = Field(default=None, ge=1)  # None: all cores
-    num_workers: int = Field(default=0, ge=0)
-    hflip: float = Field(default=0.5, ge=0.0, le=1.0)
-    vflip: float = Field(default=0.0, ge=0.0, le=1.0)
+    num_workers: int = Field(default=0, ge=0)  # DataLoader processes (0: this one)
+    hflip: float = Field(default=0.5, ge=0.0, le=1.0)  # probability of a mirrored picture
+    vflip: float = Field(default=0.0, ge=0.0, le=1.0)  # probability of an upside-down picture
     # Random multiple of 90 degrees (keras-frcnn's rot_90, the rotation the paper trained with):
     # boxes stay exact. rotation_deg is a further small free rotation whose boxes are the rotated
     # corners' hull, i.e. loose (a disc rotated by 15 deg gets a box of IoU 0.67 with its true
@@ -204,16 +208,16 @@ class TrainParams(Section):
     # reached the simulated cell's mAP50 0.9 in 81 s against 110 s, and ETH-80 fold 5 0.954 against
     # 0.936 in 120 s (benchmarks.base_training, benchmarks.real_folds; docs/backbone.md).
     rot90: bool = False
-    rotation_deg: float = Field(default=0.0, ge=0.0, le=180.0)
-    scale_min: float = Field(default=0.8, gt=0)
-    scale_max: float = Field(default=1.2, gt=0)
-    color_jitter: float = Field(default=0.2, ge=0.0, le=1.0)
-    val_fraction: float = Field(default=0.1, ge=0.0, lt=1.0)
-    eval_every_s: float = Field(default=60.0, gt=0)
-    early_stop_patience: int = Field(default=3, ge=1)
-    early_stop_min_delta: float = Field(default=0.005, ge=0.0)
-    checkpoint_every_s: float = Field(default=60.0, gt=0)
-    log_every_steps: int = Field(default=10, ge=1)
+    rotation_deg: float = Field(default=0.0, ge=0.0, le=180.0)  # degrees, free: loose boxes
+    scale_min: float = Field(default=0.8, gt=0)  # random rescale of a picture, at least
+    scale_max: float = Field(default=1.2, gt=0)  # and at most
+    color_jitter: float = Field(default=0.2, ge=0.0, le=1.0)  # 0-1: brightness/contrast/saturation
+    val_fraction: float = Field(default=0.1, ge=0.0, lt=1.0)  # train images held out for early stopping
+    eval_every_s: float = Field(default=60.0, gt=0)  # early stopping's evaluation period
+    early_stop_patience: int = Field(default=3, ge=1)  # evaluations without gain, then stop
+    early_stop_min_delta: float = Field(default=0.005, ge=0.0)  # mAP50 gain that counts as one
+    checkpoint_every_s: float = Field(default=60.0, gt=0)  # periodic checkpoint for --resume
+    log_every_steps: int = Field(default=10, ge=1)  # MLflow metrics every this many steps
     # "auto": cuda when available, else cpu; or an explicit torch device string.
     device: str = Field(default="auto", pattern=r"^(auto|cpu|mps|cuda(:[0-9]+)?)$")
     final_lr_factor: float = Field(default=0.01, ge=0.0, le=1.0)  # cosine ends at lr * this
@@ -228,7 +232,7 @@ class TrainParams(Section):
     scene_p: float = Field(default=0.0, ge=0.0, le=1.0)
     scene_max_objects: int = Field(default=4, ge=1, le=12)  # objects a scene, the sample's own included
     scene_size_min: float = Field(default=0.25, gt=0.0, le=1.0)  # object's longer side / scene's shorter
-    scene_size_max: float = Field(default=0.5, gt=0.0, le=1.0)
+    scene_size_max: float = Field(default=0.5, gt=0.0, le=1.0)  # and at most
     scene_short_side: int = Field(default=384, ge=64)  # px; a scene is up to 4:3
     scene_min_visible: float = Field(default=0.4, gt=0.0, le=1.0)  # less of an object left: no box
     scene_cutouts_per_class: int = Field(default=24, ge=1)  # GrabCut ~15-40 ms each, once a training
@@ -245,16 +249,19 @@ class TrainParams(Section):
 class EvaluateParams(Section):
     """Evaluation and the operating point."""
 
-    score_threshold: float = Field(default=0.5, ge=0.0, le=1.0)
-    iou_threshold: float = Field(default=0.5, gt=0.0, le=1.0)
-    batch_size: int = Field(default=4, ge=1)
+    score_threshold: float = Field(default=0.5, ge=0.0, le=1.0)  # the operating score: what counts as found
+    iou_threshold: float = Field(default=0.5, gt=0.0, le=1.0)  # a match to a true box (AP50: 0.5)
+    batch_size: int = Field(default=4, ge=1)  # pictures a forward pass
     # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
     backend: Literal["auto", "pycocotools", "faster_coco_eval"] = "auto"
-    # The unknown-object rule (ml.openset.rejection): body_mahalanobis, the distance of the body's
-    # map under a detection to its class's; norm, ||F(x)|| (the paper's magnitude).
+    # The unknown-object rule that `objreg detect --unknown report|drop` applies, fitted by base
+    # training and by each registration (ml.openset.rejection): body_mahalanobis, the distance of
+    # the body's map under a detection to its class's; norm, ||F(x)|| (the paper's magnitude),
+    # which let 0.17-0.81 unknown fruit a picture through as known (docs/openset.md).
     unknown_rule: Literal["body_mahalanobis", "norm"] = "body_mahalanobis"
     # The share of known objects held out from the fit (body) or found when it is fitted (norm)
-    # that the rule may call unknown: its threshold.
+    # that the rule may call unknown: its threshold. 0.01: no known recall lost on the sim or
+    # ETH-80 (two seeds each); 0.05 lost 1-7 points.
     unknown_quantile: float = Field(default=0.01, ge=0.0, lt=1.0)
     # body_mahalanobis: each class's distances over its median held-out distance before that
     # threshold, a threshold per class scaled to the class's spread (docs/openset.md).
@@ -286,6 +293,7 @@ class LabelParams(Section):
     # mixed_known_iou, is that known object (labelled as its class); the others are the new
     # object's copies. 0.8: the unknown-object gate's score (1.0: it names none, all are copies).
     mixed_known_score: float = Field(default=0.8, ge=0.0, le=1.0)
+    # the box overlap that makes it the same object
     mixed_known_iou: float = Field(default=0.5, gt=0.0, le=1.0)
     # ... and a group is the new object only when it gives it no known class this score or more;
     # a group in between leaves the view flagged (the champion half knows it). 0.3: no known object
@@ -317,7 +325,7 @@ class LabelParams(Section):
     # Without an empty.png the reference is estimated from the image's margins, row by row,
     # and looser thresholds apply (real shadows on cloth shift the colour a little).
     estimated_chroma_threshold: float = Field(default=0.15, gt=0.0, le=2.0)
-    estimated_highlight_max_ratio: float = Field(default=1.6, gt=1.0)
+    estimated_highlight_max_ratio: float = Field(default=1.6, gt=1.0)  # highlight_max_ratio, margin reference
     # learned: a checkpoint of the class-agnostic detector (None: the registry's champion).
     learned_checkpoint: str | None = None
     # Detections kept (their merge is the box). 0.6: the fresh labeler's boxes beat 0.3's on
@@ -365,7 +373,7 @@ class IngestParams(Section):
     max_files: int = Field(default=2000, ge=1)  # a captures folder holding more is refused
     max_file_mb: float = Field(default=100.0, gt=0)  # a bigger file is quarantined unread
     max_label_chars: int = Field(default=64, ge=1)  # the new object's label
-    min_side_px: int = Field(default=64, ge=8)
+    min_side_px: int = Field(default=64, ge=8)  # a smaller picture is refused
     max_aspect: float = Field(default=4.0, ge=1.0)  # long side / short side
     max_pixels: int = Field(default=40_000_000, ge=1)  # decompression-bomb limit, before decoding
     work_side_px: int = Field(default=320, ge=32)  # checks run on this long side (never upscaled)
@@ -377,9 +385,9 @@ class IngestParams(Section):
     # Duplicates: perceptual hash (256 bits) within this Hamming distance AND the 64 x 64 grey
     # thumbnails within duplicate_max_diff grey levels everywhere (after removing the median).
     duplicate_max_distance: int = Field(default=32, ge=0, le=256)
-    duplicate_max_diff: float = Field(default=30.0, ge=0.0, le=255.0)
+    duplicate_max_diff: float = Field(default=30.0, ge=0.0, le=255.0)  # grey levels (see above)
     camera_frames: int = Field(default=30, ge=1)  # ``--camera``: frames per side
-    camera_interval_s: float = Field(default=0.5, ge=0.0)
+    camera_interval_s: float = Field(default=0.5, ge=0.0)  # ``--camera``: seconds between frames
 
 
 class LearnParams(Section):
@@ -401,9 +409,11 @@ class LearnParams(Section):
     # Old data replayed against forgetting: all, memory (replay_per_class chosen by
     # replay_selection), or none (naive fine-tuning; shows the forgetting).
     replay: Literal["all", "memory", "none"] = "memory"
-    replay_per_class: int = Field(default=20, ge=1)
-    replay_selection: Literal["herding", "random"] = "herding"
-    new_share: float = Field(default=0.25, gt=0.0, lt=1.0)  # share of each epoch from the new object
+    replay_per_class: int = Field(default=20, ge=1)  # replay memory: pictures a class
+    replay_selection: Literal["herding", "random"] = "herding"  # herding (iCaRL's) or random
+    # Share of each epoch from the new object; the rest are replayed old pictures, the new
+    # class's negatives too. 0.25 forgot less than 0.5 across objects (docs/first-try.md).
+    new_share: float = Field(default=0.25, gt=0.0, lt=1.0)
     # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
     # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN).
     # Freezing the body gave 1.6x the steps in ~30 s and forgot less than nothing frozen
@@ -425,7 +435,7 @@ class LearnParams(Section):
     keep_old_rows: bool = True
     lr: float = Field(default=0.01, gt=0)  # the heads' (RPN, box head, predictor)
     backbone_lr_factor: float = Field(default=0.1, gt=0, le=1.0)  # backbone + FPN: lr * this
-    warmup_steps: int = Field(default=5, ge=0)
+    warmup_steps: int = Field(default=5, ge=0)  # linear lr warm-up of a registration
     # Share of the new views zoomed out to the old classes' object size in the training data
     # (ml/learn/scene_scale.py): close-ups alone teach "the new class is the big object". Off:
     # at 0.75 the new class's AP50 on fresh cell scenes rose 0.40 -> 0.53, but on its held-out
@@ -440,7 +450,9 @@ class LearnParams(Section):
     # of 172 images is judged in 6.9 s (15.3 s without the cache; 60 images: 2.9 s). The
     # simulated seed has 78 test images (36-44 boxes a class): all of them.
     old_eval_max_images: int = Field(default=200, ge=1)
-    unknown_eval_max_images: int = Field(default=20, ge=0)  # unknown-object images judged
+    # Images showing only unknown objects (role unknown) the judge runs both models on, to count
+    # the candidate's unknown false positives (registry.max_unknown_fp_increase); 0: not judged.
+    unknown_eval_max_images: int = Field(default=20, ge=0)
     # Kept from the budget after training, besides the judging time (estimated from measured
     # speeds, see ml/learn/budget.py): the MLflow writes and registering (0.8-1.0 s) and the
     # estimate's error. With 3 s, 5 of 5 warm 30 s requests registered within their budget,
@@ -451,24 +463,19 @@ class LearnParams(Section):
     # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
     # after a crash instead of starting the training over.
     checkpoint_every_s: float = Field(default=15.0, gt=0)
-    # While the body is frozen, its maps of an image never change: they are cached
-    # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a
-    # step or a judgement runs only the FPN and the heads on them. old: the replayed old-class,
-    # unknown and background pictures and the gate images (flipped exactly: the mirrored
-    # image's own maps; no scale or colour jitter for them); all: the new views too; off.
     # Learning without forgetting (ml/learn/distill.py): the candidate's old-class logits kept
     # near the champion's classifier on every RoI it trains on, with this weight (0: off) and
     # softmax temperature.
     distill_weight: float = Field(default=0.0, ge=0.0)
-    distill_temperature: float = Field(default=2.0, gt=0.0)
+    distill_temperature: float = Field(default=2.0, gt=0.0)  # softmax temperature of that loss
     # The old classes the champion detects on the new object's training views (ml/learn/confusion.py:
     # at the operating score, on at least confusion_min_share of confusion_views of them) are the
     # ones the new class takes detections from; their replayed images are listed this many times
     # per epoch (1: off). 3: on ETH-80 no old class fell on unseen views in 3 of 3 paired seeds
     # (at 1: cow -3.5 in one); on the sim pear +4.6 points in fresh scenes (docs/learning.md).
     confused_replay_repeats: int = Field(default=3, ge=1, le=10)
-    confusion_views: int = Field(default=8, ge=1)
-    confusion_min_share: float = Field(default=0.25, gt=0.0, le=1.0)
+    confusion_views: int = Field(default=8, ge=1)  # training views the champion looks at
+    confusion_min_share: float = Field(default=0.25, gt=0.0, le=1.0)  # of them, to count a class as confused
     # The new class's predictor rows: random (small, zero-mean), imprint (from the box head's
     # features at 16 of its training views' boxes, ml/learn/imprint.py), or contrast (the row a
     # logistic regression finds between those boxes and the old objects' in 16 replayed pictures).
@@ -486,6 +493,11 @@ class LearnParams(Section):
     repair_new_share: float = Field(default=0.7, gt=0.0, lt=1.0)  # a weak new class's epoch share
     # A new and an old class confused on this share of the gate images showing one: a repair
     repair_confusion_share: float = Field(default=0.2, gt=0.0, le=1.0)
+    # While the body is frozen, its maps of an image never change: they are cached
+    # (.objreg/cache/features, keyed by the body's fingerprint and the image's sha256) and a
+    # step or a judgement runs only the FPN and the heads on them. old: the replayed old-class,
+    # unknown and background pictures and the gate images (flipped exactly: the mirrored
+    # image's own maps; no scale or colour jitter for them); all: the new views too; off.
     feature_cache: Literal["off", "old", "all"] = "old"
     feature_cache_mb: float = Field(default=1024.0, gt=0)  # the folder's bound (least recently used go first)
 
@@ -494,7 +506,7 @@ class ExportParams(Section):
     """``objreg export`` / the learn flow's FPGA export: DPU parts in ONNX, INT8."""
 
     enabled: bool = False  # the learn flow exports after promotion
-    opset: int = Field(default=17, ge=11)
+    opset: int = Field(default=17, ge=11)  # the ONNX opset, 11 at least
     num_rois: int = Field(default=150, ge=1)  # box head's fixed RoI batch (150 = one call per image)
     calibration_images: int = Field(default=32, ge=1)  # INT8 calibration, from the train split
     # onnxruntime calibration before the scales become powers of two (percentile: INT8 - FP32
@@ -504,20 +516,20 @@ class ExportParams(Section):
     # copy of the model learns weights on the DPU's power-of-two int8 grid; 0 quantizes the
     # model's own weights. (see docs/fpga.md for what it gives)
     int8_fine_tune_steps: int = Field(default=100, ge=0)
-    int8_fine_tune_lr: float = Field(default=1e-4, gt=0.0)
+    int8_fine_tune_lr: float = Field(default=1e-4, gt=0.0)  # that fine-tune's learning rate
 
 
 class RegistryParams(Section):
     """MLflow registry names and the gates that decide whether ``champion`` moves."""
 
-    detector_model_name: str = "objreg-detector"
+    detector_model_name: str = "objreg-detector"  # the MLflow registered model
     # false: every cell registers into ``detector_model_name``; true: each into its own model,
     # ``<detector_model_name>-<workspace.cell>`` (see Params.detector_model).
     model_per_cell: bool = False
-    labeler_model_name: str = "objreg-labeler"
-    experiment_base: str = "base-training"
-    experiment_learn: str = "learn-object"
-    base_min_map50: float = Field(default=0.5, ge=0.0, le=1.0)
+    labeler_model_name: str = "objreg-labeler"  # the learned labeller's model
+    experiment_base: str = "base-training"  # MLflow experiment of base trainings
+    experiment_learn: str = "learn-object"  # and of registrations
+    base_min_map50: float = Field(default=0.5, ge=0.0, le=1.0)  # a base model's test mAP50, at least
     new_class_min_ap50: float = Field(default=0.8, ge=0.0, le=1.0)  # on its held-out views
     # AP50, champion - candidate. 0.02 at confidence 0.8: across 39 registrations of objects
     # the project was not tuned on (benchmarks.first_try), 5 false promotions, against 11 at
@@ -562,7 +574,7 @@ class ServeParams(Section):
     """``objreg serve``: the Prefect deployments and their schedules."""
 
     base_retrain_cron: str = "0 3 * * *"  # nightly at 03:00
-    timezone: str = "UTC"
+    timezone: str = "UTC"  # of the cron schedule
     # How often the runner asks the API for due runs; Prefect's default is 10 s, which a
     # learn-object run would spend of its minute waiting to be picked up.
     poll_s: float = Field(default=1.0, gt=0, le=60)

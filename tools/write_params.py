@@ -1,52 +1,34 @@
-"""Write params.yaml from the ml.config defaults, carrying the source comments along.
+"""Write params.yaml from ml/config.py: run from the repository root after changing a knob there.
 
-Run from the repository root after changing a section in ml/config.py: `python tools/write_params.py`
-(tests/ml/test_config.py checks the two agree)."""
-import ast
-import re
+`python tools/write_params.py` writes it; `--check` writes nothing and exits 1 when the committed
+file differs (tests/ml/test_params_file.py checks the same)."""
 
-import yaml
+from __future__ import annotations
 
-from ml.config import Params
+import argparse
+import difflib
+import sys
+from pathlib import Path
 
-src = open("ml/config.py").read()
-lines = src.splitlines()
-tree = ast.parse(src)
-comments = {}  # (class, field) -> comment text
-docs = {}
-for node in tree.body:
-    if isinstance(node, ast.ClassDef):
-        docs[node.name] = (ast.get_docstring(node) or "").splitlines()[0] if ast.get_docstring(node) else ""
-        for item in node.body:
-            if isinstance(item, ast.AnnAssign) and isinstance(item.target, ast.Name):
-                ln = item.lineno - 1
-                text = []
-                m = re.search(r"#\s*(.*)$", lines[item.end_lineno - 1])
-                pre = []
-                j = ln - 1
-                while j >= 0 and lines[j].strip().startswith("#"):
-                    pre.insert(0, lines[j].strip()[1:].strip())
-                    j -= 1
-                if m and '"' not in lines[item.end_lineno-1][m.start():]:
-                    text.append(m.group(1))
-                comments[(node.name, item.target.id)] = pre + text
-p = Params()
-sections = {name: type(getattr(p, name)).__name__ for name in Params.model_fields}
-out = ["# objreg parameters: one section per flow/stage, validated by ml/config.py (unknown keys and",
-       "# wrong types are errors naming the key). CPU-sized defaults; paper settings noted beside them.", ""]
-for name, cls in sections.items():
-    out.append(f"{name}:  # {docs.get(cls, '')}")
-    for key, value in getattr(p, name).model_dump().items():
-        dumped = yaml.safe_dump({key: value}, default_flow_style=True, width=1000).strip()
-        dumped = dumped[1:-1] if dumped.startswith("{") else dumped
-        c = comments.get((cls, key), [])
-        if len(c) > 1 or (c and len(c[0]) > 60):
-            for t in c:
-                out.append(f"  # {t}")
-            out.append(f"  {dumped}")
-        elif c:
-            out.append(f"  {dumped}  # {c[0]}")
-        else:
-            out.append(f"  {dumped}")
-    out.append("")
-open("params.yaml", "w").write("\n".join(out))
+from ml.params_file import render_defaults
+
+PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="compare only; exit 1 on a difference")
+    args = parser.parse_args(argv)
+    text = render_defaults()
+    if not args.check:
+        PARAMS.write_text(text)
+        print(f"wrote {PARAMS.name}")
+        return 0
+    diff = list(difflib.unified_diff(PARAMS.read_text().splitlines(), text.splitlines(),
+                                     "params.yaml", "from ml/config.py", lineterm=""))
+    print("\n".join(diff) if diff else "params.yaml is up to date")
+    return 1 if diff else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
