@@ -106,10 +106,11 @@ def sim_capture(
 @data_app.command("status")
 def data_status(workspace: WorkspaceOpt = None) -> None:
     """The current data version, whether data/ matches it, and the class counts."""
-    ws, _ = activate(workspace)
-    from flows.data import data_status as run
+    ws, params = activate(workspace, runs_flows=False)  # read-only: no flow, no Prefect import
+    from ml.dataset.report import status_text
+    from ml.dataset.versioning import DataRepo
 
-    out.print(run(str(ws.root)))
+    out.print(status_text(DataRepo(ws, params.workspace)))
 
 
 @data_app.command("recover")
@@ -124,10 +125,11 @@ def data_recover(workspace: WorkspaceOpt = None) -> None:
 @data_app.command("history")
 def data_history(workspace: WorkspaceOpt = None) -> None:
     """Every data version recorded in git, newest first."""
-    ws, _ = activate(workspace)
-    from flows.data import data_history as run
+    ws, params = activate(workspace, runs_flows=False)
+    from ml.dataset.report import history_text
+    from ml.dataset.versioning import DataRepo
 
-    out.print(run(str(ws.root)))
+    out.print(history_text(DataRepo(ws, params.workspace)))
 
 
 @data_app.command("checkout")

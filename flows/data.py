@@ -1,7 +1,7 @@
 """Flows over the versioned dataset: import, export and checkout.
 
-``data status`` and ``data history`` only read the workspace, so they are plain functions: a
-flow run (and an ephemeral Prefect server) for a read-only glance would cost seconds for nothing.
+``data recover`` is a plain function, no flow run. ``data status`` and ``data
+history`` only read the workspace: they live in :mod:`ml.dataset.report`, without Prefect.
 """
 
 from __future__ import annotations
@@ -23,23 +23,6 @@ def _open(root: str) -> tuple[Workspace, DataRepo]:
     return ws, DataRepo(ws, params.workspace)
 
 
-def data_status(root: str) -> str:
-    """One paragraph: version, whether data/ matches it, images and boxes per class."""
-    _, repo = _open(root)
-    lines = [repo.status().summary()]
-    manifest = repo.manifest()
-    if len(manifest):
-        images = manifest.drop_duplicates("image")
-        lines.append(f"{len(images)} images, {int(manifest['x1'].notna().sum())} boxes")
-        known = manifest[manifest["role"] == "known"]
-        counts = known.groupby(["class_name", "split"]).size().unstack(fill_value=0)
-        lines.append(counts.to_string())
-        unknown = manifest[manifest["role"] == "unknown"]["class_name"].nunique()
-        if unknown:
-            lines.append(f"{unknown} unknown-object kinds (trained as background)")
-    return "\n".join(lines)
-
-
 def data_recover(root: str) -> str:
     """Finish or roll back a data change a killed process left half done; say which."""
     _, repo = _open(root)
@@ -49,14 +32,6 @@ def data_recover(root: str) -> str:
     what = {"kept": "the interrupted change had completed: kept",
             "rolled back": "the interrupted change: rolled back"}[outcome]
     return f"{what}; {repo.status().summary()}"
-
-
-def data_history(root: str) -> str:
-    """Every recorded data version, newest first: version, commit, date, message."""
-    _, repo = _open(root)
-    rows = [f"{v.version}  {v.commit[:10]}  {v.date}  {v.message.strip()}"
-            for v in repo.history()]
-    return "\n".join(rows) if rows else "no data versions yet (run `objreg init`)"
 
 
 @flow(name="data-import", flow_run_name="import-{fmt}", log_prints=True)

@@ -6,12 +6,17 @@ Prefect reads ``PREFECT_HOME`` and friends when it is first imported, so the CLI
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import importlib.util
 import logging
 import os
 import shutil
+import socket
+import subprocess
 import sys
-import threading
 import time
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
@@ -79,26 +84,70 @@ def process_started_at() -> float:
     return psutil.Process().create_time()
 
 
-def start_prefect_in_background() -> threading.Thread | None:
-    """Start the temporary Prefect server now, in a thread, so that its ~5 s start-up overlaps
-    the imports the command still does; join the thread before the first flow call. None when
-    ``PREFECT_API_URL`` names a server. Prefect's own first API call finds the same server
-    (``SubprocessASGIServer()`` is one instance per process) and does not start another."""
-    if os.environ.get("PREFECT_API_URL"):
-        return None
+class TemporaryPrefectServer:
+    """This command's own temporary Prefect server, started the way Prefect's ephemeral mode
+    starts one (``SubprocessASGIServer``: uvicorn on the server's app factory, UI off), but
+    without importing the server into this process: that import costs ~4 s and 1,100 modules,
+    which the server process does anyway, and there it runs on the other core while this process
+    imports torch. Stopped when the process exits (after Prefect's own exit handlers have sent
+    their last events to it)."""
 
-    def start() -> None:
-        from prefect.server.api.server import SubprocessASGIServer
-        from prefect.settings import PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS
+    running: list[TemporaryPrefectServer] = []  # stopped by exit_skipping_prefect_teardown too
 
-        try:
-            SubprocessASGIServer().start(timeout=PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS.value())
-        except Exception:  # noqa: BLE001 - the flow call starts it again and reports the failure
-            pass
+    def __init__(self) -> None:
+        self.port = _free_port()
+        self.process = self._launch()
+        TemporaryPrefectServer.running.append(self)
+        atexit.register(self.stop)
 
-    thread = threading.Thread(target=start, name="prefect-server-start", daemon=True)
-    thread.start()
-    return thread
+    @property
+    def api_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/api"
+
+    def _launch(self) -> subprocess.Popen:
+        site = Path(importlib.util.find_spec("prefect").origin).parent.parent  # not imported: seconds
+        ephemeral = {"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1",
+                     "PREFECT__SERVER_FINAL": "1"}  # as SubprocessASGIServer sets them
+        return subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "--app-dir", str(site), "--factory",
+             "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(self.port),
+             "--log-level", "error", "--lifespan", "on"],
+            env={**os.environ, **ephemeral})
+
+    def wait_until_up(self, timeout_s: float) -> None:
+        """Return once the API answers; RuntimeError if it does not within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() == 3:  # uvicorn: the port was taken meanwhile
+                self.port = _free_port()
+                self.process = self._launch()
+            elif self.process.poll() is not None:
+                break
+            try:
+                with urllib.request.urlopen(f"{self.api_url}/health", timeout=2) as reply:
+                    if reply.status == 200:
+                        return
+            except OSError:
+                pass
+            time.sleep(0.1)
+        code = self.process.poll()
+        self.stop()
+        raise RuntimeError(f"the temporary Prefect server did not start within {timeout_s:g} s"
+                           + (f" (it exited with code {code})" if code is not None else ""))
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 @dataclass(frozen=True)
@@ -112,19 +161,24 @@ class LearnOutcome:
 
 
 def learn_cold(request: LearnRequest) -> LearnOutcome:
-    """Run ``request`` in this process: the temporary Prefect server starts in a thread while
-    the request is checked (a bad one fails here, before any flow run) and the flow imported."""
-    prefect_starting = start_prefect_in_background()
+    """Run ``request`` in this process: without ``PREFECT_API_URL``, a temporary Prefect server
+    starts in a process of its own while the request is checked (a bad one fails here, before
+    any flow run) and the flow imported."""
+    server = None if os.environ.get("PREFECT_API_URL") else TemporaryPrefectServer()
     from flows.learn_request import check_request, completed_registration
 
     stored = check_request(request)
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
     from flows.learn_object import learn_object
 
-    if prefect_starting is not None:
-        prefect_starting.join()
+    if server is not None:
+        server.wait_until_up(float(os.environ.get("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")))
     started = time.time()
+    api = temporary_settings({PREFECT_API_URL: server.api_url}) if server else contextlib.nullcontext()
     try:
-        return LearnOutcome(learn_object(**request.arguments()))
+        with api:
+            return LearnOutcome(learn_object(**request.arguments()))
     except Exception as error:
         info = completed_registration(request, stored, started)
         if info is None:
@@ -142,6 +196,8 @@ def exit_skipping_prefect_teardown(code: int = 0) -> NoReturn:
     """Leave now, output flushed. After the Prefect API went away, Prefect would retry each queued
     event and log against it, one reconnect cycle each (minutes), before the process could end;
     everything of objreg's is written already."""
+    for server in TemporaryPrefectServer.running:  # os._exit runs no atexit handler
+        server.stop()
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

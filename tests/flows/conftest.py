@@ -68,3 +68,14 @@ def trained_template(initialised_template, tmp_path_factory) -> Path:
 def trained(trained_template, tmp_path) -> Path:
     """A private copy of the trained template."""
     return _copy(trained_template, tmp_path / "trained")
+
+
+@pytest.fixture(scope="module")
+def services(tmp_path_factory):
+    """``objreg services`` of the test file's own (PostgreSQL, MLflow and Prefect servers on
+    loopback), stopped after its last test: a :class:`tests.flows.plant.Plant`."""
+    from tests.flows.plant import Plant
+
+    plant = Plant.up(tmp_path_factory.mktemp("services"))
+    yield plant
+    plant.objreg("services", "down", "--dir", str(plant.folder))

@@ -58,3 +58,56 @@ def test_a_deployment_run_is_due_at_its_schedule_or_when_it_got_a_concurrency_sl
               (130.0, "AwaitingConcurrencySlot"), (141.0, "Pending"), (142.0, "Running")]
     assert due_at(100.0, list(reversed(queued))) == 141.0  # order of the API's answer is free
     assert due_at(200.0, queued) == 200.0  # scheduled for later than the wait ended
+
+
+def _servers_of(prefect_home: Path) -> list:
+    """Live Prefect API server processes whose PREFECT_HOME is ``prefect_home``."""
+    import psutil
+
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        try:
+            if any("prefect.server.api.server:create_app" in part for part in proc.info["cmdline"] or []) \
+                    and proc.environ().get("PREFECT_HOME") == str(prefect_home):
+                found.append(proc)
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+    return found
+
+
+def test_the_temporary_server_answers_on_loopback_and_stops(tmp_path, monkeypatch):
+    import urllib.request
+
+    from flows.runtime import TemporaryPrefectServer
+
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    server = TemporaryPrefectServer()
+    try:
+        server.wait_until_up(120)
+        with urllib.request.urlopen(f"{server.api_url}/health", timeout=5) as reply:
+            assert reply.status == 200
+        if Path("/proc/net/tcp").is_file():
+            assert set(_listeners(server.port)) <= LOOPBACK
+        assert len(_servers_of(tmp_path / "prefect")) == 1
+    finally:
+        server.stop()
+    assert server.process.poll() is not None and _servers_of(tmp_path / "prefect") == []
+
+
+@pytest.mark.slow
+def test_a_cold_learn_without_a_prefect_server_registers_on_its_own_and_leaves_none(trained, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from tests.flows.learning import make_captures
+
+    cap = make_captures(trained, tmp_path / "kiwi")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_API")}
+    done = subprocess.run([str(Path(sys.executable).with_name("objreg")), "learn", "--label", "kiwi",
+                           "--captures", str(cap / "front"), "--captures-back", str(cap / "back"),
+                           "-w", str(trained)], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert "ran cold" in done.stdout and "kiwi" in done.stdout
+    assert _servers_of(trained / ".prefect") == []  # stopped with the command
