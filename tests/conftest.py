@@ -50,8 +50,9 @@ def sim_sessions(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 
 # Files that take longest on a CPU, longest first (fresh-clone runs, 2026-12-24: 250-420 s
-# each beside the other worker). With ``--dist loadfile`` a worker takes the next file in
-# collection order when it is free, and a long file taken late runs alone at the end.
+# each beside the other worker). With ``--dist loadfile --no-loadscope-reorder`` (the Makefile's)
+# a worker takes the next file in collection order when it is free, and a long file taken late
+# runs alone at the end; without the flag xdist orders the files by their number of tests.
 LONGEST_FIRST = ("test_services_trainer.py", "test_services_workers.py", "test_services.py",
                  "test_learn_faults.py", "test_learn_concurrency.py", "test_worker.py")
 
