@@ -31,12 +31,8 @@ demo: $(STAMP)
 # OMP_NUM_THREADS=1 (and the tiny workspace train.num_threads: 1): two workers with a thread a
 # core each had oversubscribed the 2 cores. Back to back, the learn faults and concurrency files
 # took 129 s against 157 s; the whole suite 536 s (2026-12-19).
-# --no-loadscope-reorder: xdist would otherwise hand out the files with the most tests first, and the
-# services stories (few tests, 4-7 min each) last, to run alone at the end; tests/conftest.py
-# collects the longest files first instead. Three workers were slower (1900 s against 1160 s,
-# docs/log/2026-12-24-test-time.md).
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder tests
+	$(BIN)/python -m pytest -n 2 --dist loadfile tests
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks

@@ -48,24 +48,3 @@ def sim_sessions(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {kind: capture_session(root / kind, kind, small, seed=7, views_per_side=3)
             for kind in ("orange", "mug", "gear")}
 
-
-# Files that take longest on a CPU, longest first (fresh-clone runs, 2026-12-24: 250-420 s
-# each beside the other worker). With ``--dist loadfile --no-loadscope-reorder`` (the Makefile's)
-# a worker takes the next file in collection order when it is free, and a long file taken late
-# runs alone at the end; without the flag xdist orders the files by their number of tests.
-LONGEST_FIRST = ("test_services_trainer.py", "test_services_workers.py", "test_services.py",
-                 "test_learn_faults.py", "test_learn_concurrency.py", "test_worker.py")
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The longest files first, then the other files holding a slow test, then the rest; the
-    order within a file stays (the sort is stable and its key is the file's)."""
-    slow = {item.path for item in items if item.get_closest_marker("slow")}
-
-    def rank(item: pytest.Item) -> tuple[int, int]:
-        name = item.path.name
-        if name in LONGEST_FIRST:
-            return 0, LONGEST_FIRST.index(name)
-        return (1 if item.path in slow else 2), 0
-
-    items.sort(key=rank)
