@@ -111,3 +111,16 @@ def test_a_cold_learn_without_a_prefect_server_registers_on_its_own_and_leaves_n
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert "ran cold" in done.stdout and "kiwi" in done.stdout
     assert _servers_of(trained / ".prefect") == []  # stopped with the command
+
+
+def test_a_temporary_server_that_dies_at_start_is_one_error_naming_its_exit_code(monkeypatch):
+    import subprocess
+    import sys
+
+    from flows.runtime import TemporaryPrefectServer
+
+    monkeypatch.setattr(TemporaryPrefectServer, "_launch",
+                        lambda self: subprocess.Popen([sys.executable, "-c", "raise SystemExit(1)"]))
+    server = TemporaryPrefectServer()
+    with pytest.raises(RuntimeError, match=r"did not start within 30 s \(it exited with code 1\)"):
+        server.wait_until_up(30)
