@@ -1,0 +1,54 @@
+"""The README's headline table: one row a goal (figure, goal, met?, link), every link landing on
+a heading that exists."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def github_anchor(heading: str) -> str:
+    """The anchor GitHub gives a Markdown heading: lower case, punctuation dropped, spaces as -."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower())
+    return text.replace(" ", "-")
+
+
+def anchors(markdown: str) -> set[str]:
+    return {github_anchor(line.lstrip("#")) for line in markdown.splitlines() if line.startswith("#")}
+
+
+def headline_rows(readme: str) -> list[list[str]]:
+    section = readme.split("## Headline figures", 1)[1].split("\n## ", 1)[0]
+    lines = [line for line in section.splitlines() if line.startswith("|")]
+    return [[cell.strip() for cell in line.strip("|").split(" | ")] for line in lines[2:]]
+
+
+def test_github_anchor_follows_githubs_rule():
+    assert github_anchor(" The FPN frozen too, and the half minute (2026-12-23)") == \
+        "the-fpn-frozen-too-and-the-half-minute-2026-12-23"
+    assert github_anchor("Only the new rows: `learn.freeze: old_outputs`") == \
+        "only-the-new-rows-learnfreeze-old_outputs"
+
+
+def test_the_headline_table_has_one_row_a_goal_each_with_its_figure_goal_verdict_and_link():
+    rows = headline_rows((ROOT / "README.md").read_text())
+    assert len(rows) >= 10
+    for row in rows:
+        assert len(row) == 4, row
+        figure, goal, met, link = row
+        assert re.search(r"\d", figure) and goal, row
+        assert len(figure) <= 400, f"a figure cell is a write-up, not a figure: {figure[:80]}..."
+        assert re.fullmatch(r"yes|no|\d+ of \d+", met.strip("*")), f"met? is yes, no or N of M: {met}"
+
+
+def test_every_headline_link_lands_on_an_existing_heading():
+    readme = (ROOT / "README.md").read_text()
+    for *_, link in headline_rows(readme):
+        target = re.fullmatch(r"\[[^\]]+\]\(([^)#]*)(?:#([^)]*))?\)", link)
+        assert target, f"not one link: {link}"
+        path, anchor = target.groups()
+        text = (ROOT / path).read_text() if path else readme
+        if anchor:
+            assert anchor in anchors(text), f"{path or 'README.md'} has no heading #{anchor}"
