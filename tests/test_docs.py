@@ -52,3 +52,23 @@ def test_every_headline_link_lands_on_an_existing_heading():
         text = (ROOT / path).read_text() if path else readme
         if anchor:
             assert anchor in anchors(text), f"{path or 'README.md'} has no heading #{anchor}"
+
+
+def relative_links(markdown: str) -> list[tuple[str, str]]:
+    """(path, anchor) of every Markdown link that is not a URL, code spans left out."""
+    text = re.sub(r"`[^`]*`", "", markdown)
+    links = re.findall(r"\]\(([^)\s]+)\)", text)
+    return [tuple(link.partition("#")[::2]) for link in links if not re.match(r"[a-z]+:", link)]
+
+
+def test_every_link_in_the_readme_and_the_docs_lands_on_a_file_and_heading_that_exist():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    broken = []
+    for page in pages:
+        for path, anchor in relative_links(page.read_text()):
+            target = (page.parent / path).resolve() if path else page
+            if not target.exists():
+                broken.append(f"{page.relative_to(ROOT)}: {path} does not exist")
+            elif anchor and target.suffix == ".md" and anchor not in anchors(target.read_text()):
+                broken.append(f"{page.relative_to(ROOT)}: {path or page.name} has no heading #{anchor}")
+    assert not broken, "\n".join(broken)
