@@ -4,6 +4,7 @@ a heading that exists."""
 from __future__ import annotations
 
 import re
+import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,3 +73,21 @@ def test_every_link_in_the_readme_and_the_docs_lands_on_a_file_and_heading_that_
             elif anchor and target.suffix == ".md" and anchor not in anchors(target.read_text()):
                 broken.append(f"{page.relative_to(ROOT)}: {path or page.name} has no heading #{anchor}")
     assert not broken, "\n".join(broken)
+
+
+def test_no_committed_text_names_a_path_of_the_machine_it_was_made_on():
+    """The checkout's own folder, its parent and the home folder are this machine's; the docs'
+    commands name scratch folders relative to where they run, not /tmp."""
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True,
+                           text=True).stdout.split("\0")
+    machine = {str(ROOT), str(ROOT.parent) + "/", str(Path.home()) + "/"} - {"//"}
+    found = []
+    for name in filter(None, files):
+        path = ROOT / name
+        if path.suffix in {".jpg", ".png", ".pt"} or not path.is_file():
+            continue
+        text = path.read_text(errors="replace")
+        found += [f"{name}: {m}" for m in machine if m in text]
+        if name.endswith(".md") and re.search(r"(^|[ `(=])/tmp/\w", text, re.M):
+            found.append(f"{name}: a /tmp/ path")
+    assert not found, "\n".join(found)
