@@ -268,9 +268,11 @@ def learn(
 
     triggered_at = process_started_at()  # the budget covers the whole command
     ws, _ = activate(workspace, runs_flows=False)  # Prefect only when it runs cold (1.5 s)
-    request = LearnRequest(str(ws.root), label, str(captures) if captures else None,
-                           str(captures_back) if captures_back else None, time_budget, update,
-                           review, camera, replay, freeze, export, resume, triggered_at)
+    request = LearnRequest(
+        workspace=str(ws.root), label=label, captures=str(captures) if captures else None,
+        captures_back=str(captures_back) if captures_back else None, time_budget_s=time_budget,
+        update=update, review=review, camera=camera, replay=replay, freeze=freeze, export=export,
+        resume=resume, triggered_at=triggered_at)
     from flows.worker_client import WorkerUnreachable, read_record
 
     warm = read_record(ws)

@@ -46,8 +46,8 @@ def _learn_new_object(ws: Workspace, params, base: dict) -> tuple[str, str | Non
     captures = ws.state_dir / "demo" / f"captures-{params.demo.new_object}"
     if not (captures / "front").is_dir():
         capture_session(captures, params.demo.new_object, params.sim, params.demo.seed)
-    info = learn_object(str(ws.root), params.demo.new_object, str(captures / "front"),
-                        str(captures / "back"))
+    info = learn_object(workspace=str(ws.root), label=params.demo.new_object,
+                        captures=str(captures / "front"), captures_back=str(captures / "back"))
     console = Console(width=110, record=True, file=io.StringIO())
     console.print(result_table(info))
     return console.export_text(), str(info["registered"]["version"])

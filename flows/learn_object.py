@@ -65,6 +65,7 @@ from tasks.versioning import checkout_data, commit_data, recover_data
 
 @flow(name="learn-object", flow_run_name="learn-{label}", log_prints=True)
 def learn_object(
+    *,
     workspace: str,
     label: str,
     captures: str | None = None,

@@ -12,7 +12,7 @@ promotion or a rollback made by anyone is followed.
 standard library only): the worker's door (:class:`RequestDoor`) submits the request as the
 task's run (``.delay()``), tells the client its place in the queue, forwards the
 registration's log lines and its outcome. Anyone with Prefect can submit ``learn_request``
-with ``.delay()`` too; both meet in the same queue.
+with ``.delay(request=LearnRequest(...).arguments())`` too; both meet in the same queue.
 
 The worker records itself in ``.objreg/worker.json`` (pid, host, port, token, API URL; only its
 user can read it). Without ``PREFECT_API_URL`` it starts a Prefect server of its own on
@@ -21,6 +21,7 @@ loopback for its lifetime.
 
 from __future__ import annotations
 
+import dataclasses
 import hmac
 import json
 import logging
@@ -40,6 +41,7 @@ from prefect.cache_policies import NO_CACHE
 
 from flows.worker_client import WorkerGone, read_record, worker_record_text
 from ml.dataset.fsutil import atomic_write_text
+from ml.learn.request import LearnRequest
 from ml.workspace import Workspace, process_alive
 
 POLL_S = 0.2  # how often the door asks for a request's task run state
@@ -57,30 +59,32 @@ _running_request: str | None = None
 
 
 @task(name=REQUEST_TASK, cache_policy=NO_CACHE, persist_result=True)
-def learn_request(workspace: str, label: str, captures: str | None, captures_back: str | None,
-                  time_budget_s: float | None, update: bool, review: bool, camera: str | None,
-                  replay: str | None, freeze: str | None, export: bool | None, resume: bool,
-                  triggered_at: float, queued_s: float = 0.0,
-                  submitted_at: float | None = None) -> dict[str, Any]:
-    """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process. Its
-    arguments are :meth:`ml.learn.request.LearnRequest.arguments` (a task's parameters travel as
-    JSON) and ``submitted_at``, the epoch seconds when the client sent it: the time it then
-    waited for the request before it adds to the flow's stage ``queued``, outside the budget.
-    Without a budget of its own the request gets ``learn.warm_time_budget_s``."""
+def learn_request(request: dict[str, Any], submitted_at: float | None = None) -> dict[str, Any]:
+    """One ``objreg learn`` request, run by the worker: the learn-object flow, in-process.
+
+    Args:
+        request: :meth:`ml.learn.request.LearnRequest.arguments` (a task's parameters travel as
+            JSON); without a budget of its own it gets ``learn.warm_time_budget_s``.
+        submitted_at: epoch seconds when the client sent it: the time it then waited for the
+            request before it adds to the flow's stage ``queued``, outside the budget.
+
+    Returns:
+        the flow's summary (:class:`flows.reports.LearnSummary` as a dict).
+    """
     global _free_since, _running_request
     from prefect.runtime import task_run
 
     from flows.learn_object import learn_object
 
     _running_request = str(task_run.id)
-    if submitted_at:
-        queued_s += max(0.0, _free_since - submitted_at)
-    if time_budget_s is None:
-        time_budget_s = Workspace(Path(workspace)).load_params().learn.warm_time_budget_s
+    asked = LearnRequest(**request)
+    queued_s = asked.queued_s + (max(0.0, _free_since - submitted_at) if submitted_at else 0.0)
+    budget = asked.time_budget_s
+    if budget is None:
+        budget = Workspace(Path(asked.workspace)).load_params().learn.warm_time_budget_s
+    asked = dataclasses.replace(asked, time_budget_s=budget, queued_s=queued_s)
     try:
-        return learn_object(workspace, label, captures, captures_back, time_budget_s, update,
-                            review, camera, replay, freeze, export, resume=resume,
-                            triggered_at=triggered_at, queued_s=queued_s)
+        return learn_object(**asked.arguments())
     finally:
         _free_since = time.time()
         _running_request = None
@@ -255,7 +259,7 @@ class _RequestHandler(socketserver.BaseRequestHandler):
             return
         with temporary_settings({PREFECT_API_URL: door.api_url}):  # settings are per thread
             try:
-                future = learn_request.delay(**arguments, submitted_at=submitted_at)
+                future = learn_request.delay(request=arguments, submitted_at=submitted_at)
                 with _forwarded_lines(str(future.task_run_id), send):
                     _wait(door.record, future.task_run_id, None,
                           lambda place: send(event="place", place=place))

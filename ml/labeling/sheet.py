@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ml.grid import tile_grid
 from ml.labeling.types import Box, LabelResult, read_bgr
 
 GREEN = (60, 200, 60)
@@ -23,6 +24,9 @@ GREY = (160, 160, 160)
 BLUE = (230, 140, 30)
 PURPLE = (170, 60, 170)
 _CAPTION_PX = 30
+_HEADER_PX = 26  # the title's strip above the grid
+_GAP = 4  # px between tiles and around them
+_PAPER = 235  # the sheet's light grey
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
@@ -88,24 +92,18 @@ def contact_sheet(
     if out_path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise ValueError(f"{out_path}: a contact sheet is written as .png or .jpg")
     columns = max(1, min(columns, len(results)))
-    rows = math.ceil(len(results) / columns)
-    gap = 4
-    tile_h, tile_w = thumb + _CAPTION_PX, thumb
-    header = 26 if title else 0
-    sheet = np.full(
-        (header + rows * (tile_h + gap) + gap, columns * (tile_w + gap) + gap, 3), 235, np.uint8
-    )
-    if title:
-        cv2.putText(sheet, _fit_text(title, sheet.shape[1], 0.55), (gap, 18), _FONT, 0.55,
-                    (30, 30, 30), 1, cv2.LINE_AA)
-    for i, result in enumerate(results):
-        r, c = divmod(i, columns)
-        y = header + gap + r * (tile_h + gap)
-        x = gap + c * (tile_w + gap)
+    tiles = []
+    for result in results:
         box = None
         if truth is not None:
             box = truth.get(str(result.image), truth.get(result.image.name))
-        sheet[y : y + tile_h, x : x + tile_w] = tile(result, thumb, box)
+        tiles.append(tile(result, thumb, box))
+    sheet = tile_grid(tiles, columns, gap=_GAP, fill=_PAPER)
+    if title:
+        header = np.full((_HEADER_PX, sheet.shape[1], 3), _PAPER, np.uint8)
+        cv2.putText(header, _fit_text(title, sheet.shape[1], 0.55), (_GAP, 18), _FONT, 0.55,
+                    (30, 30, 30), 1, cv2.LINE_AA)
+        sheet = np.vstack([header, sheet])
     out_path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out_path), sheet):
         raise OSError(f"{out_path}: could not write the contact sheet")
@@ -116,6 +114,5 @@ def sheet_size(n: int, columns: int = 8, thumb: int = 160, title: bool = False) 
     """(width, height) in pixels of the sheet :func:`contact_sheet` draws for ``n`` results."""
     columns = max(1, min(columns, n))
     rows = math.ceil(n / columns)
-    gap = 4
-    return (columns * (thumb + gap) + gap,
-            (26 if title else 0) + rows * (thumb + _CAPTION_PX + gap) + gap)
+    return (columns * (thumb + _GAP) + _GAP,
+            (_HEADER_PX if title else 0) + rows * (thumb + _CAPTION_PX + _GAP) + _GAP)

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 from typing import Any
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class LearnRequest:
-    """The learn-object flow's arguments (see :func:`flows.learn_object.learn_object`)."""
+    """The learn-object flow's arguments (see :func:`flows.learn_object.learn_object`), by
+    keyword only: the one description of a request that the CLI, the worker and the flow share."""
 
     workspace: str
     label: str

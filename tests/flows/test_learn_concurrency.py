@@ -114,8 +114,9 @@ def test_ten_registrations_queued_at_once_all_complete_and_none_is_lost(trained,
     def register(index: int, label: str) -> None:
         start.wait()  # all eleven ask at the same moment
         try:
-            results[index] = learn_object(str(trained), label, str(captures[label] / "front"),
-                                          str(captures[label] / "back"))
+            results[index] = learn_object(workspace=str(trained), label=label,
+                                          captures=str(captures[label] / "front"),
+                                          captures_back=str(captures[label] / "back"))
         except Exception as err:  # noqa: BLE001 - kept: each failure must say why
             results[index] = err
 

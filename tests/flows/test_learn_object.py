@@ -26,7 +26,8 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     before, _ = data_state(trained)
     set_params(trained, {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0},
                    "loss": {"kind": "intraspread_objectosphere"}})  # the paper's loss, from params
-    info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+    info = learn_object(workspace=str(trained), label="kiwi",
+                        captures=str(cap / "front"), captures_back=str(cap / "back"))
 
     ws = Workspace(trained)
     params = ws.load_params()
@@ -111,7 +112,8 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
 
     # the same captures again: nothing new to store, the class exists -> refused without --update
     with pytest.raises(Exception, match="already a class"):
-        learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+        learn_object(workspace=str(trained), label="kiwi",
+                     captures=str(cap / "front"), captures_back=str(cap / "back"))
 
 
 BAD_LABELS = [("", "empty"), ("a/b", "a/b"), ("..", r"\.\."), ("apple", "already a class"),
@@ -124,7 +126,7 @@ def test_bad_labels_change_nothing(workspace, tmp_path):
     before = data_state(workspace)
     for label, message in BAD_LABELS:
         with pytest.raises(Exception, match=message):
-            learn_object(str(workspace), label, str(cap / "front"))
+            learn_object(workspace=str(workspace), label=label, captures=str(cap / "front"))
     assert data_state(workspace) == before
 
 
@@ -133,11 +135,11 @@ def test_missing_captures_and_missing_champion_change_nothing(workspace, tmp_pat
     before = data_state(workspace)
     cap = make_captures(workspace, tmp_path / "cap", views=4)
     with pytest.raises(LearnError, match="objreg train-base"):
-        learn_object(str(workspace), "kiwi", str(cap / "front"))
+        learn_object(workspace=str(workspace), label="kiwi", captures=str(cap / "front"))
     with pytest.raises(LearnError, match="absent: no such folder"):
-        learn_object(str(workspace), "kiwi", str(tmp_path / "absent"))
+        learn_object(workspace=str(workspace), label="kiwi", captures=str(tmp_path / "absent"))
     with pytest.raises(LearnError, match="no captures"):
-        learn_object(str(workspace), "kiwi")
+        learn_object(workspace=str(workspace), label="kiwi")
     assert data_state(workspace) == before
 
 
@@ -147,7 +149,8 @@ def test_a_failure_after_the_data_commit_restores_the_data(trained, tmp_path):
     # a budget too small to train in: found out after the data was committed
     set_params(trained, {"learn": {"time_budget_s": 2.0, "max_train_s": None}})
     with pytest.raises(BudgetError, match="raise --time-budget"):
-        learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+        learn_object(workspace=str(trained), label="kiwi",
+                     captures=str(cap / "front"), captures_back=str(cap / "back"))
     ws = Workspace(trained)
     repo = DataRepo(ws, ws.load_params().workspace)
     assert repo.current_version() == before and "kiwi" not in repo.classes().names
@@ -179,7 +182,8 @@ def test_a_capture_of_two_copies_registers_both_boxes_of_every_view(trained, tmp
     boxes."""
     cap = make_captures(trained, tmp_path / "kiwi", views=10, copies=2)
     set_params(trained, {"label": {"mixed_known_score": 1.0, "mixed_new_max_score": 1.0}})
-    info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+    info = learn_object(workspace=str(trained), label="kiwi",
+                        captures=str(cap / "front"), captures_back=str(cap / "back"))
 
     assert info["ingest"]["mixed"] == info["ingest"]["labelled"] >= 8
     ws = Workspace(trained)
@@ -202,7 +206,8 @@ def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained,
                                       "gate_resamples": 0},
                          "learn": {"max_train_s": 12.0, "first_pass_min_s": 0.0, "repair_share": 0.6,
                                    "lr": 1e-9, "new_class_init": "random"}})
-    info = learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+    info = learn_object(workspace=str(trained), label="kiwi",
+                        captures=str(cap / "front"), captures_back=str(cap / "back"))
 
     assert not info["promoted"] and info["registered"]["alias"] == "challenger"
     first, second = info["passes"]

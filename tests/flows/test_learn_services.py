@@ -58,7 +58,8 @@ def test_mlflow_unreachable_fails_in_seconds_and_changes_nothing(workspace, tmp_
     t0 = time.perf_counter()
     with pytest.raises(LearnError, match=r"MLflow at http://127.0.0.1:\d+ did not answer.*after 1 "
                                          r"retries\); nothing was changed"):
-        learn_object(str(workspace), "kiwi", str(cap / "front"), str(cap / "back"))
+        learn_object(workspace=str(workspace), label="kiwi",
+                     captures=str(cap / "front"), captures_back=str(cap / "back"))
     assert time.perf_counter() - t0 < 30
     assert data_state(workspace) == before
     assert not any(ws.staging_dir.glob("kiwi-*"))
@@ -133,7 +134,8 @@ def test_dvc_remote_unwritable_rolls_the_data_back(trained, tmp_path):
     cap = make_captures(trained, tmp_path / "kiwi")
     before = data_state(trained)
     with pytest.raises(DataChangeError, match=r"rolled back: `dvc push data.dvc` failed.*tried 2 times"):
-        learn_object(str(trained), "kiwi", str(cap / "front"), str(cap / "back"))
+        learn_object(workspace=str(trained), label="kiwi",
+                     captures=str(cap / "front"), captures_back=str(cap / "back"))
     assert data_state(trained) == before and _champion(trained) == "1"
     ws = Workspace(trained)
     assert DataRepo(ws, ws.load_params().workspace).status().clean
@@ -145,9 +147,10 @@ def test_too_little_disk_is_refused_before_anything_changes(trained, tmp_path):
     before = data_state(trained)
     with pytest.raises(LearnError, match=r"disk nearly full: [\d,]+ MB free on .* needs about "
                                          r"[\d,]+ MB; nothing was changed"):
-        check_request(LearnRequest(str(trained), "kiwi", str(cap / "front")))
+        check_request(LearnRequest(workspace=str(trained), label="kiwi",
+                                  captures=str(cap / "front")))
     with pytest.raises(LearnError, match="disk nearly full"):
-        learn_object(str(trained), "kiwi", str(cap / "front"))
+        learn_object(workspace=str(trained), label="kiwi", captures=str(cap / "front"))
     assert data_state(trained) == before
 
 
@@ -161,7 +164,7 @@ def test_data_edited_behind_objregs_back_is_refused_and_checkout_restores_it(tra
     version = repo.current_version()
     with pytest.raises(LearnError, match=r"data/ differs from its recorded version .*objreg data "
                                          r"checkout .*nothing was changed"):
-        learn_object(str(trained), "kiwi", str(cap / "front"))
+        learn_object(workspace=str(trained), label="kiwi", captures=str(cap / "front"))
     assert repo.current_version() == version and "kiwi" not in repo.classes().names
 
     data_checkout(str(trained), version)

@@ -199,11 +199,11 @@ def test_a_waiting_request_knows_its_place_in_the_worker_queue(prefect_api):
 
     arguments = LearnRequest(workspace="/nowhere", label="kiwi").arguments()
     with get_client(sync_client=True) as client:
-        dead_workers_run = learn_request.delay(**arguments).task_run_id
+        dead_workers_run = learn_request.delay(request=arguments).task_run_id
         client.set_task_run_state(dead_workers_run, Running(), force=True)
         time.sleep(0.05)
         worker_started_at = time.time()
-        first, second, third = (learn_request.delay(**arguments).task_run_id for _ in range(3))
+        first, second, third = (learn_request.delay(request=arguments).task_run_id for _ in range(3))
 
         def places() -> list[int]:
             return [queue_place(client, client.read_task_run(run), worker_started_at)

@@ -190,3 +190,16 @@ def test_detections_sheet_draws_each_picture_in_a_grid(tmp_path):
     first, second = grid[:75, :100], grid[:75, 100:]
     assert (first < 200).any(axis=2).sum() > 50  # the box and its label
     assert (second < 200).any(axis=2).sum() < 5  # plain white
+
+
+def test_a_grid_pads_each_tile_to_the_tallest_and_fills_the_last_row():
+    from ml.grid import tile_grid
+
+    tiles = [np.full((h, 4, 3), v, np.uint8) for h, v in ((2, 10), (3, 20), (1, 30))]
+    grid = tile_grid(tiles, columns=2, gap=1, fill=255)
+    assert grid.shape == (2 * (3 + 1) + 1, 2 * (4 + 1) + 1, 3)
+    assert (grid[1:3, 1:5] == 10).all() and (grid[3, 1:5] == 255).all()  # padded under the short one
+    assert (grid[1:4, 6:10] == 20).all()
+    assert (grid[5, 1:5] == 30).all() and (grid[5:8, 6:10] == 255).all()  # the blank last tile
+    with pytest.raises(ValueError, match="at least one tile"):
+        tile_grid([], columns=2)
