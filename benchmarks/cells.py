@@ -65,7 +65,7 @@ def _copy(seed: Path, ws: Path, values: dict[str, dict[str, Any]]) -> Path:
 def _workspaces(root: Path, base_budget: float, train_s: float, trainer: bool) -> dict[str, Path]:
     """The cells' copies, each with its base champion, and the trainer's (made once; reused by a
     rerun)."""
-    from flows.services import up, urls
+    from flows.ops.services import up, urls
 
     seed = root / "seed"
     if not (seed / "params.yaml").is_file():
@@ -90,7 +90,7 @@ def _workspaces(root: Path, base_budget: float, train_s: float, trainer: bool) -
 def _trainer_worker(root: Path) -> Iterator[None]:
     """Trainer ``bench-trainer`` deployed from ``root/trainer-workspace`` and a process worker for
     it (its console in ``root/trainer-worker.log``), stopped at the end."""
-    from flows.services import ServicesFolder, urls
+    from flows.ops.services import ServicesFolder, urls
 
     timed_run([OBJREG, "deploy", "--trainer", TRAINER, "--pool", "bench-trainers", "-w",
                str(root / "trainer-workspace")])
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     root = args.workspace.resolve()
     root.mkdir(parents=True, exist_ok=True)
-    from flows.services import down
+    from flows.ops.services import down
 
     try:
         spaces = _workspaces(root, args.base_budget, args.train_s, args.trainer)

@@ -106,7 +106,7 @@ def mlflow_ui(tracking_uri: str, env: dict[str, str], log: Path | None = None) -
 
 def start_worker(ws: Path, log: Path, timeout: float = 300) -> subprocess.Popen:
     """``objreg worker`` on ``ws`` (its output to ``log``), once its record says it is ready."""
-    from flows.worker_client import read_record
+    from flows.app.worker_client import read_record
     from ml.workspace import Workspace
 
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "OBJREG_WORKSPACE")}

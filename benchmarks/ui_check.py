@@ -219,7 +219,7 @@ def check_uis(ws_path: Path, out: Path, timeout_s: float) -> dict[str, Any]:
     """Start the services over ``ws_path``, check every page, screenshots into ``out``."""
     from playwright.sync_api import sync_playwright
 
-    from flows.runtime import environment
+    from flows.app.runtime import environment
     from ml.workspace import WorkspaceError, find_workspace
 
     try:

@@ -6,7 +6,6 @@ from pathlib import Path
 
 from prefect import flow
 
-from flows.runtime import prepare_folder  # noqa: F401 - re-exported: init's entry point
 from ml.redact import redact
 from ml.workspace import Workspace
 from tasks.versioning import init_data

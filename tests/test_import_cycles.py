@@ -66,3 +66,16 @@ def test_the_graph_sees_function_level_imports():
     # flows.learn_object imports flows.trainer inside a function only
     assert "flows.trainer" in graph["flows.learn_object"]
     assert "ml.config" in graph["flows.registration"]
+
+
+def _layer(module: str) -> int:
+    """0 the library, 1 its Prefect tasks, 2 the flows, 3 the process and the servers around them."""
+    if module.startswith(("flows.app", "flows.ops")):
+        return 3
+    return {"ml": 0, "tasks": 1, "flows": 2}[module.split(".")[0]]
+
+
+def test_each_layer_imports_only_the_layers_under_it():
+    upward = [f"{module} imports {target}" for module, targets in import_graph().items()
+              for target in targets if _layer(target) > _layer(module)]
+    assert not upward, "\n".join(upward)

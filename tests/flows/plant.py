@@ -18,7 +18,7 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from flows.services import ServicesFolder, urls
+from flows.ops.services import ServicesFolder, urls
 from ml.tracking import connect
 from tests.flows.learning import LEARN, OPEN_GATES, set_params
 

@@ -2,10 +2,10 @@ import pytest
 import yaml
 from prefect.client.orchestration import get_client
 
+from flows.app.deployments import BASE_RETRAIN, build_deployments
+from flows.app.inference import detect, evaluate_model
+from flows.app.registry import list_models, rollback
 from flows.base_training import base_training
-from flows.deployments import BASE_RETRAIN, build_deployments
-from flows.inference import detect, evaluate_model
-from flows.registry import list_models, rollback
 from ml.tracking import CHALLENGER, CHAMPION, RegistryError, connect, get_version
 from ml.workspace import Workspace
 

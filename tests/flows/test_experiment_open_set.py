@@ -45,7 +45,7 @@ def test_the_flow_compares_the_losses_in_one_parent_run(workspace, tmp_path):
 
 def test_the_command_refuses_an_unknown_dataset(tmp_path):
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS))
-    done = subprocess.run([sys.executable, "-m", "flows.cli", "experiment", "open-set", "--data", "coco"],
+    done = subprocess.run([sys.executable, "-m", "flows.app.cli", "experiment", "open-set", "--data", "coco"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
     assert done.returncode != 0
@@ -54,14 +54,14 @@ def test_the_command_refuses_an_unknown_dataset(tmp_path):
 
 def test_background_photos_without_the_photos_is_one_clear_error(tmp_path):
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS))
-    done = subprocess.run([sys.executable, "-m", "flows.cli", "experiment", "open-set", "--data", "eth80",
+    done = subprocess.run([sys.executable, "-m", "flows.app.cli", "experiment", "open-set", "--data", "eth80",
                            "--background-photos", "5", "--real-unknowns", str(tmp_path / "none")],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
     assert done.returncode != 0 and "Traceback" not in done.stderr
     assert "no test/ folder" in done.stderr
     (tmp_path / "fruit" / "test").mkdir(parents=True)
-    done = subprocess.run([sys.executable, "-m", "flows.cli", "experiment", "open-set", "--data", "eth80",
+    done = subprocess.run([sys.executable, "-m", "flows.app.cli", "experiment", "open-set", "--data", "eth80",
                            "--background-photos", "5", "--real-unknowns", str(tmp_path / "fruit")],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})

@@ -14,7 +14,7 @@ from ml.detector import build_detector, save_checkpoint
 from ml.registry import WEIGHTS_FILE
 from ml.tracking import CHAMPION, connect, get_version, register_checkpoint, set_alias
 from ml.workspace import Workspace
-from tests.flows.test_cli import objreg
+from tests.flows.app.test_cli import objreg
 
 pytestmark = pytest.mark.slow
 

@@ -4,7 +4,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flows.init_workspace import init_workspace, prepare_folder
+from flows.app.runtime import prepare_folder
+from flows.init_workspace import init_workspace
 from ml.config import Params, load_params
 from ml.dataset.versioning import DataRepo
 from ml.tracking import connect

@@ -252,6 +252,6 @@ def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained,
     assert promoted.tags["objreg.promoted_over"] == "1"
     assert promoted.description.endswith("put into service by the operator: kiwi checked on the robot")
     assert "challenger" not in promoted.aliases
-    from flows.registry import rollback
+    from flows.app.registry import rollback
 
     assert rollback(ws, params, None) == f"champion: v{v} -> v1"  # and back, as from any promotion

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
+from flows.app.runtime import environment
 from flows.data import data_checkout
 from flows.learn_object import LearnError, learn_object
 from flows.learn_request import check_request
-from flows.runtime import environment
 from ml.dataset.versioning import DataChangeError, DataRepo
 from ml.learn.request import LearnRequest
 from ml.tracking import CHAMPION, connect, get_version

@@ -1,5 +1,5 @@
 """The trainer's side of a hand-over without servers: the settings it trains with, its clock, and
-the one line a failed trainer run becomes (the whole hand-over runs in tests/flows/test_services.py)."""
+the one line a failed trainer run becomes (the whole hand-over runs in tests/flows/ops/test_services.py)."""
 
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def test_a_cell_training_on_a_trainer_needs_a_dvc_remote_both_reach(monkeypatch)
 def test_deploy_refuses_a_trainer_name_that_is_not_one():
     import typer
 
-    from flows.cli import _trainer_name
+    from flows.app.cli import _trainer_name
 
     assert _trainer_name("t1") == "t1"
     with pytest.raises(typer.BadParameter, match="'no such': a trainer's name is letters, digits, - and _"):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from prefect.client.orchestration import get_client
 
-from flows.deployments import FORM_HIDDEN, LEARN_OBJECT, build_deployments
+from flows.app.deployments import FORM_HIDDEN, LEARN_OBJECT, build_deployments
 from ml.workspace import Workspace
 
 

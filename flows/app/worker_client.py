@@ -3,7 +3,7 @@
 A warm request's start-up is this process: Python, the request checks and the trip to the
 worker. This module imports the standard library only (no Prefect, no torch), so the trip
 costs milliseconds: the worker, which has Prefect imported and its client open, creates the
-request's task run (see :mod:`flows.worker`), where a client of its own would first spend
+request's task run (see :mod:`flows.app.worker`), where a client of its own would first spend
 1.5 s importing Prefect and 1.2 s on its first ``.delay()`` (measured 2026-12-21).
 
 The conversation is one JSON object a line. The client sends ``{"token", "request",

@@ -16,7 +16,7 @@ import urllib.request
 
 import pytest
 
-from flows.services import ServicesFolder
+from flows.ops.services import ServicesFolder
 from ml.tracking import CELL_TAG, CHAMPION, connect, get_version, list_versions
 from tests.flows.learning import make_captures, set_params
 from tests.flows.plant import (

@@ -8,7 +8,7 @@ registration itself is the same ``learn-object`` flow (its lock, checks, resume 
 inside the worker; the champion is resolved from the registry at every request, so a
 promotion or a rollback made by anyone is followed.
 
-``objreg learn`` reaches it through a loopback socket (:mod:`flows.worker_client`, the
+``objreg learn`` reaches it through a loopback socket (:mod:`flows.app.worker_client`, the
 standard library only): the worker's door (:class:`RequestDoor`) submits the request as the
 task's run (``.delay()``), tells the client its place in the queue, forwards the
 registration's log lines and its outcome. Anyone with Prefect can submit ``learn_request``
@@ -39,7 +39,7 @@ from typing import Any
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from flows.worker_client import WorkerGone, read_record, worker_record_text
+from flows.app.worker_client import WorkerGone, read_record, worker_record_text
 from ml.dataset.fsutil import atomic_write_text
 from ml.learn.request import LearnRequest
 from ml.workspace import Workspace, process_alive
@@ -224,7 +224,7 @@ def _interrupt(signum, frame) -> None:
 
 # -------------------------------------------------------------------------- the door
 class RequestDoor(socketserver.ThreadingTCPServer):
-    """The worker's loopback socket for ``objreg learn`` (:mod:`flows.worker_client`): each
+    """The worker's loopback socket for ``objreg learn`` (:mod:`flows.app.worker_client`): each
     connection, in a thread of its own, is one request, submitted as :func:`learn_request`'s
     run and followed to its end."""
 
@@ -248,7 +248,7 @@ class _RequestHandler(socketserver.BaseRequestHandler):
     def handle(self) -> None:
         from prefect.settings import PREFECT_API_URL, temporary_settings
 
-        from flows.runtime import one_line
+        from flows.app.runtime import one_line
 
         door: RequestDoor = self.server  # type: ignore[assignment]
         send = _Sender(self.request)

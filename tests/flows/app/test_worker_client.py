@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from flows.worker import RequestDoor
-from flows.worker_client import (
+from flows.app.worker import RequestDoor
+from flows.app.worker_client import (
     WorkerGone,
     WorkerRefused,
     WorkerUnreachable,

@@ -1,7 +1,7 @@
 """``objreg``: the command line. It only parses arguments and calls flows.
 
 Errors reach the user as one line on stderr and a non-zero exit (set ``OBJREG_DEBUG=1`` for the
-traceback). Flow modules are imported inside the commands, *after* :func:`flows.runtime.activate`
+traceback). Flow modules are imported inside the commands, *after* :func:`flows.app.runtime.activate`
 has pointed Prefect at the workspace: Prefect reads its settings (home, server start timeout)
 once, when it is first imported.
 """
@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.console import Console
 
-from flows.runtime import activate, one_line
+from flows.app.runtime import activate, one_line
 
 if TYPE_CHECKING:
     from ml.learn.request import LearnRequest
@@ -54,7 +54,7 @@ def init(
                                           "follows with objreg data import).")] = False,
 ) -> None:
     """Create whatever is missing: params.yaml, git + DVC, the remote, MLflow DB, seed dataset."""
-    from flows.runtime import prepare_folder
+    from flows.app.runtime import prepare_folder
 
     root = prepare_folder(path)
     activate(root)  # before Prefect is imported: it reads PREFECT_HOME & co. once
@@ -76,7 +76,7 @@ def sim_base(
 ) -> None:
     """Render base scenes (1-4 objects each) with their true boxes."""
     _, params = activate(workspace)
-    from flows.simulate import simulate_base
+    from flows.app.simulate import simulate_base
 
     names = classes.split(",") if classes else list(params.seed.classes)
     result = simulate_base(out_dir, names, instances or params.seed.instances_per_class,
@@ -96,7 +96,7 @@ def sim_capture(
 ) -> None:
     """Render one capture session: front/, back/, empty.png, poses.csv, ground_truth.csv."""
     _, params = activate(workspace)
-    from flows.simulate import simulate_capture
+    from flows.app.simulate import simulate_capture
 
     kinds = [k.strip() for k in beside.split(",") if k.strip()]
     out.print(simulate_capture(out_dir, object_kind, params.sim, seed, views, kinds, copies))
@@ -258,7 +258,7 @@ def learn(
     learn.time_budget_s (through a running `objreg worker`: learn.warm_time_budget_s)."""
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be > 0", param_hint="--time-budget")
-    from flows.runtime import (
+    from flows.app.runtime import (
         exit_skipping_prefect_teardown,
         learn_cold,
         process_started_at,
@@ -273,7 +273,7 @@ def learn(
         captures_back=str(captures_back) if captures_back else None, time_budget_s=time_budget,
         update=update, review=review, camera=camera, replay=replay, freeze=freeze, export=export,
         resume=resume, triggered_at=triggered_at)
-    from flows.worker_client import WorkerUnreachable, read_record
+    from flows.app.worker_client import WorkerUnreachable, read_record
 
     warm = read_record(ws)
     if warm is not None:
@@ -300,8 +300,8 @@ def learn(
 def _learn_warm(record: dict, request: LearnRequest) -> None:
     """``objreg learn`` through the workspace's warm worker: its stage lines as they come, and a
     spinner while it works."""
+    from flows.app.worker_client import learn_warm
     from flows.reports import result_table
-    from flows.worker_client import learn_warm
     from ml.learn.lock import describe_place
 
     what = f"registering {request.label} on the warm worker (pid {record['pid']})"
@@ -327,7 +327,7 @@ def worker(workspace: WorkspaceOpt = None) -> None:
     """Keep a warm registration worker for this workspace until Ctrl-C: `objreg learn` then
     runs in it, without the start-up (imports, temporary Prefect server)."""
     ws, _ = activate(workspace)
-    from flows.worker import serve_worker
+    from flows.app.worker import serve_worker
 
     serve_worker(ws, on_ready=lambda message: out.print(message, markup=False, highlight=False))
 
@@ -351,8 +351,8 @@ def detect(
     if unknown not in ("report", "drop", "off"):
         raise typer.BadParameter("must be report, drop or off", param_hint="--unknown")
     ws, params = activate(workspace, runs_flows=False)
-    from flows.inference import detect as run
-    from flows.inference import detect_bundle
+    from flows.app.inference import detect as run
+    from flows.app.inference import detect_bundle
 
     if bundle is not None:
         out.print(detect_bundle(params, bundle, precision, images, out_file, score_threshold, unknown))
@@ -390,7 +390,7 @@ def evaluate(
 ) -> None:
     """Print the per-class evaluation table of a model."""
     ws, params = activate(workspace, runs_flows=False)
-    from flows.inference import evaluate_model
+    from flows.app.inference import evaluate_model
 
     out.print(evaluate_model(ws, params, model, data))
 
@@ -399,7 +399,7 @@ def evaluate(
 def models(workspace: WorkspaceOpt = None) -> None:
     """The registered detector versions with their aliases and tags."""
     ws, params = activate(workspace, runs_flows=False)
-    from flows.registry import list_models
+    from flows.app.registry import list_models
 
     out.print(list_models(ws, params))
 
@@ -412,7 +412,7 @@ def rollback(
 ) -> None:
     """Move the champion alias back: to --to, or to the previously promoted version."""
     ws, params = activate(workspace, runs_flows=False)
-    from flows.registry import rollback as run
+    from flows.app.registry import rollback as run
 
     out.print(run(ws, params, to))
 
@@ -425,7 +425,7 @@ def promote(
 ) -> None:
     """Put a version the gate held back into service knowingly (the counterpart of rollback)."""
     ws, params = activate(workspace, runs_flows=False)
-    from flows.registry import promote as run
+    from flows.app.registry import promote as run
 
     out.print(run(ws, params, version, reason))
 
@@ -434,7 +434,7 @@ def promote(
 def serve(workspace: WorkspaceOpt = None) -> None:
     """Serve the Prefect deployments (base-retrain on its cron schedule) until Ctrl-C."""
     ws, params = activate(workspace)
-    from flows.deployments import serve_workspace
+    from flows.app.deployments import serve_workspace
 
     serve_workspace(ws, params)
 
@@ -453,13 +453,13 @@ def deploy(
     """Put learn-object and base-retrain on a Prefect work pool: `prefect worker start` runs them."""
     ws, params = activate(workspace)
     if trainer is not None:
-        from flows.deployments import deploy_trainer
+        from flows.app.deployments import deploy_trainer
 
         names = [deploy_trainer(ws, params, _trainer_name(trainer), pool, queue)]
         queue = queue or trainer
         where = f"on trainer {trainer}"
     else:
-        from flows.deployments import deploy_to_pool
+        from flows.app.deployments import deploy_to_pool
 
         names = deploy_to_pool(ws, params, pool, queue)
         queue = queue or params.workspace.cell
@@ -495,7 +495,7 @@ def services_up(
                     ] = "127.0.0.1",
 ) -> None:
     """Start whatever is not running; print the two URLs a workspace needs."""
-    from flows.services import status, up, urls
+    from flows.ops.services import status, up, urls
 
     record = up(folder, host, say=out.print)
     _print_services(status(folder))
@@ -507,7 +507,7 @@ def services_up(
 @services_app.command("down")
 def services_down(folder: ServicesDirOpt = SERVICES_DIR) -> None:
     """Stop the servers, then PostgreSQL; the data stays in the folder."""
-    from flows.services import down
+    from flows.ops.services import down
 
     if not down(folder, say=out.print):
         out.print("nothing was running")
@@ -516,7 +516,7 @@ def services_down(folder: ServicesDirOpt = SERVICES_DIR) -> None:
 @services_app.command("status")
 def services_status(folder: ServicesDirOpt = SERVICES_DIR) -> None:
     """Each service: up or down, its address and pid (exit 1 when any is down)."""
-    from flows.services import status
+    from flows.ops.services import status
 
     rows = status(folder)
     _print_services(rows)
@@ -537,7 +537,7 @@ def demo(
                                                 ".objreg/demo/ under the current workspace).")] = None,
 ) -> None:
     """Run everything that exists, end to end, on the simulated cell, in a workspace of its own."""
-    from flows.runtime import prepare_demo_folder
+    from flows.app.runtime import prepare_demo_folder
 
     root = prepare_demo_folder(path)
     out.print(f"demo workspace: {root}")

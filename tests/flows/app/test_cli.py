@@ -13,8 +13,8 @@ import yaml
 
 from tests.flows.tiny import TINY_PARAMS
 
-OBJREG = [sys.executable, "-m", "flows.cli"]
-REPO = Path(__file__).resolve().parents[2]
+OBJREG = [sys.executable, "-m", "flows.app.cli"]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def objreg(*args: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -157,7 +157,7 @@ def test_every_command_activates_the_workspace_before_importing_a_flow_module():
         late += [f"{fn.name}: {node.module}" for node in ast.walk(fn)
                  if calls and isinstance(node, ast.ImportFrom)
                  and (node.module or "").startswith("flows.")
-                 and node.module not in ("flows.runtime", "flows.label")  # no Prefect import
+                 and node.module not in ("flows.app.runtime", "flows.label")  # no Prefect import
                  and node.lineno < min(calls)]
     assert late == []
 

@@ -7,8 +7,8 @@ from urllib.parse import urlsplit
 
 import pytest
 
+from flows.app.runtime import environment
 from flows.registration import due_at
-from flows.runtime import environment
 from ml.config import Params
 from ml.workspace import Workspace
 
@@ -78,7 +78,7 @@ def _servers_of(prefect_home: Path) -> list:
 def test_the_temporary_server_answers_on_loopback_and_stops(tmp_path, monkeypatch):
     import urllib.request
 
-    from flows.runtime import TemporaryPrefectServer
+    from flows.app.runtime import TemporaryPrefectServer
 
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
@@ -117,7 +117,7 @@ def test_a_temporary_server_that_dies_at_start_is_one_error_naming_its_exit_code
     import subprocess
     import sys
 
-    from flows.runtime import TemporaryPrefectServer
+    from flows.app.runtime import TemporaryPrefectServer
 
     monkeypatch.setattr(TemporaryPrefectServer, "_launch",
                         lambda self: subprocess.Popen([sys.executable, "-c", "raise SystemExit(1)"]))

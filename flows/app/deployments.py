@@ -20,9 +20,9 @@ from prefect.deployments.runner import EntrypointType, RunnerDeployment
 from prefect.schedules import Cron
 from prefect.utilities.callables import ParameterSchema
 
+from flows.app.runtime import environment as runtime_environment
 from flows.base_training import base_training
 from flows.learn_object import learn_object
-from flows.runtime import environment as runtime_environment
 from ml.config import LearnParams, Params
 from ml.workspace import Workspace
 

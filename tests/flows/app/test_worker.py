@@ -12,13 +12,13 @@ from pathlib import Path
 
 import pytest
 
-from flows.worker import learn_request, queue_place, read_record
+from flows.app.worker import learn_request, queue_place, read_record
 from ml.dataset.versioning import DataRepo
 from ml.learn.budget import JUDGE_SPEED_FILE
 from ml.learn.request import LearnRequest
 from ml.workspace import Workspace
 from tests.flows.learning import data_state, make_captures, set_params
-from tests.flows.test_cli import OBJREG, REPO, _error_line, objreg
+from tests.flows.app.test_cli import OBJREG, REPO, _error_line, objreg
 
 pytestmark = pytest.mark.slow
 
@@ -158,7 +158,7 @@ import sys, time
 from prefect._internal.concurrency.api import create_call, from_sync
 from prefect.events.worker import EventsWorker
 from prefect.settings import PREFECT_API_URL, temporary_settings
-from flows.worker import start_prefect_emitters
+from flows.app.worker import start_prefect_emitters
 
 with temporary_settings({PREFECT_API_URL: sys.argv[1]}):
     if sys.argv[2] == "started":
@@ -245,7 +245,7 @@ class _BusyServer:
 def test_a_busy_worker_server_is_waited_for_then_given_up_on(monkeypatch):
     import prefect.client.orchestration as orchestration
 
-    from flows import worker
+    from flows.app import worker
 
     record = {"pid": os.getpid(), "started_at": 0.0}
     monkeypatch.setattr(orchestration, "get_client", lambda **_: _BusyServer(busy=2))
