@@ -49,7 +49,7 @@ import pandas as pd
 import torch
 from torchvision.ops import box_iou
 
-from benchmarks.common import RESULTS, write_result
+from benchmarks.common import ETH80, RESULTS, SHARED_DATA, write_result
 from ml.config import LossParams, ModelParams, SimParams, TrainParams
 from ml.detector.checkpoint import load_checkpoint
 from ml.engine.data import DetectionDataset, image_records
@@ -66,8 +66,6 @@ from ml.openset.rejection import (
     own_class_matches,
 )
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared" / "data"
 CACHE = RESULTS / "cache" / "openset"
 KNOWN_SCORE, UNKNOWN_SCORE, MAX_RECALL_DROP = 0.5, 0.8, 0.02
 
@@ -249,9 +247,9 @@ def _model(data: str, seed: int, max_steps: int, manifest: pd.DataFrame, root: P
 
 
 def score_model(data: str, seed: int, max_steps: int, quantiles: Sequence[float]) -> dict[str, Any]:
-    fruit = SHARED / "fruit-detection"
+    fruit = SHARED_DATA / "fruit-detection"
     manifest, root = open_set_data(data, CACHE / f"{data}-data-seed{seed}", SimParams(), seed,
-                                   SHARED / "eth80", real_unknowns=fruit if fruit.is_dir() else None)
+                                   ETH80, real_unknowns=fruit if fruit.is_dir() else None)
     classes = list(SIM_KNOWN if data == "sim" else ETH80_KNOWN)
     model = _model(data, seed, max_steps, manifest, root, classes)
     torch.set_num_threads(os.cpu_count() or 1)
