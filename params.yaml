@@ -356,11 +356,6 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # A periodic checkpoint while training (~0.1 s each): `objreg learn --resume` continues from it
   # after a crash instead of starting the training over.
   checkpoint_every_s: 15.0
-  # Learning without forgetting (ml/learn/distill.py): the candidate's old-class logits kept
-  # near the champion's classifier on every RoI it trains on, with this weight (0: off) and
-  # softmax temperature.
-  distill_weight: 0.0
-  distill_temperature: 2.0  # softmax temperature of that loss
   # The old classes the champion detects on the new object's training views (ml/learn/confusion.py:
   # at the operating score, on at least confusion_min_share of confusion_views of them) are the
   # ones the new class takes detections from; their replayed images are listed this many times

@@ -146,8 +146,6 @@ FORGETTING_VARIANTS = [  # --variant-set forgetting: the knobs against the new c
     ("new_share 0.3 + replay 40", {**_B, "new_share": 0.3, "replay_per_class": 40}, None),
     ("new_share 0.4 + replay 30", {**_B, "new_share": 0.4, "replay_per_class": 30}, None),
     ("lr 0.005", {**_B, "lr": 0.005}, None),
-    ("distillation (LwF) weight 1", {**_B, "distill_weight": 1.0}, None),
-    ("distillation (LwF) weight 4", {**_B, "distill_weight": 4.0}, None),
     ("classes mistaken for the new one not replayed more (1x)", {**_B, "confused_replay_repeats": 1},
      None),
     ("classes mistaken for the new one replayed 2x", {**_B, "confused_replay_repeats": 2}, None),

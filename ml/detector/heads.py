@@ -174,10 +174,6 @@ class ObjregRoIHeads(RoIHeads):
 
     #: when True, eval results carry ``features`` (F(x) per detection) and ``proposal_index``
     return_features: bool = False
-    #: in training, ``distiller(pooled_rois, class_logits)`` -> an extra loss ``loss_distill``
-    #: (``ml.learn.distill``: the champion's classifier kept on the same RoIs); a plain
-    #: attribute, never part of the state dict
-    distiller = None
     #: after the per-class NMS, drop detections overlapping a higher-scoring one of any class
     #: by this IoU (``model.box_one_name_iou``); None: torchvision's output
     one_name_iou: float | None = None
@@ -254,8 +250,6 @@ class ObjregRoIHeads(RoIHeads):
             losses = self.box_loss(
                 class_logits, box_regression, labels, regression_targets, flat_features
             )
-            if self.distiller is not None:
-                losses["loss_distill"] = self.distiller(pooled, class_logits)
             return [], losses
 
         self.last_labels = None

@@ -20,7 +20,6 @@ from ml.engine.presets import scene_zoom_out
 from ml.engine.runner import TrainResult, scene_transforms, train_detector
 from ml.learn.cached_features import feature_store, sha_of, training_source
 from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
-from ml.learn.distill import BoxDistillation
 from ml.learn.freeze import KeepFrozenInEval, KeepOldRows, batch_norms, freeze
 from ml.learn.imprint import box_features, imprint_new_class
 from ml.learn.merge import balance_repeats, training_manifest
@@ -99,8 +98,6 @@ def train_candidate(
     if learn.keep_old_rows or learn.freeze == "old_outputs":  # background + the champion's classes
         hooks.append(KeepOldRows(model.roi_heads.box_predictor, len(champion.classes) + 1))
     hooks += open_set_hooks(model)
-    if learn.distill_weight > 0:
-        hooks.append(BoxDistillation(champion, learn.distill_weight, learn.distill_temperature))
     frame = training_manifest(manifest, added, learn.replay, replay_images)
     n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
     n_other = frame["image"].nunique() - n_new
