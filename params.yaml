@@ -314,14 +314,13 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # steps of backbone at warm 30 s; ETH-80 cups 0.993-0.998 unseen (backbone: 0.930-0.976),
   # sim pear 0.85-0.92 in fresh scenes, worst old drop at most 1.7 points (backbone: 7.6 once).
   # backbone_fpn_rpn: ETH-80 lost nothing, but the sim pear's held-out views 0.83-0.86 (goal
-  # 0.90). old_outputs: only the new class's predictor rows learn (sim pear 0.66-0.69 in fresh
-  # scenes). docs/learning.md "The FPN frozen too", "Only the new rows".
+  # 0.90). docs/learning.md "The FPN frozen too".
   freeze: backbone_fpn
   # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
   # close-up views of one object would otherwise pull them away from the old classes' scenes.
   freeze_bn_stats: true
-  # The predictor's background and old-class rows put back after every step (always with
-  # freeze old_outputs): the old classes' logits then move only as the box head's features do.
+  # The predictor's background and old-class rows put back after every step: the old classes'
+  # logits then move only as the box head's features do.
   # On: warm 30 s, 3 runs each on one base, the sim's worst old drop in fresh scenes 0.1-0.5
   # points (off: 0.9-5.7), pear 0.64-0.68 there (off: 0.51-0.69); ETH-80 the same as off (cups
   # 0.998-0.999, none fell) (docs/learning.md "Only the new rows").

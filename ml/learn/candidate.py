@@ -95,7 +95,7 @@ def train_candidate(
     if learn.freeze_bn_stats:
         frozen += batch_norms(model)  # weights still learn; running statistics stay
     hooks = [KeepFrozenInEval(frozen)] if frozen else []
-    if learn.keep_old_rows or learn.freeze == "old_outputs":  # background + the champion's classes
+    if learn.keep_old_rows:  # background + the champion's classes
         hooks.append(KeepOldRows(model.roi_heads.box_predictor, len(champion.classes) + 1))
     hooks += open_set_hooks(model)
     frame = training_manifest(manifest, added, learn.replay, replay_images)

@@ -11,15 +11,13 @@ from torch import nn
 
 from ml.engine.trainer import HookBase
 
-FREEZE_CHOICES = ("none", "backbone", "backbone_fpn", "backbone_fpn_rpn", "old_outputs")
+FREEZE_CHOICES = ("none", "backbone", "backbone_fpn", "backbone_fpn_rpn")
 
 
 def frozen_modules(model: nn.Module, freeze: str) -> list[nn.Module]:
     """The modules ``freeze`` names: ``backbone`` = the backbone's body, ``backbone_fpn`` =
     body + FPN (the whole ``model.backbone``), ``backbone_fpn_rpn`` = those and the RPN (only the
-    box head and the predictor learn), ``old_outputs`` = all that computes the old
-    classes' outputs but their predictor rows (:class:`KeepOldRows` holds those), ``none`` =
-    nothing."""
+    box head and the predictor learn), ``none`` = nothing."""
     if freeze == "none":
         return []
     if freeze == "backbone":
@@ -28,8 +26,6 @@ def frozen_modules(model: nn.Module, freeze: str) -> list[nn.Module]:
         return [model.backbone]
     if freeze == "backbone_fpn_rpn":  # in eval mode the RPN proposes as in service, no loss
         return [model.backbone, model.rpn]
-    if freeze == "old_outputs":  # in eval mode the RPN proposes as in service and skips its loss
-        return [model.backbone, model.rpn, model.roi_heads.box_head]
     raise ValueError(f"unknown freeze {freeze!r} (choose from {', '.join(FREEZE_CHOICES)})")
 
 
@@ -60,10 +56,8 @@ class KeepFrozenInEval(HookBase):
 
 class KeepOldRows(HookBase):
     """Puts the predictor's first ``old_rows`` class rows (background and the old classes) and
-    their box rows back after every step (``learn.keep_old_rows``). With ``freeze: old_outputs``
-    only the new classes' rows learn, so the old classes' logits and boxes stay bit-identical to
-    the champion's (their scores move only where the new class's logit competes); with another
-    freeze the layers below still learn, and the old outputs move only as their features do.
+    their box rows back after every step (``learn.keep_old_rows``): the layers below still
+    learn, and the old outputs move only as their features do.
     The rows share one tensor with the new ones, so they cannot be frozen by ``requires_grad``;
     momentum and weight decay would move them."""
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.flows.learning import LEARN, OPEN_GATES
 from tests.flows.app.test_cli import _error_line, objreg
+from tests.flows.learning import LEARN, OPEN_GATES
 from tests.flows.tiny import TINY_PARAMS
 
 TINY_DEMO = {**TINY_PARAMS, **LEARN, **OPEN_GATES,

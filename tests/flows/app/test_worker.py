@@ -17,8 +17,8 @@ from ml.dataset.versioning import DataRepo
 from ml.learn.budget import JUDGE_SPEED_FILE
 from ml.learn.request import LearnRequest
 from ml.workspace import Workspace
-from tests.flows.learning import data_state, make_captures, set_params
 from tests.flows.app.test_cli import OBJREG, REPO, _error_line, objreg
+from tests.flows.learning import data_state, make_captures, set_params
 
 pytestmark = pytest.mark.slow
 

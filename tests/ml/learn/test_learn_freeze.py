@@ -1,5 +1,5 @@
-"""What trains while a new object is learned (ml/learn/freeze.py): ``old_outputs`` leaves only
-the new class's predictor rows learning, and the old classes' outputs bit-identical."""
+"""What trains while a new object is learned (ml/learn/freeze.py): each freeze leaves what it
+names, and the old classes' predictor rows stay the champion's (``learn.keep_old_rows``)."""
 
 from __future__ import annotations
 
@@ -12,13 +12,13 @@ from ml.learn.freeze import KeepFrozenInEval, KeepOldRows, freeze
 from tests.ml.engine.engine_shapes import CLASSES, make_shapes, tiny_model_params, tiny_train_params
 
 
-def test_old_outputs_trains_the_new_rows_alone_and_keeps_the_old_detections(tmp_path):
+def test_the_old_rows_stay_the_champions_while_the_layers_under_them_learn(tmp_path):
     root = tmp_path / "data"
     manifest = make_shapes(root, per_class=3, size=(96, 64))
     champion = build_detector(CLASSES[:1], tiny_model_params(box_score_thresh=0.0)).eval()
     model = add_class(champion, CLASSES[1])
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    hooks = [KeepFrozenInEval(freeze(model, "old_outputs")),
+    hooks = [KeepFrozenInEval(freeze(model, "backbone_fpn_rpn")),
              KeepOldRows(model.roi_heads.box_predictor, len(champion.classes) + 1)]
     # weight decay and momentum act on every row of the predictor's tensors
     params = tiny_train_params(max_steps=3, hflip=0.0, time_budget_s=600.0, optimizer="sgd",
@@ -27,7 +27,8 @@ def test_old_outputs_trains_the_new_rows_alone_and_keeps_the_old_detections(tmp_
 
     state = model.state_dict()
     changed = {k for k in before if not torch.equal(before[k], state[k])}
-    assert changed and all(k.startswith("roi_heads.box_predictor.") for k in changed), sorted(changed)
+    assert any(k.startswith("roi_heads.box_head.") for k in changed), sorted(changed)
+    assert all(k.startswith("roi_heads.") for k in changed), sorted(changed)
     cls = state["roi_heads.box_predictor.cls_score.weight"]
     old = len(champion.classes) + 1  # background + the champion's classes
     assert torch.equal(cls[:old], before["roi_heads.box_predictor.cls_score.weight"][:old])
