@@ -635,6 +635,9 @@ def _describe(err: ValidationError, source: str) -> str:
 # meant "off", what replaced it). Off, the key is dropped; set, the file is refused with the news.
 RETIRED_KEYS: dict[tuple[str, str], tuple[Any, str]] = {
     ("learn", "scene_paste_p"): (0.0, "learn.scene_p composes the new views into scenes instead"),
+    ("learn", "distill_weight"): (0.0, "learning without forgetting cost steps and forgot more, "
+                                       "docs/first-try.md"),
+    ("learn", "distill_temperature"): (2.0, "it went with learn.distill_weight"),
 }
 
 

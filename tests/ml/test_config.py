@@ -21,6 +21,11 @@ def test_a_retired_key_left_off_is_dropped_and_one_set_is_refused_with_its_repla
     assert parse_params({"learn": {"scene_paste_p": 0.0, "lr": 0.02}}).learn.lr == 0.02
     with pytest.raises(ParamsError, match=r"learn\.scene_paste_p: removed \(learn\.scene_p"):
         parse_params({"learn": {"scene_paste_p": 0.5}})
+    # a workspace written before learning without forgetting was deleted still loads
+    old = {"learn": {"distill_weight": 0.0, "distill_temperature": 2.0}}
+    assert parse_params(old).learn == parse_params({}).learn
+    with pytest.raises(ParamsError, match=r"learn\.distill_weight: removed"):
+        parse_params({"learn": {"distill_weight": 1.0}})
 
 
 def test_wrong_type_is_named():
