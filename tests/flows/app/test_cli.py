@@ -149,7 +149,7 @@ def test_every_command_activates_the_workspace_before_importing_a_flow_module():
     before ``activate`` runs its flows against ~/.prefect with the 20 s start timeout."""
     import ast
 
-    tree = ast.parse((REPO / "flows" / "cli.py").read_text())
+    tree = ast.parse((REPO / "flows" / "app" / "cli.py").read_text())
     late = []
     for fn in (n for n in tree.body if isinstance(n, ast.FunctionDef)):
         calls = [n.lineno for n in ast.walk(fn) if isinstance(n, ast.Call)
