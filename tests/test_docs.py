@@ -17,7 +17,13 @@ def github_anchor(heading: str) -> str:
 
 
 def anchors(markdown: str) -> set[str]:
-    return {github_anchor(line.lstrip("#")) for line in markdown.splitlines() if line.startswith("#")}
+    """The headings' anchors; a ``#`` line inside a fenced code block is a comment, not one."""
+    found, fenced = set(), False
+    for line in markdown.splitlines():
+        fenced ^= line.startswith("```")
+        if line.startswith("#") and not fenced:
+            found.add(github_anchor(line.lstrip("#")))
+    return found
 
 
 def headline_rows(readme: str) -> list[list[str]]:
@@ -80,7 +86,7 @@ def test_no_committed_text_names_a_path_of_the_machine_it_was_made_on():
     commands name scratch folders relative to where they run, not /tmp."""
     files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True,
                            text=True).stdout.split("\0")
-    machine = {str(ROOT), str(ROOT.parent) + "/", str(Path.home()) + "/"} - {"//"}
+    machine = {str(ROOT.parent) + "/", str(Path.home()) + "/"} - {"//"}  # the checkout is inside the first
     found = []
     for name in filter(None, files):
         path = ROOT / name

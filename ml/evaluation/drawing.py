@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from ml.evaluation.predict import ImageInput, _as_tensor
+from ml.evaluation.predict import ImageInput, image_tensor
 from ml.grid import tile_grid
 
 _PALETTE = [(230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180),
@@ -32,7 +32,7 @@ def draw_detections(
     class names and scores drawn on it. A detection marked in the prediction's ``unknown``
     (:func:`ml.openset.rejection.label_unknowns`) is drawn thicker in black as ``unknown``, with
     the class it scored for after a ``?``."""
-    canvas = (_as_tensor(image).clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy().copy()
+    canvas = (image_tensor(image).clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy().copy()
     scale = 1.0
     if width is not None:
         scale = width / canvas.shape[1]

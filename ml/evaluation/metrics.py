@@ -36,7 +36,7 @@ from torchvision.ops import box_iou
 
 from ml.config import EvaluateParams
 from ml.engine.data import DetectionDataset, image_records
-from ml.evaluation.predict import _class_names, predict_dataset
+from ml.evaluation.predict import class_names, predict_dataset
 from ml.openset.metrics import open_set_summary
 from ml.progress import ProgressFn
 
@@ -266,7 +266,7 @@ def evaluate(
     or a known class the model does not have) counts as an unknown object.
     """
     frame = manifest if split is None else manifest[manifest["split"] == split]
-    classes = _class_names(model)
+    classes = class_names(model)
     records = image_records(frame, classes, other_known="unknown")
     dataset = DetectionDataset(records, data_root, include_unknown=True)
     predictions, targets, seconds = predict_dataset(

@@ -24,7 +24,9 @@ Prediction = dict[str, Any]
 ImageInput = torch.Tensor | np.ndarray | str | Path
 
 
-def _as_tensor(image: ImageInput) -> torch.Tensor:
+def image_tensor(image: ImageInput) -> torch.Tensor:
+    """``image`` (a path, an HxWx3 RGB array or a [3, H, W] tensor) as a float [3, H, W] tensor
+    in 0-1."""
     if isinstance(image, str | Path):
         return read_image(image)
     if isinstance(image, np.ndarray):
@@ -43,7 +45,8 @@ def _device_of(model: nn.Module) -> torch.device:
     return next(model.parameters()).device
 
 
-def _class_names(model: nn.Module) -> list[str]:
+def class_names(model: nn.Module) -> list[str]:
+    """The detector's class names, in label order (label 1 is the first); [] for a bare model."""
     return list(getattr(model, "classes", []))
 
 
@@ -117,11 +120,11 @@ def predict(
     after each batch.
     """
     device = torch.device(device) if device is not None else _device_of(model)
-    classes = _class_names(model)
+    classes = class_names(model)
     results: list[Prediction] = []
     with _predicting(model):
         for start in range(0, len(images), batch_size):
-            chunk = [_as_tensor(im) for im in images[start : start + batch_size]]
+            chunk = [image_tensor(im) for im in images[start : start + batch_size]]
             outputs, _ = _forward_timed(model, chunk, device)
             results.extend(_to_prediction(o, classes, score_threshold) for o in outputs)
             if progress is not None:
@@ -143,7 +146,7 @@ def predict_dataset(
     ``progress(done, total)`` after each batch. ``features``: each prediction also holds F(x)
     of its detections, ``features`` ``[n, D]``."""
     device = torch.device(device) if device is not None else _device_of(model)
-    classes = _class_names(model)
+    classes = class_names(model)
     n = len(dataset) if max_images is None else min(len(dataset), max_images)
     predictions: list[Prediction] = []
     targets: list[dict[str, torch.Tensor]] = []
