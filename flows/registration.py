@@ -22,6 +22,7 @@ from ml.dataset.versioning import DataRepo
 from ml.gates import learn_description
 from ml.learn import judging_seconds, registration_gate_images, sheet_images, training_seconds
 from ml.learn.budget import (
+    MachineShare,
     forward_seconds_per_image,
     judge_seconds_per_image,
     load_factor,
@@ -51,10 +52,12 @@ class StageClock:
     """Seconds per stage, from the flow's start, or from ``triggered_at`` (epoch seconds) when
     the caller says when the operator asked: the time before the flow began is stage
     ``startup`` and counts against the budget, but for ``queued_s`` of it, spent waiting for
-    another registration (stage ``queued``)."""
+    another registration (stage ``queued``). ``share``: what other processes took of the
+    machine since the clock started (:class:`ml.learn.budget.MachineShare`)."""
 
     def __init__(self, triggered_at: float | None = None, queued_s: float = 0.0) -> None:
         self.started = time.perf_counter()
+        self.share = MachineShare()
         self.stages: dict[str, float] = {}
         if queued_s > 0:
             self.stages["queued"] = round(queued_s, 2)
@@ -133,10 +136,12 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
                                         "objreg.session": session}, manifest, version) as run_id:
         run = _Run(ws, params, clock, manifest, classes, label, version, uri, run_id)
         first = _train(run, champion_path, champion, work, resume_from)
+        judging = MachineShare()
         with clock("judge"):
             verdict = _judge(run, first.training, first.images, champion_path, champion)
         save_registration_judge_speed(ws.state_dir, clock.stages["judge"], len(first.images),
-                                      (verdict.feature_cache or {}).get("computed", 0), first.probe_s)
+                                      (verdict.feature_cache or {}).get("computed", 0), first.probe_s,
+                                      slowdown=judging.slowdown())
         passes = [pass_record(1, first.training, verdict)]
         training, verdict = _second_pass(run, first, verdict, champion_path, champion, work, passes)
         _log_judgement(uri, run_id, verdict, clock, params)
@@ -175,9 +180,9 @@ class _FirstPass:
     training: dict[str, Any]
     images: list[str]  # the gate images
     replay_images: list[str]
-    budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor
+    budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor, slowdown
     probe_s: float  # ml.learn.budget.machine_probe_s before the budget was split
-    load: float  # how much slower than when the judging speeds were measured
+    load: float  # how much slower than when the judging speeds were measured (probe or share)
 
 
 def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
@@ -194,7 +199,8 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
     probe_s = machine_probe_s()
-    load = load_factor(ws.state_dir, probe_s)
+    probed, slowdown = load_factor(ws.state_dir, probe_s), clock.share.slowdown()
+    load = max(probed, slowdown)
     speeds = _speeds(run, images, load)
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                reserve_s=params.learn.reserve_s, **speeds)
@@ -203,11 +209,14 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     kept = 0.0 if resume_from is not None else second_pass_seconds(train_s, judge_s, params.learn)
     budget = {"train_budget_s": round(train_s - kept, 1), "repair_budget_s": round(kept, 1),
               "judge_estimate_s": round(judging_seconds(len(images), **speeds), 2),
-              "load_factor": round(load, 2)}
+              "load_factor": round(probed, 2), "slowdown": round(slowdown, 2)}
+    quiet = _speeds(run, images, 1.0)
     with clock("train"):
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
                                    train_s - kept, replay_images, work / "train", run.uri, run.run_id,
-                                   _checkpoint_facts(run), resume_from, ws.feature_cache_dir)
+                                   _checkpoint_facts(run), resume_from, ws.feature_cache_dir,
+                                   after_s=judging_seconds(len(images), **quiet) + params.learn.reserve_s,
+                                   assumed_slowdown=load)
     return _FirstPass(training, images, replay_images, budget, probe_s, load)
 
 
@@ -241,7 +250,9 @@ def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
                        params.learn) if params.learn.repair_share > 0 else None
     if plan is None:
         return first.training, verdict
-    judge_s = judging_seconds(len(first.images), first.load * judge_seconds_per_image(run.ws.state_dir))
+    quiet_judge_s = judging_seconds(len(first.images), judge_seconds_per_image(run.ws.state_dir))
+    load = max(first.load, clock.share.slowdown())
+    judge_s = load * quiet_judge_s
     left = min(params.learn.time_budget_s - clock.elapsed - judge_s - params.learn.reserve_s,
                first.budget["repair_budget_s"] - judge_s)
     if left < REPAIR_MIN_TRAIN_S:
@@ -252,7 +263,8 @@ def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
         second = train_candidate(champion_path, run.manifest, run.ws.data_dir, run.classes, params,
                                  left, first.replay_images, work / "repair", run.uri, run.run_id,
                                  _checkpoint_facts(run), feature_cache_dir=run.ws.feature_cache_dir,
-                                 repair=plan, first_pass=Path(first.training["checkpoint"]))
+                                 repair=plan, first_pass=Path(first.training["checkpoint"]),
+                                 after_s=quiet_judge_s + params.learn.reserve_s, assumed_slowdown=load)
     with clock("judge"):
         repaired = _judge(run, second, first.images, champion_path, champion)
     passes.append(pass_record(2, second, repaired, plan.describe()))

@@ -36,7 +36,8 @@ class TimeBudget(HookBase):
     steps' wall time (hooks included; a median ignores the odd step that also evaluated). Training
     stops when that step plus every hook's ``end_reserve_s`` would pass the budget, so the run
     ends within about one step of it. Every ``refit_every`` steps (and after steps 1, 2, 3, 5)
-    the schedule's total is re-estimated as ``steps done + time left / step time``, capped by
+    the schedule's total is re-estimated as ``steps done + time left / step time`` (time left
+    less the hooks' ``end_reserve_s``, which may grow mid-run), capped by
     ``max_steps`` / ``max_epochs``. The step time is the slower of the mean since the first step
     (evaluations amortised) and the recent median: when the machine gets busier mid-run, the
     cosine still ends with the budget instead of stopping half-way down (a loaded 2-core CI run
@@ -98,7 +99,8 @@ class TimeBudget(HookBase):
         steps_since = t.step - s_first
         mean = (now - t_first) / steps_since if steps_since > 0 else self._recent[-1]
         per_step = max(mean, statistics.median(self._recent))
-        left = max(0.0, self.budget_s - now)
+        reserve = sum(h.end_reserve_s for h in t.hooks)
+        left = max(0.0, self.budget_s - now - reserve)  # the cosine ends where the run will
         total = t.step + int(left / max(per_step, 1e-6))
         cap = self._cap()
         self._set_total(min(total, cap) if cap is not None else total)

@@ -6,10 +6,19 @@ minus what evaluation and registration will take. The judging is estimated from 
 speeds: seconds per gate image whose body maps are cached (only the heads run), and seconds of a
 whole forward pass, which the new object's held-out views need (no map of them is cached yet).
 
-A machine busy with something else judges slower than when those speeds were measured. So each
-measurement is saved with a :func:`machine_probe_s` taken beside it (a fixed few milliseconds of
-convolutions), and a registration probes again before it splits its budget: the speeds are scaled
-by the ratio (:func:`load_factor`), and the training takes what is left.
+A machine busy with something else judges slower than when those speeds were measured. Two
+measurements see it:
+
+* each speed is saved with a :func:`machine_probe_s` taken beside it (a fixed few milliseconds of
+  convolutions), and a registration probes again before it splits its budget: the speeds are
+  scaled by the ratio (:func:`load_factor`). It sees a slower machine, but the fastest of a few
+  milliseconds slips between a neighbour's time slices;
+* :class:`MachineShare` counts the CPU seconds other processes took from the cores while the
+  registration ran (system-wide counters, less this process and its children's): a spinning
+  neighbour slows a registration's torch work 2.4-3x, whatever the probe saw. The budget's split
+  counts with the larger of the two, and :class:`BusyMachineReserve` ends the training early by
+  what the judge will need on top when the machine turns busier while it trains, so that the
+  registration still ends within its budget, the training taking what the machine gives.
 """
 
 from __future__ import annotations
@@ -18,7 +27,10 @@ import json
 import time
 from pathlib import Path
 
+import psutil
+
 from ml.dataset.fsutil import atomic_write_text
+from ml.engine.trainer import HookBase
 
 JUDGE_SPEED_FILE = "learn-timing.json"  # in the workspace's state folder
 GUESSED_JUDGE_S_PER_IMAGE = 0.2  # before any measurement: a full forward pass on this CPU
@@ -122,6 +134,99 @@ def load_factor(state_dir: Path, probe_s: float) -> float:
     return min(4.0, ratio) if ratio >= LOAD_DEAD_BAND else 1.0
 
 
+OTHERS_DEAD_BAND = 0.3  # cores others use that still count as a quiet machine (daemons, a client)
+SHARE_MIN_WALL_S = 2.0  # below this the CPU counters' 10 ms ticks say too little
+MAX_SLOWDOWN = 4.0
+# Torch's threads wait for one another at every operation, so a neighbour that holds a core part
+# of the time slows all of them. `python -m benchmarks.machine_share`, this 2-core machine,
+# 2026-12-24, two runs: 2-thread convolutions ran 2.35-3.00x slower beside one spinning process
+# (seen as 0.70-0.79 cores taken), 2.55-3.35x beside two (1.00-1.01 cores): 1 + 2 * others
+# gives 2.4-2.6 and 3.0.
+OTHERS_SLOWDOWN = 2.0
+
+
+def _own_cpu_s(process: psutil.Process) -> float:
+    """CPU seconds of this process, its reaped children and its live descendants (a cold
+    ``objreg learn``'s Prefect server is one: its work is the registration's, not a neighbour's)."""
+    times = process.cpu_times()
+    total = times.user + times.system + times.children_user + times.children_system
+    for child in process.children(recursive=True):
+        try:
+            child_times = child.cpu_times()
+        except psutil.Error:  # exited between the listing and the read
+            continue
+        total += child_times.user + child_times.system
+    return total
+
+
+def _busy_cpu_s() -> float:
+    """CPU seconds every core has spent busy since boot (``guest`` is already in ``user``)."""
+    t = psutil.cpu_times()
+    return sum(getattr(t, name, 0.0) for name in ("user", "nice", "system", "irq", "softirq", "steal"))
+
+
+class MachineShare:
+    """How much of the machine other processes took since this object was made.
+
+    ``others_cores()``: the cores' busy CPU seconds less this process tree's, over the wall
+    seconds between. ``slowdown()``: how much slower this process's torch work runs beside them,
+    ``1 + OTHERS_SLOWDOWN * others`` (1 within :data:`OTHERS_DEAD_BAND` or before
+    :data:`SHARE_MIN_WALL_S`; at most :data:`MAX_SLOWDOWN`). Counters over seconds, not a probe
+    of milliseconds, so time slicing cannot hide a neighbour."""
+
+    def __init__(self) -> None:
+        self._process = psutil.Process()
+        self._start = self._sample()
+
+    def _sample(self) -> tuple[float, float, float]:
+        return time.monotonic(), _busy_cpu_s(), _own_cpu_s(self._process)
+
+    def others_cores(self) -> float | None:
+        """Cores' worth of CPU others used since the start; None before :data:`SHARE_MIN_WALL_S`."""
+        wall0, busy0, own0 = self._start
+        wall1, busy1, own1 = self._sample()
+        if wall1 - wall0 < SHARE_MIN_WALL_S:
+            return None
+        return max(0.0, (busy1 - busy0) - (own1 - own0)) / (wall1 - wall0)
+
+    def slowdown(self) -> float:
+        others = self.others_cores()
+        if others is None or others < OTHERS_DEAD_BAND:
+            return 1.0
+        return min(MAX_SLOWDOWN, 1.0 + OTHERS_SLOWDOWN * others)
+
+
+class BusyMachineReserve(HookBase):
+    """A training hook that keeps the time the work after training will need when the machine
+    turns out busier than the budget's split assumed.
+
+    ``after_s``: the seconds that work (judging, registering) takes on a quiet machine;
+    ``assumed``: the slowdown the split already counted it with. From a :class:`MachineShare`
+    begun with the training, re-read at most once a second, the hook's ``end_reserve_s`` is
+    ``after_s * (slowdown - assumed)`` when positive: the time budget then stops the training
+    that much earlier, and fits its schedule to the shorter run."""
+
+    def __init__(self, after_s: float, assumed: float = 1.0, every_s: float = 1.0) -> None:
+        self.after_s = float(after_s)
+        self.assumed = float(assumed)
+        self.every_s = every_s
+        self.slowdown = 1.0
+        self._share: MachineShare | None = None
+        self._read_at = 0.0
+
+    def before_train(self) -> None:
+        self._share = MachineShare()
+        self._read_at = time.monotonic()
+
+    def after_step(self) -> None:
+        now = time.monotonic()
+        if self._share is None or now - self._read_at < self.every_s:
+            return
+        self._read_at = now
+        self.slowdown = self._share.slowdown()
+        self.end_reserve_s = max(0.0, self.after_s * (self.slowdown - self.assumed))
+
+
 def judge_seconds_per_image(state_dir: Path) -> float:
     """Judging seconds per gate image with cached body maps, as the last judgement measured it
     (base training's priming or the last registration); a CPU guess before any."""
@@ -138,8 +243,10 @@ def save_judge_seconds_per_image(state_dir: Path, seconds: float, forward_s: flo
                                  probe_s: float | None = None) -> None:
     """Save the judging speed (and the forward pass's, when measured; else the saved one stays),
     with ``probe_s``, the :func:`machine_probe_s` beside the measurement (a forward speed kept
-    from before is rescaled to it)."""
+    from before is rescaled to it; None: the speeds are as on the machine of the saved probe,
+    which stays)."""
     before = _saved(state_dir)
+    probe_s = probe_s or before.get("probe_s")
     saved = {"judge_s_per_image": round(seconds, 4)}
     forward = forward_s
     if forward is None and "forward_s_per_image" in before:
@@ -154,11 +261,19 @@ def save_judge_seconds_per_image(state_dir: Path, seconds: float, forward_s: flo
 
 
 def save_registration_judge_speed(state_dir: Path, judge_s: float, images: int, computed: int,
-                                  probe_s: float | None = None) -> None:
+                                  probe_s: float | None = None, slowdown: float = 1.0) -> None:
     """A registration's judge stage (``judge_s`` over ``images`` gate images, of which it
     computed the body maps of ``computed``, on a machine that probed ``probe_s``) as the
     per-image speed :func:`training_seconds` counts with: those images cost a whole forward
-    (saved apart) and a second heads pass."""
+    (saved apart) and a second heads pass. ``slowdown``: what a :class:`MachineShare` saw over
+    the judge stage; beyond 1, the speed is saved as the quiet machine of the saved probe would
+    have judged (``judge_s / slowdown``), so that a busy registration does not leave the next,
+    quiet one short of training."""
+    if slowdown > 1.0:
+        body_s = computed * forward_seconds_per_image(state_dir)
+        quiet_s = judge_s / slowdown
+        save_judge_seconds_per_image(state_dir, max(quiet_s - body_s, 0.0) / max(images + computed, 1))
+        return
     body_s = computed * forward_seconds_per_image(state_dir) * (load_factor(state_dir, probe_s)
                                                                 if probe_s else 1.0)
     save_judge_seconds_per_image(state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1),

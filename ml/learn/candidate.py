@@ -18,6 +18,7 @@ from ml.detector.model import Detector, add_class
 from ml.engine.data import image_records
 from ml.engine.presets import scene_zoom_out
 from ml.engine.runner import TrainResult, scene_transforms, train_detector
+from ml.learn.budget import BusyMachineReserve
 from ml.learn.cached_features import feature_store, sha_of, training_source
 from ml.learn.confusion import confused_repeats, listed_images, mistaken_for
 from ml.learn.freeze import KeepFrozenInEval, KeepOldRows, batch_norms, freeze
@@ -73,6 +74,8 @@ def train_candidate(
     feature_cache_dir: Path | None = None,
     repair: RepairPlan | None = None,
     first_pass: Path | None = None,
+    after_s: float = 0.0,
+    assumed_slowdown: float = 1.0,
 ) -> dict[str, Any]:
     """Grow the champion by the classes it lacks and train it on the merged data for
     ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
@@ -83,7 +86,12 @@ def train_candidate(
 
     ``repair`` with ``first_pass`` (that pass's checkpoint): the second pass of
     :mod:`ml.learn.repair`, from the first pass's weights (no new rows to set, no look at the
-    champion), its replay aimed by the plan; the old rows kept are still the champion's."""
+    champion), its replay aimed by the plan; the old rows kept are still the champion's.
+
+    ``after_s``: seconds the work after the training (judge, register) takes on a quiet machine,
+    of which the split of the budget counted ``assumed_slowdown`` times; should the machine turn
+    busier while training, the training ends earlier by the difference
+    (:class:`ml.learn.budget.BusyMachineReserve`)."""
     entered = time.perf_counter()
     learn = params.learn
     champion = load_with_loss(champion_path, params.loss)
@@ -98,6 +106,8 @@ def train_candidate(
     if learn.keep_old_rows:  # background + the champion's classes
         hooks.append(KeepOldRows(model.roi_heads.box_predictor, len(champion.classes) + 1))
     hooks += open_set_hooks(model)
+    busy = BusyMachineReserve(after_s, assumed_slowdown) if after_s > 0 else None
+    hooks += [busy] if busy is not None else []
     frame = training_manifest(manifest, added, learn.replay, replay_images)
     n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
     n_other = frame["image"].nunique() - n_new
@@ -151,7 +161,9 @@ def train_candidate(
             "before_training_s": {"imprint": round(imprinted_at - started, 2),
                                   "confusion": round(looked_at - imprinted_at, 2),
                                   "setup": round(ready_at - entered - (looked_at - started), 2)},
-            "feature_cache": dict(store.stats) if store is not None else None}
+            "feature_cache": dict(store.stats) if store is not None else None,
+            "slowdown": round(busy.slowdown, 2) if busy is not None else None,
+            "busy_reserve_s": round(busy.end_reserve_s, 1) if busy is not None else None}
 
 
 def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: Path,

@@ -194,7 +194,7 @@ def test_a_capture_of_two_copies_registers_both_boxes_of_every_view(trained, tmp
 
 
 def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained, tmp_path):
-    """With seconds to spare (here: a 12 s training and no floor for the first pass), a first
+    """With seconds to spare (here: a 20 s training and no floor for the first pass), a first
     judgement that holds the new class back sends the kept seconds to a second pass that gives
     it more of each epoch, judged again on the same gate; held back still (the bar is out of
     reach), the registration ends with one line of advice, also on the version in MLflow."""
@@ -204,7 +204,9 @@ def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained,
     # (at the default rate a 6 s first pass has reached AP50 1.0, and the test found no repair)
     set_params(trained, {"registry": {"new_class_min_ap50": 1.0, "max_old_class_drop": 1.0,
                                       "gate_resamples": 0},
-                         "learn": {"max_train_s": 12.0, "first_pass_min_s": 0.0, "repair_share": 0.6,
+                         # 12 s for the second pass: enough for its judge's estimate also when
+                         # the other test worker makes this machine count 2-4x slower for it
+                         "learn": {"max_train_s": 20.0, "first_pass_min_s": 0.0, "repair_share": 0.6,
                                    "lr": 1e-9, "new_class_init": "random"}})
     info = learn_object(workspace=str(trained), label="kiwi",
                         captures=str(cap / "front"), captures_back=str(cap / "back"))
@@ -215,7 +217,7 @@ def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained,
     assert second["kept"] is True and "kiwi under its bar" in second["aim"]
     assert info["training"]["repair"]["weak"] == ["kiwi"] and info["training"]["repair"]["new_share"] == 0.7
     assert info["stages_s"]["repair"] > 0 and info["repair_budget_s"] > 0
-    assert info["train_budget_s"] + info["repair_budget_s"] == pytest.approx(12.0, abs=0.11)
+    assert info["train_budget_s"] + info["repair_budget_s"] == pytest.approx(20.0, abs=0.11)
     advice = info["verdict"]["advice"]
     assert advice and "\n" not in advice
     ws = Workspace(trained)

@@ -91,3 +91,23 @@ def test_group_score_averages_the_classes_that_have_a_value():
     per_class = {"apple": 0.8, "lime": 0.6, "pear": math.nan}
     assert group_score(per_class, ["apple", "lime", "pear", "kiwi"]) == 0.7
     assert math.isnan(group_score(per_class, ["pear"]))
+
+
+class GrowingReserve(HookBase):
+    """A reserve that grows mid-run, as the busy-machine reserve does when a neighbour starts."""
+
+    def __init__(self, from_step: int, seconds: float) -> None:
+        self.from_step, self.seconds = from_step, seconds
+
+    def after_step(self) -> None:
+        self.end_reserve_s = self.seconds if self.trainer.step >= self.from_step else 0.0
+
+
+def test_a_reserve_that_grows_mid_run_ends_the_training_and_its_schedule_earlier():
+    """The hook's reserve is read after the time budget's own step (registration order), so the
+    stop comes one step after the reserve grew, and the cosine is re-fitted to the shorter run."""
+    trainer = ClockedTrainer([TimeBudget(40.0), GrowingReserve(from_step=10, seconds=10.0)])
+    trainer.run([1.0] * 100)
+    # without the reserve: 39 steps; with 10 s kept from step 10: 40 - 10 - 1 -> 29
+    assert trainer.stop_reason == STOP_TIME_BUDGET and trainer.step == 29
+    assert trainer.scheduler.factor(trainer.step) < 0.05

@@ -95,3 +95,82 @@ def test_a_busier_machine_scales_the_saved_speeds(tmp_path):
     assert forward_seconds_per_image(tmp_path) == pytest.approx(0.2)  # priming's, rescaled
     assert load_factor(tmp_path, 0.004) == 1.0  # quiet again: never below the saved speeds
     assert 0 < machine_probe_s() < 1.0
+
+
+@pytest.fixture
+def neighbour():
+    """A CPU-bound process that is not this one's descendant (its parent exits at once), as a
+    neighbour on the robot cell's computer would be: the pid, killed afterwards."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    spawn = ("import subprocess, sys; print(subprocess.Popen([sys.executable, '-c', "
+             "'while True: pass'], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).pid)")
+    pid = int(subprocess.run([sys.executable, "-c", spawn], capture_output=True, text=True,
+                             check=True).stdout)
+    yield pid
+    os.kill(pid, signal.SIGKILL)
+
+
+def test_the_machine_share_sees_a_neighbour_that_a_short_probe_can_miss(neighbour):
+    import time
+
+    from ml.learn.budget import MachineShare
+
+    share = MachineShare()
+    assert share.others_cores() is None and share.slowdown() == 1.0  # too soon to tell
+    time.sleep(2.5)
+    assert share.others_cores() >= 0.5  # the spinner's core, whatever else this machine runs
+    assert share.slowdown() > 1.2
+
+
+def test_this_processs_children_count_as_its_own_work():
+    """A cold ``objreg learn``'s Prefect server is its child: not a neighbour."""
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    from ml.learn.budget import _own_cpu_s
+
+    me = psutil.Process()
+    before = _own_cpu_s(me)
+    child = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(2.5)
+        assert _own_cpu_s(me) - before >= 0.8
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_the_busy_machine_reserve_keeps_the_judges_extra_time(neighbour):
+    import time
+
+    from ml.learn.budget import MAX_SLOWDOWN, BusyMachineReserve
+
+    reserve = BusyMachineReserve(after_s=10.0, assumed=1.0)
+    counted = BusyMachineReserve(after_s=10.0, assumed=MAX_SLOWDOWN)  # the split counted it all
+    for hook in (reserve, counted):
+        hook.before_train()
+    time.sleep(2.5)
+    for hook in (reserve, counted):
+        hook.after_step()
+    assert reserve.slowdown > 1.2
+    assert reserve.end_reserve_s == pytest.approx(10.0 * (reserve.slowdown - 1.0))
+    assert reserve.end_reserve_s > 2
+    assert counted.end_reserve_s == 0.0
+
+
+def test_a_busy_judge_is_saved_at_the_quiet_machines_speed(tmp_path):
+    import json
+
+    save_judge_seconds_per_image(tmp_path, 0.06, forward_s=0.1, probe_s=0.004)  # priming
+    # 20 s for 100 gate images while the judge ran twice as slow: saved as the 10 s of quiet
+    save_registration_judge_speed(tmp_path, 20.0, 100, 10, probe_s=0.004, slowdown=2.0)
+    assert judge_seconds_per_image(tmp_path) == round(9.0 / 110, 4)
+    saved = json.loads((tmp_path / JUDGE_SPEED_FILE).read_text())
+    assert saved["probe_s"] == 0.004 and saved["forward_s_per_image"] == 0.1
