@@ -52,12 +52,10 @@ class StageClock:
     """Seconds per stage, from the flow's start, or from ``triggered_at`` (epoch seconds) when
     the caller says when the operator asked: the time before the flow began is stage
     ``startup`` and counts against the budget, but for ``queued_s`` of it, spent waiting for
-    another registration (stage ``queued``). ``share``: what other processes took of the
-    machine since the clock started (:class:`ml.learn.budget.MachineShare`)."""
+    another registration (stage ``queued``)."""
 
     def __init__(self, triggered_at: float | None = None, queued_s: float = 0.0) -> None:
         self.started = time.perf_counter()
-        self.share = MachineShare()
         self.stages: dict[str, float] = {}
         if queued_s > 0:
             self.stages["queued"] = round(queued_s, 2)
@@ -180,9 +178,9 @@ class _FirstPass:
     training: dict[str, Any]
     images: list[str]  # the gate images
     replay_images: list[str]
-    budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor, slowdown
+    budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor
     probe_s: float  # ml.learn.budget.machine_probe_s before the budget was split
-    load: float  # how much slower than when the judging speeds were measured (probe or share)
+    load: float  # how much slower than when the judging speeds were measured (the probe's)
 
 
 def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
@@ -199,8 +197,7 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
     probe_s = machine_probe_s()
-    probed, slowdown = load_factor(ws.state_dir, probe_s), clock.share.slowdown()
-    load = max(probed, slowdown)
+    load = load_factor(ws.state_dir, probe_s)
     speeds = _speeds(run, images, load)
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                reserve_s=params.learn.reserve_s, **speeds)
@@ -209,7 +206,9 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     kept = 0.0 if resume_from is not None else second_pass_seconds(train_s, judge_s, params.learn)
     budget = {"train_budget_s": round(train_s - kept, 1), "repair_budget_s": round(kept, 1),
               "judge_estimate_s": round(judging_seconds(len(images), **speeds), 2),
-              "load_factor": round(probed, 2), "slowdown": round(slowdown, 2)}
+              "load_factor": round(load, 2)}
+    # what the machine gives is measured while training (torch's threads busy, as in judging):
+    # the CPU others take while this process only imports or waits would over-count them
     quiet = _speeds(run, images, 1.0)
     with clock("train"):
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
@@ -251,7 +250,7 @@ def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
     if plan is None:
         return first.training, verdict
     quiet_judge_s = judging_seconds(len(first.images), judge_seconds_per_image(run.ws.state_dir))
-    load = max(first.load, clock.share.slowdown())
+    load = max(first.load, first.training.get("slowdown") or 1.0)  # as the first training saw it
     judge_s = load * quiet_judge_s
     left = min(params.learn.time_budget_s - clock.elapsed - judge_s - params.learn.reserve_s,
                first.budget["repair_budget_s"] - judge_s)

@@ -15,10 +15,12 @@ measurements see it:
   milliseconds slips between a neighbour's time slices;
 * :class:`MachineShare` counts the CPU seconds other processes took from the cores while the
   registration ran (system-wide counters, less this process and its children's): a spinning
-  neighbour slows a registration's torch work 2.4-3x, whatever the probe saw. The budget's split
-  counts with the larger of the two, and :class:`BusyMachineReserve` ends the training early by
-  what the judge will need on top when the machine turns busier while it trains, so that the
-  registration still ends within its budget, the training taking what the machine gives.
+  neighbour slows a registration's torch work 2.4-3x, whatever the probe saw. It is read while
+  the registration trains (its torch threads busy, as the judge's will be; while the process
+  only imports or waits a neighbour takes more than it could then), by
+  :class:`BusyMachineReserve`, which ends the training early by what the judge will need on top
+  of what the split counted, so that the registration still ends within its budget, the training
+  taking what the machine gives.
 """
 
 from __future__ import annotations
@@ -202,7 +204,8 @@ class BusyMachineReserve(HookBase):
 
     ``after_s``: the seconds that work (judging, registering) takes on a quiet machine;
     ``assumed``: the slowdown the split already counted it with. From a :class:`MachineShare`
-    begun with the training, re-read at most once a second, the hook's ``end_reserve_s`` is
+    begun when the hook is made (with the training's set-up, before its first step), re-read at
+    most once a second, the hook's ``end_reserve_s`` is
     ``after_s * (slowdown - assumed)`` when positive: the time budget then stops the training
     that much earlier, and fits its schedule to the shorter run."""
 
@@ -211,16 +214,12 @@ class BusyMachineReserve(HookBase):
         self.assumed = float(assumed)
         self.every_s = every_s
         self.slowdown = 1.0
-        self._share: MachineShare | None = None
-        self._read_at = 0.0
-
-    def before_train(self) -> None:
         self._share = MachineShare()
-        self._read_at = time.monotonic()
+        self._read_at = 0.0
 
     def after_step(self) -> None:
         now = time.monotonic()
-        if self._share is None or now - self._read_at < self.every_s:
+        if now - self._read_at < self.every_s:
             return
         self._read_at = now
         self.slowdown = self._share.slowdown()

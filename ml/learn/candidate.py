@@ -93,6 +93,7 @@ def train_candidate(
     busier while training, the training ends earlier by the difference
     (:class:`ml.learn.budget.BusyMachineReserve`)."""
     entered = time.perf_counter()
+    busy = BusyMachineReserve(after_s, assumed_slowdown) if after_s > 0 else None  # from here
     learn = params.learn
     champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
@@ -106,8 +107,6 @@ def train_candidate(
     if learn.keep_old_rows:  # background + the champion's classes
         hooks.append(KeepOldRows(model.roi_heads.box_predictor, len(champion.classes) + 1))
     hooks += open_set_hooks(model)
-    busy = BusyMachineReserve(after_s, assumed_slowdown) if after_s > 0 else None
-    hooks += [busy] if busy is not None else []
     frame = training_manifest(manifest, added, learn.replay, replay_images)
     n_new = frame.loc[frame["class_name"].isin(added), "image"].nunique()
     n_other = frame["image"].nunique() - n_new
@@ -137,6 +136,7 @@ def train_candidate(
     train = learn_train_params(params.train, learn, max(1.0, train_s - (ready_at - entered)))
     if first_pass is not None:  # its own warm-up and cosine, from where the first pass ended
         train = train.model_copy(update={"lr": learn.lr * REPAIR_LR_FACTOR})
+    hooks += [busy] if busy is not None else []
     result: TrainResult = train_detector(
         model, frame, data_root, train, out_dir=out_dir, new_classes=added,
         mlflow_client=connect(tracking_uri), run_id=run_id, checkpoint_extra=checkpoint_extra,

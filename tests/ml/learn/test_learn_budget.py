@@ -154,8 +154,6 @@ def test_the_busy_machine_reserve_keeps_the_judges_extra_time(neighbour):
 
     reserve = BusyMachineReserve(after_s=10.0, assumed=1.0)
     counted = BusyMachineReserve(after_s=10.0, assumed=MAX_SLOWDOWN)  # the split counted it all
-    for hook in (reserve, counted):
-        hook.before_train()
     time.sleep(2.5)
     for hook in (reserve, counted):
         hook.after_step()
