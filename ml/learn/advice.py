@@ -4,12 +4,14 @@ The first rule that applies speaks:
 
 1. few views: the labeller kept fewer than twice ``ingest.min_images`` of the captured views,
    and the new class is under its bar: "new views too few: 12 of 60 accepted: ...";
-2. a confusion: on at least :data:`CONFUSED_SHARE` of the gate images showing the new object
+2. a busy machine: other processes slowed the training at least :data:`BUSY_SLOWDOWN` times
+   (``ml.learn.budget.MachineShare``): "this computer was busy ...: retry when it is free";
+3. a confusion: on at least :data:`CONFUSED_SHARE` of the gate images showing the new object
    an old class fires on it (or the new class on an old one's): "looks like cow on 40 % of its
    views: capture the parts that differ";
-3. unknown objects alone: "it calls unknown objects by known names: ...";
-4. an unsure verdict (fewer than :data:`UNSURE` of the gate's draws agree): more test pictures;
-5. otherwise the training was short: "retry with --time-budget 90" (twice the budget).
+4. unknown objects alone: "it calls unknown objects by known names: ...";
+5. an unsure verdict (fewer than :data:`UNSURE` of the gate's draws agree): more test pictures;
+6. otherwise the training was short: "retry with --time-budget 90" (twice the budget).
 
 Pure Python: the CLI and the reports use it without torch.
 """
@@ -22,12 +24,13 @@ from typing import Any
 
 CONFUSED_SHARE = 0.25  # of the gate images showing one class, the other fired on it
 UNSURE = 0.7  # the verdict's certainty under which the gate says it is unsure
+BUSY_SLOWDOWN = 1.5  # a training this much slower for other processes' work had a busy machine
 
 
 def advice_line(info: Mapping[str, Any], min_images: int, new_class_min_ap50: float) -> str | None:
     """The advice for a registration summary ``info`` (:class:`flows.reports.LearnSummary`:
     ``promoted``, ``table``, ``confusions``, ``ingest``, ``label``, ``time_budget_s``,
-    ``verdict``), with ``ingest.min_images`` and ``registry.new_class_min_ap50``; None when it
+    ``verdict``, ``training``), with ``ingest.min_images`` and ``registry.new_class_min_ap50``; None when it
     was promoted."""
     if info.get("promoted", True):
         return None
@@ -39,6 +42,11 @@ def advice_line(info: Mapping[str, Any], min_images: int, new_class_min_ap50: fl
     if weak and labelled is not None and labelled < 2 * min_images:
         return (f"new views too few: {labelled} of {captured} accepted: capture again with the "
                 f"whole {label} in view on the plain work area")
+    slowdown = (info.get("training") or {}).get("slowdown") or 1.0
+    if slowdown >= BUSY_SLOWDOWN:
+        steps = (info.get("training") or {}).get("steps")
+        return (f"this computer was busy: other programs made the training {slowdown:.1f}x slower"
+                f"{f' ({steps} steps)' if steps is not None else ''}: retry when it is free")
     confused = _worst_confusion(info.get("confusions") or [], label)
     if confused is not None:
         return confused

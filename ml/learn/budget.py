@@ -15,7 +15,7 @@ measurements see it:
   milliseconds slips between a neighbour's time slices;
 * :class:`MachineShare` counts the CPU seconds other processes took from the cores while the
   registration ran (system-wide counters, less this process and its children's): a spinning
-  neighbour slows a registration's torch work 2.4-3x, whatever the probe saw. It is read while
+  neighbour slows a registration's judge about 2x, whatever the probe saw. It is read while
   the registration trains (its torch threads busy, as the judge's will be; while the process
   only imports or waits a neighbour takes more than it could then), by
   :class:`BusyMachineReserve`, which ends the training early by what the judge will need on top
@@ -140,11 +140,12 @@ OTHERS_DEAD_BAND = 0.3  # cores others use that still count as a quiet machine (
 SHARE_MIN_WALL_S = 2.0  # below this the CPU counters' 10 ms ticks say too little
 MAX_SLOWDOWN = 4.0
 # Torch's threads wait for one another at every operation, so a neighbour that holds a core part
-# of the time slows all of them. `python -m benchmarks.machine_share`, this 2-core machine,
-# 2026-12-24, two runs: 2-thread convolutions ran 2.35-3.00x slower beside one spinning process
-# (seen as 0.70-0.79 cores taken), 2.55-3.35x beside two (1.00-1.01 cores): 1 + 2 * others
-# gives 2.4-2.6 and 3.0.
-OTHERS_SLOWDOWN = 2.0
+# of the time slows all of them. Measured on this 2-core machine, 2026-12-24, beside one process
+# spinning a core, which a training saw take 0.79-0.80 cores: the judge of a 90 s registration
+# took 24.6-32.4 s (median 29.5, 8 registrations) against 9.7-19.9 s quiet (median 14.0, 17),
+# 2.1x (1 + 1.4 * others); bare 2-thread convolutions 2.35-3.00x
+# (`python -m benchmarks.machine_share`). 1.5, a little on the budget's side.
+OTHERS_SLOWDOWN = 1.5
 
 
 def _own_cpu_s(process: psutil.Process) -> float:

@@ -36,6 +36,16 @@ def test_few_views_for_a_weak_new_class_say_so():
     assert line.startswith("new views too few: 12 of 58 accepted")
 
 
+def test_a_busy_machine_says_so_before_what_the_short_training_left_unlearned():
+    confused = [{"shown": "horse", "called": "cow", "images": 10, "share": 0.4}]
+    busy = {"slowdown": 2.2, "steps": 6}
+    assert advice_line(_info(confusions=confused, training=busy), 20, 0.8) == (
+        "this computer was busy: other programs made the training 2.2x slower (6 steps): retry "
+        "when it is free")
+    quiet = {"slowdown": 1.0, "steps": 90}
+    assert advice_line(_info(confusions=confused, training=quiet), 20, 0.8).startswith("looks like cow")
+
+
 def test_unknowns_unsure_gates_and_short_training():
     assert "--role unknown" in advice_line(_info(gate="unknown objects: 6 false positives ..."), 20, 0.8)
     assert advice_line(_info(verdict={"certainty": 0.55}), 20, 0.8).startswith(
