@@ -151,7 +151,7 @@ def summary_markdown(info: LearnSummary) -> str:
 | views | {ingest.get('accepted', '-')} accepted, {ingest.get('quarantined', '-')} quarantined, \
 {ingest.get('labelled', '-')} labelled ({info.get('views', {})}) |
 | training | {t['steps']} steps, {t['seconds']} s of {info['train_budget_s']} s, {t['train_images']} images \
-({t['new_images']} new, repeats {t['repeats']}) |
+({t['new_images']} new, repeats {t['repeats']}){_busy_text(t)} |
 | stages | {stages} |
 | open set (gate images) | {table_cell(_open_set_text(info.get('open_set', {})))} |
 | unknown objects | {table_cell(_unknown_text(info))} |
@@ -164,6 +164,15 @@ def summary_markdown(info: LearnSummary) -> str:
 Quarantined:
 {quarantined}
 """
+
+
+def _busy_text(training: dict[str, Any]) -> str:
+    """'; the machine was busy: 2.1x slower, 19.9 s kept for the judge', or nothing on a quiet one."""
+    slowdown = training.get("slowdown") or 1.0
+    if slowdown <= 1.0:
+        return ""
+    kept = training.get("busy_reserve_s") or 0.0
+    return f"; the machine was busy: {slowdown:.1f}x slower, {kept:.1f} s kept for the judge"
 
 
 def _certainty_text(info: LearnSummary) -> str:

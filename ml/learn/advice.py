@@ -30,8 +30,8 @@ BUSY_SLOWDOWN = 1.5  # a training this much slower for other processes' work had
 def advice_line(info: Mapping[str, Any], min_images: int, new_class_min_ap50: float) -> str | None:
     """The advice for a registration summary ``info`` (:class:`flows.reports.LearnSummary`:
     ``promoted``, ``table``, ``confusions``, ``ingest``, ``label``, ``time_budget_s``,
-    ``verdict``, ``training``), with ``ingest.min_images`` and ``registry.new_class_min_ap50``; None when it
-    was promoted."""
+    ``verdict``, ``training``), with ``ingest.min_images`` and ``registry.new_class_min_ap50``;
+    None when it was promoted."""
     if info.get("promoted", True):
         return None
     label = str(info.get("label", "the new object"))
