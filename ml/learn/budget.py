@@ -141,7 +141,7 @@ SHARE_MIN_WALL_S = 2.0  # below this the CPU counters' 10 ms ticks say too littl
 MAX_SLOWDOWN = 4.0
 # Torch's threads wait for one another at every operation, so a neighbour that holds a core part
 # of the time slows all of them. Measured on this 2-core machine, 2026-12-24, beside one process
-# spinning a core, which a training saw take 0.79-0.80 cores: the judge of a 90 s registration
+# spinning a core, which a training saw take 0.74-0.81 cores: the judge of a 90 s registration
 # took 24.6-32.4 s (median 29.5, 8 registrations) against 9.7-19.9 s quiet (median 14.0, 17),
 # 2.1x (1 + 1.4 * others); bare 2-thread convolutions 2.35-3.00x
 # (`python -m benchmarks.machine_share`). 1.5, a little on the budget's side.
