@@ -204,17 +204,16 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     train_s = min(train_s, params.learn.max_train_s or train_s)
     judge_s = judging_seconds(len(images), speeds["seconds_per_image"])  # a second judgement's
     kept = 0.0 if resume_from is not None else second_pass_seconds(train_s, judge_s, params.learn)
+    judge_estimate_s = judging_seconds(len(images), **speeds)
     budget = {"train_budget_s": round(train_s - kept, 1), "repair_budget_s": round(kept, 1),
-              "judge_estimate_s": round(judging_seconds(len(images), **speeds), 2),
-              "load_factor": round(load, 2)}
+              "judge_estimate_s": round(judge_estimate_s, 2), "load_factor": round(load, 2)}
     # what the machine gives is measured while training (torch's threads busy, as in judging):
     # the CPU others take while this process only imports or waits would over-count them
-    quiet = _speeds(run, images, 1.0)
     with clock("train"):
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
                                    train_s - kept, replay_images, work / "train", run.uri, run.run_id,
                                    _checkpoint_facts(run), resume_from, ws.feature_cache_dir,
-                                   after_s=judging_seconds(len(images), **quiet) + params.learn.reserve_s,
+                                   after_s=judge_estimate_s / load + params.learn.reserve_s,
                                    assumed_slowdown=load)
     return _FirstPass(training, images, replay_images, budget, probe_s, load)
 

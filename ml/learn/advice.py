@@ -42,9 +42,9 @@ def advice_line(info: Mapping[str, Any], min_images: int, new_class_min_ap50: fl
     if weak and labelled is not None and labelled < 2 * min_images:
         return (f"new views too few: {labelled} of {captured} accepted: capture again with the "
                 f"whole {label} in view on the plain work area")
-    slowdown = (info.get("training") or {}).get("slowdown") or 1.0
+    training = info.get("training") or {}
+    slowdown, steps = training.get("slowdown") or 1.0, training.get("steps")
     if slowdown >= BUSY_SLOWDOWN:
-        steps = (info.get("training") or {}).get("steps")
         return (f"this computer was busy: other programs made the training {slowdown:.1f}x slower"
                 f"{f' ({steps} steps)' if steps is not None else ''}: retry when it is free")
     confused = _worst_confusion(info.get("confusions") or [], label)

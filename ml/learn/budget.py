@@ -269,11 +269,8 @@ def save_registration_judge_speed(state_dir: Path, judge_s: float, images: int, 
     the judge stage; beyond 1, the speed is saved as the quiet machine of the saved probe would
     have judged (``judge_s / slowdown``), so that a busy registration does not leave the next,
     quiet one short of training."""
-    if slowdown > 1.0:
-        body_s = computed * forward_seconds_per_image(state_dir)
-        quiet_s = judge_s / slowdown
-        save_judge_seconds_per_image(state_dir, max(quiet_s - body_s, 0.0) / max(images + computed, 1))
-        return
+    if slowdown > 1.0:  # as the saved probe's machine, which then stays
+        judge_s, probe_s = judge_s / slowdown, None
     body_s = computed * forward_seconds_per_image(state_dir) * (load_factor(state_dir, probe_s)
                                                                 if probe_s else 1.0)
     save_judge_seconds_per_image(state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1),
