@@ -308,8 +308,7 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # class's negatives too. 0.25 forgot less than 0.5 across objects (docs/first-try.md).
   new_share: 0.25
   # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
-  # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN;
-  # backbone_fpn_rpn_head: + the box head, only the predictor's new rows learn).
+  # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN).
   # Freezing the body gave 1.6x the steps in ~30 s and forgot less than nothing frozen
   # (benchmarks.learn_object). backbone_fpn: no FPN or RoIAlign backward left, 1.3-1.9x the
   # steps of backbone at warm 30 s; ETH-80 cups 0.993-0.998 unseen (backbone: 0.930-0.976),

@@ -415,16 +415,14 @@ class LearnParams(Section):
     # class's negatives too. 0.25 forgot less than 0.5 across objects (docs/first-try.md).
     new_share: float = Field(default=0.25, gt=0.0, lt=1.0)
     # What trains: none frozen (the paper found the whole network best, on a GPU), or freeze the
-    # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN;
-    # backbone_fpn_rpn_head: + the box head, only the predictor's new rows learn).
+    # backbone (backbone: its body; backbone_fpn: body + FPN; backbone_fpn_rpn: + the RPN).
     # Freezing the body gave 1.6x the steps in ~30 s and forgot less than nothing frozen
     # (benchmarks.learn_object). backbone_fpn: no FPN or RoIAlign backward left, 1.3-1.9x the
     # steps of backbone at warm 30 s; ETH-80 cups 0.993-0.998 unseen (backbone: 0.930-0.976),
     # sim pear 0.85-0.92 in fresh scenes, worst old drop at most 1.7 points (backbone: 7.6 once).
     # backbone_fpn_rpn: ETH-80 lost nothing, but the sim pear's held-out views 0.83-0.86 (goal
     # 0.90). docs/learning.md "The FPN frozen too".
-    freeze: Literal["none", "backbone", "backbone_fpn", "backbone_fpn_rpn",
-                    "backbone_fpn_rpn_head"] = "backbone_fpn"
+    freeze: Literal["none", "backbone", "backbone_fpn", "backbone_fpn_rpn"] = "backbone_fpn"
     # Keep every BatchNorm's running statistics as the champion had them: a few dozen steps on
     # close-up views of one object would otherwise pull them away from the old classes' scenes.
     freeze_bn_stats: bool = True

@@ -246,9 +246,8 @@ def learn(
     camera: Annotated[str | None, typer.Option(help="Capture from this OpenCV camera index or "
                                                "video instead of --captures.")] = None,
     replay: Annotated[str | None, typer.Option(help="all, memory or none (default: learn.replay).")] = None,
-    freeze: Annotated[str | None, typer.Option(help="none, backbone, backbone_fpn, "
-                                               "backbone_fpn_rpn or backbone_fpn_rpn_head "
-                                               "(default: learn.freeze).")] = None,
+    freeze: Annotated[str | None, typer.Option(help="none, backbone, backbone_fpn or "
+                                               "backbone_fpn_rpn (default: learn.freeze).")] = None,
     export: Annotated[bool | None, typer.Option("--export/--no-export", help="Export for the FPGA "
                                                 "after promotion (default: export.enabled).")] = None,
     resume: Annotated[bool, typer.Option(help="Rerun of an interrupted registration: continue its "

@@ -11,15 +11,13 @@ from torch import nn
 
 from ml.engine.trainer import HookBase
 
-FREEZE_CHOICES = ("none", "backbone", "backbone_fpn", "backbone_fpn_rpn", "backbone_fpn_rpn_head")
+FREEZE_CHOICES = ("none", "backbone", "backbone_fpn", "backbone_fpn_rpn")
 
 
 def frozen_modules(model: nn.Module, freeze: str) -> list[nn.Module]:
     """The modules ``freeze`` names: ``backbone`` = the backbone's body, ``backbone_fpn`` =
     body + FPN (the whole ``model.backbone``), ``backbone_fpn_rpn`` = those and the RPN (only the
-    box head and the predictor learn), ``backbone_fpn_rpn_head`` = those and the box head (only
-    the predictor learns: with ``learn.keep_old_rows``, only the new classes' rows), ``none`` =
-    nothing."""
+    box head and the predictor learn), ``none`` = nothing."""
     if freeze == "none":
         return []
     if freeze == "backbone":
@@ -28,8 +26,6 @@ def frozen_modules(model: nn.Module, freeze: str) -> list[nn.Module]:
         return [model.backbone]
     if freeze == "backbone_fpn_rpn":  # in eval mode the RPN proposes as in service, no loss
         return [model.backbone, model.rpn]
-    if freeze == "backbone_fpn_rpn_head":
-        return [model.backbone, model.rpn, model.roi_heads.box_head]
     raise ValueError(f"unknown freeze {freeze!r} (choose from {', '.join(FREEZE_CHOICES)})")
 
 

@@ -50,8 +50,7 @@ def test_each_freeze_leaves_training_what_it_names(tmp_path):
     parts = {"backbone.body.": "body", "backbone.fpn.": "fpn", "rpn.": "rpn",
              "roi_heads.box_head.": "box_head", "roi_heads.box_predictor.": "predictor"}
     frozen = {"backbone": {"body"}, "backbone_fpn": {"body", "fpn"},
-              "backbone_fpn_rpn": {"body", "fpn", "rpn"},
-              "backbone_fpn_rpn_head": {"body", "fpn", "rpn", "box_head"}}
+              "backbone_fpn_rpn": {"body", "fpn", "rpn"}}
     for what, still in frozen.items():
         model = add_class(build_detector(CLASSES[:1], tiny_model_params()).eval(), CLASSES[1])
         before = {k: v.clone() for k, v in model.state_dict().items()}
