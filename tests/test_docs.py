@@ -46,7 +46,7 @@ def test_the_headline_table_has_one_row_a_goal_each_with_its_figure_goal_verdict
         assert len(row) == 4, row
         figure, goal, met, link = row
         assert re.search(r"\d", figure) and goal, row
-        assert len(figure) <= 400, f"a figure cell is a write-up, not a figure: {figure[:80]}..."
+        assert len(figure) <= 200, f"a figure cell is a write-up, not a figure: {figure[:80]}..."
         assert re.fullmatch(r"yes|no|\d+ of \d+", met.strip("*")), f"met? is yes, no or N of M: {met}"
 
 
