@@ -444,7 +444,8 @@ def row_of(case: Case, mode: str, seed: int, registered: dict[str, Any], unseen:
            "steps": training.get("steps"), "train_s": training.get("seconds"),
            "stages_s": s.get("stages_s"), "load_factor": s.get("load_factor"),
            "slowdown": s.get("slowdown"), "train_slowdown": training.get("slowdown"),
-           "busy_reserve_s": training.get("busy_reserve_s"),
+           "busy_reserve_s": training.get("busy_reserve_s"), "train_load": training.get("load"),
+           "before_training_s": training.get("before_training_s"),
            # for weighing other gate rules afterwards: the gate's table and each class's spread
            "gate_table": s.get("table"), "spread": s.get("spread"), "confusions": s.get("confusions"),
            "margins": s.get("margins"), **unseen}

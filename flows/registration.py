@@ -25,9 +25,10 @@ from ml.learn.budget import (
     MachineShare,
     forward_seconds_per_image,
     judge_seconds_per_image,
-    load_factor,
+    load_between,
     machine_probe_s,
     save_registration_judge_speed,
+    saved_probe_s,
 )
 from ml.learn.cached_features import caches_body_maps
 from ml.learn.repair import REPAIR_MIN_TRAIN_S, plan_repair, second_pass_seconds
@@ -179,8 +180,9 @@ class _FirstPass:
     images: list[str]  # the gate images
     replay_images: list[str]
     budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor
-    probe_s: float  # ml.learn.budget.machine_probe_s before the budget was split
-    load: float  # how much slower than when the judging speeds were measured (the probe's)
+    probe_s: float  # the lowest ml.learn.budget.machine_probe_s: the split's, the training's re-probes
+    load: float  # how much slower than when the judging speeds were measured (that probe's)
+    saved_probe_s: float  # the probe beside the judging speeds (0: none)
 
 
 def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
@@ -196,8 +198,8 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     replay_images = sorted({img for imgs in memory.values() for img in imgs})
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
-    probe_s = machine_probe_s()
-    load = load_factor(ws.state_dir, probe_s)
+    probe_s, saved_s = machine_probe_s(), saved_probe_s(ws.state_dir)
+    load = load_between(probe_s, saved_s)
     speeds = _speeds(run, images, load)
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                reserve_s=params.learn.reserve_s, **speeds)
@@ -213,9 +215,11 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
         training = train_candidate(champion_path, run.manifest, ws.data_dir, run.classes, params,
                                    train_s - kept, replay_images, work / "train", run.uri, run.run_id,
                                    _checkpoint_facts(run), resume_from, ws.feature_cache_dir,
-                                   after_s=judge_estimate_s / load + params.learn.reserve_s,
-                                   assumed_slowdown=load)
-    return _FirstPass(training, images, replay_images, budget, probe_s, load)
+                                   judge_s=judge_estimate_s / load, reserve_s=params.learn.reserve_s,
+                                   assumed_slowdown=load, probe_s=probe_s, saved_probe_s=saved_s)
+    probe_s = min(probe_s, training.get("probe_s") or probe_s)
+    load = min(load, training.get("load") or load)
+    return _FirstPass(training, images, replay_images, budget, probe_s, load, saved_s)
 
 
 def _speeds(run: _Run, images: list[str], load: float) -> dict[str, float]:
@@ -262,7 +266,9 @@ def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
                                  left, first.replay_images, work / "repair", run.uri, run.run_id,
                                  _checkpoint_facts(run), feature_cache_dir=run.ws.feature_cache_dir,
                                  repair=plan, first_pass=Path(first.training["checkpoint"]),
-                                 after_s=quiet_judge_s + params.learn.reserve_s, assumed_slowdown=load)
+                                 judge_s=quiet_judge_s, reserve_s=params.learn.reserve_s,
+                                 assumed_slowdown=load, probe_s=first.probe_s,
+                                 saved_probe_s=first.saved_probe_s)
     with clock("judge"):
         repaired = _judge(run, second, first.images, champion_path, champion)
     passes.append(pass_record(2, second, repaired, plan.describe()))

@@ -262,7 +262,6 @@ def learn(
         exit_skipping_prefect_teardown,
         learn_cold,
         process_started_at,
-        quiet_console_tracebacks,
     )
     from ml.learn.request import LearnRequest
 
@@ -283,7 +282,6 @@ def learn(
         except WorkerUnreachable as gone:  # a record left by a worker that did not stop cleanly
             err.print(f"the warm worker's record is stale: {gone}; running cold", style="yellow",
                       markup=False, highlight=False)
-    quiet_console_tracebacks()
     outcome = learn_cold(request)
     from flows.reports import result_table
 

@@ -162,9 +162,11 @@ class LearnOutcome:
 
 def learn_cold(request: LearnRequest) -> LearnOutcome:
     """Run ``request`` in this process: without ``PREFECT_API_URL``, a temporary Prefect server
-    starts in a process of its own while the request is checked (a bad one fails here, before
-    any flow run) and the flow imported."""
+    starts in a process of its own while Prefect is imported here (its console quietened:
+    :func:`quiet_console_tracebacks`), the request checked (a bad one fails here, before any
+    flow run) and the flow imported."""
     server = None if os.environ.get("PREFECT_API_URL") else TemporaryPrefectServer()
+    quiet_console_tracebacks()
     from flows.learn_request import check_request, completed_registration
 
     stored = check_request(request)

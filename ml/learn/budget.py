@@ -124,16 +124,26 @@ def machine_probe_s(repeats: int = 15) -> float:
 LOAD_DEAD_BAND = 1.3  # a probe within this ratio of the saved one is the same machine: noise
 
 
+def saved_probe_s(state_dir: Path) -> float:
+    """The :func:`machine_probe_s` the saved judging speeds were measured beside; 0 when none."""
+    return max(0.0, _number(_saved(state_dir), "probe_s", 0.0))
+
+
+def load_between(probe_s: float, saved_s: float) -> float:
+    """How much slower a machine that probes ``probe_s`` is than one that probed ``saved_s``:
+    their ratio when it is beyond :data:`LOAD_DEAD_BAND`, at most 4; 1 otherwise, and when
+    either is unknown (0). Never below 1: a machine that only seems faster would leave the judge
+    short."""
+    if saved_s <= 0 or probe_s <= 0:
+        return 1.0
+    ratio = probe_s / saved_s
+    return min(4.0, ratio) if ratio >= LOAD_DEAD_BAND else 1.0
+
+
 def load_factor(state_dir: Path, probe_s: float) -> float:
     """How much slower the machine is now (``probe_s``) than when the saved speeds were
-    measured (their probe): their ratio when it is beyond :data:`LOAD_DEAD_BAND`, at most 4;
-    1 otherwise, and when nothing was saved with a probe. Never below 1: a machine that only
-    seems faster would leave the judge short."""
-    then = _number(_saved(state_dir), "probe_s", 0.0)
-    if then <= 0 or probe_s <= 0:
-        return 1.0
-    ratio = probe_s / then
-    return min(4.0, ratio) if ratio >= LOAD_DEAD_BAND else 1.0
+    measured (their probe): :func:`load_between` the two."""
+    return load_between(probe_s, saved_probe_s(state_dir))
 
 
 OTHERS_DEAD_BAND = 0.3  # cores others use that still count as a quiet machine (daemons, a client)
@@ -199,24 +209,48 @@ class MachineShare:
         return min(MAX_SLOWDOWN, 1.0 + OTHERS_SLOWDOWN * others)
 
 
+REPROBE_EVERY_S = 5.0  # while training: a probe costs ~0.05 s
+
+
 class BusyMachineReserve(HookBase):
-    """A training hook that keeps the time the work after training will need when the machine
-    turns out busier than the budget's split assumed.
+    """A training hook that fits the time kept for the work after training (judging,
+    registering) to the machine as the training finds it, not as one probe before it saw it.
 
-    ``after_s``: the seconds that work (judging, registering) takes on a quiet machine;
-    ``assumed``: the slowdown the split already counted it with. From a :class:`MachineShare`
-    begun when the hook is made (with the training's set-up, before its first step), re-read at
-    most once a second, the hook's ``end_reserve_s`` is
-    ``after_s * (slowdown - assumed)`` when positive: the time budget then stops the training
-    that much earlier, and fits its schedule to the shorter run."""
+    The budget's split counted the judge's ``judge_s`` quiet seconds ``assumed`` times (its
+    :func:`load_between` ``probe_s`` and ``saved_probe_s``) and ``reserve_s`` besides. Two readings
+    correct it while the training runs:
 
-    def __init__(self, after_s: float, assumed: float = 1.0, every_s: float = 1.0) -> None:
-        self.after_s = float(after_s)
+    * a :class:`MachineShare` begun when the hook is made (with the training's set-up, before
+      its first step), re-read at most every ``every_s``: a neighbour that takes the cores makes
+      the judge slower than counted, and the hook keeps ``(judge_s + reserve_s) * (slowdown -
+      assumed)`` more;
+    * :func:`machine_probe_s` again before the first step and every :data:`REPROBE_EVERY_S`,
+      the fastest reading kept: the split's probe takes 45 ms, and a burst of this command's own
+      Prefect traffic in them read 1.4-2.1x on a quiet machine whose judges then ran 1.2x
+      (2026-12-25). When the lower reading says the machine is less slow than counted, the
+      judge's surplus ``judge_s * (assumed - load)`` is handed back to the training (a negative
+      ``end_reserve_s``).
+
+    The time budget then ends the training that much earlier or later and fits its schedule to
+    it. ``probe_s`` 0: no re-probing (the split counted no probe)."""
+
+    def __init__(self, judge_s: float, reserve_s: float = 0.0, assumed: float = 1.0,
+                 probe_s: float = 0.0, saved_probe_s: float = 0.0, every_s: float = 1.0) -> None:
+        self.judge_s = float(judge_s)
+        self.reserve_s = float(reserve_s)
         self.assumed = float(assumed)
+        self.probe_s = float(probe_s)
+        self.saved_probe_s = float(saved_probe_s)
         self.every_s = every_s
         self.slowdown = 1.0
+        self.load = self.assumed
         self._share = MachineShare()
         self._read_at = 0.0
+        self._probed_at = -float("inf")
+
+    def before_train(self) -> None:
+        self._reprobe(time.monotonic())
+        self._update()
 
     def after_step(self) -> None:
         now = time.monotonic()
@@ -224,7 +258,22 @@ class BusyMachineReserve(HookBase):
             return
         self._read_at = now
         self.slowdown = self._share.slowdown()
-        self.end_reserve_s = max(0.0, self.after_s * (self.slowdown - self.assumed))
+        self._reprobe(now)
+        self._update()
+
+    def _reprobe(self, now: float) -> None:
+        if self.probe_s <= 0 or now - self._probed_at < REPROBE_EVERY_S:
+            return
+        self._probed_at = now
+        self.probe_s = min(self.probe_s, machine_probe_s())
+        self.load = min(self.assumed, load_between(self.probe_s, self.saved_probe_s))
+
+    def _update(self) -> None:
+        need = max(self.load, self.slowdown)
+        if need >= self.assumed:
+            self.end_reserve_s = (self.judge_s + self.reserve_s) * (need - self.assumed)
+        else:
+            self.end_reserve_s = self.judge_s * (need - self.assumed)
 
 
 def judge_seconds_per_image(state_dir: Path) -> float:

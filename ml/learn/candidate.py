@@ -74,8 +74,11 @@ def train_candidate(
     feature_cache_dir: Path | None = None,
     repair: RepairPlan | None = None,
     first_pass: Path | None = None,
-    after_s: float = 0.0,
+    judge_s: float = 0.0,
+    reserve_s: float = 0.0,
     assumed_slowdown: float = 1.0,
+    probe_s: float = 0.0,
+    saved_probe_s: float = 0.0,
 ) -> dict[str, Any]:
     """Grow the champion by the classes it lacks and train it on the merged data for
     ``train_s`` seconds (``resume_from``: continue the interrupted training whose ``out_dir``
@@ -88,12 +91,14 @@ def train_candidate(
     :mod:`ml.learn.repair`, from the first pass's weights (no new rows to set, no look at the
     champion), its replay aimed by the plan; the old rows kept are still the champion's.
 
-    ``after_s``: seconds the work after the training (judge, register) takes on a quiet machine,
-    of which the split of the budget counted ``assumed_slowdown`` times; should the machine turn
-    busier while training, the training ends earlier by the difference
-    (:class:`ml.learn.budget.BusyMachineReserve`)."""
+    ``judge_s``: seconds the judge takes on a quiet machine, which the split of the budget
+    counted ``assumed_slowdown`` times (from the machine probe ``probe_s`` against the judging
+    speeds' ``saved_probe_s``), and ``reserve_s`` kept besides: should the machine turn out
+    busier while training, the training ends earlier by the difference, and when probing again
+    finds it less slow than counted, later (:class:`ml.learn.budget.BusyMachineReserve`)."""
     entered = time.perf_counter()
-    busy = BusyMachineReserve(after_s, assumed_slowdown) if after_s > 0 else None  # from here
+    busy = BusyMachineReserve(judge_s, reserve_s, assumed_slowdown, probe_s, saved_probe_s) \
+        if judge_s > 0 else None  # from here
     learn = params.learn
     champion = load_with_loss(champion_path, params.loss)
     model, added = grow_to(champion, classes, seed=params.model.init_seed)
@@ -163,6 +168,8 @@ def train_candidate(
                                   "setup": round(ready_at - entered - (looked_at - started), 2)},
             "feature_cache": dict(store.stats) if store is not None else None,
             "slowdown": round(busy.slowdown, 2) if busy is not None else None,
+            "load": round(busy.load, 2) if busy is not None else None,
+            "probe_s": busy.probe_s if busy is not None and busy.probe_s > 0 else None,
             "busy_reserve_s": round(busy.end_reserve_s, 1) if busy is not None else None}
 
 

@@ -111,3 +111,12 @@ def test_a_reserve_that_grows_mid_run_ends_the_training_and_its_schedule_earlier
     # without the reserve: 39 steps; with 10 s kept from step 10: 40 - 10 - 1 -> 29
     assert trainer.stop_reason == STOP_TIME_BUDGET and trainer.step == 29
     assert trainer.scheduler.factor(trainer.step) < 0.05
+
+
+def test_a_reserve_handed_back_mid_run_lengthens_the_training_and_its_schedule():
+    """A negative reserve (time the split had kept for nothing) is time the training gets."""
+    trainer = ClockedTrainer([TimeBudget(40.0), GrowingReserve(from_step=10, seconds=-6.0)])
+    trainer.run([1.0] * 100)
+    # without it: 39 steps; with 6 s handed back from step 10: 40 + 6 - 1 -> 45
+    assert trainer.stop_reason == STOP_TIME_BUDGET and trainer.step == 45
+    assert trainer.scheduler.factor(trainer.step) < 0.05

@@ -12,6 +12,7 @@ from ml.learn.budget import (
     forward_seconds_per_image,
     judge_seconds_per_image,
     judging_seconds,
+    machine_probe_s,
     save_judge_seconds_per_image,
     save_registration_judge_speed,
     training_seconds,
@@ -82,7 +83,7 @@ def test_a_registrations_judge_stage_is_saved_as_the_budget_counts_it(tmp_path):
 
 
 def test_a_busier_machine_scales_the_saved_speeds(tmp_path):
-    from ml.learn.budget import load_factor, machine_probe_s
+    from ml.learn.budget import load_factor
 
     save_judge_seconds_per_image(tmp_path, 0.05, forward_s=0.1, probe_s=0.004)  # priming, quiet
     assert load_factor(tmp_path, 0.008) == pytest.approx(2.0)  # twice as slow now
@@ -152,8 +153,8 @@ def test_the_busy_machine_reserve_keeps_the_judges_extra_time(neighbour):
 
     from ml.learn.budget import MAX_SLOWDOWN, BusyMachineReserve
 
-    reserve = BusyMachineReserve(after_s=10.0, assumed=1.0)
-    counted = BusyMachineReserve(after_s=10.0, assumed=MAX_SLOWDOWN)  # the split counted it all
+    reserve = BusyMachineReserve(judge_s=8.0, reserve_s=2.0, assumed=1.0)
+    counted = BusyMachineReserve(judge_s=8.0, reserve_s=2.0, assumed=MAX_SLOWDOWN)  # counted it all
     time.sleep(2.5)
     for hook in (reserve, counted):
         hook.after_step()
@@ -161,6 +162,23 @@ def test_the_busy_machine_reserve_keeps_the_judges_extra_time(neighbour):
     assert reserve.end_reserve_s == pytest.approx(10.0 * (reserve.slowdown - 1.0))
     assert reserve.end_reserve_s > 2
     assert counted.end_reserve_s == 0.0
+
+
+def test_the_reserve_hands_back_what_the_splits_probe_over_read():
+    """The split's probe read the machine 4x slower than the judging speeds' own probe; probing
+    again before the first step finds it less slow, and the judge's surplus goes to training."""
+    from ml.learn.budget import BusyMachineReserve, load_between
+
+    saved = min(machine_probe_s() for _ in range(3))  # the speeds measured on this machine now
+    hook = BusyMachineReserve(judge_s=10.0, reserve_s=3.0, assumed=4.0, probe_s=4 * saved,
+                              saved_probe_s=saved)
+    hook.before_train()
+    assert hook.probe_s < 4 * saved and hook.load == load_between(hook.probe_s, saved) < 4.0
+    assert hook.end_reserve_s == pytest.approx(10.0 * (hook.load - 4.0))  # the 3 s reserve kept
+    assert hook.end_reserve_s < 0
+    unprobed = BusyMachineReserve(judge_s=10.0, reserve_s=3.0, assumed=4.0)  # no probe to redo
+    unprobed.before_train()
+    assert unprobed.load == 4.0 and unprobed.end_reserve_s == 0.0
 
 
 def test_a_busy_judge_is_saved_at_the_quiet_machines_speed(tmp_path):
