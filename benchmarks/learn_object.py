@@ -255,11 +255,13 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
     from ml.detector.checkpoint import load_checkpoint
     from ml.learn import registration_gate_images
     from ml.learn.cached_features import feature_store
+    from ml.learn.candidate import train_candidate
     from ml.learn.judge import judge
+    from ml.learn.prime import refresh_replay_memory
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect, ensure_experiment
     from ml.workspace import Workspace
-    from tasks.learn import prediction_cache, train_candidate, update_replay_memory
+    from tasks.learn import prediction_cache
 
     w = Workspace(ws)
     params = w.load_params()
@@ -288,14 +290,15 @@ def variants(ws: Path, label: str, base_version: str, train_s: float, unseen=Non
         if captured is not None:
             frame, n_new = _fewer_views(manifest, label, captured, p.learn.holdout_fraction)
         old = [c for c in classes if c != label]
-        memory = update_replay_memory.fn(w, frame, old, p.learn, base_path, base_version)
+        memory = refresh_replay_memory(w.replay_memory_file, frame, old, p.learn, base_path,
+                                       base_version, w.data_dir, p.train.seed)  # as the flow
         replay = sorted({i for imgs in memory.values() for i in imgs})
         run = client.create_run(experiment, run_name=title)
         started = time.perf_counter()
-        trained = train_candidate.fn(base_path, frame, w.data_dir, classes, p, train_s, replay,
-                                     w.runs_dir / "benchmark-variant", w.mlflow_tracking_uri(params),
-                                     run.info.run_id, {"variant": title},
-                                     feature_cache_dir=w.feature_cache_dir)
+        trained = train_candidate(base_path, frame, w.data_dir, classes, p, train_s, replay,
+                                  w.runs_dir / "benchmark-variant", w.mlflow_tracking_uri(params),
+                                  run.info.run_id, {"variant": title},
+                                  feature_cache_dir=w.feature_cache_dir)
         train_wall = time.perf_counter() - started
         client.set_terminated(run.info.run_id)
         candidate = load_checkpoint(Path(trained["checkpoint"]))

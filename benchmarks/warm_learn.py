@@ -65,10 +65,10 @@ def _apply(ws: Path, overrides: list[str]) -> None:
     import yaml
 
     from ml.dataset.versioning import DataRepo
+    from ml.learn.prime import refresh_replay_memory
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect
     from ml.workspace import Workspace
-    from tasks.learn import update_replay_memory
 
     raw = yaml.safe_load((ws / "params.yaml").read_text())
     for item in overrides:
@@ -80,8 +80,9 @@ def _apply(ws: Path, overrides: list[str]) -> None:
     params = w.load_params()
     path, version = resolve_checkpoint("champion", w, connect(w.mlflow_tracking_uri(params)),
                                        params.detector_model)
-    update_replay_memory.fn(w, DataRepo(w, params.workspace).manifest(), list(params.seed.classes),
-                            params.learn, path, str(version.version))
+    refresh_replay_memory(w.replay_memory_file, DataRepo(w, params.workspace).manifest(),
+                          list(params.seed.classes), params.learn, path, str(version.version),
+                          w.data_dir, params.train.seed)  # as the flow
 
 
 def _learn(ws: Path, kind: str, folders: list[Path]) -> float:

@@ -13,21 +13,12 @@ Versions: the data version id is ``outs[0].md5`` of ``data.dvc`` exactly as DVC 
 e.g. ``"3f2a...9c.dir"`` (the ``.dir`` suffix included, so it equals what anyone reading
 ``data.dvc`` sees). Functions taking a version accept it with or without ``.dir``.
 
-Git and most DVC work is done by subprocess (``dvc --wait-for-lock ...`` from this interpreter's
-venv, else ``dvc`` on PATH), with output captured and turned into one-line errors. The DVC steps
-every registration takes, ``dvc status``, ``dvc add data`` and ``dvc push``, go through DVC's
-Python API in this process instead: each CLI start-up costs 1.4-1.8 s on a 2-core CPU, and a
-long-lived process (the warm registration worker) imports DVC only once (then 0.1-0.3 s a step).
+The git and DVC commands themselves are :class:`ml.dataset.gitdvc.GitDvc`'s; the journal and
+the rollback it allows, :class:`ml.dataset.journal.ChangeJournal`'s.
 """
 
 from __future__ import annotations
 
-import configparser
-import json
-import os
-import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -35,30 +26,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from filelock import FileLock, Timeout
 
 from ml.config import WorkspaceParams
 from ml.dataset.change import DataChange, check_data_dir
-from ml.dataset.classes import ClassRegistry, utc_now
-from ml.dataset.fsutil import atomic_copy, atomic_write_text
+from ml.dataset.classes import ClassRegistry
+from ml.dataset.fsutil import atomic_write_text
+from ml.dataset.gitdvc import DataRepoError, GitDvc, version_of
+from ml.dataset.journal import ChangeJournal
 from ml.dataset.manifest import empty_manifest, read_manifest, write_manifest
 from ml.dataset.schema import CLASSES_FILE, IMAGES_DIR, MANIFEST_FILE
 from ml.faults import failpoint
-from ml.redact import redact
 from ml.workspace import Workspace
 
-JOURNAL_FILE = "journal.json"
-JOURNAL_BACKUPS = "journal.d"
+__all__ = ["DataChangeError", "DataRepo", "DataRepoError", "DataStatus", "DataVersion",
+           "Recovery", "Stage", "normalize_version"]
+
 Recovery = Literal["kept", "rolled back"]  # what recover() did with an interrupted change
-_BACKED_UP = (MANIFEST_FILE, CLASSES_FILE)
 _DVCIGNORE = ("/.objreg/", "/.dvc-remote/", "/mlartifacts/", "/.prefect/", "/.venv/", "/runs/")
 
 Stage = Callable[[Path], None]
-
-
-class DataRepoError(RuntimeError):
-    """A git/DVC step failed, the workspace is not set up, or a version is unknown."""
 
 
 class DataChangeError(DataRepoError):
@@ -101,45 +88,6 @@ def normalize_version(version: str) -> str:
     return f"{md5}.dir"
 
 
-def _one_line(text: str) -> str:
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    errors = [ln.removeprefix("ERROR:").strip() for ln in lines if ln.startswith("ERROR:")]
-    line = (errors or lines or ["no output"])[0] if errors else (lines or ["no output"])[-1]
-    return line if len(line) <= 300 else line[:297] + "..."
-
-
-def _dvc_executable() -> str:
-    beside = Path(sys.executable).parent / "dvc"
-    found = str(beside) if beside.is_file() else shutil.which("dvc")
-    if not found:
-        raise DataRepoError("dvc is not installed (not beside the interpreter nor on PATH)")
-    return found
-
-
-def _version_of(text: str | None) -> str | None:
-    if not text:
-        return None
-    try:
-        return str(yaml.safe_load(text)["outs"][0]["md5"])
-    except (yaml.YAMLError, KeyError, IndexError, TypeError):
-        raise DataRepoError("data.dvc is not a DVC file with outs[0].md5") from None
-
-
-def _listing(folder: Path) -> tuple[dict[str, list[int]], list[str]]:
-    """rel path -> [size, mtime_ns] for every file under ``folder``, and its sub-folders."""
-    files: dict[str, list[int]] = {}
-    dirs: list[str] = []
-    if not folder.is_dir():
-        return files, dirs
-    for top, subdirs, names in os.walk(folder):
-        rel_top = Path(top).relative_to(folder)
-        dirs += [(rel_top / d).as_posix() for d in subdirs]
-        for name in names:
-            st = os.stat(os.path.join(top, name))
-            files[(rel_top / name).as_posix()] = [st.st_size, st.st_mtime_ns]
-    return files, dirs
-
-
 class DataRepo:
     """git + DVC over one workspace's ``data/``. Cheap to build; touches nothing until called."""
 
@@ -149,7 +97,8 @@ class DataRepo:
         self.params = params
         self.lock_timeout_s = (params.data_lock_timeout_s if lock_timeout_s is None
                                else lock_timeout_s)
-        self._identity: list[str] | None = None
+        self.tools = GitDvc(ws.root)
+        self.journal = ChangeJournal(ws, self.tools)
 
     @classmethod
     def open(cls, ws: Workspace) -> DataRepo:
@@ -163,11 +112,7 @@ class DataRepo:
 
     @property
     def journal_file(self) -> Path:
-        return self.ws.state_dir / JOURNAL_FILE
-
-    @property
-    def _backup_dir(self) -> Path:
-        return self.ws.state_dir / JOURNAL_BACKUPS
+        return self.journal.file
 
     def remote_url(self) -> str | None:
         """The remote as given to ``dvc remote add``: a URL, or a folder (relative to the
@@ -183,74 +128,7 @@ class DataRepo:
         except ValueError:
             return str(folder)
 
-    # -- subprocess --------------------------------------------------------------------------
-    def _run(self, args: list[str], what: str) -> str:
-        env = {**os.environ, "DVC_NO_ANALYTICS": "1", "GIT_TERMINAL_PROMPT": "0"}
-        try:
-            done = subprocess.run(args, cwd=self.root, env=env, capture_output=True, text=True,
-                                  check=True)
-        except FileNotFoundError as err:
-            raise DataRepoError(f"`{redact(what)}` failed: {err.filename} not found") from None
-        except subprocess.CalledProcessError as err:
-            # the command line and DVC's message may hold the remote URL with its credentials
-            raise DataRepoError(f"`{redact(what)}` failed (exit {err.returncode}): "
-                                f"{redact(_one_line(err.stderr + err.stdout))}") from None
-        return done.stdout
-
-    def _dvc(self, *args: str) -> str:
-        return self._run([_dvc_executable(), "--wait-for-lock", *args], "dvc " + " ".join(args))
-
-    def _dvc_api(self, what: str, step: Callable[[Any], Any]) -> Any:
-        """``step(repo)`` on a :class:`dvc.repo.Repo` of the workspace, quiet and waiting for
-        DVC's lock like ``dvc --wait-for-lock -q``, and what it returns; any failure becomes a
-        one-line :class:`DataRepoError` naming ``what`` (the equivalent command line)."""
-        import logging
-
-        from dvc.logger import set_loggers_level
-        from dvc.repo import Repo
-
-        try:
-            with set_loggers_level(logging.CRITICAL), Repo(str(self.root), _wait_for_lock=True) as repo:
-                return step(repo)
-        except Exception as err:  # noqa: BLE001 - DVC's errors, and the filesystem's under it
-            raise DataRepoError(f"`{redact(what)}` failed ({type(err).__name__}): "
-                                f"{redact(_one_line(str(err)))}") from None
-
-    def _git(self, *args: str) -> str:
-        return self._run(["git", *args], "git " + " ".join(args))
-
-    def _git_commit(self, message: str, paths: list[str]) -> bool:
-        """Commit ``paths`` (only those) when they changed; True when a commit was made."""
-        paths = [p for p in paths if (self.root / p).exists() or self._tracked(p)]
-        if not self._git("status", "--porcelain", "--", *paths).strip():
-            return False
-        if self._identity is None:
-            try:
-                self._git("config", "user.email")
-                self._identity = []
-            except DataRepoError:
-                self._identity = ["-c", "user.name=objreg", "-c", "user.email=objreg@localhost"]
-        self._git("add", "--", *paths)
-        self._run(["git", *self._identity, "commit", "-q", "--no-verify", "-m", message, "--",
-                   *paths], f"git commit -m {message!r}")
-        return True
-
-    def _tracked(self, path: str) -> bool:
-        return bool(self._git("ls-files", "--", path).strip())
-
-    def _has_head(self) -> bool:
-        try:
-            self._git("rev-parse", "--verify", "-q", "HEAD")
-            return True
-        except DataRepoError:
-            return False
-
     # -- set-up ------------------------------------------------------------------------------
-    def _dvc_config(self) -> configparser.ConfigParser:
-        config = configparser.ConfigParser(interpolation=None)
-        config.read([self.root / ".dvc" / "config", self.root / ".dvc" / "config.local"])
-        return config
-
     def init(self) -> str:
         """Set the workspace up (idempotent) and return the current data version.
 
@@ -261,28 +139,28 @@ class DataRepo:
         self.root.mkdir(parents=True, exist_ok=True)
         self.ws.state_dir.mkdir(parents=True, exist_ok=True)
         if not (self.root / ".git").exists():
-            self._git("init", "-q")
+            self.tools.git("init", "-q")
         if not (self.root / ".dvc").is_dir():
-            self._dvc("init", "-q")
-        config = self._dvc_config()
+            self.tools.dvc("init", "-q")
+        config = self.tools.dvc_config()
         for key in ("analytics", "check_update", "autostage"):
             if config.get("core", key, fallback=None) != "false":
-                self._dvc("config", f"core.{key}", "false")
+                self.tools.dvc("config", f"core.{key}", "false")
         url, name = self.remote_url(), self.params.dvc_remote_name
         section = f"'remote \"{name}\"'"
         if url and (config.get(section, "url", fallback=None) != url
                     or config.get("core", "remote", fallback=None) != name):
-            self._dvc("remote", "add", "-d", "-f", name, url)
+            self.tools.dvc("remote", "add", "-d", "-f", name, url)
         keyfile = self.params.dvc_remote_keyfile
         if url and keyfile and config.get(section, "keyfile", fallback=None) != keyfile:
-            self._dvc("remote", "modify", "--local", name, "keyfile", keyfile)  # not in git
+            self.tools.dvc("remote", "modify", "--local", name, "keyfile", keyfile)  # not in git
         self._ensure_lines(self.root / ".dvcignore", _DVCIGNORE)
         ignore = ["/.objreg/"]
         if url and "://" not in url and not Path(url).is_absolute():
             ignore.append(f"/{url.rstrip('/')}/")
         self._ensure_lines(self.root / ".gitignore", ignore)
         setup = [".dvc/config", ".dvc/.gitignore", ".dvcignore", ".gitignore", "params.yaml"]
-        self._git_commit("objreg: set up DVC", setup)
+        self.tools.git_commit("objreg: set up DVC", setup)
         self.recover()
         if self.current_version() is None:
             return self.commit_change("init", _write_layout)
@@ -305,7 +183,7 @@ class DataRepo:
     def current_version(self) -> str | None:
         """``outs[0].md5`` of ``data.dvc`` (e.g. ``"3f2a...9c.dir"``), None before the first."""
         path = self.ws.data_dvc
-        return _version_of(path.read_text(encoding="utf-8")) if path.exists() else None
+        return version_of(path.read_text(encoding="utf-8")) if path.exists() else None
 
     def manifest(self) -> Any:
         """The current manifest (validated against ``classes.json``)."""
@@ -324,7 +202,7 @@ class DataRepo:
             return DataStatus(False, None, {"data.dvc": "missing"}, pending_journal=pending)
         changes: dict[str, str] = {}
         target = [str(self.ws.data_dvc)]
-        local = self._dvc_api("dvc status data.dvc", lambda repo: repo.status(targets=target))
+        local = self.tools.dvc_api("dvc status data.dvc", lambda repo: repo.status(targets=target))
         # one entry, keyed by data.dvc's path relative to this process's working directory
         for entry in [e for entries in local.values() for e in entries]:
             if isinstance(entry, dict):
@@ -337,9 +215,9 @@ class DataRepo:
                 changes[str(entry)] = "changed"
         remote: dict[str, str] = {}
         if cloud and self.remote_url():
-            remote = {k: str(v) for k, v in self._dvc_api(
+            remote = {k: str(v) for k, v in self.tools.dvc_api(
                 "dvc status -c data.dvc", lambda repo: repo.status(targets=target, cloud=True)).items()}
-        uncommitted = bool(self._git("status", "--porcelain", "--", "data.dvc").strip())
+        uncommitted = bool(self.tools.git("status", "--porcelain", "--", "data.dvc").strip())
         clean = not changes and not remote and not uncommitted and not pending
         return DataStatus(clean, version, changes, remote, uncommitted, pending)
 
@@ -358,9 +236,9 @@ class DataRepo:
     def history(self) -> list[DataVersion]:
         """Data versions from ``git log -- data.dvc``, newest first."""
         self._require_setup()
-        if not self._has_head():
+        if not self.tools.has_head():
             return []
-        out = self._git("log", "--format=%x1e%H%x1f%cI%x1f%s", "-p", "--unified=0",
+        out = self.tools.git("log", "--format=%x1e%H%x1f%cI%x1f%s", "-p", "--unified=0",
                         "--no-color", "--", "data.dvc")
         versions = []
         for block in out.split("\x1e")[1:]:
@@ -391,7 +269,7 @@ class DataRepo:
             stage(self.ws.data_dir)
             failpoint("data-write")
             check_data_dir(self.ws.data_dir)
-            self._dvc_api("dvc add data", lambda repo: repo.add(str(self.root / "data")))
+            self.tools.dvc_api("dvc add data", lambda repo: repo.add(str(self.root / "data")))
             version = self._finish(f"data: {reason}")
         return version
 
@@ -405,17 +283,17 @@ class DataRepo:
                 self._restore_from_dvc(target)  # a no-op when data/ is clean
                 return target
             text = self._data_dvc_text(target)
-            if not self._in_cache(target):
+            if not self.tools.in_cache(target):
                 if not self.remote_url():
                     raise DataRepoError(f"unknown data version {target}: not in the DVC cache "
                                         "and no remote is set")
                 atomic_write_text(self.ws.data_dvc, text)
-                self._dvc("fetch", "data.dvc")
-                if not self._in_cache(target):
+                self.tools.dvc("fetch", "data.dvc")
+                if not self.tools.in_cache(target):
                     raise DataRepoError(f"unknown data version {target}: neither in the DVC "
                                         f"cache nor on remote {self.params.dvc_remote_name!r}")
             atomic_write_text(self.ws.data_dvc, text)
-            self._dvc("checkout", "-q", "--force", "data.dvc")
+            self.tools.dvc("checkout", "-q", "--force", "data.dvc")
             self._finish(f"data: checkout {target}")
         return target
 
@@ -446,13 +324,13 @@ class DataRepo:
         self._require_setup()
         with self._lock():
             self._recover_locked()
-            journal = self._begin(reason, what)
+            journal = self.journal.begin(reason, what)
             try:
                 yield journal
             except BaseException as err:
                 try:
                     self._rollback(journal)
-                    self._drop_journal()
+                    self.journal.drop()
                 except Exception as second:
                     raise DataChangeError(
                         f"data change {reason!r} failed ({_brief(err)}) and rolling back failed "
@@ -461,48 +339,17 @@ class DataRepo:
                     raise DataChangeError(f"data change {reason!r} rolled back: {_brief(err)}") \
                         from err
                 raise
-            self._drop_journal()
-
-    def _begin(self, reason: str, what: dict[str, Any]) -> dict[str, Any]:
-        shutil.rmtree(self._backup_dir, ignore_errors=True)
-        self._backup_dir.mkdir(parents=True)
-        backups = []
-        for name in _BACKED_UP:
-            if (self.ws.data_dir / name).is_file():
-                atomic_copy(self.ws.data_dir / name, self._backup_dir / name)
-                backups.append(name)
-        files, dirs = _listing(self.ws.data_dir)
-        old_text = self.ws.data_dvc.read_text(encoding="utf-8") if self.ws.data_dvc.exists() \
-            else None
-        gitignore = self.root / ".gitignore"
-        journal = {
-            "reason": reason, "pid": os.getpid(), "started_at": utc_now(), "change": what,
-            "phase": "applying", "old_version": _version_of(old_text), "new_version": None,
-            "old_data_dvc": old_text,
-            "old_gitignore": gitignore.read_text(encoding="utf-8") if gitignore.exists() else None,
-            "backups": backups, "files": files, "dirs": dirs,
-        }
-        self._write_journal(journal)
-        return journal
-
-    def _write_journal(self, journal: dict[str, Any]) -> None:
-        atomic_write_text(self.journal_file, json.dumps(journal))
-
-    def _drop_journal(self) -> None:
-        self.journal_file.unlink(missing_ok=True)
-        shutil.rmtree(self._backup_dir, ignore_errors=True)
+            self.journal.drop()
 
     def _finish(self, message: str) -> str:
         """After ``data.dvc`` holds the new version: push, commit; return the version."""
-        journal = json.loads(self.journal_file.read_text(encoding="utf-8"))
         version = self.current_version()
-        journal.update(phase="versioned", new_version=version)
-        self._write_journal(journal)
+        self.journal.mark_versioned(version)
         failpoint("data-versioned")
         if self.remote_url():
             self._push()
         if self.params.git_commit_data:
-            self._git_commit(message, ["data.dvc", ".gitignore"])
+            self.tools.git_commit(message, ["data.dvc", ".gitignore"])
         return str(version)
 
     def _push(self) -> None:
@@ -510,8 +357,8 @@ class DataRepo:
         retries = self.params.service_retries
         for attempt in range(retries + 1):
             try:
-                self._dvc_api("dvc push data.dvc",
-                              lambda repo: repo.push(targets=[str(self.root / "data.dvc")]))
+                self.tools.dvc_api("dvc push data.dvc",
+                                   lambda repo: repo.push(targets=[str(self.root / "data.dvc")]))
                 return
             except DataRepoError as err:
                 if attempt == retries:
@@ -519,92 +366,36 @@ class DataRepo:
                 time.sleep(2 ** attempt)
 
     def _recover_locked(self) -> Recovery | None:
-        if not self.journal_file.exists():
-            shutil.rmtree(self._backup_dir, ignore_errors=True)
+        journal = self.journal.read()
+        if journal is None:
+            self.journal.drop()  # backups a change left without its journal
             return None
-        try:
-            journal = json.loads(self.journal_file.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as err:
-            raise DataRepoError(f"{self.journal_file}: unreadable journal ({err}); inspect it, "
-                                "then delete it to continue") from None
         new, old = journal.get("new_version"), journal.get("old_version")
-        if new and new != old and self.params.git_commit_data and self._head_version() == new:
-            self._drop_journal()  # killed after the commit: the change is complete
+        if new and new != old and self.params.git_commit_data and self.tools.head_version() == new:
+            self.journal.drop()  # killed after the commit: the change is complete
             return "kept"
         self._rollback(journal)
-        self._drop_journal()
+        self.journal.drop()
         return "rolled back"
 
-    def _head_version(self) -> str | None:
-        try:
-            return _version_of(self._git("show", "HEAD:data.dvc"))
-        except DataRepoError:
-            return None
-
     def _rollback(self, journal: dict[str, Any]) -> None:
-        data = self.ws.data_dir
-        old_text = journal["old_data_dvc"]
-        if old_text is None:
-            self.ws.data_dvc.unlink(missing_ok=True)
-        elif not self.ws.data_dvc.exists() or self.ws.data_dvc.read_text("utf-8") != old_text:
-            atomic_write_text(self.ws.data_dvc, old_text)
-        gitignore = self.root / ".gitignore"
-        if journal["old_gitignore"] is not None and (
-                not gitignore.exists() or gitignore.read_text("utf-8") != journal["old_gitignore"]):
-            atomic_write_text(gitignore, journal["old_gitignore"])
-
-        before: dict[str, list[int]] = journal["files"]
-        now, dirs = _listing(data)
-        for rel in now.keys() - before.keys():
-            (data / rel).unlink()
-        for name in journal["backups"]:
-            if (self._backup_dir / name).is_file():
-                atomic_copy(self._backup_dir / name, data / name)
-        now, _ = _listing(data)
-        if any(now.get(rel) != meta for rel, meta in before.items()) and old_text is not None:
-            self._restore_from_dvc(str(journal["old_version"]))
-        for rel in sorted(set(dirs) - set(journal["dirs"]), key=len, reverse=True):
-            try:
-                (data / rel).rmdir()
-            except OSError:
-                pass
-        if self._has_head():
-            self._git("reset", "-q", "--", "data.dvc", ".gitignore")
-        else:
-            self._git("rm", "-q", "--cached", "--ignore-unmatch", "--", "data.dvc")
+        self.journal.rollback(journal, self._restore_from_dvc)
 
     def _restore_from_dvc(self, version: str) -> None:
         """``dvc checkout --force`` of ``data.dvc`` -- only once the cache holds the version,
         since DVC empties ``data/`` when a checkout finds nothing to restore."""
-        if not self._in_cache(version) and self.remote_url():
-            self._dvc("fetch", "data.dvc")
-        if not self._in_cache(version):
+        if not self.tools.in_cache(version) and self.remote_url():
+            self.tools.dvc("fetch", "data.dvc")
+        if not self.tools.in_cache(version):
             raise DataRepoError(f"cannot restore data version {version}: not in the DVC cache "
                                 "nor on the remote")
-        self._dvc("checkout", "-q", "--force", "data.dvc")
-
-    def _cache_dir(self) -> Path:
-        configured = self._dvc_config().get("cache", "dir", fallback=None)
-        if not configured:
-            return self.root / ".dvc" / "cache"
-        path = Path(configured).expanduser()
-        return path if path.is_absolute() else (self.root / ".dvc" / path).resolve()
-
-    def _in_cache(self, version: str) -> bool:
-        """Whether the cache holds the directory object and every file it lists."""
-        objects = self._cache_dir() / "files" / "md5"
-        listing = objects / version[:2] / version[2:]
-        try:
-            entries = json.loads(listing.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return False
-        return all((objects / e["md5"][:2] / e["md5"][2:]).is_file() for e in entries)
+        self.tools.dvc("checkout", "-q", "--force", "data.dvc")
 
     def _data_dvc_text(self, version: str) -> str:
         """``data.dvc`` as it was committed for ``version``, else a minimal one."""
         for entry in self.history():
             if entry.version == version:
-                return self._git("show", f"{entry.commit}:data.dvc")
+                return self.tools.git("show", f"{entry.commit}:data.dvc")
         return f"outs:\n- md5: {version}\n  hash: md5\n  path: data\n"
 
 
