@@ -421,6 +421,11 @@ registry:  # MLflow registry names and the gates that decide whether ``champion`
   # draws of the gate images (ml/learn/paired_ap.py): one box lost of ~40 is not refused.
   gate_confidence: 0.8
   gate_resamples: 500  # the draws (0: the point figures decide); ~0.4 s
+  # A candidate that meets every bar is still held back when fewer than this share of the
+  # draws meet them all: its pass would rest on the luck of the sample. In the first-try
+  # tables of docs/log every promotion at under 50 % was false or weak unseen (12), every
+  # right one was at 57-100 % (5). 0: off.
+  min_pass_share: 0.5
   # A new class firing on an old one's objects at the operating score, or the other way, on
   # more than this share of the gate images showing it (with gate_confidence): held back.
   max_confused_share: 0.1

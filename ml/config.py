@@ -534,6 +534,11 @@ class RegistryParams(Section):
     # draws of the gate images (ml/learn/paired_ap.py): one box lost of ~40 is not refused.
     gate_confidence: float = Field(default=0.8, ge=0.5, lt=1.0)
     gate_resamples: int = Field(default=500, ge=0)  # the draws (0: the point figures decide); ~0.4 s
+    # A candidate that meets every bar is still held back when fewer than this share of the
+    # draws meet them all: its pass would rest on the luck of the sample. In the first-try
+    # tables of docs/log every promotion at under 50 % was false or weak unseen (12), every
+    # right one was at 57-100 % (5). 0: off.
+    min_pass_share: float = Field(default=0.5, ge=0.0, le=1.0)
     # A new class firing on an old one's objects at the operating score, or the other way, on
     # more than this share of the gate images showing it (with gate_confidence): held back.
     max_confused_share: float = Field(default=0.1, ge=0.0, le=1.0)

@@ -110,7 +110,9 @@ def learn_gate(table: pd.DataFrame, gates: RegistryParams,
     ``gate_confidence``, a Wilson interval, decides). AP50 alone misses that: a new class that
     fires on every cup below the scores of its own views keeps its AP50 and the cup's, yet calls
     cups by its name in service. ``pass_share``: the share of the gate's draws in which every
-    AP50 bar is met (the verdict's certainty is it, or one minus it). One reason per failed gate."""
+    AP50 bar is met (the verdict's certainty is it, or one minus it); a candidate that meets
+    every bar in fewer than ``min_pass_share`` of them is held back too. One reason per failed
+    gate."""
     reasons = []
     confused_sure = [_confused_reason(c, gates) for c in confusions]
     confused_sure = [r for r in confused_sure if r is not None]
@@ -136,6 +138,9 @@ def learn_gate(table: pd.DataFrame, gates: RegistryParams,
                 within = f", at least {low:.3f}{sure}" if low != drop else ""
                 reasons.append(f"old class {name}: AP50 fell {drop:.3f} ({row['champion_ap50']:.3f} -> "
                                f"{ap:.3f}{within}) > allowed {gates.max_old_class_drop:.3f}")
+    if not reasons and pass_share is not None and pass_share < gates.min_pass_share:
+        reasons.append(f"every bar met, but only in {pass_share:.0%} of the resampled gates "
+                       f"(at least {gates.min_pass_share:.0%} needed)")
     passed = not reasons
     certainty = None if pass_share is None else round(pass_share if passed else 1.0 - pass_share, 3)
     if confused_sure and certainty is not None:

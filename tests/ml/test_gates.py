@@ -37,6 +37,19 @@ def test_learn_description_names_the_class_verdict_and_worst_drop():
     assert learn_description(kept, learn_gate(kept, GATES), "ab").startswith("added tomato: promoted;")
 
 
+def test_a_pass_that_most_resampled_gates_refuse_is_held_back():
+    """Every bar met on the gate as drawn, but in only 20 % of its resampled draws: a pass by
+    the luck of the sample (a false promotion of the first-try benchmark)."""
+    ok = forgetting_table({"apple": 0.90, "kiwi": 0.95}, {"apple": 0.92}, ["kiwi"])
+    lucky = learn_gate(ok, GATES, pass_share=0.2)
+    assert not lucky.passed and lucky.certainty == pytest.approx(0.8)
+    assert lucky.describe() == ("every bar met, but only in 20% of the resampled gates (at least "
+                                "50% needed)")
+    assert learn_gate(ok, GATES, pass_share=0.6).passed
+    assert learn_gate(ok, RegistryParams(max_old_class_drop=0.05, min_pass_share=0.0),
+                      pass_share=0.2).passed
+
+
 def test_a_candidate_that_names_more_unknown_objects_is_held_back():
     ok = forgetting_table({"apple": 0.92, "kiwi": 0.95}, {"apple": 0.92}, ["kiwi"])
     assert learn_gate(ok, GATES, unknown_fp=(3, 5, 20)).passed  # +2 of 20 objects: 10 % allowed
