@@ -12,7 +12,9 @@ measurements see it:
 * each speed is saved with a :func:`machine_probe_s` taken beside it (a fixed few milliseconds of
   convolutions), and a registration probes again before it splits its budget: the speeds are
   scaled by the ratio (:func:`load_factor`). It sees a slower machine, but the fastest of a few
-  milliseconds slips between a neighbour's time slices;
+  milliseconds slips between a neighbour's time slices, and a burst of this command's own work
+  in those milliseconds reads as a slower machine: the training probes again and keeps the
+  lowest reading (:class:`BusyMachineReserve`), handing back what the split over-counted;
 * :class:`MachineShare` counts the CPU seconds other processes took from the cores while the
   registration ran (system-wide counters, less this process and its children's): a spinning
   neighbour slows a registration's judge about 2x, whatever the probe saw. It is read while

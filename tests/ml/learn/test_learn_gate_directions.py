@@ -88,8 +88,13 @@ def _gate_of_boxes(lost: int, n: int = 40):
     return [found] * n, [none] * lost + [found] * (n - lost), targets
 
 
-@pytest.mark.parametrize(("lost", "refused"), [(1, False), (2, False), (12, True)])
-def test_a_drop_is_refused_only_beyond_the_gates_noise(lost, refused):
+@pytest.mark.parametrize(("lost", "min_pass_share", "refused"),
+                         [(1, 0.0, False), (2, 0.0, False), (12, 0.0, True), (1, 0.5, True)])
+def test_a_drop_is_refused_only_beyond_the_gates_noise(lost, min_pass_share, refused):
+    """The bars alone (``min_pass_share`` 0) refuse a class only beyond the gate's noise: one or
+    two boxes lost of forty pass, twelve do not. With the default 0.5, one lost box (2.5 points
+    over a 2-point bar) is held back all the same: it meets the bar in about a third of the
+    draws, and a pass must hold in most of them."""
     import numpy as np
     import pandas as pd
 
@@ -101,7 +106,7 @@ def test_a_drop_is_refused_only_beyond_the_gates_noise(lost, refused):
     drops = bootstrap_ap(champion, targets, ["cup"], weights)["cup"] - \
         bootstrap_ap(candidate, targets, ["cup"], weights)["cup"]
     point = lost / len(targets)
-    gates = RegistryParams(max_old_class_drop=0.02, gate_confidence=0.9)
+    gates = RegistryParams(max_old_class_drop=0.02, gate_confidence=0.9, min_pass_share=min_pass_share)
     table = forgetting_table({"cup": 1.0 - point}, {"cup": 1.0}, []).assign(
         ci_low=[float(np.quantile(drops, 0.1))], ci_high=[float(np.quantile(drops, 0.9))])
     verdict = learn_gate(table, gates, pass_share=float(meets_bars(table, {"cup": drops}, gates).mean()))
