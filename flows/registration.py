@@ -182,7 +182,6 @@ class _FirstPass:
     budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor
     probe_s: float  # the lowest ml.learn.budget.machine_probe_s: the split's, the training's re-probes
     load: float  # how much slower than when the judging speeds were measured (that probe's)
-    saved_probe_s: float  # the probe beside the judging speeds (0: none)
 
 
 def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
@@ -219,7 +218,7 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
                                    assumed_slowdown=load, probe_s=probe_s, saved_probe_s=saved_s)
     probe_s = min(probe_s, training.get("probe_s") or probe_s)
     load = min(load, training.get("load") or load)
-    return _FirstPass(training, images, replay_images, budget, probe_s, load, saved_s)
+    return _FirstPass(training, images, replay_images, budget, probe_s, load)
 
 
 def _speeds(run: _Run, images: list[str], load: float) -> dict[str, float]:
@@ -267,8 +266,7 @@ def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
                                  _checkpoint_facts(run), feature_cache_dir=run.ws.feature_cache_dir,
                                  repair=plan, first_pass=Path(first.training["checkpoint"]),
                                  judge_s=quiet_judge_s, reserve_s=params.learn.reserve_s,
-                                 assumed_slowdown=load, probe_s=first.probe_s,
-                                 saved_probe_s=first.saved_probe_s)
+                                 assumed_slowdown=load)  # no re-probing: ``load`` may be the share's
     with clock("judge"):
         repaired = _judge(run, second, first.images, champion_path, champion)
     passes.append(pass_record(2, second, repaired, plan.describe()))
