@@ -216,8 +216,8 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
                                    _checkpoint_facts(run), resume_from, ws.feature_cache_dir,
                                    judge_s=judge_estimate_s / load, reserve_s=params.learn.reserve_s,
                                    assumed_slowdown=load, probe_s=probe_s, saved_probe_s=saved_s)
-    probe_s = min(probe_s, training.get("probe_s") or probe_s)
-    load = min(load, training.get("load") or load)
+    # the hook's readings start at the split's and only fall
+    probe_s, load = training.get("probe_s") or probe_s, training.get("load") or load
     return _FirstPass(training, images, replay_images, budget, probe_s, load)
 
 

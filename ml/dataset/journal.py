@@ -92,8 +92,11 @@ class ChangeJournal:
                                 "then delete it to continue") from None
 
     def mark_versioned(self, version: str | None) -> None:
-        """``data.dvc`` holds the new ``version`` (``phase: versioned``)."""
-        journal = self.read() or {}
+        """``data.dvc`` holds the new ``version`` (``phase: versioned``): the journal of the
+        change in progress, rewritten."""
+        journal = self.read()
+        if journal is None:
+            raise DataRepoError(f"{self.file}: no change in progress to mark versioned")
         journal.update(phase="versioned", new_version=version)
         self._write(journal)
 
