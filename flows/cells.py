@@ -27,7 +27,9 @@ from ml.workspace import Workspace
 if TYPE_CHECKING:  # the CLI's request check imports this module: no MLflow, no DVC at import
     from ml.dataset.versioning import DataRepo
 
-LEASE_S = 60.0  # renewed while held; what a killed holder keeps the others waiting, at most
+# Renewed while held; what a killed holder keeps the others waiting, at most. 60 s is also the
+# shortest a Prefect 3 server grants (a shorter one is refused: 422, lease_duration >= 60).
+LEASE_S = 60.0
 
 
 class CellsError(RuntimeError):

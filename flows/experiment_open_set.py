@@ -21,6 +21,7 @@ from prefect.artifacts import create_markdown_artifact
 from ml.config import LossParams, Params, with_overrides
 from ml.openset.data import ETH80_KNOWN, SIM_KNOWN
 from ml.openset.experiment import LOSSES, comparison_markdown
+from ml.openset.folders import OpenSetFolders
 from ml.workspace import Workspace
 from tasks.openset import (
     evaluate_open_set_model,
@@ -162,29 +163,17 @@ def _publish_comparison(data: str, markdown: str, figures: Path | None) -> None:
     print(markdown)
 
 
-def open_set_experiments(ws: Workspace, data: str, time_budget_s: float, seed: int,
-                         max_steps: int | None, min_size: int | None, eth80: Path | None,
-                         figures: Path | None, real_unknowns: Path | None,
-                         background_photos: int) -> Iterator[str]:
-    """``objreg experiment open-set``: the flow on ``data`` (sim, eth80 or both, one after the
-    other), yielding each comparison's markdown. The shared data default to
-    ``../shared/data/{eth80,fruit-detection}`` beside the workspace; the fruit photos join
-    only when present (or named)."""
-    eth80_root = eth80 or ws.root.parent / "shared" / "data" / "eth80"
-    fruit = real_unknowns or ws.root.parent / "shared" / "data" / "fruit-detection"
-    if real_unknowns is not None and not (real_unknowns / "test").is_dir():
-        raise FileNotFoundError(f"{real_unknowns}: no test/ folder of labelme photos")
-    if background_photos and not (fruit / "train").is_dir():
-        raise FileNotFoundError(f"{fruit}: no train/ folder of labelme photos for --background-photos "
-                                "(give --real-unknowns)")
-    for name in ("sim", "eth80") if data == "both" else (data,):
-        if name == "eth80" and not eth80_root.is_dir():
-            raise FileNotFoundError(f"{eth80_root}: ETH-80 folder not found (give --eth80)")
+def open_set_experiments(ws: Workspace, datasets: tuple[str, ...], time_budget_s: float, seed: int,
+                         max_steps: int | None, min_size: int | None, folders: OpenSetFolders,
+                         figures: Path | None, background_photos: int) -> Iterator[str]:
+    """``objreg experiment open-set``: the flow on each of ``datasets`` (sim, eth80) in turn,
+    yielding each comparison's markdown; ``folders`` from :func:`ml.openset.folders.open_set_folders`."""
+    for name in datasets:
         yield experiment_open_set(str(ws.root), data=name, time_budget_s=time_budget_s, seed=seed,
                                   max_steps=max_steps, min_size=min_size,
                                   # sim photos are 4:3, ETH-80's square
                                   max_size=min_size and (min_size * 4 // 3 if name == "sim" else min_size),
-                                  eth80_root=str(eth80_root) if name == "eth80" else None,
+                                  eth80_root=str(folders.eth80) if name == "eth80" else None,
                                   figures_dir=str(figures.resolve()) if figures else None,
-                                  real_unknowns=str(fruit) if (fruit / "test").is_dir() else None,
+                                  real_unknowns=str(folders.real_unknowns) if folders.real_unknowns else None,
                                   background_photos=background_photos)["markdown"]

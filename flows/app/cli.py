@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.console import Console
 
-from flows.app.runtime import activate, one_line
+from flows.app.runtime import activate, one_line, quiet_console_tracebacks, require_lasting_prefect_server
 
 if TYPE_CHECKING:
     from ml.learn.request import LearnRequest
@@ -449,7 +449,9 @@ def deploy(
     workspace: WorkspaceOpt = None,
 ) -> None:
     """Put learn-object and base-retrain on a Prefect work pool: `prefect worker start` runs them."""
-    ws, params = activate(workspace)
+    ws, params = activate(workspace, runs_flows=False)
+    require_lasting_prefect_server("deploying a trainer" if trainer else "deploying to a work pool")
+    quiet_console_tracebacks()  # what activate does for a command that runs flows
     if trainer is not None:
         from flows.app.deployments import deploy_trainer
 
@@ -579,11 +581,16 @@ def experiment_open_set_cmd(
         raise typer.BadParameter("must be >= 1", param_hint="--max-steps")
     if background_photos < 0:
         raise typer.BadParameter("must be >= 0", param_hint="--background-photos")
-    ws, _ = activate(workspace)
+    from ml.openset.folders import open_set_folders
+
+    ws, _ = activate(workspace, runs_flows=False)
+    datasets = ("sim", "eth80") if data == "both" else (data,)
+    folders = open_set_folders(ws.root, datasets, eth80, real_unknowns, background_photos)
+    quiet_console_tracebacks()  # what activate does for a command that runs flows
     from flows.experiment_open_set import open_set_experiments
 
-    for markdown in open_set_experiments(ws, data, time_budget, seed, max_steps, min_size, eth80,
-                                         figures, real_unknowns, background_photos):
+    for markdown in open_set_experiments(ws, datasets, time_budget, seed, max_steps, min_size, folders,
+                                         figures, background_photos):
         out.print(markdown)
 
 

@@ -12,7 +12,6 @@ Schedules need a real Prefect server: start one with ``prefect server start`` an
 
 from __future__ import annotations
 
-import os
 from typing import Any, get_args
 
 from prefect import deploy, serve
@@ -21,6 +20,7 @@ from prefect.schedules import Cron
 from prefect.utilities.callables import ParameterSchema
 
 from flows.app.runtime import environment as runtime_environment
+from flows.app.runtime import require_lasting_prefect_server
 from flows.base_training import base_training
 from flows.learn_object import learn_object
 from ml.config import LearnParams, Params
@@ -108,9 +108,7 @@ def deploy_to_pool(ws: Workspace, params: Params, pool: str, queue: str | None =
     Raises:
         RuntimeError: no Prefect server is configured (deployments need one that lasts).
     """
-    if not os.environ.get("PREFECT_API_URL"):
-        raise RuntimeError("deploying to a work pool needs a Prefect server: set "
-                           "workspace.prefect_api_url (or PREFECT_API_URL)")
+    require_lasting_prefect_server("deploying to a work pool")
     _ensure_process_pool(pool)
     queue = queue or params.workspace.cell or None
     environment = {k: v for k, v in runtime_environment(ws, params).items() if k != "PREFECT_API_URL"}
@@ -133,9 +131,7 @@ def deploy_trainer(ws: Workspace, params: Params, name: str, pool: str, queue: s
     """
     from flows.trainer import train_registration
 
-    if not os.environ.get("PREFECT_API_URL"):
-        raise RuntimeError("deploying a trainer needs a Prefect server: set workspace.prefect_api_url "
-                           "(or PREFECT_API_URL)")
+    require_lasting_prefect_server("deploying a trainer")
     _ensure_process_pool(pool)
     environment = {k: v for k, v in runtime_environment(ws, params).items() if k != "PREFECT_API_URL"}
     # no concurrency limit: a second cell's run starts and waits in the trainer's registration

@@ -77,6 +77,15 @@ def activate(workspace: str | Path | None, *, runs_flows: bool = True) -> tuple[
     return ws, params
 
 
+def require_lasting_prefect_server(what: str) -> None:
+    """RuntimeError naming ``what`` unless a Prefect server is configured: deployments and
+    their workers need one that outlasts this command (a temporary one is gone when it ends).
+    Cheap: the CLI calls it before importing the flows."""
+    if not os.environ.get("PREFECT_API_URL"):
+        raise RuntimeError(f"{what} needs a Prefect server: set workspace.prefect_api_url "
+                           "(or PREFECT_API_URL)")
+
+
 def process_started_at() -> float:
     """Epoch seconds when this process started (interpreter start-up and imports included)."""
     import psutil

@@ -38,7 +38,7 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -121,7 +121,7 @@ def down(root: Path, say: Callable[[str], None] = print) -> list[str]:
     """Stop the three (servers first, PostgreSQL last); returns the names that were running."""
     folder = ServicesFolder(root.resolve())
     record = _require_record(folder)
-    stopped = [name for name in ("mlflow", "prefect") if _stop_server(record, name)]
+    stopped = _stop_servers(record, ("mlflow", "prefect"))
     pg = _Postgres(folder, record)
     if pg.running():
         pg.stop()
@@ -371,25 +371,27 @@ def _wait_healthy(folder: ServicesFolder, record: dict[str, Any], name: str, pro
     deadline = time.monotonic() + START_TIMEOUT_S
     while not _healthy(record, name):
         if proc.poll() is not None or time.monotonic() > deadline:
-            _stop_server(record, name)
+            _stop_servers(record, (name,))
             raise ServicesError(f"the {name} server did not come up (see {folder.log(name)})")
         time.sleep(0.5)
 
 
-def _stop_server(record: dict[str, Any], name: str) -> bool:
-    """SIGTERM to the server's process group, SIGKILL after 15 s; whether it was running."""
-    pid = _server_pid(record, name)
-    if pid is None:
-        return False
-    os.killpg(pid, signal.SIGTERM)
+def _stop_servers(record: dict[str, Any], names: Sequence[str]) -> list[str]:
+    """SIGTERM to each running server's process group at once (their graceful shutdowns overlap),
+    SIGKILL to any left after 15 s; returns the names that were running."""
+    pids = {name: pid for name in names if (pid := _server_pid(record, name)) is not None}
+    for pid in pids.values():
+        os.killpg(pid, signal.SIGTERM)
     deadline = time.monotonic() + 15
-    while process_alive(pid) and time.monotonic() < deadline:
-        _reap(pid)
+    while any(process_alive(pid) for pid in pids.values()) and time.monotonic() < deadline:
+        for pid in pids.values():
+            _reap(pid)
         time.sleep(0.2)
-    if process_alive(pid):
-        os.killpg(pid, signal.SIGKILL)
-    _reap(pid)
-    return True
+    for pid in pids.values():
+        if process_alive(pid):
+            os.killpg(pid, signal.SIGKILL)
+        _reap(pid)
+    return list(pids)
 
 
 def _reap(pid: int) -> None:

@@ -66,3 +66,16 @@ def test_background_photos_without_the_photos_is_one_clear_error(tmp_path):
                           cwd=tmp_path, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
     assert done.returncode != 0 and "no train/ folder" in done.stderr
+
+
+def test_both_datasets_without_eth80_is_refused_before_the_sim_run(tmp_path):
+    """The ETH-80 folder is checked with the others, up front: not after the sim's comparison."""
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS))
+    done = subprocess.run([sys.executable, "-m", "flows.app.cli", "experiment", "open-set", "--data", "both",
+                           "--eth80", str(tmp_path / "nowhere")],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        f"error: {tmp_path / 'nowhere'}: ETH-80 folder not found (give --eth80)"]
+    assert "Flow run" not in done.stdout + done.stderr and not (tmp_path / "mlflow.db").exists()
