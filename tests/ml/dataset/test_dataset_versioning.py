@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -17,6 +19,7 @@ from ml.dataset.change import DataChange
 from ml.dataset.importers import import_labelme
 from ml.dataset.manifest import make_rows, rows_frame, write_manifest
 from ml.dataset.versioning import DataChangeError, DataRepo, DataRepoError, normalize_version
+from ml.faults import ENV, POINTS
 from ml.workspace import Workspace
 
 
@@ -182,24 +185,24 @@ KILLED = textwrap.dedent("""
             change.apply(data)
             os._exit(9)
         repo.commit_change("killed", stage)
-    else:  # killed after `dvc add` rewrote data.dvc, before push/commit
-        repo._finish = lambda message: os._exit(9)
+    else:  # SIGKILLed by the failpoint after `dvc add` rewrote data.dvc, before push/commit
         repo.commit_change("killed", change)
 """)
 
 
-@pytest.mark.parametrize("when", ["during-stage", "after-dvc-add"])
+@pytest.mark.parametrize("when", ["during-stage", "data-versioned"])
 def test_recover_rolls_back_a_killed_change(
         workspace, repo, tmp_path, image_factory, hash_tree, when):
     add_session(repo, tmp_path, image_factory, "s1", n=2)
     before, dvc_file = hash_tree(workspace.data_dir), workspace.data_dvc.read_bytes()
     src = labelme_source(tmp_path / "src-s2", image_factory, 3, seed=20)
+    env = {**os.environ, ENV: when} if when in POINTS else None
     done = subprocess.run([sys.executable, "-c", KILLED, str(workspace.root), str(src), when],
-                          capture_output=True, text=True)
-    assert done.returncode == 9, done.stderr
+                          capture_output=True, text=True, env=env)
+    assert done.returncode == (-signal.SIGKILL if env else 9), done.stderr
     assert repo.journal_file.exists()
     assert hash_tree(workspace.data_dir) != before
-    if when == "after-dvc-add":
+    if when == "data-versioned":
         assert workspace.data_dvc.read_bytes() != dvc_file
 
     assert repo.recover() == "rolled back"

@@ -56,3 +56,22 @@ def test_unknowns_unsure_gates_and_short_training():
 @pytest.mark.parametrize(("budget", "retry"), [(30.0, 60), (45.0, 90), (50.0, 105)])
 def test_the_retry_budget_is_twice_rounded_up_to_15_s(budget, retry):
     assert advice_line(_info(time_budget_s=budget), 20, 0.8) == f"retry with --time-budget {retry}"
+
+
+@pytest.mark.parametrize(("pass_share", "advice"), [
+    (0.4, "the gate is unsure (60% of its resampled gates agree): more test pictures of apple"),
+    (0.2, "retry with --time-budget 90"),
+])
+def test_a_lucky_pass_held_back_gets_advice_from_how_often_it_failed(pass_share, advice):
+    """Held back by ``registry.min_pass_share``: every bar met on the gate as drawn. Near the
+    line (40 % of the draws pass) more test pictures would settle it; a candidate that fails
+    four draws in five was short of training."""
+    from ml.config import RegistryParams
+    from ml.gates import forgetting_table, learn_gate
+
+    table = forgetting_table({"apple": 0.90, "kiwi": 0.95}, {"apple": 0.92}, ["kiwi"])
+    verdict = learn_gate(table, RegistryParams(max_old_class_drop=0.05), pass_share=pass_share)
+    assert not verdict.passed
+    info = _info(label="kiwi", gate=verdict.describe(), table=table.to_dict("records"),
+                 verdict={"certainty": verdict.certainty})
+    assert advice_line(info, 20, 0.8).startswith(advice)
