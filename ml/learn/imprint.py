@@ -16,7 +16,7 @@ The box head's features come after a ReLU, so any two classes' mean features poi
 same way: a row imprinted from the new object's mean alone also fires on the old objects (on
 ETH-80 it took a third of the cows' detections). Given the old objects' features too
 (``negatives``, ``new_class_init: contrast``), the row's direction is instead a logistic
-regression's between the new boxes and the old ones (scikit-learn), and the bias is lowered,
+regression's between the new boxes and the old ones, and the bias is lowered,
 where the two disagree, towards keeping the new logit ``margin`` below the old objects' best.
 
 The old rows are not touched, so the old classes' logits and deltas stay bit-identical before
@@ -107,12 +107,27 @@ def imprint_new_class(model: Detector, name: str, features: torch.Tensor, margin
             "bias": round(float(bias), 3)}
 
 
-def _contrast(features: torch.Tensor, negatives: torch.Tensor) -> torch.Tensor:
-    """The direction ``[D]`` that tells ``features`` from ``negatives``: an L2-regularised
-    logistic regression's weights (the two sides weighted alike)."""
-    from sklearn.linear_model import LogisticRegression  # only when a class is imprinted
+def _contrast(features: torch.Tensor, negatives: torch.Tensor, c: float = 1.0) -> torch.Tensor:
+    """The direction ``[D]`` that tells ``features`` from ``negatives``: the weights of an
+    L2-regularised logistic regression, the two sides weighted alike and the intercept free.
+    This is scikit-learn's ``LogisticRegression(C=c, class_weight="balanced")`` objective,
+    minimised by torch's L-BFGS (to the same optimum: the problem is strictly convex). Importing
+    scikit-learn's solver cost a cold registration 1.5 s of its training
+    (``tests/ml/learn/test_learn_imprint.py`` holds the two side by side)."""
+    x = torch.cat([features, negatives]).double()
+    y = torch.cat([torch.ones(len(features)), -torch.ones(len(negatives))]).double()
+    side = torch.where(y > 0, len(x) / (2 * len(features)), len(x) / (2 * len(negatives)))
+    w = torch.zeros(x.shape[1], dtype=torch.float64, requires_grad=True)
+    b = torch.zeros((), dtype=torch.float64, requires_grad=True)
+    solver = torch.optim.LBFGS([w, b], max_iter=1000, tolerance_grad=1e-10, tolerance_change=1e-12,
+                               history_size=20, line_search_fn="strong_wolfe")
 
-    x = torch.cat([features, negatives]).double().numpy()
-    y = [1] * len(features) + [0] * len(negatives)
-    fit = LogisticRegression(C=1.0, class_weight="balanced", max_iter=1000).fit(x, y)
-    return torch.from_numpy(fit.coef_[0]).to(features.dtype)
+    def loss() -> torch.Tensor:
+        solver.zero_grad()
+        value = 0.5 * w @ w + c * (side * torch.nn.functional.softplus(-y * (x @ w + b))).sum()
+        value.backward()
+        return value
+
+    with torch.enable_grad():  # the caller runs under no_grad
+        solver.step(loss)
+    return w.detach().to(features.dtype)

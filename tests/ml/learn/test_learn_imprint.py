@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -103,3 +104,22 @@ def test_a_new_class_without_labelled_views_keeps_its_random_rows(shapes):
     done = imprint(grown, manifest[manifest["class_name"] != "disc"], ["disc"], root, contrast=True)
     assert done == {"disc": {"skipped": "no labelled box in its training views"}}
     assert torch.equal(grown.roi_heads.box_predictor.cls_score.weight, before)
+
+
+@pytest.mark.parametrize(("n_new", "n_old", "dims"), [(16, 120, 64), (40, 40, 256)])
+def test_the_contrast_direction_is_scikit_learns_logistic_regression(n_new, n_old, dims):
+    """The imprint's direction solves the objective of scikit-learn's balanced, L2-regularised
+    logistic regression: the same optimum, without importing its solver in a registration."""
+    from sklearn.linear_model import LogisticRegression
+
+    from ml.learn.imprint import _contrast
+
+    rng = np.random.default_rng(dims)
+    new = torch.from_numpy(np.abs(rng.normal(0.6, 1.0, (n_new, dims)))).float()  # after a ReLU
+    old = torch.from_numpy(np.abs(rng.normal(0.4, 1.0, (n_old, dims)))).float()
+    x = torch.cat([new, old]).double().numpy()
+    reference = LogisticRegression(C=1.0, class_weight="balanced", max_iter=5000, tol=1e-10).fit(
+        x, [1] * n_new + [0] * n_old).coef_[0]
+    ours = _contrast(new, old).double().numpy()
+    assert np.dot(ours, reference) / np.linalg.norm(ours) / np.linalg.norm(reference) > 0.99999
+    assert np.linalg.norm(ours) == pytest.approx(np.linalg.norm(reference), rel=1e-3)
