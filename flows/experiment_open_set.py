@@ -175,5 +175,5 @@ def open_set_experiments(ws: Workspace, datasets: tuple[str, ...], time_budget_s
                                   max_size=min_size and (min_size * 4 // 3 if name == "sim" else min_size),
                                   eth80_root=str(folders.eth80) if name == "eth80" else None,
                                   figures_dir=str(figures.resolve()) if figures else None,
-                                  real_unknowns=str(folders.real_unknowns) if folders.real_unknowns else None,
+                                  real_unknowns=folders.real_unknowns and str(folders.real_unknowns),
                                   background_photos=background_photos)["markdown"]

@@ -450,7 +450,8 @@ def deploy(
 ) -> None:
     """Put learn-object and base-retrain on a Prefect work pool: `prefect worker start` runs them."""
     ws, params = activate(workspace, runs_flows=False)
-    require_lasting_prefect_server("deploying a trainer" if trainer else "deploying to a work pool")
+    require_lasting_prefect_server("deploying a trainer" if trainer is not None
+                                   else "deploying to a work pool")
     quiet_console_tracebacks()  # what activate does for a command that runs flows
     if trainer is not None:
         from flows.app.deployments import deploy_trainer

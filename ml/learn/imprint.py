@@ -107,24 +107,25 @@ def imprint_new_class(model: Detector, name: str, features: torch.Tensor, margin
             "bias": round(float(bias), 3)}
 
 
-def _contrast(features: torch.Tensor, negatives: torch.Tensor, c: float = 1.0) -> torch.Tensor:
+def _contrast(features: torch.Tensor, negatives: torch.Tensor) -> torch.Tensor:
     """The direction ``[D]`` that tells ``features`` from ``negatives``: the weights of an
     L2-regularised logistic regression, the two sides weighted alike and the intercept free.
-    This is scikit-learn's ``LogisticRegression(C=c, class_weight="balanced")`` objective,
-    minimised by torch's L-BFGS (to the same optimum: the problem is strictly convex). Importing
-    scikit-learn's solver cost a cold registration 1.5 s of its training
+    This is scikit-learn's ``LogisticRegression(C=1, class_weight="balanced")`` objective,
+    minimised by torch's L-BFGS (to the same optimum: the problem is strictly convex; ~0.07 s).
+    Importing scikit-learn's solver cost a cold registration 1.5 s of its training
     (``tests/ml/learn/test_learn_imprint.py`` holds the two side by side)."""
     x = torch.cat([features, negatives]).double()
-    y = torch.cat([torch.ones(len(features)), -torch.ones(len(negatives))]).double()
-    side = torch.where(y > 0, len(x) / (2 * len(features)), len(x) / (2 * len(negatives)))
+    target = torch.cat([torch.ones(len(features)), torch.zeros(len(negatives))]).double()
+    balanced = torch.where(target > 0, len(x) / (2 * len(features)), len(x) / (2 * len(negatives)))
     w = torch.zeros(x.shape[1], dtype=torch.float64, requires_grad=True)
     b = torch.zeros((), dtype=torch.float64, requires_grad=True)
-    solver = torch.optim.LBFGS([w, b], max_iter=1000, tolerance_grad=1e-10, tolerance_change=1e-12,
+    solver = torch.optim.LBFGS([w, b], max_iter=1000, tolerance_grad=1e-7, tolerance_change=1e-9,
                                history_size=20, line_search_fn="strong_wolfe")
 
     def loss() -> torch.Tensor:
         solver.zero_grad()
-        value = 0.5 * w @ w + c * (side * torch.nn.functional.softplus(-y * (x @ w + b))).sum()
+        value = 0.5 * w @ w + torch.nn.functional.binary_cross_entropy_with_logits(
+            x @ w + b, target, weight=balanced, reduction="sum")
         value.backward()
         return value
 

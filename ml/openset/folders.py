@@ -9,15 +9,12 @@ from pathlib import Path
 
 @dataclass(frozen=True)
 class OpenSetFolders:
-    """The ETH-80 folder and the fruit-detection folder (its photos join the test as unknowns
-    when it has a ``test/`` folder)."""
+    """The ETH-80 folder, the fruit-detection folder, and that folder again as
+    ``real_unknowns`` when it has a ``test/`` folder (its photos join the test as unknowns)."""
 
     eth80: Path
     fruit: Path
-
-    @property
-    def real_unknowns(self) -> Path | None:
-        return self.fruit if (self.fruit / "test").is_dir() else None
+    real_unknowns: Path | None
 
 
 def open_set_folders(root: Path, datasets: tuple[str, ...], eth80: Path | None,
@@ -28,9 +25,10 @@ def open_set_folders(root: Path, datasets: tuple[str, ...], eth80: Path | None,
     Raises:
         FileNotFoundError: a folder that is named or needed is missing (the message names it).
     """
-    folders = OpenSetFolders(eth80 or root.parent / "shared" / "data" / "eth80",
-                             real_unknowns or root.parent / "shared" / "data" / "fruit-detection")
-    if real_unknowns is not None and not (real_unknowns / "test").is_dir():
+    fruit = real_unknowns or root.parent / "shared" / "data" / "fruit-detection"
+    folders = OpenSetFolders(eth80 or root.parent / "shared" / "data" / "eth80", fruit,
+                             fruit if (fruit / "test").is_dir() else None)
+    if real_unknowns is not None and folders.real_unknowns is None:
         raise FileNotFoundError(f"{real_unknowns}: no test/ folder of labelme photos")
     if background_photos and not (folders.fruit / "train").is_dir():
         raise FileNotFoundError(f"{folders.fruit}: no train/ folder of labelme photos for "

@@ -41,13 +41,12 @@ def test_the_journal_puts_data_back_as_it_found_it(workspace):
     assert journal.read() is None and not journal.file.exists()
 
     manifest = workspace.data_dir / "manifest.csv"
-    before = manifest.read_text() if manifest.exists() else None
-    dvc_text = workspace.data_dvc.read_text()
+    before, dvc_text = manifest.read_text(), workspace.data_dvc.read_text()
     started = journal.begin("test change", {"session": "s1"})
     assert journal.read() == started and started["phase"] == "applying"
-    assert started["old_data_dvc"] == dvc_text
+    assert started["old_data_dvc"] == dvc_text and "manifest.csv" in started["backups"]
 
-    (workspace.data_dir / "images" / "s1").mkdir(parents=True)
+    (workspace.data_dir / "images" / "s1").mkdir(parents=True)  # data/images/ exists, s1 not
     (workspace.data_dir / "images" / "s1" / "new.jpg").write_bytes(b"new")
     manifest.write_text("image,role\nimages/s1/new.jpg,known\n")
     workspace.data_dvc.write_text("outs:\n- md5: 0123456789abcdef0123456789abcdef.dir\n  path: data\n")
@@ -57,8 +56,19 @@ def test_the_journal_puts_data_back_as_it_found_it(workspace):
     restored = []
     journal.rollback(journal.read(), restored.append)
     assert not (workspace.data_dir / "images" / "s1").exists()  # new files and folders gone
-    assert (manifest.read_text() if manifest.exists() else None) == before
-    assert workspace.data_dvc.read_text() == dvc_text
-    assert restored in ([], [started["old_version"]])  # DVC's checkout, only if a listed file changed
+    assert manifest.read_text() == before and workspace.data_dvc.read_text() == dvc_text
+    assert restored == []  # the backups put back every listed file: no DVC checkout needed
     journal.drop()
     assert journal.read() is None and not journal.backup_dir.exists()
+
+
+def test_a_listed_file_the_backups_cannot_restore_is_checked_out_by_dvc(workspace):
+    kept = workspace.data_dir / "images" / "old.jpg"
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    kept.write_bytes(b"old")
+    journal = ChangeJournal(workspace, GitDvc(workspace.root))
+    started = journal.begin("test change", {})
+    kept.write_bytes(b"overwritten")  # not backed up: only DVC has the old bytes
+    restored = []
+    journal.rollback(started, restored.append)
+    assert restored == [started["old_version"]]

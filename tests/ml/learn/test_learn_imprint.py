@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -123,3 +127,13 @@ def test_the_contrast_direction_is_scikit_learns_logistic_regression(n_new, n_ol
     ours = _contrast(new, old).double().numpy()
     assert np.dot(ours, reference) / np.linalg.norm(ours) / np.linalg.norm(reference) > 0.99999
     assert np.linalg.norm(ours) == pytest.approx(np.linalg.norm(reference), rel=1e-3)
+
+
+def test_imprinting_against_old_objects_imports_no_scikit_learn():
+    """The solver stays torch's: scikit-learn's import would cost a cold registration 1.5 s."""
+    code = ("import sys, torch; from ml.learn.imprint import _contrast; "
+            "_contrast(torch.rand(4, 8), torch.rand(6, 8)); print('sklearn' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[3])
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
