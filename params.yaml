@@ -299,6 +299,10 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # New views held out to judge the new class on, every 1/fraction-th in capture order (both
   # sides of the flip): 15 of 60, 10 of ETH-80's 41 (at 0.2: 12 and 8).
   holdout_fraction: 0.25
+  # The held-out views judged once more, zoomed out to the sizes the old classes have in the
+  # train data (ml/learn/scene_views.py), so that the gate sees the new class at scene scale;
+  # views already at that scale (ETH-80's) get none. ~1 s more judging for 15 views.
+  gate_scene_views: true
   # Old data replayed against forgetting: all, memory (replay_per_class chosen by
   # replay_selection), or none (naive fine-tuning; shows the forgetting).
   replay: memory
@@ -333,6 +337,9 @@ learn:  # The learn-object flow: one new object, from its captures to a register
   # at 0.75 the new class's AP50 on fresh cell scenes rose 0.40 -> 0.53, but on its held-out
   # views fell 1.00 -> 0.85 and banana lost 14 points (benchmarks.learn_object variants).
   scene_zoom_p: 0.0
+  # Hue jitter of the new views (a share of the colour circle, 0-0.5; 0: off): one captured
+  # instance shows one colour, other instances and the cell's light others.
+  new_view_hue: 0.0
   # Share of the new views composed into scenes (ml/engine/scenes.py, train.scene_*): the
   # new object's cut-out among the replayed classes' on the workspace's background pictures,
   # so that it is learned in clutter too; 0-1, 0: off. Needs background pictures.

@@ -156,19 +156,18 @@ def ensure_eth80_base(ws: Path, old: tuple[str, ...], budget: float) -> None:
     timed_run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
 
 
-SPEEDS_MEASURED = "bench-speeds-measured"  # in a base's .objreg/: its judging speeds are quiet ones
+SPEEDS_MEASURED = "bench-speeds-measured-2"  # in a base's .objreg/: its speeds (body maps apart), quiet
 
 
 def measure_speeds(base: Path) -> None:
     """The base's judging speeds measured again, once, on the quiet machine: priming measures
     them inside base training, and a neighbour there (another job) makes every registration's
-    budget keep too much for judging. As priming does: a whole forward per image on 8 gate
-    images, then a judgement of the gate rehearsed (:func:`ml.learn.prime.measure_judging_speed`)."""
+    budget keep too much for judging. As priming does: one image's body maps (timed on 8 gate
+    images), then a judgement of the gate rehearsed (:func:`ml.learn.prime.measure_judging_speed`)."""
     if (base / ".objreg" / SPEEDS_MEASURED).is_file():
         return
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
-    from ml.evaluation import predict
     from ml.learn import registration_gate_images
     from ml.learn.cached_features import feature_store
     from ml.learn.prime import measure_judging_speed
@@ -188,18 +187,32 @@ def measure_speeds(base: Path) -> None:
     manifest = repo.manifest()
     gate = registration_gate_images(manifest, repo.classes().names, params.learn.old_eval_max_images,
                                     params.learn.unknown_eval_max_images)
-    predict(model, [ws.data_dir / i for i in gate[:2]])  # first calls paid
-    started = time.perf_counter()
-    predict(model, [ws.data_dir / i for i in gate[:8]], batch_size=params.evaluate.batch_size)
-    forward_s = (time.perf_counter() - started) / 8
+    body_s = _body_seconds(model, manifest, gate, ws.data_dir)
     judge_s = measure_judging_speed(model, manifest, gate, ws.data_dir, params.evaluate,
                                     prediction_cache(ws, params.detector_model, str(version.version)),
                                     feature_store(model, params.learn, ws.feature_cache_dir),
-                                    ws.state_dir, load_s, forward_s)
+                                    ws.state_dir, load_s, body_s)
     marker = base / ".objreg" / SPEEDS_MEASURED
-    marker.write_text(f"judge {judge_s:.2f} s, forward {forward_s:.3f} s/image\n")
+    marker.write_text(f"judge {judge_s:.2f} s, body maps {body_s:.3f} s/image\n")
     print(f"  {base.name}: judging speeds measured again: judge {judge_s:.2f} s on {len(gate)} images, "
-          f"forward {forward_s:.3f} s an image", flush=True)
+          f"body maps {body_s:.3f} s an image", flush=True)
+
+
+def _body_seconds(model, manifest, gate: list[str], data_root: Path) -> float:
+    """Seconds of one image's body maps (what a judge pays for an uncached view), as priming
+    times them: 8 gate images into a store of their own, after 2 that pay the first calls."""
+    import tempfile
+
+    from ml.detector.feature_cache import FeatureStore
+    from ml.learn.cached_features import sha_of
+
+    shas = sha_of(manifest, gate[:10])
+    with tempfile.TemporaryDirectory() as folder:
+        store = FeatureStore(model, Path(folder))
+        store.warm({sha: data_root / image for image, sha in list(shas.items())[:2]})
+        started = time.perf_counter()
+        computed = store.warm({sha: data_root / image for image, sha in list(shas.items())[2:]})
+        return (time.perf_counter() - started) / max(computed, 1)
 
 
 def eth80_case(root: Path, label: str, budget: float) -> Case:

@@ -23,7 +23,7 @@ from ml.gates import learn_description
 from ml.learn import judging_seconds, registration_gate_images, sheet_images, training_seconds
 from ml.learn.budget import (
     MachineShare,
-    forward_seconds_per_image,
+    body_seconds_per_image,
     judge_seconds_per_image,
     load_between,
     machine_probe_s,
@@ -32,6 +32,7 @@ from ml.learn.budget import (
 )
 from ml.learn.cached_features import caches_body_maps
 from ml.learn.repair import REPAIR_MIN_TRAIN_S, plan_repair, second_pass_seconds
+from ml.learn.scene_views import scene_scale_views
 from ml.openset.rejection import report_unknowns
 from ml.workspace import Workspace
 from tasks.evaluation import save_detections
@@ -137,7 +138,7 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
         first = _train(run, champion_path, champion, work, resume_from)
         judging = MachineShare()
         with clock("judge"):
-            verdict = _judge(run, first.training, first.images, champion_path, champion)
+            verdict = _judge(run, first.training, first, champion_path, champion)
         save_registration_judge_speed(ws.state_dir, clock.stages["judge"], len(first.images),
                                       (verdict.feature_cache or {}).get("computed", 0), first.probe_s,
                                       slowdown=judging.slowdown())
@@ -150,7 +151,8 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
         sheet = _after_registration(run, registered, verdict, first.images, training["added"], work)
     summary = verdict.summary()
     return {"run_id": run_id, "classes": classes, "training": training,
-            **first.budget, "gate_images": len(first.images), **summary,
+            **first.budget, "gate_images": len(first.images),
+            "gate_scene_views": first.scene_views, **summary,
             "passes": passes, "verdict": {"certainty": summary["certainty"]},
             "registered": registered, "registered_at_s": registered_at,
             "time_budget_s": params.learn.time_budget_s, "detections_sheet": sheet,
@@ -178,6 +180,8 @@ class _FirstPass:
 
     training: dict[str, Any]
     images: list[str]  # the gate images
+    gate_manifest: pd.DataFrame  # the run's manifest and the rows of the zoomed held-out views
+    scene_views: int  # zoomed held-out views among the gate images (ml.learn.scene_views)
     replay_images: list[str]
     budget: dict[str, float]  # train_budget_s, repair_budget_s, judge_estimate_s, load_factor
     probe_s: float  # the lowest ml.learn.budget.machine_probe_s: the split's, the training's re-probes
@@ -197,9 +201,14 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
     replay_images = sorted({img for imgs in memory.values() for img in imgs})
     images = registration_gate_images(run.manifest, run.classes, params.learn.old_eval_max_images,
                                       params.learn.unknown_eval_max_images)
+    zoomed = scene_scale_views(run.manifest, images, [run.label], old, ws.data_dir, work / "scene-views") \
+        if params.learn.gate_scene_views else run.manifest.iloc[0:0]
+    gate_manifest = pd.concat([run.manifest, zoomed], ignore_index=True)
+    scene_views = list(zoomed["image"].drop_duplicates())
+    images = [*images, *scene_views]
     probe_s, saved_s = machine_probe_s(), saved_probe_s(ws.state_dir)
     load = load_between(probe_s, saved_s)
-    speeds = _speeds(run, images, load)
+    speeds = _speeds(run, gate_manifest, images, load)
     train_s = training_seconds(params.learn.time_budget_s, clock.elapsed, len(images),
                                reserve_s=params.learn.reserve_s, **speeds)
     train_s = min(train_s, params.learn.max_train_s or train_s)
@@ -218,26 +227,27 @@ def _train(run: _Run, champion_path: Path, champion: dict[str, str], work: Path,
                                    assumed_slowdown=load, probe_s=probe_s, saved_probe_s=saved_s)
     # the hook's readings start at the split's and only fall
     probe_s, load = training.get("probe_s") or probe_s, training.get("load") or load
-    return _FirstPass(training, images, replay_images, budget, probe_s, load)
+    return _FirstPass(training, images, gate_manifest, len(scene_views), replay_images, budget,
+                      probe_s, load)
 
 
-def _speeds(run: _Run, images: list[str], load: float) -> dict[str, float]:
+def _speeds(run: _Run, gate_manifest: pd.DataFrame, images: list[str], load: float) -> dict[str, float]:
     """The measured judging speeds :func:`ml.learn.budget.training_seconds` counts with, on a
     machine ``load`` times slower than when they were measured (:func:`ml.learn.budget.load_factor`)."""
     return {"seconds_per_image": load * judge_seconds_per_image(run.ws.state_dir),
-            "uncached_images": _uncached(run, images),
-            "forward_s_per_image": load * forward_seconds_per_image(run.ws.state_dir)}
+            "uncached_images": _uncached(run, gate_manifest, images),
+            "body_s_per_image": load * body_seconds_per_image(run.ws.state_dir)}
 
 
 def _checkpoint_facts(run: _Run) -> dict[str, str]:
     return {"data_version": run.version, "run_id": run.run_id, "label": run.label}
 
 
-def _judge(run: _Run, training: dict[str, Any], images: list[str], champion_path: Path,
+def _judge(run: _Run, training: dict[str, Any], first: _FirstPass, champion_path: Path,
            champion: dict[str, str]):
     return judge_candidate(run.ws, Path(training["checkpoint"]), champion_path, champion,
-                           run.manifest, images, run.params.evaluate, run.params.registry,
-                           training["added"], run.params.learn)
+                           first.gate_manifest, first.images, run.params.evaluate,
+                           run.params.registry, training["added"], run.params.learn)
 
 
 def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
@@ -268,7 +278,7 @@ def _second_pass(run: _Run, first: _FirstPass, verdict, champion_path: Path,
                                  judge_s=quiet_judge_s, reserve_s=params.learn.reserve_s,
                                  assumed_slowdown=load)  # no re-probing: ``load`` may be the share's
     with clock("judge"):
-        repaired = _judge(run, second, first.images, champion_path, champion)
+        repaired = _judge(run, second, first, champion_path, champion)
     passes.append(pass_record(2, second, repaired, plan.describe()))
     if verdict.gate.passed and not repaired.gate.passed:
         passes[-1]["kept"] = False
@@ -291,12 +301,12 @@ def pass_record(number: int, training: dict[str, Any], verdict, aim: str = "") -
             "judge_s": round(verdict.seconds, 2), "kept": True}
 
 
-def _uncached(run: _Run, images: list[str]) -> int:
+def _uncached(run: _Run, gate_manifest: pd.DataFrame, images: list[str]) -> int:
     """Gate images whose body maps the judge will have to compute: the new object's held-out
-    views (none cached yet), when the judge uses cached maps at all."""
+    views and their zoomed copies (none cached yet), when the judge uses cached maps at all."""
     if not caches_body_maps(run.params.learn):
         return 0
-    new = set(run.manifest.loc[run.manifest["class_name"] == run.label, "image"])
+    new = set(gate_manifest.loc[gate_manifest["class_name"] == run.label, "image"])
     return sum(image in new for image in images)
 
 
@@ -316,8 +326,9 @@ def _after_registration(run: _Run, registered: dict[str, str], verdict, images: 
                         added: list[str], work: Path) -> dict[str, Any]:
     """The version's gate detections kept for the next registration; the detections sheet of
     its held-out views and gate images (``{"path", "images"}``)."""
+    kept = set(run.manifest["image"])  # not the zoomed views: no later gate shows them
     remember_predictions(run.ws, registered["model"], registered["version"], run.classes,
-                         verdict.candidate_predictions)
+                         {i: p for i, p in verdict.candidate_predictions.items() if i in kept})
     shown = sheet_images(run.manifest, images, added)
     predictions = [report_unknowns(verdict.candidate_predictions[i], verdict.unknown_rejection)
                    for i in shown]

@@ -3,15 +3,18 @@
 The operator waits for the whole registration, not for the training alone. So the training
 gets what is left of ``learn.time_budget_s`` once ingest, labelling and the data commit are done,
 minus what evaluation and registration will take. The judging is estimated from two measured
-speeds: seconds per gate image whose body maps are cached (only the heads run), and seconds of a
-whole forward pass, which the new object's held-out views need (no map of them is cached yet).
+speeds: seconds per gate image whose body maps are cached (only the heads run), and seconds of
+the body's maps of one image, which the new object's held-out views need on top (no map of them
+is cached yet; the champion does not run on them).
 
 A machine busy with something else judges slower than when those speeds were measured. Two
 measurements see it:
 
 * each speed is saved with a :func:`machine_probe_s` taken beside it (a fixed few milliseconds of
   convolutions), and a registration probes again before it splits its budget: the speeds are
-  scaled by the ratio (:func:`load_factor`). It sees a slower machine, but the fastest of a few
+  scaled by the ratio (:func:`load_factor`), down as well as up (a probe is the fastest of its
+  runs, so noise can only make it slower: a faster reading is a faster machine, or speeds
+  saved in a slow moment). It sees a slower machine, but the fastest of a few
   milliseconds slips between a neighbour's time slices, and a burst of this command's own work
   in those milliseconds reads as a slower machine: the training probes again and keeps the
   lowest reading (:class:`BusyMachineReserve`), handing back what the split over-counted;
@@ -38,7 +41,7 @@ from ml.engine.trainer import HookBase
 
 JUDGE_SPEED_FILE = "learn-timing.json"  # in the workspace's state folder
 GUESSED_JUDGE_S_PER_IMAGE = 0.2  # before any measurement: a full forward pass on this CPU
-GUESSED_FORWARD_S_PER_IMAGE = GUESSED_JUDGE_S_PER_IMAGE  # the body included, before measuring one
+GUESSED_BODY_S_PER_IMAGE = GUESSED_JUDGE_S_PER_IMAGE  # the body's maps of an image, before measuring
 
 
 class BudgetError(ValueError):
@@ -53,7 +56,7 @@ def training_seconds(
     reserve_s: float,
     min_train_s: float = 5.0,
     uncached_images: int = 0,
-    forward_s_per_image: float = 0.0,
+    body_s_per_image: float = 0.0,
 ) -> float:
     """Seconds the training may use.
 
@@ -64,14 +67,14 @@ def training_seconds(
         seconds_per_image: measured judging time per image (whole judge stage).
         reserve_s: registration and summary (MLflow writes, artifacts).
         min_train_s: below this the registration cannot train: an error.
-        uncached_images: of ``eval_images``, those whose body maps are not cached: the judge
-            runs the candidate's whole forward on them, then the champion's heads (the
-            champion's detections on them are not cached either).
-        forward_s_per_image: the measured seconds of that whole forward, per image.
+        uncached_images: of ``eval_images``, those whose body maps are not cached (the new
+            object's held-out views): the judge computes the candidate's body maps of them
+            first; the champion does not run on them.
+        body_s_per_image: the measured seconds of the body's maps of one image.
     Raises:
         BudgetError: less than ``min_train_s`` would be left.
     """
-    after = judging_seconds(eval_images, seconds_per_image, uncached_images, forward_s_per_image) + reserve_s
+    after = judging_seconds(eval_images, seconds_per_image, uncached_images, body_s_per_image) + reserve_s
     left = budget_s - elapsed_s - after
     if left < min_train_s:
         raise BudgetError(
@@ -82,9 +85,9 @@ def training_seconds(
 
 
 def judging_seconds(eval_images: int, seconds_per_image: float, uncached_images: int = 0,
-                    forward_s_per_image: float = 0.0) -> float:
+                    body_s_per_image: float = 0.0) -> float:
     """The judge stage's expected seconds (the arguments as in :func:`training_seconds`)."""
-    return eval_images * seconds_per_image + uncached_images * (forward_s_per_image + seconds_per_image)
+    return eval_images * seconds_per_image + uncached_images * body_s_per_image
 
 
 def _saved(state_dir: Path) -> dict:
@@ -123,7 +126,11 @@ def machine_probe_s(repeats: int = 15) -> float:
     return min(times)
 
 
-LOAD_DEAD_BAND = 1.3  # a probe within this ratio of the saved one is the same machine: noise
+LOAD_DEAD_BAND = 1.3  # a slower probe within this ratio of the saved one is the same machine: noise
+# A faster probe within this ratio is the same machine too. Narrower: a probe is the fastest of
+# its runs, so noise only slows it (the saved one too, which is the lower of two)
+FASTER_DEAD_BAND = 1.1
+FASTEST_LOAD = 0.5  # counted at most twice as fast as when the speeds were measured
 
 
 def saved_probe_s(state_dir: Path) -> float:
@@ -133,13 +140,16 @@ def saved_probe_s(state_dir: Path) -> float:
 
 def load_between(probe_s: float, saved_s: float) -> float:
     """How much slower a machine that probes ``probe_s`` is than one that probed ``saved_s``:
-    their ratio when it is beyond :data:`LOAD_DEAD_BAND`, at most 4; 1 otherwise, and when
-    either is unknown (0). Never below 1: a machine that only seems faster would leave the judge
-    short."""
+    their ratio when it is beyond :data:`LOAD_DEAD_BAND` (at most 4) or below
+    1 / :data:`FASTER_DEAD_BAND` (a faster machine, at least :data:`FASTEST_LOAD`); 1 otherwise,
+    and when either is unknown (0). On 2026-12-25 the saved probes of the benchmark's bases
+    read 1.29x the day's, whose judges and forwards ran 0.66-0.68x as long as saved."""
     if saved_s <= 0 or probe_s <= 0:
         return 1.0
     ratio = probe_s / saved_s
-    return min(4.0, ratio) if ratio >= LOAD_DEAD_BAND else 1.0
+    if ratio >= LOAD_DEAD_BAND:
+        return min(4.0, ratio)
+    return max(FASTEST_LOAD, ratio) if ratio * FASTER_DEAD_BAND <= 1.0 else 1.0
 
 
 def load_factor(state_dir: Path, probe_s: float) -> float:
@@ -271,7 +281,8 @@ class BusyMachineReserve(HookBase):
         self.load = min(self.assumed, load_between(self.probe_s, self.saved_probe_s))
 
     def _update(self) -> None:
-        need = max(self.load, self.slowdown)
+        # a faster machine (load < 1) slowed by a neighbour the probe missed: both count
+        need = self.load * self.slowdown if self.load < 1.0 else max(self.load, self.slowdown)
         if need >= self.assumed:
             self.end_reserve_s = (self.judge_s + self.reserve_s) * (need - self.assumed)
         else:
@@ -284,28 +295,30 @@ def judge_seconds_per_image(state_dir: Path) -> float:
     return _number(_saved(state_dir), "judge_s_per_image", GUESSED_JUDGE_S_PER_IMAGE)
 
 
-def forward_seconds_per_image(state_dir: Path) -> float:
-    """Seconds of a whole forward pass (body included) per image, as base training's priming
-    measured it on the gate images; a CPU guess before."""
-    return _number(_saved(state_dir), "forward_s_per_image", GUESSED_FORWARD_S_PER_IMAGE)
+def body_seconds_per_image(state_dir: Path) -> float:
+    """Seconds of the body's maps of one image (read, resized, through the frozen body, stored),
+    as base training's priming measured them; a workspace primed before they were measured
+    apart has a whole forward's (an over-count), a CPU guess before any."""
+    saved = _saved(state_dir)
+    return _number(saved, "body_s_per_image", _number(saved, "forward_s_per_image", GUESSED_BODY_S_PER_IMAGE))
 
 
-def save_judge_seconds_per_image(state_dir: Path, seconds: float, forward_s: float | None = None,
+def save_judge_seconds_per_image(state_dir: Path, seconds: float, body_s: float | None = None,
                                  probe_s: float | None = None) -> None:
-    """Save the judging speed (and the forward pass's, when measured; else the saved one stays),
-    with ``probe_s``, the :func:`machine_probe_s` beside the measurement (a forward speed kept
+    """Save the judging speed (and the body maps', when measured; else the saved one stays),
+    with ``probe_s``, the :func:`machine_probe_s` beside the measurement (a body speed kept
     from before is rescaled to it; None: the speeds are as on the machine of the saved probe,
     which stays)."""
     before = _saved(state_dir)
     probe_s = probe_s or before.get("probe_s")
     saved = {"judge_s_per_image": round(seconds, 4)}
-    forward = forward_s
-    if forward is None and "forward_s_per_image" in before:
-        forward = float(before["forward_s_per_image"])
+    body = body_s
+    if body is None and ("body_s_per_image" in before or "forward_s_per_image" in before):
+        body = body_seconds_per_image(state_dir)
         if probe_s and before.get("probe_s"):
-            forward *= probe_s / float(before["probe_s"])
-    if forward is not None:
-        saved["forward_s_per_image"] = round(float(forward), 4)
+            body *= probe_s / float(before["probe_s"])
+    if body is not None:
+        saved["body_s_per_image"] = round(float(body), 4)
     if probe_s:
         saved["probe_s"] = round(float(probe_s), 6)
     atomic_write_text(Path(state_dir) / JUDGE_SPEED_FILE, json.dumps(saved))
@@ -315,14 +328,13 @@ def save_registration_judge_speed(state_dir: Path, judge_s: float, images: int, 
                                   probe_s: float | None = None, slowdown: float = 1.0) -> None:
     """A registration's judge stage (``judge_s`` over ``images`` gate images, of which it
     computed the body maps of ``computed``, on a machine that probed ``probe_s``) as the
-    per-image speed :func:`training_seconds` counts with: those images cost a whole forward
-    (saved apart) and a second heads pass. ``slowdown``: what a :class:`MachineShare` saw over
+    per-image speed :func:`training_seconds` counts with: those images cost their body maps
+    (saved apart) besides. ``slowdown``: what a :class:`MachineShare` saw over
     the judge stage; beyond 1, the speed is saved as the quiet machine of the saved probe would
     have judged (``judge_s / slowdown``), so that a busy registration does not leave the next,
     quiet one short of training."""
     if slowdown > 1.0:  # as the saved probe's machine, which then stays
         judge_s, probe_s = judge_s / slowdown, None
-    body_s = computed * forward_seconds_per_image(state_dir) * (load_factor(state_dir, probe_s)
-                                                                if probe_s else 1.0)
-    save_judge_seconds_per_image(state_dir, max(judge_s - body_s, 0.0) / max(images + computed, 1),
-                                 probe_s=probe_s)
+    body_s = computed * body_seconds_per_image(state_dir) * (load_factor(state_dir, probe_s)
+                                                             if probe_s else 1.0)
+    save_judge_seconds_per_image(state_dir, max(judge_s - body_s, 0.0) / max(images, 1), probe_s=probe_s)

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+from torchvision.transforms import v2
 
 from ml.config import EvaluateParams, LearnParams, LossParams, Params, TrainParams
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
@@ -25,15 +26,11 @@ from ml.learn.freeze import KeepFrozenInEval, KeepOldRows, batch_norms, freeze
 from ml.learn.imprint import box_features, imprint_new_class
 from ml.learn.merge import balance_repeats, training_manifest
 from ml.learn.repair import REPAIR_LR_FACTOR, RepairPlan
-from ml.learn.scene_scale import (
-    scene_zoom_range,
-    work_area_colour,
-)
+from ml.learn.scene_scale import new_views_colour, scene_zoom_range
 from ml.openset.heads import open_set_hooks
 from ml.sampling import evenly_spaced
 from ml.tracking import connect
 
-COLOUR_VIEWS = 8  # new views whose frame gives the zoom-out's fill colour
 IMPRINT_VIEWS = 16  # new views whose box features start the new class's rows (new_class_init)
 
 
@@ -137,6 +134,7 @@ def train_candidate(
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
     group_transforms |= new_object_scenes(frame, added, model.classes, Path(data_root), params.train,
                                           learn.scene_p)
+    group_transforms = with_hue_jitter(group_transforms, added, learn.new_view_hue)
     ready_at = time.perf_counter()
     train = learn_train_params(params.train, learn, max(1.0, train_s - (ready_at - entered)))
     if first_pass is not None:  # its own warm-up and cosine, from where the first pass ended
@@ -267,10 +265,21 @@ def new_view_zoom(frame: pd.DataFrame, added: Sequence[str], data_root: Path,
     ``side_range`` is None or ``p`` is 0."""
     if side_range is None or p <= 0:
         return {}
-    views = frame.loc[frame["class_name"].isin(added) & (frame["split"] == "train"), "image"]
-    fill = work_area_colour([data_root / v for v in list(dict.fromkeys(views))[:COLOUR_VIEWS]])
-    zoom = scene_zoom_out(side_range, fill, p)
+    zoom = scene_zoom_out(side_range, new_views_colour(frame, added, data_root), p)
     return {name: zoom for name in added}
+
+
+def with_hue_jitter(group_transforms: dict[str, Any], added: Sequence[str], hue: float) -> dict[str, Any]:
+    """``group_transforms`` with the new classes' views' hue shifted by up to ``hue`` (a share of
+    the colour circle, torchvision's ``ColorJitter``) after what they had: one captured instance
+    shows one colour, and other instances, or the cell's light, show others. Unchanged at 0."""
+    if hue <= 0:
+        return group_transforms
+    jitter = v2.ColorJitter(hue=hue)
+    out = dict(group_transforms)
+    for name in added:
+        out[name] = v2.Compose([out[name], jitter]) if name in out else jitter
+    return out
 
 
 def new_object_scenes(frame: pd.DataFrame, added: Sequence[str], model_classes: Sequence[str],

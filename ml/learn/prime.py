@@ -57,28 +57,27 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
     orientations when training flips (``hflip``); then rehearse a judgement (the model against
     itself) and save, in ``state_dir`` for the first registration's budget, its seconds per
     gate image (with ``load_s``, the seconds of loading a model, twice: a registration loads the
-    candidate and the champion) and those of the first pass's whole forward. Returns counts and
-    the rehearsal's seconds."""
+    candidate and the champion) and those of one image's body maps (timed on the replay
+    memory's). Returns counts and the rehearsal's seconds."""
     classes = list(memory)
     images = registration_gate_images(manifest, classes, learn.old_eval_max_images,
                                       learn.unknown_eval_max_images)
     source = FeatureSource(store, sha_of(manifest, images)) if store is not None else None
-    started = time.perf_counter()
     with progress_bar("gate images") as progress:
         predictions, ran = predictions_on(model, records_for(manifest, images, model.classes),
                                           data_root, evaluate.batch_size, cache, progress, source)
-    # a whole forward pass's seconds, where this pass computed the body (a fresh base's store)
-    bodies = store.stats["computed"] if store is not None else ran
-    forward_s = (time.perf_counter() - started) / bodies if bodies else None
     cache.store(model.classes, predictions)
+    body_s = None  # the seconds of one image's body maps, what a judge pays for an uncached one
     if store is not None:  # the replay memory's maps, as training flips them
         replay = sha_of(manifest, [i for name in classes for i in memory[name]])
+        started = time.perf_counter()
         with progress_bar("feature cache") as progress:
-            store.warm({sha: data_root / image for image, sha in replay.items()},
-                       (False, True) if hflip > 0 else (False,), progress)
+            computed = store.warm({sha: data_root / image for image, sha in replay.items()},
+                                  (False, True) if hflip > 0 else (False,), progress)
+        body_s = (time.perf_counter() - started) / computed if computed else None
         store.trim()
     judge_s = measure_judging_speed(model, manifest, images, data_root, evaluate, cache, store,
-                                    state_dir, load_s, forward_s)
+                                    state_dir, load_s, body_s)
     return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
             "body_maps_computed": store.stats["computed"] if store is not None else 0,
             "judge_s": round(judge_s, 2)}
@@ -87,16 +86,17 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
 def measure_judging_speed(model: Detector, manifest: pd.DataFrame, gate: list[str], data_root: Path,
                           evaluate: EvaluateParams, cache: PredictionCache | None,
                           store: FeatureStore | None, state_dir: Path, load_s: float = 0.0,
-                          forward_s: float | None = None) -> float:
+                          body_s: float | None = None) -> float:
     """The first calls paid (:func:`pay_first_calls`), then a judgement of ``gate`` rehearsed;
     its seconds per gate image, with ``load_s`` (the seconds of loading a model) twice, since a
     registration loads the candidate and the champion, saved in ``state_dir`` for the next
-    registration's budget (and ``forward_s`` when given). Returns the rehearsal's seconds."""
+    registration's budget (and ``body_s``, the seconds of one image's body maps, when given).
+    Returns the rehearsal's seconds."""
     pay_first_calls(model, manifest, gate, data_root, evaluate, cache, store)
     probe_s = machine_probe_s()
     judge_s = rehearse_judgement(model, manifest, gate, data_root, evaluate, cache, store)
     probe_s = min(probe_s, machine_probe_s())  # the machine as it was while judging
-    save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(gate), 1), forward_s,
+    save_judge_seconds_per_image(state_dir, (judge_s + 2 * load_s) / max(len(gate), 1), body_s,
                                  probe_s)
     return judge_s
 

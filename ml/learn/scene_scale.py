@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 BORDER_PX = 4  # the frame of a view taken as the work area's colour
+COLOUR_VIEWS = 8  # new views whose frames give the work area's colour
 
 
 def relative_box_side(rows: pd.DataFrame) -> pd.Series:
@@ -32,15 +33,19 @@ def scene_zoom_range(manifest: pd.DataFrame, new_classes: Sequence[str],
                      old_classes: Sequence[str], jitter: float = 0.2,
                      min_ratio: float = 1.15) -> tuple[float, float] | None:
     """The canvas factor range (``RandomZoomOut``'s ``side_range``) that brings the new classes'
-    train boxes to the old classes' median size, ``jitter`` either side; None when the views are
-    no more than ``min_ratio`` times bigger (already at scene scale, or no old class to match)."""
+    train boxes to the size of any old class in the train split: from the largest old class's
+    median size to the smallest's, ``jitter`` beyond the smallest (a capture cannot tell how big
+    the object is among the others: a kiwi is a lime's size, not the median fruit's). None when
+    the views are no more than ``min_ratio`` times bigger than the old classes' median (already
+    at scene scale), or there is no old class to match."""
     train = manifest[(manifest["split"] == "train") & (manifest["role"] == "known")]
     new = relative_box_side(train[train["class_name"].isin(new_classes)]).median()
-    old = relative_box_side(train[train["class_name"].isin(old_classes)]).median()
+    old_rows = train[train["class_name"].isin(old_classes)]
+    old = relative_box_side(old_rows).median()
     if not (np.isfinite(new) and np.isfinite(old)) or new < min_ratio * old:
         return None
-    ratio = float(new / old)
-    return max(1.0, ratio * (1 - jitter)), ratio * (1 + jitter)
+    per_class = relative_box_side(old_rows).groupby(old_rows["class_name"]).median()
+    return max(1.0, float(new / per_class.max())), float(new / per_class.min()) * (1 + jitter)
 
 
 def work_area_colour(images: Sequence[Path]) -> tuple[float, float, float]:
@@ -58,3 +63,13 @@ def work_area_colour(images: Sequence[Path]) -> tuple[float, float, float]:
         raise ValueError("no images to take the work area's colour from")
     blue, green, red = np.median(np.concatenate(frames), axis=0) / 255.0
     return float(red), float(green), float(blue)
+
+
+def new_views_colour(manifest: pd.DataFrame, new_classes: Sequence[str], data_root: Path
+                     ) -> tuple[float, float, float]:
+    """:func:`work_area_colour` of the new classes' first ``COLOUR_VIEWS`` train views (their
+    held-out ones when none is in the train split)."""
+    rows = manifest[manifest["class_name"].isin(set(new_classes))]
+    train = rows.loc[rows["split"] == "train", "image"]
+    views = list(dict.fromkeys(train if len(train) else rows["image"]))
+    return work_area_colour([data_root / v for v in views[:COLOUR_VIEWS]])

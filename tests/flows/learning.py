@@ -35,10 +35,14 @@ def set_params(workspace: Path, values: dict) -> None:
 
 
 def make_captures(workspace: Path, out: Path, kind: str = "kiwi", views: int = 6, seed: int = 7,
-                  **mixed) -> Path:
-    """A simulated capture session of ``kind`` (``views`` a side) in ``out``; ``mixed``: the
-    session's ``beside`` / ``copies``."""
-    capture_session(out, kind, Workspace(workspace).load_params().sim, seed, views_per_side=views, **mixed)
+                  session_zoom: float | None = None, **mixed) -> Path:
+    """A simulated capture session of ``kind`` (``views`` a side) in ``out``, the camera
+    ``session_zoom`` times closer than the scenes' (None: the workspace's ``sim.session_zoom``);
+    ``mixed``: the session's ``beside`` / ``copies``."""
+    sim = Workspace(workspace).load_params().sim
+    if session_zoom is not None:
+        sim = sim.model_copy(update={"session_zoom": session_zoom})
+    capture_session(out, kind, sim, seed, views_per_side=views, **mixed)
     return out
 
 

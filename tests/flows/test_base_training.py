@@ -46,9 +46,9 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     # the promotion primed the first registration: replay memory, body maps, and the judging
     # speed a rehearsed judgement measured (instead of the budget's guess)
     from ml.learn.budget import (
-        GUESSED_FORWARD_S_PER_IMAGE,
+        GUESSED_BODY_S_PER_IMAGE,
         GUESSED_JUDGE_S_PER_IMAGE,
-        forward_seconds_per_image,
+        body_seconds_per_image,
         judge_seconds_per_image,
     )
 
@@ -56,9 +56,9 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     assert any((ws.state_dir / "cache" / "features").rglob("*.pt"))
     measured = judge_seconds_per_image(ws.state_dir)
     assert 0 < measured and measured != GUESSED_JUDGE_S_PER_IMAGE
-    # and a whole forward pass's, which the new object's held-out views will need
-    forward = forward_seconds_per_image(ws.state_dir)
-    assert 0 < forward and forward != GUESSED_FORWARD_S_PER_IMAGE
+    # and one image's body maps, which the new object's held-out views will need
+    body = body_seconds_per_image(ws.state_dir)
+    assert 0 < body and body != GUESSED_BODY_S_PER_IMAGE
 
     # the registered model is usable by reference
     out = tmp_path / "preds.json"

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
-    cap = make_captures(trained, tmp_path / "kiwi")
+    cap = make_captures(trained, tmp_path / "kiwi", session_zoom=3.0)  # close-ups
     before, _ = data_state(trained)
     set_params(trained, {"registry": {"new_class_min_ap50": 0.0, "max_old_class_drop": 1.0},
                    "loss": {"kind": "intraspread_objectosphere"}})  # the paper's loss, from params
@@ -106,6 +106,14 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     stored = {p.name.rsplit("-", 1)[0] for p in (trained / ".objreg" / "cache" / "features").rglob("*.pt")}
     assert shas and shas <= stored  # the replay memory's maps, ready for the next registration
     assert set(info["stages_s"]) >= {"check", "ingest", "label", "merge", "train", "judge", "register"}
+    # the views are close-ups: each held-out one was judged again at the old objects' sizes,
+    # from a copy in the run's folder that no later gate looks up
+    copies = list((ws.runs_dir / f"learn-{info['session']}" / "scene-views").glob("*.jpg"))
+    remembered = json.loads((ws.state_dir / "cache" / "predictions" / f"{params.detector_model}-v2.json")
+                            .read_text())["images"]
+    held_out = set(session.loc[session["split"] == "test", "image"]) & set(remembered)
+    assert held_out and info["gate_scene_views"] == len(copies) == len(held_out)
+    assert not {str(c.resolve()) for c in copies} & set(remembered)
     log = subprocess.run(["git", "log", "--format=%s", "-3"], cwd=trained, capture_output=True,
                          text=True, check=True).stdout
     assert f"data: learn kiwi ({info['session']})" in log

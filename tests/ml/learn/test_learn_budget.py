@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 
 from ml.learn.budget import (
-    GUESSED_FORWARD_S_PER_IMAGE,
+    GUESSED_BODY_S_PER_IMAGE,
     GUESSED_JUDGE_S_PER_IMAGE,
     JUDGE_SPEED_FILE,
     BudgetError,
-    forward_seconds_per_image,
+    body_seconds_per_image,
     judge_seconds_per_image,
     judging_seconds,
     machine_probe_s,
@@ -24,10 +24,10 @@ def test_training_gets_what_is_left_after_the_judge_and_the_reserve():
     assert training_seconds(60.0, 14.0, 81, 0.05, 6.0) == pytest.approx(60 - 14 - 4.05 - 6)
 
 
-def test_uncached_gate_images_cost_a_whole_forward_and_a_heads_pass():
-    # 100 gate images at 0.05 s, 12 of them uncached at 0.2 s of forward each
-    assert judging_seconds(100, 0.05, 12, 0.2) == pytest.approx(100 * 0.05 + 12 * 0.25)
-    assert training_seconds(60.0, 14.0, 100, 0.05, 3.0, uncached_images=12, forward_s_per_image=0.2) \
+def test_uncached_gate_images_cost_their_body_maps_besides():
+    # 100 gate images at 0.05 s, 12 of them uncached at 0.2 s of body maps each
+    assert judging_seconds(100, 0.05, 12, 0.2) == pytest.approx(100 * 0.05 + 12 * 0.2)
+    assert training_seconds(60.0, 14.0, 100, 0.05, 3.0, uncached_images=12, body_s_per_image=0.2) \
         == pytest.approx(60 - 14 - judging_seconds(100, 0.05, 12, 0.2) - 3.0)
 
 
@@ -59,42 +59,55 @@ def test_training_seconds_leaves_room_for_judging():
 
 
 def test_the_new_views_body_passes_are_budgeted_apart():
-    # 100 gate images at 0.05 s with cached maps, 8 of them new views needing a 0.1 s forward
-    # (the candidate's) and a second heads pass (the champion's)
+    # 100 gate images at 0.05 s with cached maps, 8 of them new views needing 0.1 s of body
+    # maps (the candidate's; the champion does not run on them)
     assert training_seconds(40.0, 10.0, 100, 0.05, 3.0, uncached_images=8,
-                            forward_s_per_image=0.1) == pytest.approx(40 - 10 - 5 - 8 * 0.15 - 3)
+                            body_s_per_image=0.1) == pytest.approx(40 - 10 - 5 - 8 * 0.1 - 3)
 
 
-def test_a_registration_keeps_the_forward_speed_priming_measured(tmp_path):
-    assert forward_seconds_per_image(tmp_path) == GUESSED_FORWARD_S_PER_IMAGE
-    save_judge_seconds_per_image(tmp_path, 0.06, forward_s=0.09)  # priming: both
+def test_a_registration_keeps_the_body_speed_priming_measured(tmp_path):
+    assert body_seconds_per_image(tmp_path) == GUESSED_BODY_S_PER_IMAGE
+    save_judge_seconds_per_image(tmp_path, 0.06, body_s=0.04)  # priming: both
     save_judge_seconds_per_image(tmp_path, 0.05)  # a registration: the judging speed alone
-    assert (judge_seconds_per_image(tmp_path), forward_seconds_per_image(tmp_path)) == (0.05, 0.09)
+    assert (judge_seconds_per_image(tmp_path), body_seconds_per_image(tmp_path)) == (0.05, 0.04)
+
+
+def test_a_workspace_primed_with_a_whole_forwards_speed_counts_it_for_the_body(tmp_path):
+    import json
+
+    (tmp_path / JUDGE_SPEED_FILE).write_text(json.dumps({"judge_s_per_image": 0.06,
+                                                         "forward_s_per_image": 0.1}))
+    assert body_seconds_per_image(tmp_path) == 0.1  # an over-count, on the safe side
+    save_judge_seconds_per_image(tmp_path, 0.05)
+    saved = json.loads((tmp_path / JUDGE_SPEED_FILE).read_text())
+    assert saved == {"judge_s_per_image": 0.05, "body_s_per_image": 0.1}
 
 
 def test_a_registrations_judge_stage_is_saved_as_the_budget_counts_it(tmp_path):
-    save_judge_seconds_per_image(tmp_path, 0.06, forward_s=0.1)
-    # 10 s for 100 gate images, 10 of them with body maps computed: 1 s of forwards, and
-    # 110 heads passes (the champion's on those 10) in the other 9 s
+    save_judge_seconds_per_image(tmp_path, 0.06, body_s=0.1)
+    # 10 s for 100 gate images, 10 of them with body maps computed: 1 s of body maps, and
+    # 100 heads passes in the other 9 s
     save_registration_judge_speed(tmp_path, 10.0, 100, 10)
-    assert judge_seconds_per_image(tmp_path) == round(9.0 / 110, 4)
+    assert judge_seconds_per_image(tmp_path) == round(9.0 / 100, 4)
     assert training_seconds(40.0, 10.0, 100, judge_seconds_per_image(tmp_path), 0.0, uncached_images=10,
-                            forward_s_per_image=0.1) == pytest.approx(40 - 10 - 10, abs=0.01)
+                            body_s_per_image=0.1) == pytest.approx(40 - 10 - 10, abs=0.01)
 
 
 def test_a_busier_machine_scales_the_saved_speeds(tmp_path):
     from ml.learn.budget import load_factor
 
-    save_judge_seconds_per_image(tmp_path, 0.05, forward_s=0.1, probe_s=0.004)  # priming, quiet
+    save_judge_seconds_per_image(tmp_path, 0.05, body_s=0.1, probe_s=0.004)  # priming, quiet
     assert load_factor(tmp_path, 0.008) == pytest.approx(2.0)  # twice as slow now
     assert load_factor(tmp_path, 1.0) == 4.0  # bounded
-    assert load_factor(tmp_path, 0.0001) == 1.0 and load_factor(tmp_path, 0.005) == 1.0  # noise
+    assert load_factor(tmp_path, 0.005) == 1.0 and load_factor(tmp_path, 0.0038) == 1.0  # noise
+    assert load_factor(tmp_path, 0.003) == pytest.approx(0.75)  # faster than when measured
+    assert load_factor(tmp_path, 0.0001) == 0.5  # bounded
     assert load_factor(tmp_path / "nothing-saved", 0.008) == 1.0
     # a registration judged on a busy machine saves its own probe: its speeds are read with it
     save_judge_seconds_per_image(tmp_path, 0.1, probe_s=0.008)
     assert judge_seconds_per_image(tmp_path) == pytest.approx(0.1)
-    assert forward_seconds_per_image(tmp_path) == pytest.approx(0.2)  # priming's, rescaled
-    assert load_factor(tmp_path, 0.004) == 1.0  # quiet again: never below the saved speeds
+    assert body_seconds_per_image(tmp_path) == pytest.approx(0.2)  # priming's, rescaled
+    assert load_factor(tmp_path, 0.004) == pytest.approx(0.5)  # quiet again: twice as fast
     assert 0 < machine_probe_s() < 1.0
 
 
@@ -181,12 +194,26 @@ def test_the_reserve_hands_back_what_the_splits_probe_over_read():
     assert unprobed.load == 4.0 and unprobed.end_reserve_s == 0.0
 
 
+def test_a_faster_machine_slowed_by_a_neighbour_counts_both():
+    """The split counted a machine 0.7x as slow as when the speeds were saved; a neighbour the
+    probe missed then slows the training 2x: the judge will take 1.4x the saved seconds."""
+    from ml.learn.budget import BusyMachineReserve
+
+    hook = BusyMachineReserve(judge_s=10.0, reserve_s=3.0, assumed=0.7)
+    hook.slowdown = 2.0
+    hook._update()
+    assert hook.end_reserve_s == pytest.approx((10.0 + 3.0) * (1.4 - 0.7))
+    hook.slowdown = 1.0  # no neighbour: what the split counted
+    hook._update()
+    assert hook.end_reserve_s == pytest.approx(0.0)
+
+
 def test_a_busy_judge_is_saved_at_the_quiet_machines_speed(tmp_path):
     import json
 
-    save_judge_seconds_per_image(tmp_path, 0.06, forward_s=0.1, probe_s=0.004)  # priming
+    save_judge_seconds_per_image(tmp_path, 0.06, body_s=0.1, probe_s=0.004)  # priming
     # 20 s for 100 gate images while the judge ran twice as slow: saved as the 10 s of quiet
     save_registration_judge_speed(tmp_path, 20.0, 100, 10, probe_s=0.004, slowdown=2.0)
-    assert judge_seconds_per_image(tmp_path) == round(9.0 / 110, 4)
+    assert judge_seconds_per_image(tmp_path) == round(9.0 / 100, 4)
     saved = json.loads((tmp_path / JUDGE_SPEED_FILE).read_text())
-    assert saved["probe_s"] == 0.004 and saved["forward_s_per_image"] == 0.1
+    assert saved["probe_s"] == 0.004 and saved["body_s_per_image"] == 0.1

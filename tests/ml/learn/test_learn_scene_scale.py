@@ -20,7 +20,12 @@ def test_close_up_views_are_zoomed_out_to_the_scenes_object_size():
     manifest = pd.DataFrame(_rows("old", 40, 10) + _rows("new", 100, 10) + _rows("old", 200, 5, "test"))
     assert relative_box_side(manifest.iloc[:1]).item() == pytest.approx(0.2)
     lo, hi = scene_zoom_range(manifest, ["new"], ["old"], jitter=0.2)
-    assert (lo, hi) == pytest.approx((2.0, 3.0))  # 2.5x the old size, +-20 %; test rows ignored
+    assert (lo, hi) == pytest.approx((2.5, 3.0))  # 2.5x the one old size, 20 % beyond; test rows ignored
+
+
+def test_the_zoom_spans_every_old_classs_size():
+    manifest = pd.DataFrame(_rows("small", 20, 5) + _rows("large", 50, 5) + _rows("new", 100, 10))
+    assert scene_zoom_range(manifest, ["new"], ["small", "large"], jitter=0.2) == pytest.approx((2.0, 6.0))
 
 
 def test_views_at_scene_scale_or_without_old_classes_are_left_alone():
