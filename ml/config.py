@@ -441,12 +441,9 @@ class LearnParams(Section):
     warmup_steps: int = Field(default=5, ge=0)  # linear lr warm-up of a registration
     # Share of the new views zoomed out to the old classes' object size in the training data
     # (ml/learn/scene_scale.py): close-ups alone teach "the new class is the big object". Off:
-    # at 0.75 the new class's AP50 on fresh cell scenes rose 0.40 -> 0.53, but on its held-out
-    # views fell 1.00 -> 0.85 and banana lost 14 points (benchmarks.learn_object variants).
+    # at 0.5 the sim's new classes rose in fresh scenes in 3 of 5 (kiwi 0.67 -> 0.89) but fired
+    # on the old objects of their new size; none promoted (docs/log/2026-12-25-first-try.md).
     scene_zoom_p: float = Field(default=0.0, ge=0.0, le=1.0)
-    # Hue jitter of the new views (a share of the colour circle, 0-0.5; 0: off): one captured
-    # instance shows one colour, other instances and the cell's light others.
-    new_view_hue: float = Field(default=0.0, ge=0.0, le=0.5)
     # Share of the new views composed into scenes (ml/engine/scenes.py, train.scene_*): the
     # new object's cut-out among the replayed classes' on the workspace's background pictures,
     # so that it is learned in clutter too; 0-1, 0: off. Needs background pictures.

@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from torchvision.transforms import v2
 
 from ml.config import EvaluateParams, LearnParams, LossParams, Params, TrainParams
 from ml.detector.checkpoint import load_checkpoint, read_sidecar
@@ -134,7 +133,6 @@ def train_candidate(
     group_transforms = new_view_zoom(frame, added, Path(data_root), zoom, learn.scene_zoom_p)
     group_transforms |= new_object_scenes(frame, added, model.classes, Path(data_root), params.train,
                                           learn.scene_p)
-    group_transforms = with_hue_jitter(group_transforms, added, learn.new_view_hue)
     ready_at = time.perf_counter()
     train = learn_train_params(params.train, learn, max(1.0, train_s - (ready_at - entered)))
     if first_pass is not None:  # its own warm-up and cosine, from where the first pass ended
@@ -267,19 +265,6 @@ def new_view_zoom(frame: pd.DataFrame, added: Sequence[str], data_root: Path,
         return {}
     zoom = scene_zoom_out(side_range, new_views_colour(frame, added, data_root), p)
     return {name: zoom for name in added}
-
-
-def with_hue_jitter(group_transforms: dict[str, Any], added: Sequence[str], hue: float) -> dict[str, Any]:
-    """``group_transforms`` with the new classes' views' hue shifted by up to ``hue`` (a share of
-    the colour circle, torchvision's ``ColorJitter``) after what they had: one captured instance
-    shows one colour, and other instances, or the cell's light, show others. Unchanged at 0."""
-    if hue <= 0:
-        return group_transforms
-    jitter = v2.ColorJitter(hue=hue)
-    out = dict(group_transforms)
-    for name in added:
-        out[name] = v2.Compose([out[name], jitter]) if name in out else jitter
-    return out
 
 
 def new_object_scenes(frame: pd.DataFrame, added: Sequence[str], model_classes: Sequence[str],
