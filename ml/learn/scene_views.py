@@ -79,7 +79,8 @@ def scene_scale_views(manifest: pd.DataFrame, gate: Sequence[str], new_classes: 
         view = manifest[manifest["image"] == image]
         zoomed, boxes = zoom_out(read_image(data_root / image), view[BOX].to_numpy(float), factor,
                                  fill, seed + i)
-        path = (out_dir / f"{Path(image).stem}-x{factor:.2f}.jpg").resolve()
+        # numbered: the same stem can come from two sessions of the class (learn --update)
+        path = (out_dir / f"{i:03d}-{Path(image).stem}-x{factor:.2f}.jpg").resolve()
         rgb = zoomed.mul(255).round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
         ok, encoded = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]),
                                    [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
