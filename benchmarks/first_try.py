@@ -199,20 +199,20 @@ def measure_speeds(base: Path) -> None:
 
 
 def _body_seconds(model, manifest, gate: list[str], data_root: Path) -> float:
-    """Seconds of one image's body maps (what a judge pays for an uncached view), as priming
-    times them: 8 gate images into a store of their own, after 2 that pay the first calls."""
+    """Seconds of one image's body maps (what a judge pays for an uncached view), timed as
+    priming times them (:func:`ml.learn.prime.body_map_seconds`): 8 gate images into a store of
+    their own, after 2 that pay the first calls."""
     import tempfile
 
     from ml.detector.feature_cache import FeatureStore
     from ml.learn.cached_features import sha_of
+    from ml.learn.prime import body_map_seconds
 
-    shas = sha_of(manifest, gate[:10])
+    paths = {sha: data_root / image for image, sha in sha_of(manifest, gate[:10]).items()}
     with tempfile.TemporaryDirectory() as folder:
         store = FeatureStore(model, Path(folder))
-        store.warm({sha: data_root / image for image, sha in list(shas.items())[:2]})
-        started = time.perf_counter()
-        computed = store.warm({sha: data_root / image for image, sha in list(shas.items())[2:]})
-        return (time.perf_counter() - started) / max(computed, 1)
+        store.warm(dict(list(paths.items())[:2]))
+        return body_map_seconds(store, dict(list(paths.items())[2:])) or 0.0
 
 
 def eth80_case(root: Path, label: str, budget: float) -> Case:

@@ -22,7 +22,7 @@ from ml.learn.gate_selection import registration_gate_images
 from ml.learn.judge import judge, predictions_on, records_for
 from ml.learn.predictions import PredictionCache
 from ml.learn.replay import ReplayMemory, by_class
-from ml.progress import progress_bar
+from ml.progress import ProgressFn, progress_bar
 
 WARM_UP_IMAGES = 8  # a first judgement's first calls paid on these, not in the measured one
 
@@ -70,17 +70,26 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
     body_s = None  # the seconds of one image's body maps, what a judge pays for an uncached one
     if store is not None:  # the replay memory's maps, as training flips them
         replay = sha_of(manifest, [i for name in classes for i in memory[name]])
-        started = time.perf_counter()
         with progress_bar("feature cache") as progress:
-            computed = store.warm({sha: data_root / image for image, sha in replay.items()},
-                                  (False, True) if hflip > 0 else (False,), progress)
-        body_s = (time.perf_counter() - started) / computed if computed else None
+            body_s = body_map_seconds(store, {sha: data_root / image for image, sha in replay.items()},
+                                      (False, True) if hflip > 0 else (False,), progress)
         store.trim()
     judge_s = measure_judging_speed(model, manifest, images, data_root, evaluate, cache, store,
                                     state_dir, load_s, body_s)
     return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
             "body_maps_computed": store.stats["computed"] if store is not None else 0,
             "judge_s": round(judge_s, 2)}
+
+
+def body_map_seconds(store: FeatureStore, images: dict[str, Path],
+                     mirrored: tuple[bool, ...] = (False,),
+                     progress: ProgressFn | None = None) -> float | None:
+    """``store.warm(images, mirrored)`` timed: the seconds of one image's body maps (read,
+    resized, through the body, stored), what a judge pays for a view it has no maps of; None
+    when every map was stored already."""
+    started = time.perf_counter()
+    computed = store.warm(images, mirrored, progress)
+    return (time.perf_counter() - started) / computed if computed else None
 
 
 def measure_judging_speed(model: Detector, manifest: pd.DataFrame, gate: list[str], data_root: Path,

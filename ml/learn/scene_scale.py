@@ -41,10 +41,11 @@ def scene_zoom_range(manifest: pd.DataFrame, new_classes: Sequence[str],
     train = manifest[(manifest["split"] == "train") & (manifest["role"] == "known")]
     new = relative_box_side(train[train["class_name"].isin(new_classes)]).median()
     old_rows = train[train["class_name"].isin(old_classes)]
-    old = relative_box_side(old_rows).median()
+    old_sides = relative_box_side(old_rows)
+    old = old_sides.median()
     if not (np.isfinite(new) and np.isfinite(old)) or new < min_ratio * old:
         return None
-    per_class = relative_box_side(old_rows).groupby(old_rows["class_name"]).median()
+    per_class = old_sides.groupby(old_rows["class_name"]).median()
     return max(1.0, float(new / per_class.max())), float(new / per_class.min()) * (1 + jitter)
 
 

@@ -26,6 +26,7 @@ import torch
 from torchvision import tv_tensors
 from torchvision.transforms import v2
 
+from ml.engine.presets import scene_zoom_out
 from ml.image_io import read_image
 from ml.learn.scene_scale import new_views_colour, scene_zoom_range
 
@@ -44,13 +45,10 @@ def zoom_out(image: torch.Tensor, boxes: np.ndarray, factor: float, fill: tuple[
              seed: int) -> tuple[torch.Tensor, np.ndarray]:
     """``image`` (float CHW RGB, 0-1) on a canvas ``factor`` times its sides, filled with ``fill``
     (RGB 0-1), at a place drawn from ``seed``, then resized back to the image's size; the XYXY
-    ``boxes`` moved with it (torchvision's ``RandomZoomOut`` and ``Resize``)."""
+    ``boxes`` moved with it (:func:`~ml.engine.presets.scene_zoom_out` and torchvision's ``Resize``)."""
     height, width = image.shape[-2:]
-    steps = v2.Compose([
-        v2.RandomZoomOut(fill={tv_tensors.Image: list(fill), "others": 0},
-                         side_range=(factor, factor), p=1.0),
-        v2.Resize((height, width), antialias=True),
-    ])
+    steps = v2.Compose([scene_zoom_out((factor, factor), fill, p=1.0),
+                        v2.Resize((height, width), antialias=True)])
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         out, moved = steps(tv_tensors.Image(image),
