@@ -164,7 +164,7 @@ evaluate:  # Evaluation and the operating point.
   score_threshold: 0.5  # the operating score: what counts as found
   iou_threshold: 0.5  # a match to a true box (AP50: 0.5)
   batch_size: 4  # pictures a forward pass
-  # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
+  # COCO evaluator; "auto": faster_coco_eval when installed, else pycocotools.
   backend: auto
   # The unknown-object rule that `objreg detect --unknown report|drop` applies, fitted by base
   # training and by each registration (ml.openset.rejection): body_mahalanobis, the distance of

@@ -43,7 +43,7 @@ from tasks.learn import (
     update_replay_memory,
 )
 from tasks.registry import register_model
-from tasks.tracking import tracked_run
+from tasks.tracking import log_learning_curve, tracked_run
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +148,8 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
         registered = _register_candidate(run, session, Path(training["checkpoint"]), verdict)
     registered_at = round(clock.elapsed, 1)
     with clock("after"):
-        sheet = _after_registration(run, registered, verdict, first.images, training["added"], work)
+        sheet = _after_registration(run, registered, verdict, first.images, training, work)
+    training = {k: v for k, v in training.items() if k != "curve"}  # drawn, not summarised
     summary = verdict.summary()
     return {"run_id": run_id, "classes": classes, "training": training,
             **first.budget, "gate_images": len(first.images),
@@ -323,9 +324,12 @@ def _register_candidate(run: _Run, session: str, checkpoint: Path, verdict) -> d
 
 
 def _after_registration(run: _Run, registered: dict[str, str], verdict, images: list[str],
-                        added: list[str], work: Path) -> dict[str, Any]:
-    """The version's gate detections kept for the next registration; the detections sheet of
-    its held-out views and gate images (``{"path", "images"}``)."""
+                        training: dict[str, Any], work: Path) -> dict[str, Any]:
+    """Off the budget's clock: the version's gate detections kept for the next registration;
+    the kept pass's learning curve and the detections sheet of its held-out views and gate
+    images (``{"path", "images"}``) drawn into the run."""
+    log_learning_curve(run.uri, run.run_id, training.get("curve") or {})
+    added = training["added"]
     kept = set(run.manifest["image"])  # not the zoomed views: no later gate shows them
     remember_predictions(run.ws, registered["model"], registered["version"], run.classes,
                          {i: p for i, p in verdict.candidate_predictions.items() if i in kept})

@@ -252,7 +252,7 @@ class EvaluateParams(Section):
     score_threshold: float = Field(default=0.5, ge=0.0, le=1.0)  # the operating score: what counts as found
     iou_threshold: float = Field(default=0.5, gt=0.0, le=1.0)  # a match to a true box (AP50: 0.5)
     batch_size: int = Field(default=4, ge=1)  # pictures a forward pass
-    # COCO evaluator behind torchmetrics; "auto": faster_coco_eval when installed, else pycocotools.
+    # COCO evaluator; "auto": faster_coco_eval when installed, else pycocotools.
     backend: Literal["auto", "pycocotools", "faster_coco_eval"] = "auto"
     # The unknown-object rule that `objreg detect --unknown report|drop` applies, fitted by base
     # training and by each registration (ml.openset.rejection): body_mahalanobis, the distance of

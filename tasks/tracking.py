@@ -46,3 +46,12 @@ def tracked_run(ws: Workspace, params: Params, *args: Any, **kwargs: Any) -> Ite
         status = "FINISHED"
     finally:
         end_run(ws.mlflow_tracking_uri(params), run_id, status)
+
+
+@task(name="learning-curve", cache_policy=NO_CACHE)
+def log_learning_curve(tracking_uri: str, run_id: str, curve: dict[str, Any]) -> None:
+    """The learning curve of ``curve`` (a training's ``loss_history`` and ``evals``) drawn into
+    the run (:func:`ml.engine.hooks.log_learning_curve`)."""
+    from ml.engine.hooks import log_learning_curve as draw  # torch's: not for every importer
+
+    draw(connect(tracking_uri), run_id, curve.get("loss_history") or [], curve.get("evals") or [])

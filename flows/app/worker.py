@@ -133,9 +133,9 @@ def serve_worker(ws: Workspace, on_ready=print) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot  # noqa: F401 - the training's learning curve, 0.65 s the first time
-    import sklearn.linear_model  # noqa: F401 - the new class's row (learn.new_class_init: contrast)
-    import torchmetrics.detection  # noqa: F401 - the judge's metric, 1.5-5 s to import (scipy)
+    import matplotlib.pyplot  # noqa: F401 - the learning curve drawn after registering, 0.65 s
+    import scipy.stats  # noqa: F401 - the judge's confusion bar, 0.75 s to import
+    import sklearn.covariance  # noqa: F401 - the unknown rule fitted by the judge, 1.0 s to import
 
     import flows.learn_object  # noqa: F401 - the point of a warm worker: torch & co. imported now
 

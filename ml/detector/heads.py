@@ -43,7 +43,7 @@ from torchvision.ops import boxes as box_ops
 HEADS: tuple[str, ...] = ("conv", "mlp")
 
 
-def _exporting() -> bool:
+def exporting() -> bool:
     """True while ONNX export, tracing, scripting or ``torch.export`` runs the model."""
     is_exporting = getattr(torch.compiler, "is_exporting", lambda: False)
     return (
@@ -74,7 +74,7 @@ class ConvBoxHead(nn.Module):
         self.use_gemm = True
 
     def forward(self, x: Tensor) -> Tensor:
-        if self.use_gemm and not _exporting() and tuple(x.shape[-2:]) == self.fc6.kernel_size:
+        if self.use_gemm and not exporting() and tuple(x.shape[-2:]) == self.fc6.kernel_size:
             weight = self.fc6.weight.flatten(1)
             x = F.linear(x.flatten(1), weight, self.fc6.bias)[:, :, None, None]
         else:

@@ -19,12 +19,12 @@ import torch
 from torch import nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.faster_rcnn import FasterRCNN
-from torchvision.ops import MultiScaleRoIAlign
 
 from ml.config import ModelParams
 from ml.detector.backbones import build_backbone
 from ml.detector.features import BodyFeatures, forward_with_features, supports_features
 from ml.detector.heads import ObjregRoIHeads, build_box_head, grouped_like
+from ml.detector.pooling import ThreadedMultiScaleRoIAlign
 
 # torchvision's Faster R-CNN defaults for what ModelParams does not expose.
 _BOX_FG_IOU, _BOX_BG_IOU, _BOX_POSITIVE_FRACTION = 0.5, 0.5, 0.25
@@ -108,7 +108,7 @@ class Detector(FasterRCNN):
         box_head, box_predictor = build_box_head(
             params.head, spec.body.out_channels, params.roi_size, params.head_channels, num_classes
         )
-        roi_pool = MultiScaleRoIAlign(
+        roi_pool = ThreadedMultiScaleRoIAlign(
             featmap_names=list(spec.roi_featmap_names),
             output_size=params.roi_size,
             sampling_ratio=2,

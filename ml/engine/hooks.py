@@ -392,6 +392,42 @@ def metric_key(name: str) -> str:
     return _METRIC_KEY.sub("_", name)
 
 
+def log_learning_curve(client: Any, run_id: str, loss_history: Sequence[tuple[int, Mapping[str, float]]],
+                       evals: Sequence[Mapping[str, Any]] = ()) -> None:
+    """Draw the losses of ``loss_history`` (``(step, {loss name: value})``, a trainer's) on a log
+    scale, and the old and new classes' AP50 of ``evals`` (a trainer's evaluation records) beside
+    them, into the MLflow run as ``plots/learning_curve.png``. Nothing without a history. The
+    first drawing in a process costs ~1.7 s (matplotlib's import, the layout)."""
+    if not loss_history:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    steps = [s for s, _ in loss_history]
+    for key in loss_history[-1][1]:
+        ax.plot(steps, [d.get(key, math.nan) for _, d in loss_history], label=key,
+                linewidth=2 if key == "loss" else 1)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    if evals:
+        ax2 = ax.twinx()
+        for group in ("old", "new"):
+            pts = [(e["step"], e[group]) for e in evals if group in e]
+            if pts:
+                ax2.plot(*zip(*pts, strict=True), "o--", label=f"val {group} AP50")
+        ax2.set_ylabel("AP50")
+        ax2.set_ylim(0, 1)
+        ax2.legend(loc="upper center", fontsize=8)
+    fig.tight_layout()
+    client.log_figure(run_id, fig, "plots/learning_curve.png")
+    plt.close(fig)
+
+
 class MlflowLogger(HookBase):
     """Logs to one MLflow run through an explicit client (no fluent active run: Prefect tasks
     run in threads).
@@ -401,8 +437,9 @@ class MlflowLogger(HookBase):
       and ``train/lr`` at ``step``;
     * each new evaluation: ``val/ap50/<class>``, ``val/old_ap50``, ``val/new_ap50``;
     * ``after_train``: ``train/seconds``, ``train/steps``, ``train/epochs``, a ``stop_reason``
-      tag, the learning curve ``plots/learning_curve.png`` and ``samples/<i>.png``, detections
-      drawn on ``sample_images`` (a few held-out images).
+      tag, the learning curve ``plots/learning_curve.png`` (unless ``learning_curve`` is
+      False: a caller on a clock draws it later, :func:`log_learning_curve`) and
+      ``samples/<i>.png``, detections drawn on ``sample_images`` (a few held-out images).
     """
 
     def __init__(
@@ -414,8 +451,10 @@ class MlflowLogger(HookBase):
         every_steps: int = 10,
         sample_images: Sequence[torch.Tensor] = (),
         score_threshold: float = 0.5,
+        learning_curve: bool = True,
     ) -> None:
         self.client = client
+        self.learning_curve = learning_curve
         self.run_id = run_id
         self.params = dict(params or {})
         self.every_steps = every_steps
@@ -475,35 +514,8 @@ class MlflowLogger(HookBase):
             log.exception("MLflow logging after training failed")
 
     def _log_learning_curve(self) -> None:
-        t = self.trainer
-        if not t.loss_history:
-            return
-        import matplotlib
-
-        matplotlib.use("Agg")
-        from matplotlib import pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 4))
-        steps = [s for s, _ in t.loss_history]
-        for key in t.loss_history[-1][1]:
-            ax.plot(steps, [d.get(key, math.nan) for _, d in t.loss_history], label=key,
-                    linewidth=2 if key == "loss" else 1)
-        ax.set_xlabel("step")
-        ax.set_ylabel("loss")
-        ax.set_yscale("log")
-        ax.legend(fontsize=8)
-        if t.evals:
-            ax2 = ax.twinx()
-            for group in ("old", "new"):
-                pts = [(e["step"], e[group]) for e in t.evals if group in e]
-                if pts:
-                    ax2.plot(*zip(*pts, strict=True), "o--", label=f"val {group} AP50")
-            ax2.set_ylabel("AP50")
-            ax2.set_ylim(0, 1)
-            ax2.legend(loc="upper center", fontsize=8)
-        fig.tight_layout()
-        self.client.log_figure(self.run_id, fig, "plots/learning_curve.png")
-        plt.close(fig)
+        if self.learning_curve:
+            log_learning_curve(self.client, self.run_id, self.trainer.loss_history, self.trainer.evals)
 
     def _log_samples(self) -> None:
         if not self.sample_images:

@@ -187,6 +187,7 @@ def train_detector(
     group_transforms: Mapping[str, Callable] | None = None,
     features: FeatureSource | None = None,
     sample_images: int = _SAMPLE_IMAGES,
+    learning_curve: bool = True,
 ) -> TrainResult:
     """Train ``model`` in place on the manifest's train split under ``train``'s limits.
 
@@ -215,6 +216,9 @@ def train_detector(
             body frozen, see :mod:`ml.detector.feature_cache`).
         sample_images: how many held-out images the MLflow run gets drawn with the trained
             model's detections (``samples/<i>.png``, after training: ~0.2 s an image on a CPU).
+        learning_curve: draw the learning curve into the MLflow run after training; False for
+            a caller on a clock, who draws it later from the result's ``loss_history`` and
+            ``evals`` (:func:`~ml.engine.hooks.log_learning_curve`).
     """
     started = time.perf_counter()
     if (mlflow_client is None) != (run_id is None):
@@ -297,6 +301,7 @@ def train_detector(
             },
             every_steps=train.log_every_steps,
             sample_images=samples,
+            learning_curve=learning_curve,
         )
     trainer.register_hooks(
         [TimeBudget(train.time_budget_s), early, checkpointer, ProgressBar(enabled=progress),

@@ -1,5 +1,5 @@
 """Evaluation of a detector: running it (:mod:`.predict`), scoring its detections
-(:mod:`.metrics`: per-class AP50 and mAP50:95 by torchmetrics, precision and recall at the
+(:mod:`.metrics`: per-class AP50 and mAP50:95 by COCO's evaluator, precision and recall at the
 operating score, confusion, open-set counts), writing them in COCO's format (:mod:`.coco`) and
 drawing them (:mod:`.drawing`). The names below are the package's interface."""
 

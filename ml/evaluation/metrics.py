@@ -1,10 +1,10 @@
 """Detections scored against the ground truth: per-class AP, precision and recall at the
 operating point, confusion, open-set counts.
 
-* AP: ``torchmetrics.detection.MeanAveragePrecision`` (COCO protocol, ``class_metrics=True``,
-  backend ``faster_coco_eval`` when installed, else ``pycocotools``): ``ap50_95`` per class and
-  ``map50_95`` from the default IoU thresholds, ``ap50`` per class from a second metric at
-  IoU 0.5 only, ``map50`` from the first. AP uses every detection the model returns (its
+* AP: COCO's protocol by ``faster_coco_eval`` when installed, else ``pycocotools`` (the
+  evaluators torchmetrics' ``MeanAveragePrecision`` wraps, called directly with its thresholds):
+  ``ap50_95`` per class and ``map50_95`` from the IoU thresholds 0.50:0.95, ``ap50`` per class
+  and ``map50`` from a second pass at IoU 0.5 only. AP uses every detection the model returns (its
   ``box_score_thresh`` applies), as COCO does.
 * Precision / recall at the *operating* score threshold: detections with ``score >=
   score_threshold``, greedy matching in score order to the unmatched ground truth box of the
@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 import torch
 from torch import nn
-from torchvision.ops import box_iou
+from torchvision.ops import box_convert, box_iou
 
 from ml.config import EvaluateParams
 from ml.engine.data import DetectionDataset, image_records
@@ -64,29 +64,80 @@ def _backend(name: str) -> str:
     return "faster_coco_eval"
 
 
+# The thresholds torchmetrics' MeanAveragePrecision handed COCOeval, from float32 linspaces, kept
+# so that every AP stays what it was when objreg scored through torchmetrics
+_IOU_THRESHOLDS = np.array(torch.linspace(0.5, 0.95, 10).tolist(), dtype=np.float64)
+_RECALL_THRESHOLDS = np.array(torch.linspace(0.0, 1.0, 101).tolist(), dtype=np.float64)
+_MAX_DETECTIONS = [1, 10, 100]
+
+
+def _coco_tools(backend: str) -> tuple[type, type]:
+    """``(COCO, COCOeval)`` of the backend; both import in milliseconds (torchmetrics, which
+    wraps them, took 1.6 s of a cold registration's judge to import)."""
+    if _backend(backend) == "faster_coco_eval":
+        from faster_coco_eval import COCO
+        from faster_coco_eval import COCOeval_faster as COCOeval
+    else:
+        from pycocotools.coco import COCO
+        from pycocotools.cocoeval import COCOeval
+    return COCO, COCOeval
+
+
+def _coco_dataset(coco_class: type, items: Sequence[Mapping[str, torch.Tensor]], categories: list[int],
+                  with_scores: bool):
+    """``items`` (one dict of ``boxes`` xyxy and ``labels``, and ``scores`` if ``with_scores``,
+    per image) as an indexed COCO object: image ids 0..n-1, annotation ids from 1, area w x h."""
+    images, annotations = [], []
+    for image_id, item in enumerate(items):
+        images.append({"id": image_id})
+        boxes = box_convert(item["boxes"], "xyxy", "xywh").tolist()
+        scores = item["scores"].tolist() if with_scores else None
+        for k, (box, label) in enumerate(zip(boxes, item["labels"].tolist(), strict=True)):
+            annotation = {"id": len(annotations) + 1, "image_id": image_id, "bbox": box,
+                          "area": box[2] * box[3], "category_id": label, "iscrowd": 0}
+            if scores is not None:
+                annotation["score"] = scores[k]
+            annotations.append(annotation)
+    coco = coco_class()
+    coco.dataset = {"images": images, "annotations": annotations, "info": {"description": "objreg"},
+                    "categories": [{"id": c, "name": str(c)} for c in categories]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco.createIndex()
+    return coco
+
+
 def _per_class_ap(
     preds: list[dict[str, torch.Tensor]],
     gts: list[dict[str, torch.Tensor]],
     backend: str,
     iou_thresholds: list[float] | None,
 ) -> tuple[dict[int, float], dict[str, float]]:
-    from torchmetrics.detection import MeanAveragePrecision  # 1.5 s to import: only when scoring
-
-    metric = MeanAveragePrecision(
-        box_format="xyxy",
-        iou_type="bbox",
-        iou_thresholds=iou_thresholds,
-        class_metrics=True,
-        backend=_backend(backend),
-    )
-    metric.update(preds, gts)
-    with contextlib.redirect_stdout(io.StringIO()):  # pycocotools prints its summary table
-        result = metric.compute()
-    classes = result["classes"].reshape(-1).tolist()
-    per_class = result["map_per_class"].reshape(-1).tolist()
-    ap = {int(c): (float(v) if v >= 0 else math.nan) for c, v in zip(classes, per_class, strict=True)}
-    overall = {k: float(v) for k, v in result.items() if k.startswith("map") and v.numel() == 1}
-    return ap, {k: (v if v >= 0 else math.nan) for k, v in overall.items()}
+    """``({label: AP}, {"map": mean AP})`` by COCO's protocol at ``iou_thresholds`` (None:
+    0.50:0.95), area all, 100 detections an image; a label without a ground-truth box gets NaN.
+    One COCOeval pass for every class at once: the per-class figures are the slices of its
+    precision array that evaluating each class alone gives."""
+    labels = [item["labels"] for item in (*preds, *gts)]
+    categories = sorted({int(c) for c in torch.cat(labels).tolist()}) if labels else []
+    if not categories:
+        return {}, {"map": math.nan}
+    coco, coco_eval = _coco_tools(backend)
+    truth = _coco_dataset(coco, gts, categories, with_scores=False)
+    detections = _coco_dataset(coco, preds, categories, with_scores=True)
+    evaluation = coco_eval(truth, detections, iouType="bbox")
+    evaluation.params.iouThrs = (np.array(iou_thresholds, dtype=np.float64) if iou_thresholds is not None
+                                 else _IOU_THRESHOLDS)
+    evaluation.params.recThrs = _RECALL_THRESHOLDS
+    evaluation.params.maxDets = _MAX_DETECTIONS
+    with contextlib.redirect_stdout(io.StringIO()):
+        evaluation.evaluate()
+        evaluation.accumulate()
+    precision = np.asarray(evaluation.eval["precision"])[:, :, :, 0, -1]  # IoU, recall, class
+    ap = {}
+    for k, category in enumerate(evaluation.params.catIds):
+        measured = precision[:, :, k][precision[:, :, k] > -1]
+        ap[int(category)] = float(measured.mean()) if measured.size else math.nan
+    measured = precision[precision > -1]
+    return ap, {"map": float(measured.mean()) if measured.size else math.nan}
 
 
 def _greedy_match(

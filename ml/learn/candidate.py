@@ -91,7 +91,10 @@ def train_candidate(
     counted ``assumed_slowdown`` times (from the machine probe ``probe_s`` against the judging
     speeds' ``saved_probe_s``), and ``reserve_s`` kept besides: should the machine turn out
     busier while training, the training ends earlier by the difference, and when probing again
-    finds it less slow than counted, later (:class:`ml.learn.budget.BusyMachineReserve`)."""
+    finds it less slow than counted, later (:class:`ml.learn.budget.BusyMachineReserve`).
+
+    The result's ``curve`` holds the training's ``loss_history`` and ``evals``, for the learning
+    curve the caller draws once it is off the clock (:func:`ml.engine.hooks.log_learning_curve`)."""
     entered = time.perf_counter()
     busy = BusyMachineReserve(judge_s, reserve_s, assumed_slowdown, probe_s, saved_probe_s) \
         if judge_s > 0 else None  # from here
@@ -144,9 +147,10 @@ def train_candidate(
         repeat_groups=repeats, hooks=hooks, lr_factors={"backbone.": learn.backbone_lr_factor},
         log_params={}, resume_from=resume_from, group_transforms=group_transforms,
         features=training_source(store, frame, added, learn, params.train.hflip),
-        # none drawn into the run: the flow's detections sheet of the gate images comes after
-        # registering; drawn here, with the learning curve, they took 1.7 s of the training's
-        sample_images=0,
+        # neither drawn into the run here, where they took 1.7 s of the training's seconds (and
+        # the learning curve 1.7 s more in a cold process): the flow draws the curve and the
+        # detections sheet of the gate images after registering
+        sample_images=0, learning_curve=False,
     )
     if store is not None:
         store.trim()
@@ -166,7 +170,8 @@ def train_candidate(
             "slowdown": round(busy.slowdown, 2) if busy is not None else None,
             "load": round(busy.load, 2) if busy is not None else None,
             "probe_s": busy.probe_s if busy is not None and busy.probe_s > 0 else None,
-            "busy_reserve_s": round(busy.end_reserve_s, 1) if busy is not None else None}
+            "busy_reserve_s": round(busy.end_reserve_s, 1) if busy is not None else None,
+            "curve": {"loss_history": result.loss_history, "evals": result.evals}}
 
 
 def imprint(model: Detector, frame: pd.DataFrame, added: list[str], data_root: Path,

@@ -60,6 +60,9 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     assert description.endswith(f"data {info['data_version'][:8]}")
     assert client.get_run(info["run_id"]).data.tags["mlflow.note.content"] == description
     assert "eval/detections.jpg" in [a.path for a in client.list_artifacts(info["run_id"], "eval")]
+    # the learning curve is drawn after registering, off the budget's clock, and not summarised
+    assert "plots/learning_curve.png" in [a.path for a in client.list_artifacts(info["run_id"], "plots")]
+    assert "curve" not in info["training"]
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
 

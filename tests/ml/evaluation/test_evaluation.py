@@ -89,6 +89,52 @@ def test_both_coco_backends_score_alike():
         assert reports[1][column].tolist() == pytest.approx(reports[0][column].tolist(), abs=1e-6)
 
 
+def _random_detections(seed: int, images: int, classes: int):
+    """Boxes of ``classes`` labels and noisy guesses around them (doubles, misses, wrong labels,
+    a label no box has, images with nothing)."""
+    g = torch.Generator().manual_seed(seed)
+    preds, targets = [], []
+    for _ in range(images):
+        n = int(torch.randint(0, 4, (1,), generator=g))
+        corner = torch.rand(n, 2, generator=g) * 200
+        boxes = torch.cat([corner, corner + 5 + torch.rand(n, 2, generator=g) * 90], 1)
+        targets.append({"boxes": boxes, "labels": torch.randint(1, classes + 1, (n,), generator=g)})
+        m = int(torch.randint(0, 12, (1,), generator=g))
+        near = torch.randint(0, max(n, 1), (m,), generator=g)
+        guess = boxes[near] if n else torch.rand(m, 4, generator=g) * 100
+        guess = guess + torch.randn(m, 4, generator=g) * 8
+        guess = torch.cat([guess[:, :2], torch.maximum(guess[:, 2:], guess[:, :2] + 1)], 1)
+        wrong = torch.randint(1, classes + 2, (m,), generator=g)
+        right = targets[-1]["labels"][near] if n else wrong
+        preds.append({"boxes": guess, "scores": torch.rand(m, generator=g),
+                      "labels": torch.where(torch.rand(m, generator=g) < 0.3, wrong, right)})
+    return preds, targets
+
+
+@pytest.mark.parametrize("backend", ["pycocotools", "faster_coco_eval"])
+def test_ap_is_what_torchmetrics_mean_average_precision_gives(backend):
+    """objreg calls COCO's evaluators directly (torchmetrics took 1.6 s to import in every cold
+    registration): per class and overall, at IoU 0.5 and 0.5:0.95, the figures are
+    ``MeanAveragePrecision(class_metrics=True)``'s, up to its float32."""
+    from torchmetrics.detection import MeanAveragePrecision
+
+    classes = ["a", "b", "c", "d"]
+    for seed in range(4):
+        preds, targets = _random_detections(seed, 30, len(classes))
+        ours = evaluate_predictions(preds, targets, classes, backend=backend)
+        for column, thresholds, overall in (("ap50", [0.5], "map50"), ("ap50_95", None, "map50_95")):
+            metric = MeanAveragePrecision(box_format="xyxy", iou_thresholds=thresholds,
+                                          class_metrics=True, backend=backend)
+            metric.update(preds, targets)
+            theirs = metric.compute()
+            per_class = dict(zip(theirs["classes"].tolist(), theirs["map_per_class"].tolist(), strict=True))
+            expected = [per_class.get(k, -1.0) for k in range(1, len(classes) + 1)]
+            expected = [v if v >= 0 else math.nan for v in expected]
+            assert ours.per_class[column].tolist() == pytest.approx(expected, abs=1e-6, nan_ok=True)
+            assert ours.summary[overall] == pytest.approx(float(theirs["map"]), abs=1e-6)
+        assert 0.05 < np.nanmin(ours.per_class["ap50"]) < np.nanmax(ours.per_class["ap50"]) < 0.95
+
+
 def test_operating_threshold_wrong_class_and_unknown_objects():
     targets = [_t([[10, 10, 50, 50]], [1], unknown=[[60, 60, 90, 90]])]
     preds = [_p(
