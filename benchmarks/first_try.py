@@ -156,7 +156,7 @@ def ensure_eth80_base(ws: Path, old: tuple[str, ...], budget: float) -> None:
     timed_run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
 
 
-SPEEDS_MEASURED = "bench-speeds-measured-3"  # in a base's .objreg/: its speeds, quiet (-3: RoIAlign on 2 threads)
+SPEEDS_MEASURED = "bench-speeds-measured-3"  # in a base's .objreg/: its speeds, quiet (-3: 2-thread RoIAlign)
 
 
 def measure_speeds(base: Path) -> None:
