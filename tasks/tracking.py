@@ -7,7 +7,7 @@ from contextlib import contextmanager
 from typing import Any
 
 import pandas as pd
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.runtime import flow_run
 
@@ -51,7 +51,11 @@ def tracked_run(ws: Workspace, params: Params, *args: Any, **kwargs: Any) -> Ite
 @task(name="learning-curve", cache_policy=NO_CACHE)
 def log_learning_curve(tracking_uri: str, run_id: str, curve: dict[str, Any]) -> None:
     """The learning curve of ``curve`` (a training's ``loss_history`` and ``evals``) drawn into
-    the run (:func:`ml.engine.hooks.log_learning_curve`)."""
+    the run (:func:`ml.engine.hooks.log_learning_curve`); a failure is logged, never raised: the
+    model it illustrates is registered already."""
     from ml.engine.hooks import log_learning_curve as draw  # torch's: not for every importer
 
-    draw(connect(tracking_uri), run_id, curve.get("loss_history") or [], curve.get("evals") or [])
+    try:
+        draw(connect(tracking_uri), run_id, curve.get("loss_history") or [], curve.get("evals") or [])
+    except Exception as err:  # noqa: BLE001 - a picture must not fail a registration
+        get_run_logger().warning(f"the learning curve was not drawn: {err}")
