@@ -12,6 +12,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.runtime import flow_run
 
 from ml.config import Params
+from ml.engine.hooks import log_learning_curve as draw
 from ml.tracking import cell_tags, connect, create_run, manifest_dataset
 from ml.workspace import Workspace, git_revision
 
@@ -53,8 +54,6 @@ def log_learning_curve(tracking_uri: str, run_id: str, curve: dict[str, Any]) ->
     """The learning curve of ``curve`` (a training's ``loss_history`` and ``evals``) drawn into
     the run (:func:`ml.engine.hooks.log_learning_curve`); a failure is logged, never raised: the
     model it illustrates is registered already."""
-    from ml.engine.hooks import log_learning_curve as draw  # torch's: not for every importer
-
     try:
         draw(connect(tracking_uri), run_id, curve.get("loss_history") or [], curve.get("evals") or [])
     except Exception as err:  # noqa: BLE001 - a picture must not fail a registration

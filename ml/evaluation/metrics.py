@@ -110,34 +110,38 @@ def _per_class_ap(
     preds: list[dict[str, torch.Tensor]],
     gts: list[dict[str, torch.Tensor]],
     backend: str,
-    iou_thresholds: list[float] | None,
-) -> tuple[dict[int, float], dict[str, float]]:
-    """``({label: AP}, {"map": mean AP})`` by COCO's protocol at ``iou_thresholds`` (None:
-    0.50:0.95), area all, 100 detections an image; a label without a ground-truth box gets NaN.
-    One COCOeval pass for every class at once: the per-class figures are the slices of its
+    passes: Sequence[list[float] | None],
+) -> list[tuple[dict[int, float], dict[str, float]]]:
+    """For each IoU-threshold list of ``passes`` (None: 0.50:0.95), ``({label: AP}, {"map":
+    mean AP})`` by COCO's protocol, area all, 100 detections an image; a label without a
+    ground-truth box gets NaN. The COCO datasets are built once for all passes, and each pass
+    is one COCOeval for every class at once: the per-class figures are the slices of its
     precision array that evaluating each class alone gives."""
     labels = [item["labels"] for item in (*preds, *gts)]
     categories = sorted({int(c) for c in torch.cat(labels).tolist()}) if labels else []
     if not categories:
-        return {}, {"map": math.nan}
+        return [({}, {"map": math.nan}) for _ in passes]
     coco, coco_eval = _coco_tools(backend)
     truth = _coco_dataset(coco, gts, categories, with_scores=False)
     detections = _coco_dataset(coco, preds, categories, with_scores=True)
-    evaluation = coco_eval(truth, detections, iouType="bbox")
-    evaluation.params.iouThrs = (np.array(iou_thresholds, dtype=np.float64) if iou_thresholds is not None
-                                 else _IOU_THRESHOLDS)
-    evaluation.params.recThrs = _RECALL_THRESHOLDS
-    evaluation.params.maxDets = _MAX_DETECTIONS
-    with contextlib.redirect_stdout(io.StringIO()):
-        evaluation.evaluate()
-        evaluation.accumulate()
-    precision = np.asarray(evaluation.eval["precision"])[:, :, :, 0, -1]  # IoU, recall, class
-    ap = {}
-    for k, category in enumerate(evaluation.params.catIds):
-        measured = precision[:, :, k][precision[:, :, k] > -1]
-        ap[int(category)] = float(measured.mean()) if measured.size else math.nan
-    measured = precision[precision > -1]
-    return ap, {"map": float(measured.mean()) if measured.size else math.nan}
+    results = []
+    for thresholds in passes:
+        evaluation = coco_eval(truth, detections, iouType="bbox")
+        evaluation.params.iouThrs = (np.array(thresholds, dtype=np.float64) if thresholds is not None
+                                     else _IOU_THRESHOLDS)
+        evaluation.params.recThrs = _RECALL_THRESHOLDS
+        evaluation.params.maxDets = _MAX_DETECTIONS
+        with contextlib.redirect_stdout(io.StringIO()):
+            evaluation.evaluate()
+            evaluation.accumulate()
+        precision = np.asarray(evaluation.eval["precision"])[:, :, :, 0, -1]  # IoU, recall, class
+        ap = {}
+        for k, category in enumerate(evaluation.params.catIds):
+            measured = precision[:, :, k][precision[:, :, k] > -1]
+            ap[int(category)] = float(measured.mean()) if measured.size else math.nan
+        measured = precision[precision > -1]
+        results.append((ap, {"map": float(measured.mean()) if measured.size else math.nan}))
+    return results
 
 
 def _greedy_match(
@@ -196,8 +200,8 @@ def evaluate_predictions(
         {"boxes": t["boxes"].float().cpu().reshape(-1, 4), "labels": t["labels"].long().cpu().reshape(-1)}
         for t in targets
     ]
-    ap50_95, overall = _per_class_ap(preds, gts, backend, None) if ap50_95 else ({}, {})
-    ap50, overall50 = _per_class_ap(preds, gts, backend, [0.5])
+    scored = _per_class_ap(preds, gts, backend, [[0.5], None] if ap50_95 else [[0.5]])
+    (ap50, overall50), (ap50_95, overall) = scored if ap50_95 else (scored[0], ({}, {}))
 
     k = len(classes)
     tp, fp, n_gt, n_det = (np.zeros(k + 1, int) for _ in range(4))

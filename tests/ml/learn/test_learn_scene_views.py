@@ -73,3 +73,22 @@ def test_views_at_scene_scale_get_no_copies(tmp_path):
     assert scene_scale_views(manifest, list(manifest["image"]), ["new"], ["small", "large"], data,
                              tmp_path / "views").empty
     assert not (tmp_path / "views").exists()
+
+
+def test_held_out_views_of_one_stem_each_get_a_copy(tmp_path):
+    """Capture sessions of a class can all hold ``view.png``; in a narrow zoom range (2.0-2.4
+    here: the old classes both 40 px) 60 views' factors agree to two decimals, so a copy named
+    by stem and factor alone would overwrite another's."""
+    data = tmp_path / "data"
+    data.mkdir()
+    manifest = _manifest(data)
+    manifest.loc[manifest["class_name"] == "small", ["x2", "y2"]] = 40.0
+    sessions = [f"s{i:02d}" for i in range(60)]
+    for session in sessions:
+        (data / session).mkdir()
+    twins = [{**_view(data, f"{s}/view.png", (40, 40, 120, 120)), "split": "test"} for s in sessions]
+    manifest = pd.concat([manifest, pd.DataFrame(twins)], ignore_index=True)
+    zoomed = scene_scale_views(manifest, [f"{s}/view.png" for s in sessions], ["new"],
+                               ["small", "large"], data, tmp_path / "views")
+    assert len(zoomed) == 60 and zoomed["image"].nunique() == 60
+    assert len(list((tmp_path / "views").iterdir())) == 60
