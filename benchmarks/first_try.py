@@ -156,21 +156,25 @@ def ensure_eth80_base(ws: Path, old: tuple[str, ...], budget: float) -> None:
     timed_run([OBJREG, "train-base", "--time-budget", str(budget), "-w", str(ws)])
 
 
-SPEEDS_MEASURED = "bench-speeds-measured-3"  # in a base's .objreg/: its speeds, quiet (-3: 2-thread RoIAlign)
+# in a base's .objreg/: its speeds, quiet (-3: 2-thread RoIAlign; -4: the negatives' maps primed)
+SPEEDS_MEASURED = "bench-speeds-measured-4"
 
 
 def measure_speeds(base: Path) -> None:
     """The base's judging speeds measured again, once, on the quiet machine: priming measures
     them inside base training, and a neighbour there (another job) makes every registration's
     budget keep too much for judging. As priming does: one image's body maps (timed on 8 gate
-    images), then a judgement of the gate rehearsed (:func:`ml.learn.prime.measure_judging_speed`)."""
+    images), then a judgement of the gate rehearsed (:func:`ml.learn.prime.measure_judging_speed`).
+    And the replay's body maps stored as priming stores them now (:func:`ml.learn.prime.warm_replay_maps`),
+    for a base primed by older code."""
     if (base / ".objreg" / SPEEDS_MEASURED).is_file():
         return
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import load_checkpoint
     from ml.learn import registration_gate_images
     from ml.learn.cached_features import feature_store
-    from ml.learn.prime import measure_judging_speed
+    from ml.learn.prime import measure_judging_speed, warm_replay_maps
+    from ml.learn.replay import ReplayMemory
     from ml.registry import resolve_checkpoint
     from ml.tracking import connect
     from ml.workspace import Workspace
@@ -188,10 +192,14 @@ def measure_speeds(base: Path) -> None:
     gate = registration_gate_images(manifest, repo.classes().names, params.learn.old_eval_max_images,
                                     params.learn.unknown_eval_max_images)
     body_s = _body_seconds(model, manifest, gate, ws.data_dir)
+    store = feature_store(model, params.learn, ws.feature_cache_dir)
+    if store is not None:
+        memory = ReplayMemory.load(ws.replay_memory_file)
+        warm_replay_maps(store, manifest, {c: memory.images(c) for c in memory.entries}, ws.data_dir,
+                         params.train.hflip)
     judge_s = measure_judging_speed(model, manifest, gate, ws.data_dir, params.evaluate,
                                     prediction_cache(ws, params.detector_model, str(version.version)),
-                                    feature_store(model, params.learn, ws.feature_cache_dir),
-                                    ws.state_dir, load_s, body_s)
+                                    store, ws.state_dir, load_s, body_s)
     marker = base / ".objreg" / SPEEDS_MEASURED
     marker.write_text(f"judge {judge_s:.2f} s, body maps {body_s:.3f} s/image\n")
     print(f"  {base.name}: judging speeds measured again: judge {judge_s:.2f} s on {len(gate)} images, "

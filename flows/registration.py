@@ -38,6 +38,7 @@ from ml.workspace import Workspace
 from tasks.evaluation import save_detections
 from tasks.learn import (
     judge_candidate,
+    prime_next_registration,
     remember_predictions,
     train_candidate,
     update_replay_memory,
@@ -148,7 +149,7 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
         registered = _register_candidate(run, session, Path(training["checkpoint"]), verdict)
     registered_at = round(clock.elapsed, 1)
     with clock("after"):
-        sheet = _after_registration(run, registered, verdict, first.images, training, work)
+        sheet, primed = _after_registration(run, registered, verdict, first.images, training, work)
     training = {k: v for k, v in training.items() if k != "curve"}  # drawn, not summarised
     summary = verdict.summary()
     return {"run_id": run_id, "classes": classes, "training": training,
@@ -157,6 +158,7 @@ def train_judge_register(ws: Workspace, params: Params, clock: StageClock, repo:
             "passes": passes, "verdict": {"certainty": summary["certainty"]},
             "registered": registered, "registered_at_s": registered_at,
             "time_budget_s": params.learn.time_budget_s, "detections_sheet": sheet,
+            "primed_next": primed,
             "score_threshold": params.evaluate.score_threshold}
 
 
@@ -324,22 +326,29 @@ def _register_candidate(run: _Run, session: str, checkpoint: Path, verdict) -> d
 
 
 def _after_registration(run: _Run, registered: dict[str, str], verdict, images: list[str],
-                        training: dict[str, Any], work: Path) -> dict[str, Any]:
-    """Off the budget's clock: the version's gate detections kept for the next registration;
-    the kept pass's learning curve and the detections sheet of its held-out views and gate
-    images (``{"path", "images"}``) drawn into the run."""
+                        training: dict[str, Any], work: Path) -> tuple[dict[str, Any], dict | None]:
+    """Off the budget's clock: the version's gate detections kept for the next registration
+    and, when it is the champion now, the next registration primed (the new class's replay
+    memory, the body maps it replays); the kept pass's learning curve and the detections sheet
+    of its held-out views and gate images (``{"path", "images"}``) drawn into the run. Returns
+    the sheet and what priming did (None when not promoted, or when it failed)."""
     log_learning_curve(run.uri, run.run_id, training.get("curve") or {})
     added = training["added"]
     kept = set(run.manifest["image"])  # not the zoomed views: no later gate shows them
     remember_predictions(run.ws, registered["model"], registered["version"], run.classes,
                          {i: p for i, p in verdict.candidate_predictions.items() if i in kept})
+    primed = None
+    if registered["alias"] == "champion":
+        primed = prime_next_registration(run.ws, run.manifest, run.classes, run.params.learn,
+                                         Path(training["checkpoint"]), registered["version"],
+                                         run.params.train.seed, run.params.train.hflip)
     shown = sheet_images(run.manifest, images, added)
     predictions = [report_unknowns(verdict.candidate_predictions[i], verdict.unknown_rejection)
                    for i in shown]
     sheet = save_detections([run.ws.data_dir / i for i in shown], predictions, run.classes,
                             work / "detections.jpg", run.params.evaluate.score_threshold,
                             run.uri, run.run_id)
-    return {"path": str(sheet), "images": len(shown)}
+    return {"path": str(sheet), "images": len(shown)}, primed
 
 
 def _log_judgement(uri: str, run_id: str, verdict, clock: StageClock, params: Params) -> None:

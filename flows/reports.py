@@ -49,6 +49,9 @@ class LearnSummary(TypedDict, total=False):
     registered_at_s: float  # seconds from the operator's ask
     time_budget_s: float  # the registration's budget for that
     detections_sheet: dict[str, Any]  # path, images
+    # promoted: the next registration primed (ml.learn.prime.prime_next_registration):
+    # replay_classes, body_maps_computed, seconds; None when held back or when priming failed
+    primed_next: dict[str, Any] | None
     score_threshold: float
     open_set: dict[str, float]  # A-OSE, unknown FPs, WI on the gate images
     unknown_fp_s80: dict[str, int] | None  # champion, candidate, objects

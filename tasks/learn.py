@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pandas as pd
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from ml.config import EvaluateParams, LearnParams, RegistryParams
@@ -19,6 +19,7 @@ from ml.learn.cached_features import feature_store
 from ml.learn.judge import Judgement, judge
 from ml.learn.predictions import PredictionCache
 from ml.learn.prime import prime_caches, refresh_replay_memory
+from ml.learn.prime import prime_next_registration as prime_next
 from ml.progress import progress_bar
 from ml.workspace import Workspace
 
@@ -59,6 +60,21 @@ def remember_predictions(ws: Workspace, model_name: str, version: str, classes: 
                          predictions: dict) -> None:
     """Keep a registered version's gate-image detections for the next registration."""
     prediction_cache(ws, model_name, version).store(classes, predictions)
+
+
+@task(name="prime-next-registration", cache_policy=NO_CACHE, log_prints=False)
+def prime_next_registration(ws: Workspace, manifest: pd.DataFrame, classes: list[str], learn: LearnParams,
+                            checkpoint: Path, version: str, seed: int = 0,
+                            hflip: float = 0.0) -> dict[str, float] | None:
+    """After a registration's candidate is promoted: :func:`ml.learn.prime.prime_next_registration`.
+    A failure is logged, never raised (the model is registered; the next registration then
+    chooses its replay and computes its maps itself): None."""
+    try:
+        return prime_next(ws.replay_memory_file, manifest, classes, learn, checkpoint, version,
+                          ws.data_dir, ws.feature_cache_dir, seed, hflip)
+    except Exception as err:  # noqa: BLE001 - a head start must not fail a registration
+        get_run_logger().warning(f"the next registration was not primed: {err}")
+        return None
 
 
 @task(name="prime-learning", cache_policy=NO_CACHE, log_prints=False)

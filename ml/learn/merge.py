@@ -56,7 +56,7 @@ def training_manifest(
     new = set(new_classes)
     known = train[train["role"] == "known"]
     new_images = set(known.loc[known["class_name"].isin(new), "image"])
-    negatives = set(train.loc[train["role"] != "known", "image"]) - set(known["image"])
+    negatives = set(negative_images(manifest))
     if replay == "all":
         old_images = set(known["image"]) - new_images
     elif replay == "memory":
@@ -67,6 +67,14 @@ def training_manifest(
         raise ValueError(f"unknown replay {replay!r} (all, memory, none)")
     keep = new_images | old_images | (negatives if replay != "none" else set())
     return train[train["image"].isin(keep)]
+
+
+def negative_images(manifest: pd.DataFrame) -> list[str]:
+    """The train pictures that show no known object (unknown objects, empty backgrounds): every
+    registration replays them all, as the new class's negatives."""
+    train = manifest[manifest["split"] == "train"]
+    known = set(train.loc[train["role"] == "known", "image"])
+    return sorted(set(train.loc[train["role"] != "known", "image"]) - known)
 
 
 def balance_repeats(n_new: int, n_other: int, new_share: float) -> int:

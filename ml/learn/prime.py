@@ -1,7 +1,8 @@
 """What a registration needs ready before its minute starts: the replay memory of the old
 classes, the champion's detections on the gate images, the frozen body's maps of both, and a
-measured judging speed. Base training primes it all after a promotion; each registration
-refreshes the replay memory of the classes it lacks."""
+measured judging speed. Base training primes it all after a promotion, and a registration
+whose candidate is promoted primes the next one (:func:`prime_next_registration`); a
+registration still refreshes the replay memory of any class it lacks."""
 
 from __future__ import annotations
 
@@ -17,9 +18,10 @@ from ml.detector.feature_cache import FeatureSource, FeatureStore
 from ml.detector.model import Detector
 from ml.engine.data import image_records
 from ml.learn.budget import machine_probe_s, save_judge_seconds_per_image
-from ml.learn.cached_features import sha_of
+from ml.learn.cached_features import feature_store, sha_of
 from ml.learn.gate_selection import registration_gate_images
 from ml.learn.judge import judge, predictions_on, records_for
+from ml.learn.merge import negative_images
 from ml.learn.predictions import PredictionCache
 from ml.learn.replay import ReplayMemory, by_class
 from ml.progress import ProgressFn, progress_bar
@@ -68,17 +70,47 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
                                           data_root, evaluate.batch_size, cache, progress, source)
     cache.store(model.classes, predictions)
     body_s = None  # the seconds of one image's body maps, what a judge pays for an uncached one
-    if store is not None:  # the replay memory's maps, as training flips them
-        replay = sha_of(manifest, [i for name in classes for i in memory[name]])
-        with progress_bar("feature cache") as progress:
-            body_s = body_map_seconds(store, {sha: data_root / image for image, sha in replay.items()},
-                                      (False, True) if hflip > 0 else (False,), progress)
-        store.trim()
+    if store is not None:
+        body_s = warm_replay_maps(store, manifest, memory, data_root, hflip)
     judge_s = measure_judging_speed(model, manifest, images, data_root, evaluate, cache, store,
                                     state_dir, load_s, body_s)
     return {"replay_classes": len(classes), "gate_images": len(images), "predicted": ran,
             "body_maps_computed": store.stats["computed"] if store is not None else 0,
             "judge_s": round(judge_s, 2)}
+
+
+def warm_replay_maps(store: FeatureStore, manifest: pd.DataFrame, memory: dict[str, list[str]],
+                     data_root: Path, hflip: float = 0.0) -> float | None:
+    """Store the body maps of what a registration replays from the cache: ``memory``'s images
+    and the negative pictures (:func:`ml.learn.merge.negative_images`, replayed every time), in
+    both orientations when training flips (``hflip``), then trim the store. Returns the seconds
+    of one computed map (None: all were stored)."""
+    replayed = [i for images in memory.values() for i in images] + negative_images(manifest)
+    paths = {sha: data_root / image for image, sha in sha_of(manifest, replayed).items()}
+    with progress_bar("feature cache") as progress:
+        body_s = body_map_seconds(store, paths, (False, True) if hflip > 0 else (False,), progress)
+    store.trim()
+    return body_s
+
+
+def prime_next_registration(memory_file: Path, manifest: pd.DataFrame, classes: list[str],
+                            learn: LearnParams, model_path: Path, model_version: str,
+                            data_root: Path, feature_dir: Path | None, seed: int = 0,
+                            hflip: float = 0.0) -> dict[str, Any]:
+    """After a registration's candidate became the champion (``model_path``, of ``classes``):
+    the replay memory of the class it learned, chosen now, and the body maps of what the next
+    registration replays (:func:`warm_replay_maps`), so that registration's minute does not
+    pay for them. Returns the classes memorised, the maps computed and the seconds taken."""
+    started = time.perf_counter()
+    memory = refresh_replay_memory(memory_file, manifest, classes, learn, model_path, model_version,
+                                   data_root, seed)
+    store = feature_store(load_checkpoint(model_path), learn, feature_dir)
+    computed = 0
+    if store is not None:
+        warm_replay_maps(store, manifest, memory, data_root, hflip)
+        computed = store.stats["computed"]
+    return {"replay_classes": len(memory), "body_maps_computed": computed,
+            "seconds": round(time.perf_counter() - started, 2)}
 
 
 def body_map_seconds(store: FeatureStore, images: dict[str, Path],

@@ -53,7 +53,14 @@ def test_base_training_registers_a_champion_and_rollback_moves_it(workspace, tmp
     )
 
     assert (ws.state_dir / "replay-memory.json").is_file()
-    assert any((ws.state_dir / "cache" / "features").rglob("*.pt"))
+    stored = {p.name.rsplit("-", 1)[0] for p in (ws.state_dir / "cache" / "features").rglob("*.pt")}
+    # every registration replays the pictures without a known object: theirs are stored too
+    from ml.dataset.versioning import DataRepo
+    from ml.learn.merge import negative_images
+
+    manifest = DataRepo(ws, params.workspace).manifest()
+    negatives = negative_images(manifest)
+    assert negatives and set(manifest.loc[manifest["image"].isin(negatives), "sha256"]) <= stored
     measured = judge_seconds_per_image(ws.state_dir)
     assert 0 < measured and measured != GUESSED_JUDGE_S_PER_IMAGE
     # and one image's body maps, which the new object's held-out views will need

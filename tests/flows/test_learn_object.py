@@ -108,6 +108,12 @@ def test_learn_registers_a_model_that_knows_the_new_object(trained, tmp_path):
     shas = set(rows.loc[rows["image"].isin(replayed), "sha256"])
     stored = {p.name.rsplit("-", 1)[0] for p in (trained / ".objreg" / "cache" / "features").rglob("*.pt")}
     assert shas and shas <= stored  # the replay memory's maps, ready for the next registration
+    # promoted, so the next registration was primed: kiwi's replay memory chosen, and the
+    # maps of kiwi's memorised views (and of the pictures without a known object) stored
+    assert set(memory["classes"]) == set(info["classes"]) and memory["classes"]["kiwi"]["images"]
+    assert set(session.loc[session["image"].isin(memory["classes"]["kiwi"]["images"]), "sha256"]) <= stored
+    assert info["primed_next"]["replay_classes"] == len(info["classes"])
+    assert info["primed_next"]["body_maps_computed"] > 0
     assert set(info["stages_s"]) >= {"check", "ingest", "label", "merge", "train", "judge", "register"}
     # the views are close-ups: each held-out one was judged again at the old objects' sizes,
     # from a copy in the run's folder that no later gate looks up
