@@ -10,8 +10,8 @@ import importlib
 
 MODULES = ["detector_speed", "base_training", "labeling", "learned_labeler", "ingest", "export_speed",
            "int8_loss", "openset_rejection", "machine_share",
-           "learn_object", "warm_learn", "refusal", "cells", "first_try", "judge_speed", "clutter",
-           "near_unknowns",
+           "learn_object", "warm_learn", "refusal", "cells", "first_try", "in_a_row", "judge_speed",
+           "clutter", "near_unknowns",
            "mixed_captures"]
 # Not listed: ui_check, which needs Debian's Chromium and a workspace with a registration
 # (`make demo`), and measures nothing: `python -m benchmarks.ui_check`.

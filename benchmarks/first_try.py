@@ -57,7 +57,9 @@ Outcomes (the definitions the docs quote):
 
 Each row also keeps ``one_name``: the unseen figures again after a class-agnostic NMS on the
 same detections, the champion's the same way (a what-if of ``model.box_one_name_iou`` at IoU
-0.5 and 0.7, without a second registration).
+0.5 and 0.7, without a second registration); and ``at_score``: at operating scores 0.5, 0.7 and
+0.8, the worst pair's false detections a picture and each class's share of boxes found (a
+what-if of ``evaluate.score_threshold``).
 
 Prints the table and the headline figures; writes ``benchmarks/results/first_try[_TAG].json``.
 """
@@ -377,6 +379,42 @@ def cross_detections(truth, predictions, classes: list[str], new: str, score: fl
     return out
 
 
+def recall_at(truth, predictions, classes: list[str], score: float) -> dict[str, float]:
+    """Class -> the share of its boxes found at the operating ``score``: a detection of that
+    class at ``score`` or above with IoU >= 0.5 (what a robot acting on that score picks up)."""
+    import torch
+    from torchvision.ops import box_iou
+
+    found = {c: [0, 0] for c in classes}
+    for image, rows in truth.groupby("image"):
+        p = predictions[image]
+        keep = p["scores"] >= score
+        boxes, names = p["boxes"][keep], [classes[int(i) - 1] for i in p["labels"][keep]]
+        gt = torch.as_tensor(rows[["x1", "y1", "x2", "y2"]].to_numpy(float), dtype=torch.float32)
+        iou = box_iou(gt, boxes) if len(names) else torch.zeros(len(rows), 0)
+        for g, name in enumerate(rows["class_name"]):
+            if name in found:
+                found[name][1] += 1
+                found[name][0] += any(iou[g, d] >= 0.5 and names[d] == name for d in range(len(names)))
+    return {c: round(hit / total, 4) for c, (hit, total) in found.items() if total}
+
+
+SCORES_WHAT_IF = (0.5, 0.7, 0.8)  # the what-if: the same detections, another operating score
+
+
+def score_what_if(case: Case, classes: list[str], predictions: dict) -> dict[str, dict[str, float]]:
+    """At each of :data:`SCORES_WHAT_IF`: the worst pair's false detections a picture (as
+    ``cross_worst``), the new class's recall and the lowest old-class recall, on the unseen
+    pictures (a what-if of ``evaluate.score_threshold``, without a second registration)."""
+    out = {}
+    for score in SCORES_WHAT_IF:
+        recall = recall_at(case.truth, predictions, classes, score)
+        cross = cross_detections(case.truth, predictions, classes, case.label, score)
+        out[str(score)] = {"cross_worst": max(cross.values()), "new_recall": recall.get(case.label),
+                           "old_recall_min": min(v for c, v in recall.items() if c != case.label)}
+    return out
+
+
 ONE_NAME_IOUS = (0.5, 0.7)  # the what-if: detections of other classes overlapping this much, one kept
 
 
@@ -439,7 +477,8 @@ def judge_unseen(case: Case, registered: dict[str, Any], features_dir: Path) -> 
                                     "unseen_worst_old_drop": max(f["drops"].values()),
                                     "cross_worst": max(f["cross"].values()), "cross_per_picture": f["cross"]}
                          for iou, f in one.items()},
-            "cross_taken_for": cross[taken_for], "cross_worst": max(cross.values())}
+            "cross_taken_for": cross[taken_for], "cross_worst": max(cross.values()),
+            "at_score": score_what_if(case, classes, predictions)}
 
 
 # -- the table --------------------------------------------------------------------------------
@@ -527,8 +566,24 @@ def headline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "median_registered_at_s": round(statistics.median(r["registered_at_s"] for r in mine), 1),
             "most_over_budget_s": round(max(over), 1),
             "within_budget": sum(o <= 0 for o in over),
-            **_one_name_headline(mine)})
+            **_one_name_headline(mine), **_score_headline(mine)})
     return out
+
+
+def _score_headline(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The what-if of another operating score (``score_what_if``) over the rows that recorded
+    it: per score, the rows whose worst pair stays within the fit bar, and medians."""
+    rows = [r for r in rows if r.get("at_score")]
+    out = {}
+    for score in SCORES_WHAT_IF if rows else ():
+        figures = [r["at_score"][str(score)] for r in rows]
+        out[str(score)] = {
+            "registrations": len(rows),
+            "pair_within": sum(f["cross_worst"] <= FIT_MAX_CROSS for f in figures),
+            "median_cross_worst": round(statistics.median(f["cross_worst"] for f in figures), 3),
+            "median_new_recall": round(statistics.median(f["new_recall"] for f in figures), 3),
+            "median_old_recall_min": round(statistics.median(f["old_recall_min"] for f in figures), 3)}
+    return {"at_score": out} if out else {}
 
 
 def _one_name_headline(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -574,6 +629,15 @@ def headline_table(summary: list[dict[str, Any]]) -> str:
         lines += [f"| {mode} | {iou} | {f['fit_for_service']} of {f['registrations']} | "
                   f"{100 * f['median_unseen_worst_old_drop']:.1f} | "
                   f"{f['median_cross_worst']:.2f} / {f['worst_cross']:.2f} |" for mode, iou, f in one]
+    scores = [(h["mode"], score, f) for h in summary for score, f in (h.get("at_score") or {}).items()]
+    if scores:
+        lines += ["", "What if another operating score (the same detections on the unseen pictures):", "",
+                  "| mode | score | worst pair within 0.10 a picture | false det./picture worst pair "
+                  "(median) | new class recall (median) | lowest old-class recall (median) |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {mode} | {score} | {f['pair_within']} of {f['registrations']} | "
+                  f"{f['median_cross_worst']:.2f} | {f['median_new_recall']:.3f} | "
+                  f"{f['median_old_recall_min']:.3f} |" for mode, score, f in scores]
     return "\n".join(lines)
 
 

@@ -33,7 +33,7 @@ def update_replay_memory(ws: Workspace, manifest: pd.DataFrame, classes: list[st
                          model_path: Path, model_version: str, seed: int = 0) -> dict[str, list[str]]:
     """:func:`ml.learn.prime.refresh_replay_memory` in the workspace's memory file."""
     return refresh_replay_memory(ws.replay_memory_file, manifest, classes, learn, model_path,
-                                 model_version, ws.data_dir, seed)
+                                 model_version, ws.data_dir, seed, ws.feature_cache_dir)
 
 
 # The timed training of a registration, as a task (its signature is the library's).

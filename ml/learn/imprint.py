@@ -50,7 +50,7 @@ def box_features(model: Detector, records: Sequence[ImageRecord], data_root: Pat
         for start in range(0, len(records), batch_size):
             chunk = [r for r in records[start:start + batch_size] if len(r.boxes)]
             if chunk:
-                out.append(_chunk_features(model, chunk, data_root, maps))
+                out.append(chunk_box_features(model, chunk, data_root, maps))
     finally:
         model.train(was_training)
     if not out:
@@ -58,8 +58,11 @@ def box_features(model: Detector, records: Sequence[ImageRecord], data_root: Pat
     return torch.cat(out)
 
 
-def _chunk_features(model: Detector, chunk: Sequence[ImageRecord], data_root: Path,
-                    maps: Callable[[ImageRecord], BodyFeatures] | None) -> torch.Tensor:
+@torch.no_grad()
+def chunk_box_features(model: Detector, chunk: Sequence[ImageRecord], data_root: Path,
+                       maps: Callable[[ImageRecord], BodyFeatures] | None = None) -> torch.Tensor:
+    """``[boxes of chunk, D]``: :func:`box_features` of one batch (the caller puts the model in
+    eval), every record's boxes in order."""
     boxes = [torch.as_tensor(r.boxes, dtype=torch.float32) for r in chunk]
     if maps is None:
         images = [read_image(data_root / r.image) for r in chunk]

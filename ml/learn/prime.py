@@ -31,21 +31,25 @@ WARM_UP_IMAGES = 8  # a first judgement's first calls paid on these, not in the 
 
 def refresh_replay_memory(memory_file: Path, manifest: pd.DataFrame, classes: list[str],
                           learn: LearnParams, model_path: Path, model_version: str, data_root: Path,
-                          seed: int = 0) -> dict[str, list[str]]:
+                          seed: int = 0, feature_dir: Path | None = None) -> dict[str, list[str]]:
     """The replay memory of ``classes`` (``learn.replay_per_class`` training images each, chosen
     now by ``learn.replay_selection`` for the classes missing or stale), saved to
-    ``memory_file``; returns each class's images."""
+    ``memory_file``; returns each class's images. ``feature_dir``: the body-map cache, which
+    herding reads (and fills) instead of running the frozen body on every image again."""
     memory = ReplayMemory.load(memory_file)
     records = image_records(manifest[manifest["split"] == "train"], classes, other_known="unknown")
     groups = by_class(records, classes)
     stale = memory.missing(groups, learn.replay_per_class, learn.replay_selection)
     if stale:
         model = load_checkpoint(model_path) if learn.replay_selection == "herding" else None
+        store = feature_store(model, learn, feature_dir) if model is not None else None
+        sha = sha_of(manifest) if store is not None else {}
+        maps = (lambda record: store.get(sha[record.image], data_root / record.image)) if store else None
         with progress_bar("replay memory") as progress:
             for name in stale:
                 memory.choose(name, groups[name], learn.replay_per_class, learn.replay_selection,
                               model=model, data_root=data_root, model_version=model_version,
-                              seed=seed, progress=progress)
+                              seed=seed, progress=progress, maps=maps)
         memory.save(memory_file)
     return {name: memory.images(name) for name in classes}
 
@@ -55,7 +59,8 @@ def prime_caches(model: Detector, manifest: pd.DataFrame, memory: dict[str, list
                  cache: PredictionCache, store: FeatureStore | None, hflip: float = 0.0,
                  load_s: float = 0.0) -> dict[str, Any]:
     """Fill ``cache`` with ``model``'s detections on the gate images and ``store`` (None: no
-    feature cache) with its body's maps of the gate images and of ``memory``'s images, in both
+    feature cache) with its body's maps of the gate images and of what a registration replays
+    (:func:`warm_replay_maps`: ``memory``'s images and the negative pictures), in both
     orientations when training flips (``hflip``); then rehearse a judgement (the model against
     itself) and save, in ``state_dir`` for the first registration's budget, its seconds per
     gate image (with ``load_s``, the seconds of loading a model, twice: a registration loads the
@@ -103,7 +108,7 @@ def prime_next_registration(memory_file: Path, manifest: pd.DataFrame, classes: 
     pay for them. Returns the classes memorised, the maps computed and the seconds taken."""
     started = time.perf_counter()
     memory = refresh_replay_memory(memory_file, manifest, classes, learn, model_path, model_version,
-                                   data_root, seed)
+                                   data_root, seed, feature_dir)
     store = feature_store(load_checkpoint(model_path), learn, feature_dir)
     computed = 0
     if store is not None:

@@ -23,7 +23,9 @@ import torch
 from torch import nn
 
 from ml.dataset.fsutil import atomic_write_text
-from ml.engine.data import ImageRecord, read_image
+from ml.detector.features import BodyFeatures
+from ml.engine.data import ImageRecord
+from ml.learn.imprint import chunk_box_features
 
 ProgressFn = Callable[[int, int], None]
 
@@ -35,30 +37,30 @@ def box_features(
     data_root: str | Path,
     batch_size: int = 4,
     progress: ProgressFn | None = None,
+    maps: Callable[[ImageRecord], BodyFeatures] | None = None,
 ) -> np.ndarray:
     """F(x) of each record's own-class boxes, averaged: ``[len(records), D]`` float32.
 
     F(x) is the box head's output (the predictor's input) on the RoIAligned *ground-truth* box,
     i.e. what the classifier sees of that object. A record's class is its ``group``; boxes of
-    other classes in the same scene are left out.
+    other classes in the same scene are left out. ``maps``: a record's body maps (a frozen
+    body's, :class:`ml.detector.feature_cache.FeatureStore`), so that only the FPN and the box
+    head run on it (:func:`ml.learn.imprint.chunk_box_features`).
     """
+    was_training = model.training
     model.eval()
-    device = next(model.parameters()).device
     rows: list[np.ndarray] = []
-    for start in range(0, len(records), batch_size):
-        batch = records[start:start + batch_size]
-        images = [read_image(Path(data_root) / r.image).to(device) for r in batch]
-        targets = [{"boxes": torch.as_tensor(r.boxes, device=device),
-                    "labels": torch.as_tensor(r.labels, device=device)} for r in batch]
-        image_list, targets = model.transform(images, targets)
-        maps = model.backbone(image_list.tensors)
-        pooled = model.roi_heads.box_roi_pool(maps, [t["boxes"] for t in targets], image_list.image_sizes)
-        features = torch.flatten(model.roi_heads.box_head(pooled), 1)
-        for record, part in zip(batch, features.split([len(r.labels) for r in batch]), strict=True):
-            own = record.labels == record.labels[0]  # the group is the first box's class
-            rows.append(part[torch.as_tensor(own, device=device)].mean(0).cpu().numpy())
-        if progress is not None:
-            progress(min(start + batch_size, len(records)), len(records))
+    try:
+        for start in range(0, len(records), batch_size):
+            batch = records[start:start + batch_size]
+            features = chunk_box_features(model, batch, Path(data_root), maps)
+            for record, part in zip(batch, features.split([len(r.labels) for r in batch]), strict=True):
+                own = torch.as_tensor(record.labels == record.labels[0], device=part.device)
+                rows.append(part[own].mean(0).cpu().numpy())  # the group is the first box's class
+            if progress is not None:
+                progress(min(start + batch_size, len(records)), len(records))
+    finally:
+        model.train(was_training)
     dim = rows[0].shape[0] if rows else 0
     return np.stack(rows).astype(np.float32) if rows else np.zeros((0, dim), np.float32)
 
@@ -149,12 +151,15 @@ class ReplayMemory:
         model_version: str = "",
         seed: int = 0,
         progress: ProgressFn | None = None,
+        maps: Callable[[ImageRecord], BodyFeatures] | None = None,
     ) -> list[str]:
-        """Choose ``per_class`` images of class ``name`` (``herding`` needs model + data_root)."""
+        """Choose ``per_class`` images of class ``name`` (``herding`` needs model + data_root;
+        ``maps``: the records' cached body maps, as :func:`box_features` takes them)."""
         if selection == "herding":
             if model is None or data_root is None:
                 raise ValueError("herding needs the model and the data root")
-            picked = herding(box_features(model, records, data_root, progress=progress), per_class)
+            features = box_features(model, records, data_root, progress=progress, maps=maps)
+            picked = herding(features, per_class)
         elif selection == "random":
             picked = random_choice(len(records), per_class, seed)
         else:

@@ -41,6 +41,22 @@ def test_box_features_one_row_per_record(shapes):
     np.testing.assert_allclose(features, again, rtol=1e-4, atol=1e-5)
 
 
+def test_herding_reads_cached_body_maps_and_picks_as_from_the_pixels(shapes):
+    from ml.detector.feature_cache import FeatureStore
+
+    root, _, records = shapes
+    model = build_detector(CLASSES, tiny_model_params())
+    store = FeatureStore(model, None)
+    maps = lambda record: store.get(record.image, root / record.image)  # noqa: E731
+    from_maps = box_features(model, records[:6], root, maps=maps)
+    assert store.stats["computed"] == 6 and model.training  # the model's mode is given back
+    np.testing.assert_allclose(from_maps, box_features(model, records[:6], root), rtol=1e-4, atol=1e-5)
+    groups = by_class(records, CLASSES)
+    picks = [ReplayMemory().choose(CLASSES[0], groups[CLASSES[0]], 3, "herding", model=model,
+                                   data_root=root, maps=m) for m in (maps, None)]
+    assert picks[0] == picks[1]
+
+
 def test_replay_memory_chooses_saves_and_notices_stale(shapes, tmp_path):
     root, _, records = shapes
     groups = by_class(records, CLASSES)
