@@ -2,8 +2,9 @@
 aliases.
 
 Rolling back is moving ``champion`` to the version promoted before it; promoting puts a version
-the gate held back into service, knowingly: the operator's reason stays on the version. Nothing
-is deleted, and the edge bundle / detection commands follow the alias.
+the gate held back into service, knowingly: the operator's reason stays on the version, and the
+next registration is primed as after a promotion by the gate. Nothing is deleted, and the edge
+bundle / detection commands follow the alias.
 """
 
 from __future__ import annotations
@@ -80,4 +81,26 @@ def promote(ws: Workspace, params: Params, version: str, reason: str) -> str:
     mark_promoted(client, name, target.version)
     if CHALLENGER in target.aliases:
         client.delete_registered_model_alias(name, CHALLENGER)
-    return f"{CHAMPION}: v{current or '-'} -> v{target.version} (reason kept on the version: {reason})"
+    return (f"{CHAMPION}: v{current or '-'} -> v{target.version} (reason kept on the version: {reason})"
+            f"; {_prime_next_registration(ws, params, client, target.version)}")
+
+
+def _prime_next_registration(ws: Workspace, params: Params, client, version: str) -> str:
+    """What a promoted registration does after registering (:func:`ml.learn.prime.prime_next_registration`),
+    for a version put into service by hand, in words. A failure is said, never raised: the
+    promotion stands, and the next registration then chooses its replay itself."""
+    from ml.dataset.versioning import DataRepo
+    from ml.detector.checkpoint import read_sidecar
+    from ml.learn.prime import prime_next_registration
+    from ml.registry import resolve_checkpoint
+
+    try:
+        path, _ = resolve_checkpoint(version, ws, client, params.detector_model)
+        primed = prime_next_registration(ws.replay_memory_file, DataRepo(ws, params.workspace).manifest(),
+                                         read_sidecar(path)["classes"], params.learn, path, version,
+                                         ws.data_dir, ws.feature_cache_dir, params.train.seed,
+                                         params.train.hflip)
+    except Exception as err:  # noqa: BLE001 - a head start must not undo a promotion
+        return f"the next registration was not primed: {err}"
+    return (f"the next registration primed: replay memory of {primed['replay_classes']} classes, "
+            f"{primed['body_maps_computed']} body maps, {primed['seconds']:.1f} s")

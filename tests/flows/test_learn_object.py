@@ -270,6 +270,9 @@ def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained,
     assert promoted.tags["objreg.promote_reason"] == "kiwi checked on the robot"
     assert promoted.tags["objreg.promoted_over"] == "1"
     assert promoted.description.endswith("put into service by the operator: kiwi checked on the robot")
+    assert "the next registration primed: replay memory of " in " ".join(done.stdout.split()), done.stdout
+    memory = json.loads(ws.replay_memory_file.read_text())["classes"]
+    assert memory["kiwi"]["images"] and memory["kiwi"]["model_version"] == v  # chosen by it, now
     assert "challenger" not in promoted.aliases
     from flows.app.registry import rollback
 
