@@ -255,7 +255,7 @@ def sim_case(root: Path, kind: str, budget: float) -> Case:
 
 
 # -- one registration -------------------------------------------------------------------------
-def _copy(case: Case, mode: str, seed: int, tag: str) -> Path:
+def copy_base(case: Case, mode: str, seed: int, tag: str) -> Path:
     """A fresh copy of the case's base workspace (its own folder: MLflow keeps a path's sqlite
     connection, so a store copied anew under a reused path would still read as the old one)."""
     out = case.base.with_name(f"{case.base.name}-{case.label}-{mode}-s{seed}{tag}")
@@ -270,7 +270,7 @@ def _copy(case: Case, mode: str, seed: int, tag: str) -> Path:
 REGISTRATION_SECTIONS = ("learn", "registry", "evaluate", "label", "ingest", "loss", "export")
 
 
-def _set_params(ws: Path, overrides: list[str]) -> None:
+def registration_params(ws: Path, overrides: list[str]) -> None:
     """The copy's params.yaml: :data:`REGISTRATION_SECTIONS` at the defaults of the code that
     runs, then ``section.key=value`` items (values parsed as YAML)."""
     from ml.config import Params
@@ -301,8 +301,8 @@ def _busy() -> subprocess.Popen:
 def register(case: Case, mode: str, seed: int, extra: list[str], busy: bool, tag: str) -> dict[str, Any]:
     """One ``objreg learn`` of ``case`` in ``mode`` from a fresh copy: its summary and wall, or,
     for a registration that failed (say, its budget left nothing to train), the error line."""
-    ws = _copy(case, mode, seed, tag)
-    _set_params(ws, [f"train.seed={seed}", *(PLAIN if mode == "plain" else []), *extra])
+    ws = copy_base(case, mode, seed, tag)
+    registration_params(ws, [f"train.seed={seed}", *(PLAIN if mode == "plain" else []), *extra])
     if busy:
         _ensure_probe(ws)
     worker = start_worker(ws, ws.with_name(f"{ws.name}.worker.log")) if mode == "warm" else None

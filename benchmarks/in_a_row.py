@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import RESULTS, markdown_table, newest_summary, write_result
-from benchmarks.first_try import SIM_KINDS, _copy, _set_params, sim_case
+from benchmarks.first_try import SIM_KINDS, copy_base, registration_params, sim_case
 from benchmarks.services import OBJREG
 
 # every bar of the gate out of the way: the first registration is promoted whatever it learned
@@ -58,8 +58,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     then = sim_case(args.root, args.then, args.sim_base_budget)
     rows = []
     for repeat in range(args.repeats):
-        ws = _copy(first, "row", args.seed, f"{args.tag}r{repeat}")
-        _set_params(ws, [f"train.seed={args.seed}", *PROMOTE_ALWAYS])
+        ws = copy_base(first, "row", args.seed, f"{args.tag}r{repeat}")
+        registration_params(ws, [f"train.seed={args.seed}", *PROMOTE_ALWAYS])
         for order, case in enumerate((first, then), start=1):
             rows.append({"repeat": repeat, "order": order, **learn(ws, case.label, case.captures)})
             print(f"  {rows[-1]}", flush=True)

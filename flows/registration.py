@@ -34,6 +34,7 @@ from ml.learn.cached_features import caches_body_maps
 from ml.learn.repair import REPAIR_MIN_TRAIN_S, plan_repair, second_pass_seconds
 from ml.learn.scene_views import scene_scale_views
 from ml.openset.rejection import report_unknowns
+from ml.tracking import CHAMPION
 from ml.workspace import Workspace
 from tasks.evaluation import save_detections
 from tasks.learn import (
@@ -338,7 +339,7 @@ def _after_registration(run: _Run, registered: dict[str, str], verdict, images: 
     remember_predictions(run.ws, registered["model"], registered["version"], run.classes,
                          {i: p for i, p in verdict.candidate_predictions.items() if i in kept})
     primed = None
-    if registered["alias"] == "champion":
+    if registered["alias"] == CHAMPION:
         primed = prime_next_registration(run.ws, run.manifest, run.classes, run.params.learn,
                                          Path(training["checkpoint"]), registered["version"],
                                          run.params.train.seed, run.params.train.hflip)

@@ -9,6 +9,8 @@ bundle / detection commands follow the alias.
 
 from __future__ import annotations
 
+from mlflow import MlflowClient
+
 from ml.config import Params
 from ml.tracking import (
     CHALLENGER,
@@ -85,10 +87,11 @@ def promote(ws: Workspace, params: Params, version: str, reason: str) -> str:
             f"; {_prime_next_registration(ws, params, client, target.version)}")
 
 
-def _prime_next_registration(ws: Workspace, params: Params, client, version: str) -> str:
+def _prime_next_registration(ws: Workspace, params: Params, client: MlflowClient, version: str) -> str:
     """What a promoted registration does after registering (:func:`ml.learn.prime.prime_next_registration`),
     for a version put into service by hand, in words. A failure is said, never raised: the
     promotion stands, and the next registration then chooses its replay itself."""
+    # torch and DVC's helpers, seconds to import: only here, not for `objreg models` or `rollback`
     from ml.dataset.versioning import DataRepo
     from ml.detector.checkpoint import read_sidecar
     from ml.learn.prime import prime_next_registration

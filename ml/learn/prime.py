@@ -31,17 +31,22 @@ WARM_UP_IMAGES = 8  # a first judgement's first calls paid on these, not in the 
 
 def refresh_replay_memory(memory_file: Path, manifest: pd.DataFrame, classes: list[str],
                           learn: LearnParams, model_path: Path, model_version: str, data_root: Path,
-                          seed: int = 0, feature_dir: Path | None = None) -> dict[str, list[str]]:
+                          seed: int = 0, feature_dir: Path | None = None,
+                          model: Detector | None = None) -> dict[str, list[str]]:
     """The replay memory of ``classes`` (``learn.replay_per_class`` training images each, chosen
     now by ``learn.replay_selection`` for the classes missing or stale), saved to
     ``memory_file``; returns each class's images. ``feature_dir``: the body-map cache, which
-    herding reads (and fills) instead of running the frozen body on every image again."""
+    herding reads (and fills) instead of running the frozen body on every image again.
+    ``model``: ``model_path``'s weights when the caller has them loaded already."""
     memory = ReplayMemory.load(memory_file)
     records = image_records(manifest[manifest["split"] == "train"], classes, other_known="unknown")
     groups = by_class(records, classes)
     stale = memory.missing(groups, learn.replay_per_class, learn.replay_selection)
     if stale:
-        model = load_checkpoint(model_path) if learn.replay_selection == "herding" else None
+        if learn.replay_selection != "herding":
+            model = None
+        elif model is None:
+            model = load_checkpoint(model_path)
         store = feature_store(model, learn, feature_dir) if model is not None else None
         sha = sha_of(manifest) if store is not None else {}
         maps = (lambda record: store.get(sha[record.image], data_root / record.image)) if store else None
@@ -107,9 +112,10 @@ def prime_next_registration(memory_file: Path, manifest: pd.DataFrame, classes: 
     registration replays (:func:`warm_replay_maps`), so that registration's minute does not
     pay for them. Returns the classes memorised, the maps computed and the seconds taken."""
     started = time.perf_counter()
+    model = load_checkpoint(model_path)
     memory = refresh_replay_memory(memory_file, manifest, classes, learn, model_path, model_version,
-                                   data_root, seed, feature_dir)
-    store = feature_store(load_checkpoint(model_path), learn, feature_dir)
+                                   data_root, seed, feature_dir, model)
+    store = feature_store(model, learn, feature_dir)
     computed = 0
     if store is not None:
         warm_replay_maps(store, manifest, memory, data_root, hflip)

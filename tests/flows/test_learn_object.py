@@ -277,3 +277,20 @@ def test_a_refused_first_pass_gets_a_second_pass_aimed_at_it_and_advice(trained,
     from flows.app.registry import rollback
 
     assert rollback(ws, params, None) == f"champion: v{v} -> v1"  # and back, as from any promotion
+
+
+def test_priming_the_next_registration_that_fails_is_logged_not_raised(workspace, tmp_path, caplog):
+    """The model is registered before priming starts: a checkpoint that cannot be read leaves
+    the registration standing, with a warning, and the replay memory as it was."""
+    from tasks.learn import prime_next_registration
+
+    ws = Workspace(workspace)
+    params = ws.load_params()
+    repo = DataRepo(ws, params.workspace)
+    before = ws.replay_memory_file.read_bytes() if ws.replay_memory_file.is_file() else None
+    primed = prime_next_registration(ws, repo.manifest(), repo.classes().names, params.learn,
+                                     tmp_path / "missing.pt", "2", 0, 0.5)
+    assert primed is None
+    assert "the next registration was not primed" in caplog.text
+    after = ws.replay_memory_file.read_bytes() if ws.replay_memory_file.is_file() else None
+    assert after == before
